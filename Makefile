@@ -1,0 +1,25 @@
+# Two commands: `make run` trains the default agent, `make test` runs the test suite.
+# Both create .venv if missing and install the package with its test extra, torch pinned by constraints.txt.
+VENV ?= .venv
+PY := $(VENV)/bin/python
+ARGS ?=
+PYTEST_ARGS ?=
+
+.PHONY: run test bench clean
+
+$(VENV)/.installed: pyproject.toml constraints.txt
+	test -x $(PY) || python3 -m venv $(VENV)
+	$(PY) -m pip install -q -e ".[test]" -c constraints.txt
+	touch $@
+
+run: $(VENV)/.installed
+	$(PY) run.py $(ARGS)
+
+test: $(VENV)/.installed
+	$(PY) -m pytest $(PYTEST_ARGS)
+
+bench: $(VENV)/.installed
+	$(PY) benchmarks/bench_update.py $(ARGS)
+
+clean:
+	rm -rf $(VENV) *.egg-info .pytest_cache

@@ -1,0 +1,62 @@
+# qtopt-torchrl: one training run. The defaults list is the table of contents: one group per
+# ablation axis of the paper. `python run.py` trains vanilla QT-Opt on ReacherBulletEnv-v0 for
+# 300k frames with seed 133156. Override anything on the command line: `python run.py env=hopper loss=mse`.
+defaults:
+  - _self_                  # this file's keys first, so groups and experiments can override them
+  - env: reacher            # task: reacher, halfcheetah, ant, hopper, walker2d, inverted_pendulum, pendulum
+  - agent: qtopt            # critic head: qtopt (scalar MLP critic)
+  - loss: huber             # element loss of the TD error: huber, mse
+  - replay: uniform         # data-buffer sampling: uniform
+  - exploration: epsilon    # exploration around the CEM policy: epsilon (-greedy)
+  - data: online            # where transitions come from: online (on-policy collection from scratch)
+
+seed: 133156                # seeds Python, NumPy, torch and the envs (paper: 133156, 254306, 369070)
+total_frames: 300000        # environment frames to train for, the x-axis everywhere (paper: 300k Reacher, 1M others)
+batch_size: 256             # Bellman-update batch = gradient batch (paper: both equal the training-buffer size)
+gamma: 0.99                 # discount factor of the Bellman target
+device: auto                # auto (CUDA when present, else CPU), cpu, cuda, cuda:N
+resume: false               # continue from the last checkpoint in this run dir (pass hydra.run.dir=<run dir>)
+threads: null               # torch intra-op threads (null: torch's default, all cores)
+
+cem:                        # the CEM maximiser of Q over actions (QT-Opt: 64 / 6 / 2)
+  num_samples: 64           # candidate actions per state and iteration
+  num_elites: 6             # best candidates the Gaussian is refit to
+  num_iterations: 2         # sample-score-refit rounds
+  init_std: 1.0             # initial std in action-box units (1 = half the box width; mean starts at the centre)
+  std_floor: 0.01           # lower bound of the refit std in box units (no collapse, no NaN with one elite)
+
+precision:
+  cem: auto                 # dtype CEM scores candidates in: auto (bf16 on AMX/AVX512-BF16 CPUs and CUDA), fp32, bf16
+
+target:                     # QT-Opt's lagged targets: theta1 = Polyak(theta), theta2 = lagged copy of theta1
+  tau: 0.005                # Polyak step of theta1 (QT-Opt: 1e-4 over millions of steps; see README)
+  lag: 100                  # gradient steps between refreshes of theta2 from theta1 (QT-Opt: ~6000)
+
+optim:
+  lr: 3.0e-4                # Adam learning rate of the critic
+  max_grad_norm: 10.0       # gradient-norm clip (null: no clipping)
+
+training:
+  gpb: 1                    # gradient steps per Bellman update (paper: 1)
+  buffer_size: null         # training-buffer size (null: batch_size, the paper's choice)
+  updates_per_rollout: 32   # gradient steps per collected rollout (paper: 32)
+
+eval:                       # the paper's protocol: every 2048 frames, 10 deterministic episodes
+  interval_frames: 2048     # frames between evaluations
+  episodes: 10              # episodes per evaluation (stepped together, one CEM call per step)
+
+checkpoint:
+  interval_frames: 50000    # frames between checkpoints (one is also written at the end)
+
+logging:
+  tensorboard: true         # TensorBoard scalars under <run dir>/tensorboard
+  progress: true            # progress bar (frames, eval return, updates/s, ETA) on stderr
+
+hydra:
+  run:
+    dir: outputs/${env.name}-${agent.name}/seed${seed}-${now:%Y%m%d-%H%M%S}
+  sweep:
+    dir: multirun/${now:%Y%m%d-%H%M%S}
+    subdir: ${hydra.job.num}
+  job:
+    chdir: false

@@ -1,0 +1,4 @@
+# The paper's on-policy training: start empty, collect with the current CEM policy.
+mode: online                # data mode: online
+warmup_frames: 1500         # random-action frames collected before the CEM policy acts and training starts
+rollout_frames: null        # frames per rollout (null: one complete episode per rollout, as the paper)

@@ -1,0 +1,4 @@
+# AntBulletEnv-v0: paper episode cap 1000 (the id's own cap is kept when max_episode_steps is null).
+name: ant                    # short name used in run directories and plots
+id: AntBulletEnv-v0                      # Gymnasium id (any id with Box observations and actions works: env.id=...)
+max_episode_steps: 1000       # episode cap for training and evaluation (paper: 150 Reacher, 1000 others)

@@ -1,0 +1,4 @@
+# ReacherBulletEnv-v0: paper episode cap 150 (the id's own cap is kept when max_episode_steps is null).
+name: reacher                    # short name used in run directories and plots
+id: ReacherBulletEnv-v0                      # Gymnasium id (any id with Box observations and actions works: env.id=...)
+max_episode_steps: 150       # episode cap for training and evaluation (paper: 150 Reacher, 1000 others)

@@ -1,0 +1,3 @@
+# Uniform sampling from the data buffer (TorchRL TensorDictReplayBuffer + RandomSampler).
+name: uniform               # data-buffer sampler: uniform
+capacity: 500000            # transitions kept in the data buffer (paper: 500k)

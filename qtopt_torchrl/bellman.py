@@ -1,0 +1,52 @@
+"""The Bellman updater of the paper's Fig. 1.
+
+It samples transitions from the data buffer(s), computes their targets with the CEM over the
+lagged target critics (no gradient), and writes transition + ``target_value`` + where each came
+from (``data_source``, ``data_index``) into the training buffer. It owns no parameters: the target
+critics live in the loss module, so a Ray actor (distributed mode) only needs the loss's weights.
+"""
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.data import ReplayBuffer
+
+from qtopt_torchrl.objectives.qtopt import QTOptLoss
+
+
+class BellmanUpdater:
+    """Fills the training buffer with Bellman-updated transitions.
+
+    Args:
+        loss: the loss module whose ``compute_target`` gives clipped double-Q targets.
+        data_buffers: the data buffers, indexed by ``data_source`` (0 = online, 1 = offline).
+        training_buffer: where updated transitions go.
+        batch_size: transitions per Bellman update.
+    """
+
+    def __init__(
+        self,
+        loss: QTOptLoss,
+        data_buffers: list[ReplayBuffer],
+        training_buffer: ReplayBuffer,
+        batch_size: int,
+    ):
+        self.loss = loss
+        self.data_buffers = data_buffers
+        self.training_buffer = training_buffer
+        self.batch_size = batch_size
+
+    def sample(self) -> TensorDictBase:
+        """A Bellman batch from the data buffer, tagged with its source and index."""
+        batch = self.data_buffers[0].sample(self.batch_size)
+        batch.set("data_index", batch.pop("index"))
+        batch.set("data_source", torch.zeros(batch.shape, dtype=torch.long, device=batch.device))
+        return batch
+
+    @torch.no_grad()
+    def update(self) -> TensorDictBase:
+        """One Bellman update: sample, compute targets, push to the training buffer."""
+        batch = self.sample()
+        batch.set(self.loss.tensor_keys.target_value, self.loss.compute_target(batch))
+        self.training_buffer.extend(batch)
+        return batch

@@ -1,0 +1,79 @@
+"""Checks of a composed config, run before anything is built: one line per problem, naming the key."""
+from __future__ import annotations
+
+from omegaconf import DictConfig
+
+from qtopt_torchrl.errors import ConfigError
+
+CHOICES = {
+    "agent.critic": ("mlp",),
+    "loss.name": ("huber", "mse"),
+    "replay.name": ("uniform",),
+    "exploration.name": ("epsilon",),
+    "data.mode": ("online",),
+    "precision.cem": ("auto", "fp32", "bf16"),
+}
+
+
+def _get(cfg: DictConfig, dotted: str):
+    node = cfg
+    for part in dotted.split("."):
+        node = node[part]
+    return node
+
+
+def validate(cfg: DictConfig) -> None:
+    """Raise ``ConfigError`` naming the first inconsistent key of ``cfg``."""
+    for key, allowed in CHOICES.items():
+        value = _get(cfg, key)
+        if value not in allowed:
+            raise ConfigError(f"{key}={value!r} is not one of {', '.join(allowed)}")
+
+    def positive(key: str, allow_zero: bool = False):
+        value = _get(cfg, key)
+        ok = isinstance(value, int) and not isinstance(value, bool) and (value >= 0 if allow_zero else value > 0)
+        if not ok:
+            raise ConfigError(f"{key}={value!r} must be an integer {'>= 0' if allow_zero else '> 0'}")
+
+    for key in (
+        "total_frames", "batch_size", "cem.num_samples", "cem.num_elites", "cem.num_iterations",
+        "target.lag", "training.gpb", "training.updates_per_rollout", "replay.capacity",
+        "eval.interval_frames", "eval.episodes", "checkpoint.interval_frames",
+    ):
+        positive(key)
+    positive("data.warmup_frames", allow_zero=True)
+    if cfg.cem.num_elites > cfg.cem.num_samples:
+        raise ConfigError(
+            f"cem.num_elites ({cfg.cem.num_elites}) must be <= cem.num_samples ({cfg.cem.num_samples})"
+        )
+    if not all(isinstance(h, int) and h > 0 for h in cfg.agent.hidden_sizes) or not cfg.agent.hidden_sizes:
+        raise ConfigError(f"agent.hidden_sizes={list(cfg.agent.hidden_sizes)} must be positive integers")
+    if cfg.training.buffer_size is not None:
+        positive("training.buffer_size")
+        if cfg.training.buffer_size < cfg.batch_size:
+            raise ConfigError(
+                f"training.buffer_size ({cfg.training.buffer_size}) must be >= batch_size ({cfg.batch_size})"
+            )
+    if cfg.training.updates_per_rollout % cfg.training.gpb:
+        raise ConfigError(
+            f"training.updates_per_rollout ({cfg.training.updates_per_rollout}) must be a multiple of "
+            f"training.gpb ({cfg.training.gpb})"
+        )
+    if cfg.replay.capacity < cfg.batch_size:
+        raise ConfigError(f"replay.capacity ({cfg.replay.capacity}) must be >= batch_size ({cfg.batch_size})")
+    ranges = {
+        "gamma": (0.0, 1.0, True),
+        "target.tau": (0.0, 1.0, False),
+        "exploration.epsilon": (0.0, 1.0, True),
+    }
+    for key, (lo, hi, lo_ok) in ranges.items():
+        value = float(_get(cfg, key))
+        if not ((lo <= value if lo_ok else lo < value) and value <= hi):
+            raise ConfigError(f"{key}={value} must be in {'[' if lo_ok else '('}{lo}, {hi}]")
+    for key in ("optim.lr", "cem.init_std", "cem.std_floor"):
+        if not float(_get(cfg, key)) > 0:
+            raise ConfigError(f"{key}={_get(cfg, key)} must be > 0")
+    if cfg.optim.max_grad_norm is not None and not float(cfg.optim.max_grad_norm) > 0:
+        raise ConfigError(f"optim.max_grad_norm={cfg.optim.max_grad_norm} must be > 0 or null")
+    if cfg.env.max_episode_steps is not None:
+        positive("env.max_episode_steps")

@@ -1,0 +1,127 @@
+"""Environments: TorchRL ``GymEnv`` over any Gymnasium id with Box observations and actions.
+
+Importing ``pybullet_envs_gymnasium`` registers the paper's PyBullet tasks (ReacherBulletEnv-v0,
+HalfCheetahBulletEnv-v0, ...). The transforms are the ones the loop needs: float32 observations,
+the episode return (``episode_reward``) and a step counter that caps episodes.
+"""
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import os
+import sys
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import torch
+from torchrl.envs import Compose, DoubleToFloat, GymEnv, RewardSum, StepCounter, TransformedEnv
+
+from qtopt_torchrl.errors import ConfigError
+
+PAPER_ENVS = (
+    "ReacherBulletEnv-v0",
+    "HalfCheetahBulletEnv-v0",
+    "AntBulletEnv-v0",
+    "HopperBulletEnv-v0",
+    "Walker2DBulletEnv-v0",
+)
+
+
+def _register_pybullet() -> None:
+    with quiet_stdout():
+        import pybullet_envs_gymnasium  # noqa: F401  (registers the *BulletEnv-v0 ids)
+
+
+@contextlib.contextmanager
+def quiet_stdout():
+    """Send C-level stdout to /dev/null for the duration (pybullet prints ``argv[0]=`` per client).
+
+    The C stdio buffer is flushed on both sides, so nothing printed inside leaks out later.
+    """
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        saved = os.dup(1)
+    except OSError:  # not glibc, or no file descriptor 1: leave stdout alone
+        yield
+        return
+    sys.stdout.flush()
+    libc.fflush(None)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, 1)
+    try:
+        yield
+    finally:
+        libc.fflush(None)
+        os.dup2(saved, 1)
+        os.close(saved)
+        os.close(devnull)
+
+
+def check_env_id(env_id: str) -> gym.envs.registration.EnvSpec:
+    """The Gymnasium spec of ``env_id``, or a one-line ``ConfigError`` naming what is accepted."""
+    _register_pybullet()
+    try:
+        return gym.spec(env_id)
+    except gym.error.Error as err:
+        raise ConfigError(
+            f"unknown env id {env_id!r} ({err}); use one of the env/ configs "
+            f"(reacher, halfcheetah, ant, hopper, walker2d, inverted_pendulum, pendulum) or "
+            f"env.id=<any registered Gymnasium id with Box observations and actions>"
+        ) from None
+
+
+def _check_spaces(env_id: str, env: gym.Env) -> None:
+    obs, act = env.observation_space, env.action_space
+    if not isinstance(act, gym.spaces.Box):
+        raise ConfigError(
+            f"env {env_id!r} has a {type(act).__name__} action space; QT-Opt needs a continuous "
+            f"Box action space (CEM searches over it): pick an env with Box actions"
+        )
+    if not isinstance(obs, gym.spaces.Box) or len(obs.shape) != 1:
+        raise ConfigError(
+            f"env {env_id!r} has observation space {obs}; the MLP critics need a flat Box "
+            f"observation vector: flatten it with a Gymnasium wrapper or pick another env"
+        )
+    if not (np.all(np.isfinite(act.low)) and np.all(np.isfinite(act.high))):
+        raise ConfigError(f"env {env_id!r} has an unbounded action space {act}; CEM needs finite bounds")
+
+
+def make_env(
+    env_id: str,
+    seed: int | None = None,
+    max_episode_steps: int | None = None,
+    device: str = "cpu",
+) -> TransformedEnv:
+    """A seeded TorchRL env for ``env_id`` with the transforms the loop needs.
+
+    Args:
+        env_id: a registered Gymnasium id (PyBullet ids are registered on import).
+        seed: seed of the env's RNG (``None``: unseeded).
+        max_episode_steps: episode cap; ``None`` keeps the id's own (150 Reacher, 1000 others).
+        device: device of the env's tensors.
+    """
+    spec = check_env_id(env_id)
+    cap = max_episode_steps or spec.max_episode_steps or 1000
+    with warnings.catch_warnings(), quiet_stdout():
+        warnings.simplefilter("ignore")  # gymnasium's and pybullet's deprecation chatter
+        base = GymEnv(env_id, device=device, max_episode_steps=cap)
+    _check_spaces(env_id, base._env)
+    env = TransformedEnv(
+        base,
+        Compose(DoubleToFloat(), StepCounter(max_steps=cap), RewardSum()),
+    )
+    if seed is not None:
+        env.set_seed(seed)
+    return env
+
+
+def env_dims(env) -> tuple[int, int]:
+    """``(observation_dim, action_dim)`` of a TorchRL env built by ``make_env``."""
+    return env.observation_spec["observation"].shape[-1], env.action_spec.shape[-1]
+
+
+def action_bounds(action_spec) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(low [A], high [A])`` of a bounded action spec, batched or not."""
+    dim = action_spec.shape[-1]
+    return action_spec.space.low.reshape(-1, dim)[0], action_spec.space.high.reshape(-1, dim)[0]

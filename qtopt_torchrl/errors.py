@@ -1,0 +1,5 @@
+"""The one exception users see: a one-line message that names the problem and the fix."""
+
+
+class ConfigError(ValueError):
+    """Bad user input (config value, env id, dataset path). ``run.py`` prints it as one line."""

@@ -1,0 +1,58 @@
+"""Critics, the CEM actor and exploration: the *DNN model* and *CEM* blocks of the paper's Fig. 1."""
+from __future__ import annotations
+
+import torch
+from tensordict.nn import TensorDictSequential
+from torch import nn
+from torchrl.modules import EGreedyModule
+
+from qtopt_torchrl.envs import action_bounds
+from qtopt_torchrl.modules.cem import CEMActor, CEMConfig, cem_maximize, critic_scorer, scoring_dtype
+from qtopt_torchrl.modules.critic import MLPCritic
+
+__all__ = [
+    "CEMActor",
+    "CEMConfig",
+    "MLPCritic",
+    "cem_maximize",
+    "critic_scorer",
+    "make_critic",
+    "make_actor",
+    "make_exploration_policy",
+    "scoring_dtype",
+]
+
+
+def make_critic(agent_cfg, observation_dim: int, action_dim: int) -> nn.Module:
+    """The critic named by ``agent.critic`` (this issue: ``mlp``)."""
+    if agent_cfg.critic != "mlp":
+        raise ValueError(f"agent.critic must be 'mlp', got {agent_cfg.critic!r}")
+    return MLPCritic(observation_dim, action_dim, list(agent_cfg.hidden_sizes))
+
+
+def make_actor(critic: nn.Module, action_spec, cem: CEMConfig, precision: str) -> CEMActor:
+    """The greedy CEM actor over ``critic`` for an env's (bounded) ``action_spec``."""
+    low, high = action_bounds(action_spec)
+    return CEMActor(critic, low, high, cem, precision)
+
+
+def make_exploration_policy(actor: CEMActor, action_spec, exploration_cfg) -> nn.Module:
+    """The acting policy: CEM, then epsilon-greedy (TorchRL's ``EGreedyModule``, uniform over the box).
+
+    ``EGreedyModule`` only acts under ``ExplorationType.RANDOM`` (the collector's default), so the
+    same policy is greedy under ``set_exploration_type(DETERMINISTIC)`` at evaluation.
+    """
+    if exploration_cfg.name != "epsilon":
+        raise ValueError(f"exploration.name must be 'epsilon', got {exploration_cfg.name!r}")
+    eps = float(exploration_cfg.epsilon)
+    if not 0.0 <= eps <= 1.0:
+        raise ValueError(f"exploration.epsilon must be in [0, 1], got {eps}")
+    greedy = EGreedyModule(action_spec, eps_init=eps, eps_end=eps, annealing_num_steps=1)
+    return TensorDictSequential(actor, greedy)
+
+
+def resolve_device(name: str) -> torch.device:
+    """``auto`` -> CUDA when present, else CPU; anything else is passed to ``torch.device``."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)

@@ -1,0 +1,181 @@
+"""The cross-entropy method over a critic (the *CEM* block of the paper's Fig. 1).
+
+For each state, ``num_samples`` actions are drawn from a diagonal Gaussian that lives in
+action-box units (``u = 0`` is the box centre, ``u = +-1`` its faces), clipped to the box and
+scored; the Gaussian is refit to the ``num_elites`` best, ``num_iterations`` times. The best
+action scored over all iterations is returned. QT-Opt: 64 samples, 6 elites, 2 iterations.
+
+Everything is batched over states: one call scores a ``[B, S, A]`` tensor of candidates.
+"""
+from __future__ import annotations
+
+import contextlib
+from dataclasses import dataclass
+from typing import Callable
+
+import torch
+from tensordict.nn import TensorDictModuleBase
+from torch import nn
+
+Scorer = Callable[[torch.Tensor], torch.Tensor]  # actions [B, S, A] -> scores [B, S]
+
+
+@dataclass(frozen=True)
+class CEMConfig:
+    """CEM hyper-parameters.
+
+    Args:
+        num_samples: candidate actions per state and iteration.
+        num_elites: best candidates the Gaussian is refit to.
+        num_iterations: sample-score-refit rounds.
+        init_std: initial std in action-box units (1 = half the box width).
+        std_floor: lower bound of the refit std (box units): no collapse, no NaN with one elite.
+    """
+
+    num_samples: int = 64
+    num_elites: int = 6
+    num_iterations: int = 2
+    init_std: float = 1.0
+    std_floor: float = 1e-2
+
+    def __post_init__(self):
+        for name in ("num_samples", "num_elites", "num_iterations"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"cem.{name} must be >= 1, got {getattr(self, name)}")
+        if self.num_elites > self.num_samples:
+            raise ValueError(
+                f"cem.num_elites ({self.num_elites}) must not exceed cem.num_samples ({self.num_samples})"
+            )
+        if not self.init_std > 0 or not self.std_floor > 0:
+            raise ValueError("cem.init_std and cem.std_floor must be > 0")
+
+
+def cem_maximize(
+    score: Scorer,
+    low: torch.Tensor,
+    high: torch.Tensor,
+    batch_size: int,
+    config: CEMConfig,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Maximise ``score`` over the box ``[low, high]`` for ``batch_size`` independent states.
+
+    Args:
+        score: maps candidate actions ``[B, S, A]`` to scores ``[B, S]`` (any float dtype).
+        low, high: action bounds ``[A]``.
+        batch_size: number of states B.
+        config: CEM hyper-parameters.
+
+    Returns:
+        ``(best_action [B, A], best_score [B])``: the best candidate scored in any iteration.
+    """
+    centre, half = (high + low) / 2, (high - low) / 2
+    action_dim = low.shape[-1]
+    mean = low.new_zeros(batch_size, 1, action_dim)
+    std = low.new_full((batch_size, 1, action_dim), config.init_std)
+    best_score = low.new_full((batch_size,), -float("inf"))
+    best_u = low.new_zeros(batch_size, action_dim)
+    rows = torch.arange(batch_size, device=low.device)
+    for _ in range(config.num_iterations):
+        noise = torch.randn(batch_size, config.num_samples, action_dim, device=low.device, dtype=low.dtype)
+        u = (mean + std * noise).clamp_(-1.0, 1.0)  # [B, S, A], in box units
+        scores = score(centre + half * u).float()  # [B, S]
+        elite_scores, elite_idx = scores.topk(config.num_elites, dim=-1)  # [B, E]
+        elites = u.gather(1, elite_idx.unsqueeze(-1).expand(-1, -1, action_dim))  # [B, E, A]
+        improved = elite_scores[:, 0] > best_score
+        best_u = torch.where(improved.unsqueeze(-1), elites[rows, 0], best_u)
+        best_score = torch.where(improved, elite_scores[:, 0], best_score)
+        mean = elites.mean(dim=1, keepdim=True)
+        std = elites.std(dim=1, unbiased=False, keepdim=True).clamp_min(config.std_floor)
+    return centre + half * best_u, best_score
+
+
+def scoring_dtype(precision: str, device: torch.device) -> torch.dtype | None:
+    """The autocast dtype for CEM scoring: ``None`` for fp32, ``torch.bfloat16`` for bf16.
+
+    ``auto`` picks bf16 where the hardware runs it natively (CUDA with bf16, or a CPU with AMX or
+    AVX-512 BF16) and fp32 elsewhere.
+    """
+    if precision == "fp32":
+        return None
+    if precision == "bf16":
+        return torch.bfloat16
+    if precision != "auto":
+        raise ValueError(f"precision.cem must be one of auto, fp32, bf16; got {precision!r}")
+    if device.type == "cuda":
+        return torch.bfloat16 if torch.cuda.is_bf16_supported() else None
+    return torch.bfloat16 if _cpu_has_bf16() else None
+
+
+def _cpu_has_bf16() -> bool:
+    try:
+        with open("/proc/cpuinfo") as f:
+            flags = f.read()
+    except OSError:
+        return False
+    return "amx_bf16" in flags or "avx512_bf16" in flags
+
+
+def autocast_context(device: torch.device, dtype: torch.dtype | None):
+    """Autocast to ``dtype`` on ``device``, or a no-op context when ``dtype`` is None."""
+    if dtype is None:
+        return contextlib.nullcontext()
+    return torch.autocast(device_type=device.type, dtype=dtype)
+
+
+def critic_scorer(critic: nn.Module, observation: torch.Tensor, dtype: torch.dtype | None) -> Scorer:
+    """A CEM scorer over ``critic``: the state half is computed once and broadcast over samples."""
+    device = observation.device
+    with autocast_context(device, dtype):
+        embedding = critic.embed_state(observation)  # [B, H]
+
+    def score(actions: torch.Tensor) -> torch.Tensor:
+        with autocast_context(device, dtype):
+            return critic.value_from_embedding(embedding, actions).squeeze(-1)  # [B, S]
+
+    return score
+
+
+class CEMActor(TensorDictModuleBase):
+    """Greedy QT-Opt policy: ``action = CEM argmax_a Q(observation, a)``.
+
+    Args:
+        critic: a critic with ``embed_state`` / ``value_from_embedding`` (see ``modules.critic``).
+        low, high: action bounds.
+        config: CEM hyper-parameters.
+        precision: ``auto|fp32|bf16``, the dtype the candidates are scored in.
+        observation_key, action_key: tensordict keys read and written.
+    """
+
+    def __init__(
+        self,
+        critic: nn.Module,
+        low: torch.Tensor,
+        high: torch.Tensor,
+        config: CEMConfig = CEMConfig(),
+        precision: str = "fp32",
+        observation_key="observation",
+        action_key="action",
+    ):
+        super().__init__()
+        self.critic = critic
+        self.register_buffer("low", torch.as_tensor(low, dtype=torch.float32).flatten())
+        self.register_buffer("high", torch.as_tensor(high, dtype=torch.float32).flatten())
+        self.config = config
+        self.precision = precision
+        self.in_keys = [observation_key]
+        self.out_keys = [action_key]
+
+    @torch.no_grad()
+    def act(self, observation: torch.Tensor) -> torch.Tensor:
+        """Best action for each state of ``observation [*B, obs]``: ``[*B, A]``."""
+        batch_shape = observation.shape[:-1]
+        flat = observation.reshape(-1, observation.shape[-1])
+        dtype = scoring_dtype(self.precision, flat.device)
+        action, _ = cem_maximize(
+            critic_scorer(self.critic, flat, dtype), self.low, self.high, flat.shape[0], self.config
+        )
+        return action.reshape(*batch_shape, -1)
+
+    def forward(self, tensordict):
+        tensordict.set(self.out_keys[0], self.act(tensordict.get(self.in_keys[0])))
+        return tensordict

@@ -1,0 +1,65 @@
+"""Critics Q(s, a) for QT-Opt (the *DNN model* block of the paper's Fig. 1).
+
+Every critic follows one contract, whatever its head: ``critic(observation, action)`` returns a
+scalar ``state_action_value`` of shape ``[*batch, 1]`` (or ``[*batch, S, 1]`` when the action
+carries an extra CEM sample dimension ``S``). The CEM actor only ever sees that scalar.
+
+The first layer of an MLP over ``concat(s, a)`` is ``W_s s + W_a a + b``. Splitting it that way is
+exact, and lets the state half be computed once per state and broadcast over the CEM samples:
+``embed_state(s)`` returns ``W_s s + b`` and ``value_from_embedding(e, a)`` finishes the pass.
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+from torch import nn
+
+
+class MLPCritic(nn.Module):
+    """Scalar critic ``Q(s, a)``: an MLP over ``(observation, action)`` with a split first layer.
+
+    Args:
+        observation_dim: size of the flat observation vector.
+        action_dim: size of the flat action vector.
+        hidden_sizes: widths of the hidden layers (QT-Opt-sized default: 256, 256).
+        activation: activation class between layers.
+    """
+
+    def __init__(
+        self,
+        observation_dim: int,
+        action_dim: int,
+        hidden_sizes: Sequence[int] = (256, 256),
+        activation: type[nn.Module] = nn.ReLU,
+    ):
+        super().__init__()
+        hidden_sizes = list(hidden_sizes)
+        if not hidden_sizes or min(hidden_sizes) <= 0:
+            raise ValueError(f"critic hidden sizes must be positive, got {hidden_sizes}")
+        self.observation_dim = observation_dim
+        self.action_dim = action_dim
+        self.state_layer = nn.Linear(observation_dim, hidden_sizes[0])
+        self.action_layer = nn.Linear(action_dim, hidden_sizes[0], bias=False)
+        layers: list[nn.Module] = [activation()]
+        for n_in, n_out in zip(hidden_sizes[:-1], hidden_sizes[1:]):
+            layers += [nn.Linear(n_in, n_out), activation()]
+        self.torso = nn.Sequential(*layers)
+        self.head = nn.Linear(hidden_sizes[-1], 1)
+
+    def embed_state(self, observation: torch.Tensor) -> torch.Tensor:
+        """State half of the first layer: ``[*B, obs] -> [*B, H]``."""
+        return self.state_layer(observation)
+
+    def features(self, state_embedding: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """Last hidden features. ``state_embedding [*B, H]``, ``action [*B, A]`` or ``[*B, S, A]``."""
+        if action.dim() == state_embedding.dim() + 1:  # CEM samples: broadcast the state half
+            state_embedding = state_embedding.unsqueeze(-2)
+        return self.torso(state_embedding + self.action_layer(action))
+
+    def value_from_embedding(self, state_embedding: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """``Q`` from a precomputed state embedding: ``[*B, (S,) 1]``."""
+        return self.head(self.features(state_embedding, action))
+
+    def forward(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        return self.value_from_embedding(self.embed_state(observation), action)

@@ -1,0 +1,26 @@
+"""Losses (TorchRL ``LossModule``s) and the target-network updater."""
+from __future__ import annotations
+
+from qtopt_torchrl.envs import action_bounds
+from qtopt_torchrl.objectives.qtopt import PolyakLagUpdate, QTOptLoss
+
+__all__ = ["PolyakLagUpdate", "QTOptLoss", "make_loss", "make_target_updater"]
+
+
+def make_loss(cfg, critic, action_spec, cem, precision: str) -> QTOptLoss:
+    """The critic loss for ``cfg.loss`` over ``critic``."""
+    low, high = action_bounds(action_spec)
+    return QTOptLoss(
+        critic,
+        low,
+        high,
+        cem=cem,
+        gamma=cfg.gamma,
+        loss_function=cfg.loss.name,
+        precision=precision,
+    )
+
+
+def make_target_updater(cfg, loss: QTOptLoss) -> PolyakLagUpdate:
+    """Polyak-averaged theta1 plus its lagged copy theta2, stepped once per gradient step."""
+    return PolyakLagUpdate(loss, tau=cfg.target.tau, lag=cfg.target.lag)

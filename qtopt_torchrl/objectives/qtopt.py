@@ -1,0 +1,168 @@
+"""``QTOptLoss``: the QT-Opt critic loss with clipped double Q over lagged target networks.
+
+Three parameter sets of one critic (Kalashnikov et al. 2018, section 4.2):
+- theta, the online critic, trained;
+- theta1, a Polyak average of theta (``target_value_network_params``, stepped by ``PolyakLagUpdate``);
+- theta2, a lagged copy of theta1, refreshed every ``lag`` updates (``lagged_value_network_params``).
+
+The target is ``y = r + gamma * (1 - terminated) * min(Q_theta1, Q_theta2)(s', a*)`` with
+``a* = CEM argmax_a Q_theta1(s', a)``. Truncation is not termination: a truncated transition
+still bootstraps. The Bellman updater calls ``compute_target``; ``forward`` reuses a target already
+in the batch and computes one otherwise.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase, TensorDictParams
+from tensordict.nn import TensorDictModule
+from tensordict.utils import NestedKey
+from torch import nn
+from torchrl.objectives import LossModule, SoftUpdate
+
+from qtopt_torchrl.modules.cem import CEMConfig, cem_maximize, critic_scorer, scoring_dtype
+from qtopt_torchrl.objectives.functional import ELEMENT_LOSSES
+
+
+class QTOptLoss(LossModule):
+    """QT-Opt critic loss (Huber or MSE element loss), writing ``td_error`` for priorities.
+
+    Args:
+        critic: a scalar critic (``modules.critic.MLPCritic`` or compatible).
+        action_low, action_high: action bounds ``[A]`` for the target CEM.
+        cem: CEM hyper-parameters of the target maximisation.
+        gamma: discount.
+        loss_function: ``huber`` or ``mse``.
+        precision: ``auto|fp32|bf16``, dtype the target CEM scores candidates in; the chosen
+            action is always re-scored in fp32 by both target critics.
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Tensordict keys read and written; change them with ``set_keys``."""
+
+        observation: NestedKey = "observation"
+        action: NestedKey = "action"
+        next_observation: NestedKey = ("next", "observation")
+        reward: NestedKey = ("next", "reward")
+        terminated: NestedKey = ("next", "terminated")
+        value: NestedKey = "state_action_value"
+        target_value: NestedKey = "target_value"
+        priority: NestedKey = "td_error"
+        priority_weight: NestedKey = "priority_weight"
+
+    default_keys = _AcceptedKeys
+    tensor_keys: _AcceptedKeys
+
+    value_network: TensorDictModule
+    value_network_params: TensorDictParams
+    target_value_network_params: TensorDictParams
+
+    def __init__(
+        self,
+        critic: nn.Module,
+        action_low: torch.Tensor,
+        action_high: torch.Tensor,
+        cem: CEMConfig = CEMConfig(),
+        gamma: float = 0.99,
+        loss_function: str = "huber",
+        precision: str = "fp32",
+    ):
+        super().__init__()
+        if loss_function not in ELEMENT_LOSSES:
+            raise ValueError(f"loss.name must be one of {sorted(ELEMENT_LOSSES)}, got {loss_function!r}")
+        if not 0.0 <= gamma <= 1.0:
+            raise ValueError(f"loss.gamma must be in [0, 1], got {gamma}")
+        self._set_in_keys()
+        self.convert_to_functional(critic, "value_network", create_target_params=True)
+        # theta2: a lagged copy of theta1, held as buffers (never trained, never Polyak-stepped).
+        # (read through _modules: the public attribute warns until a target updater is attached)
+        self.lagged_value_network_params = TensorDictParams(
+            self._modules["target_value_network_params"].data.clone(), no_convert=True
+        )
+        self.register_buffer("action_low", torch.as_tensor(action_low, dtype=torch.float32).flatten())
+        self.register_buffer("action_high", torch.as_tensor(action_high, dtype=torch.float32).flatten())
+        self.cem = cem
+        self.gamma = gamma
+        self.loss_function = loss_function
+        self.precision = precision
+
+    def _set_in_keys(self):
+        k = self.tensor_keys
+        self.in_keys = [k.observation, k.action, k.next_observation, k.reward, k.terminated]
+        self.out_keys = ["loss_value", "q_mean", "target_mean"]
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        self._set_in_keys()
+
+    @property
+    def critic(self) -> nn.Module:
+        return self.value_network
+
+    def element_loss(self, delta: torch.Tensor) -> torch.Tensor:
+        """Per-sample loss of TD errors ``[B]``."""
+        return ELEMENT_LOSSES[self.loss_function](delta)
+
+    @torch.no_grad()
+    def compute_target(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """Clipped double-Q target ``y [B]`` for a batch of transitions (no gradient)."""
+        k = self.tensor_keys
+        next_obs = tensordict.get(k.next_observation)
+        reward = tensordict.get(k.reward).reshape(-1)
+        terminated = tensordict.get(k.terminated).reshape(-1).float()
+        critic = self.value_network
+        with self.target_value_network_params.to_module(critic):
+            dtype = scoring_dtype(self.precision, next_obs.device)
+            scorer = critic_scorer(critic, next_obs, dtype)
+            a_star, _ = cem_maximize(scorer, self.action_low, self.action_high, next_obs.shape[0], self.cem)
+            q1 = critic(next_obs, a_star).squeeze(-1)  # fp32 re-score of the chosen action
+        with self.lagged_value_network_params.to_module(critic):
+            q2 = critic(next_obs, a_star).squeeze(-1)
+        return reward + self.gamma * (1.0 - terminated) * torch.minimum(q1, q2)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        k = self.tensor_keys
+        target = tensordict.get(k.target_value, None)
+        if target is None:
+            target = self.compute_target(tensordict)
+        target = target.reshape(-1)
+        with self.value_network_params.to_module(self.value_network):
+            q = self.value_network(tensordict.get(k.observation), tensordict.get(k.action)).squeeze(-1)
+        element = self.element_loss(q - target)  # [B]
+        weight = tensordict.get(k.priority_weight, None)
+        loss = (element * weight.reshape(-1)).mean() if weight is not None else element.mean()
+        tensordict.set(k.value, q.detach().unsqueeze(-1))
+        # Priority = element-wise loss magnitude (Rainbow's choice, followed by the paper).
+        tensordict.set(k.priority, element.detach().abs().unsqueeze(-1))
+        return TensorDict(
+            {"loss_value": loss, "q_mean": q.detach().mean(), "target_mean": target.mean()}, batch_size=[]
+        )
+
+
+class PolyakLagUpdate(SoftUpdate):
+    """QT-Opt's two target networks: theta1 <- Polyak(theta1, theta); every ``lag`` steps theta2 <- theta1.
+
+    Args:
+        loss_module: a ``QTOptLoss`` (or any loss with ``lagged_value_network_params``).
+        tau: Polyak step size, ``theta1 <- (1 - tau) theta1 + tau theta`` (QT-Opt: 1e-4).
+        lag: gradient steps between refreshes of theta2 from theta1 (QT-Opt: ~6000).
+    """
+
+    def __init__(self, loss_module: LossModule, *, tau: float, lag: int):
+        if not 0.0 < tau <= 1.0:
+            raise ValueError(f"target.tau must be in (0, 1], got {tau}")
+        if lag < 1:
+            raise ValueError(f"target.lag must be >= 1, got {lag}")
+        super().__init__(loss_module, tau=tau)
+        self.lag = lag
+        self.counter = 0
+        loss_module.lagged_value_network_params.data.copy_(loss_module.target_value_network_params.data)
+
+    def step(self) -> None:
+        super().step()
+        self.counter += 1
+        if self.counter % self.lag == 0:
+            self.loss_module.lagged_value_network_params.data.copy_(
+                self.loss_module.target_value_network_params.data
+            )

@@ -1,0 +1,320 @@
+"""The QT-Opt training loop, read top to bottom like the paper's Fig. 1.
+
+    collect one rollout with the CEM policy -> data buffer
+    repeat updates_per_rollout / gpb times:
+        Bellman updater: sample data buffer, CEM over lagged targets -> training buffer
+        gpb times: sample training buffer -> loss -> gradient step -> target update
+    every eval.interval_frames: evaluate; every checkpoint.interval_frames: checkpoint
+
+The x-axis is environment frames. Everything is built from small ``make_*`` builders so that a
+variant is a config, never a copied loop.
+"""
+from __future__ import annotations
+
+import csv
+import logging
+import math
+import random
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from omegaconf import DictConfig, OmegaConf
+from tqdm import tqdm
+
+from qtopt_torchrl.bellman import BellmanUpdater
+from qtopt_torchrl.checkpoint import find_checkpoint, load_checkpoint, rng_state, save_checkpoint, set_rng_state
+from qtopt_torchrl.config import validate
+from qtopt_torchrl.data import make_data_buffer, make_training_buffer, select_transitions
+from qtopt_torchrl.envs import check_env_id, env_dims, make_env
+from qtopt_torchrl.errors import ConfigError
+from qtopt_torchrl.evaluation import EvalResult, evaluate, make_eval_env
+from qtopt_torchrl.modules import CEMConfig, make_actor, make_critic, make_exploration_policy, resolve_device
+from qtopt_torchrl.objectives import make_loss, make_target_updater
+
+logging.getLogger("torchrl").setLevel(logging.WARNING)  # it logs every storage allocation at INFO
+
+EVAL_COLUMNS = (
+    "frames", "updates", "wall_time_s", "return_mean", "return_std", "reward_per_step",
+    "episode_length", "train_return",
+)
+
+
+class TrainingDiverged(RuntimeError):
+    """The loss became NaN or infinite; the last checkpoint on disk is left as it was."""
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+class Trainer:
+    """One QT-Opt run in ``run_dir``: builds the components from ``cfg`` and runs the loop.
+
+    Args:
+        cfg: the composed config (see ``conf/config.yaml``).
+        run_dir: where ``eval.csv``, TensorBoard scalars, the config and checkpoints go.
+    """
+
+    def __init__(self, cfg: DictConfig, run_dir: str | Path):
+        validate(cfg)
+        self.cfg = cfg
+        self.run_dir = Path(run_dir)
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        if cfg.threads:
+            torch.set_num_threads(int(cfg.threads))
+        seed_everything(cfg.seed)
+        self.device = resolve_device(cfg.device)
+        self.episode_cap = cfg.env.max_episode_steps or check_env_id(cfg.env.id).max_episode_steps or 1000
+
+        # Environment and the DNN model / CEM blocks.
+        self.env = make_env(cfg.env.id, seed=cfg.seed, max_episode_steps=self.episode_cap)
+        observation_dim, action_dim = env_dims(self.env)
+        cem = CEMConfig(**cfg.cem)
+        critic = make_critic(cfg.agent, observation_dim, action_dim).to(self.device)
+        self.actor = make_actor(critic, self.env.action_spec, cem, cfg.precision.cem).to(self.device)
+        self.policy = make_exploration_policy(self.actor, self.env.action_spec, cfg.exploration).to(self.device)
+
+        # Loss, targets, optimizer.
+        self.loss = make_loss(cfg, critic, self.env.action_spec, cem, cfg.precision.cem).to(self.device)
+        self.target_updater = make_target_updater(cfg, self.loss)
+        self.optimizer = torch.optim.Adam(self.loss.parameters(), lr=cfg.optim.lr)
+
+        # Replay: data buffer -> Bellman updater -> training buffer.
+        self.data_buffer = make_data_buffer(cfg.replay.capacity, cfg.batch_size, device=self.device)
+        training_size = cfg.training.buffer_size or cfg.batch_size
+        self.training_buffer = make_training_buffer(training_size, cfg.batch_size, device=self.device)
+        self.bellman = BellmanUpdater(self.loss, [self.data_buffer], self.training_buffer, cfg.batch_size)
+
+        self.eval_env = make_eval_env(cfg.env.id, cfg.eval.episodes, cfg.seed + 10_000, self.episode_cap)
+        self.frames = 0
+        self.updates = 0
+        self.wall_time = 0.0
+        self.next_eval = 0
+        self.next_checkpoint = cfg.checkpoint.interval_frames
+        self.train_returns: list[float] = []
+        self.last_eval: EvalResult | None = None
+        self.logger = None
+
+    # ----------------------------------------------------------------------------- the loop
+    def train(self) -> EvalResult | None:
+        """Run until ``total_frames``; returns the last evaluation."""
+        cfg = self.cfg
+        if cfg.resume:
+            self._resume()
+        else:
+            (self.run_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
+        self.logger = self._make_logger()
+        collector = self._make_collector()
+        progress = tqdm(
+            total=cfg.total_frames, initial=self.frames, unit="frame", dynamic_ncols=True,
+            disable=not cfg.logging.progress, mininterval=1.0 if sys.stderr.isatty() else 30.0,
+        )
+        start, update_clock, updates_at_clock = time.perf_counter(), time.perf_counter(), self.updates
+        try:
+            if self.frames >= self.next_eval:
+                self._evaluate(start)
+            for rollout in collector:
+                # 1. Collect: one rollout into the data buffer.
+                self._record_training_episodes(rollout)
+                self.data_buffer.extend(select_transitions(rollout).to(self.device))
+                self.frames += rollout.numel()
+                progress.update(rollout.numel())
+                # 2-3. Bellman updates and gradient steps.
+                if len(self.data_buffer) >= max(cfg.data.warmup_frames, cfg.batch_size):
+                    self._train_on_rollout()
+                # 4. Evaluate, log, checkpoint.
+                if self.frames >= self.next_eval:
+                    self._evaluate(start)
+                    now = time.perf_counter()
+                    ups = (self.updates - updates_at_clock) / max(now - update_clock, 1e-9)
+                    update_clock, updates_at_clock = now, self.updates
+                    progress.set_postfix(
+                        eval_return=f"{self.last_eval.return_mean:.1f}", updates=self.updates,
+                        updates_per_s=f"{ups:.1f}", refresh=False,
+                    )
+                if self.frames >= self.next_checkpoint:
+                    self._checkpoint(start)
+                    self.next_checkpoint += cfg.checkpoint.interval_frames
+                if self.frames >= cfg.total_frames:
+                    break
+            if self.last_eval is None or self._last_eval_frames != self.frames:
+                self._evaluate(start)
+            self._checkpoint(start)
+        finally:
+            progress.close()
+            collector.shutdown()
+            self.eval_env.close()
+            if self.logger is not None and hasattr(self.logger, "experiment"):
+                self.logger.experiment.flush()
+        return self.last_eval
+
+    def _train_on_rollout(self) -> None:
+        """``updates_per_rollout`` gradient steps: ``gpb`` per Bellman update (paper: 32 and 1)."""
+        cfg = self.cfg.training
+        losses, q_means, target_means = [], [], []
+        for _ in range(cfg.updates_per_rollout // cfg.gpb):
+            self.bellman.update()
+            for _ in range(cfg.gpb):
+                batch = self.training_buffer.sample()
+                out = self.loss(batch)
+                loss = out["loss_value"]
+                if not torch.isfinite(loss):
+                    raise TrainingDiverged(
+                        f"the loss became {loss.item()} at update {self.updates} (frame {self.frames}); "
+                        f"the last checkpoint in {self.run_dir} is intact: lower optim.lr or set "
+                        f"optim.max_grad_norm, then rerun (or resume=true)"
+                    )
+                self.optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                if self.cfg.optim.max_grad_norm:
+                    torch.nn.utils.clip_grad_norm_(self.loss.parameters(), self.cfg.optim.max_grad_norm)
+                self.optimizer.step()
+                self.target_updater.step()
+                self.updates += 1
+                losses.append(loss.detach())
+                q_means.append(out["q_mean"])
+                target_means.append(out["target_mean"])
+        self._log(
+            {
+                "train/loss": torch.stack(losses).mean().item(),
+                "train/q_mean": torch.stack(q_means).mean().item(),
+                "train/target_mean": torch.stack(target_means).mean().item(),
+            }
+        )
+
+    # ----------------------------------------------------------------------------- pieces
+    def _make_collector(self):
+        from torchrl.collectors import Collector
+
+        cfg = self.cfg
+        warmup_left = max(0, cfg.data.warmup_frames - self.frames)
+        rollout_frames = cfg.data.rollout_frames
+        common = dict(
+            total_frames=-1, init_random_frames=warmup_left or None, device=self.device,
+            storing_device="cpu", env_device="cpu", auto_register_policy_transforms=False,
+        )
+        if rollout_frames:  # fixed-size rollouts
+            return Collector(self.env, self.policy, frames_per_batch=rollout_frames, **common)
+        # One complete episode per rollout; the env is polled in small steps so short episodes
+        # (early InvertedPendulum, Hopper) are yielded as soon as they end.
+        return Collector(
+            self.env, self.policy, frames_per_batch=min(self.episode_cap, 50),
+            trajs_per_batch=1, traj_format="cat", **common,
+        )
+
+    def _record_training_episodes(self, rollout) -> None:
+        done = rollout["next", "done"].reshape(-1)
+        returns = rollout["next", "episode_reward"].reshape(-1)[done]
+        self.train_returns.extend(returns.tolist())
+        for value in returns.tolist():
+            self._log({"train/episode_return": value})
+
+    @property
+    def _last_eval_frames(self) -> int:
+        return getattr(self, "_eval_frames", -1)
+
+    def _evaluate(self, start: float) -> None:
+        result = evaluate(self.eval_env, self.actor, self.episode_cap)
+        self.last_eval, self._eval_frames = result, self.frames
+        self.next_eval = (self.frames // self.cfg.eval.interval_frames + 1) * self.cfg.eval.interval_frames
+        recent = self.train_returns[-10:]
+        row = {
+            "frames": self.frames,
+            "updates": self.updates,
+            "wall_time_s": round(self.wall_time + time.perf_counter() - start, 2),
+            "return_mean": result.return_mean,
+            "return_std": result.return_std,
+            "reward_per_step": result.reward_per_step,
+            "episode_length": result.episode_length,
+            "train_return": float(np.mean(recent)) if recent else math.nan,
+        }
+        path = self.run_dir / "eval.csv"
+        new = not path.exists()
+        with path.open("a", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=EVAL_COLUMNS)
+            if new:
+                writer.writeheader()
+            writer.writerow(row)
+        self._log({f"eval/{k}": row[k] for k in ("return_mean", "return_std", "reward_per_step", "episode_length")})
+        self._log({"time/wall_time_s": row["wall_time_s"], "time/updates": self.updates})
+
+    def _make_logger(self):
+        if not self.cfg.logging.tensorboard:
+            return None
+        from torchrl.record.loggers import TensorboardLogger
+
+        return TensorboardLogger(exp_name="tensorboard", log_dir=str(self.run_dir))
+
+    def _log(self, scalars: dict[str, float]) -> None:
+        if self.logger is None:
+            return
+        for name, value in scalars.items():
+            self.logger.log_scalar(name, value, step=self.frames)
+
+    def _checkpoint(self, start: float) -> None:
+        state = {
+            "loss": self.loss.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "target_updater": self.target_updater.state_dict(),
+            "counters": {
+                "frames": self.frames,
+                "updates": self.updates,
+                "wall_time_s": self.wall_time + time.perf_counter() - start,
+                "next_eval": self.next_eval,
+                "next_checkpoint": self.next_checkpoint,
+                "eval_frames": self._last_eval_frames,
+            },
+            "train_returns": self.train_returns[-100:],
+            "rng": rng_state(),
+            "env_id": self.cfg.env.id,
+            "config": OmegaConf.to_container(self.cfg, resolve=True),
+        }
+        save_checkpoint(self.run_dir, state, {"data_buffer": self.data_buffer})
+
+    def _resume(self) -> None:
+        path = find_checkpoint(self.run_dir)
+        if path is None:
+            raise ConfigError(
+                f"resume=true but {self.run_dir} holds no checkpoint: pass hydra.run.dir=<the run's directory>"
+            )
+        state = load_checkpoint(path, {"data_buffer": self.data_buffer})
+        if state["env_id"] != self.cfg.env.id:
+            raise ConfigError(
+                f"checkpoint {path} was trained on {state['env_id']!r}, not env.id={self.cfg.env.id!r}"
+            )
+        self.loss.load_state_dict(state["loss"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.target_updater.load_state_dict(state["target_updater"])
+        c = state["counters"]
+        self.frames, self.updates, self.wall_time = c["frames"], c["updates"], c["wall_time_s"]
+        self.next_eval, self.next_checkpoint, self._eval_frames = c["next_eval"], c["next_checkpoint"], c["eval_frames"]
+        self.train_returns = list(state["train_returns"])
+        set_rng_state(state["rng"])
+        self._truncate_eval_csv(self._eval_frames)
+        logging.getLogger(__name__).info("resumed from %s at frame %d", path, self.frames)
+
+    def _truncate_eval_csv(self, last_frames: int) -> None:
+        """Drop evaluation rows written after the checkpoint (they will be written again)."""
+        path = self.run_dir / "eval.csv"
+        if not path.exists():
+            return
+        with path.open() as f:
+            rows = [r for r in csv.DictReader(f) if int(r["frames"]) <= last_frames]
+        with path.open("w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=EVAL_COLUMNS)
+            writer.writeheader()
+            writer.writerows(rows)
+
+
+def train(cfg: DictConfig, run_dir: str | Path | None = None) -> EvalResult | None:
+    """Train the agent ``cfg`` describes, in ``run_dir`` (default: Hydra's output directory)."""
+    if run_dir is None:
+        from hydra.core.hydra_config import HydraConfig
+
+        run_dir = HydraConfig.get().runtime.output_dir if HydraConfig.initialized() else Path.cwd()
+    return Trainer(cfg, run_dir).train()

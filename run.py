@@ -1,0 +1,25 @@
+"""Command line: ``python run.py [overrides]`` trains one agent; ``python run.py -m ...`` sweeps."""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import hydra
+from omegaconf import DictConfig
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # runnable from any directory
+
+from qtopt_torchrl.cli import main_guard  # noqa: E402
+
+
+@hydra.main(version_base="1.3", config_path="conf", config_name="config")
+def main(cfg: DictConfig) -> float | None:
+    from qtopt_torchrl import train
+
+    with main_guard():
+        result = train(cfg)
+    return None if result is None else result.return_mean
+
+
+if __name__ == "__main__":
+    main()
