@@ -9,7 +9,6 @@ Everything is batched over states: one call scores a ``[B, S, A]`` tensor of can
 """
 from __future__ import annotations
 
-import contextlib
 from dataclasses import dataclass
 from typing import Callable
 
@@ -115,24 +114,9 @@ def _cpu_has_bf16() -> bool:
     return "amx_bf16" in flags or "avx512_bf16" in flags
 
 
-def autocast_context(device: torch.device, dtype: torch.dtype | None):
-    """Autocast to ``dtype`` on ``device``, or a no-op context when ``dtype`` is None."""
-    if dtype is None:
-        return contextlib.nullcontext()
-    return torch.autocast(device_type=device.type, dtype=dtype)
-
-
 def critic_scorer(critic: nn.Module, observation: torch.Tensor, dtype: torch.dtype | None) -> Scorer:
-    """A CEM scorer over ``critic``: the state half is computed once and broadcast over samples."""
-    device = observation.device
-    with autocast_context(device, dtype):
-        embedding = critic.embed_state(observation)  # [B, H]
-
-    def score(actions: torch.Tensor) -> torch.Tensor:
-        with autocast_context(device, dtype):
-            return critic.value_from_embedding(embedding, actions).squeeze(-1)  # [B, S]
-
-    return score
+    """The CEM scorer of ``critic`` for states ``observation``: every critic provides ``scorer``."""
+    return critic.scorer(observation, dtype)
 
 
 class CEMActor(TensorDictModuleBase):

@@ -7,13 +7,20 @@ carries an extra CEM sample dimension ``S``). The CEM actor only ever sees that 
 The first layer of an MLP over ``concat(s, a)`` is ``W_s s + W_a a + b``. Splitting it that way is
 exact, and lets the state half be computed once per state and broadcast over the CEM samples:
 ``embed_state(s)`` returns ``W_s s + b`` and ``value_from_embedding(e, a)`` finishes the pass.
+
+``scorer(s, dtype)`` is what the CEM calls: a closure that scores ``[B, S, A]`` candidates. In bf16 it
+casts the weights once per call (autocast would cast them at every layer of every iteration), runs
+the action layer and torso in bf16 with in-place adds and activations, and the scalar head in fp32:
+a bf16 output would round Q to 3 significant digits, coarser than the differences between
+candidate actions once Q is large (e.g. steps 0.25 apart at Q = 50).
 """
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Callable, Sequence
 
 import torch
 from torch import nn
+from torch.nn import functional as F
 
 
 class MLPCritic(nn.Module):
@@ -63,3 +70,34 @@ class MLPCritic(nn.Module):
 
     def forward(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         return self.value_from_embedding(self.embed_state(observation), action)
+
+    def scorer(
+        self, observation: torch.Tensor, dtype: torch.dtype | None = None
+    ) -> Callable[[torch.Tensor], torch.Tensor]:
+        """A CEM scorer for states ``observation [B, obs]``: ``actions [B, S, A] -> Q [B, S]`` (fp32).
+
+        Args:
+            observation: the states; their half of the first layer is computed here, once.
+            dtype: ``None`` for fp32, or a low-precision dtype (bf16) for the action layer and torso.
+        """
+        embedding = self.embed_state(observation).unsqueeze(-2)  # [B, 1, H], fp32
+        dtype = dtype or embedding.dtype
+        action_weight = self.action_layer.weight.to(dtype)
+        torso = [
+            (m.weight.to(dtype), m.bias.to(dtype)) if isinstance(m, nn.Linear) else m for m in self.torso
+        ]
+        embedding = embedding.to(dtype)
+
+        def score(actions: torch.Tensor) -> torch.Tensor:
+            x = F.linear(actions.to(dtype), action_weight)  # [B, S, H]
+            x += embedding
+            for layer in torso:
+                if isinstance(layer, tuple):
+                    x = F.linear(x, *layer)
+                elif isinstance(layer, nn.ReLU):
+                    x.relu_()
+                else:
+                    x = layer(x)
+            return F.linear(x.float(), self.head.weight, self.head.bias).squeeze(-1)
+
+        return score

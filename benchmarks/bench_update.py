@@ -1,0 +1,176 @@
+"""Gradient updates per second at paper settings: this project's update against baselines, one run.
+
+An *update* is what the trainer does per gradient step with gpb = 1: one Bellman update (sample 256
+transitions from the data buffer, CEM 64/6/2 over theta1 for a*, re-score with theta1 and theta2,
+write to the training buffer) plus one gradient step on the 256x256 critic and one target update.
+
+Compared in the same process, on the same data:
+- ``project``: the library's update with ``precision.cem=auto`` (bf16 scoring where supported);
+- ``fp32``: the same code with ``precision.cem=fp32``;
+- ``per_state``: a naive QT-Opt update whose target CEM loops over the states of the batch,
+  each scored by a full concat(s, a) MLP pass (the shape of public per-state implementations).
+
+Usage: python benchmarks/bench_update.py [--seconds S] [--threads T] [--envs reacher,halfcheetah]
+The last line is ``updates_per_s=<x> ratio_vs_fp32=<y> ratio_vs_per_state=<z>`` for Reacher sizes.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from qtopt_torchrl.bellman import BellmanUpdater  # noqa: E402
+from qtopt_torchrl.data import make_data_buffer, make_training_buffer  # noqa: E402
+from qtopt_torchrl.modules import CEMConfig, MLPCritic, scoring_dtype  # noqa: E402
+from qtopt_torchrl.objectives import PolyakLagUpdate, QTOptLoss  # noqa: E402
+from tensordict import TensorDict  # noqa: E402
+
+SIZES = {"reacher": (9, 2), "halfcheetah": (26, 6)}  # (observation_dim, action_dim)
+BATCH, HIDDEN, CEM = 256, [256, 256], CEMConfig(64, 6, 2)
+
+
+def random_transitions(n: int, obs_dim: int, act_dim: int) -> TensorDict:
+    return TensorDict(
+        {
+            "observation": torch.randn(n, obs_dim),
+            "action": torch.rand(n, act_dim) * 2 - 1,
+            "next": {
+                "observation": torch.randn(n, obs_dim),
+                "reward": torch.randn(n, 1),
+                "terminated": torch.rand(n, 1) < 0.01,
+                "truncated": torch.zeros(n, 1, dtype=torch.bool),
+                "done": torch.zeros(n, 1, dtype=torch.bool),
+            },
+        },
+        [n],
+    )
+
+
+def project_update(obs_dim: int, act_dim: int, precision: str):
+    """The library's own update step, built from its components."""
+    critic = MLPCritic(obs_dim, act_dim, HIDDEN)
+    loss = QTOptLoss(critic, -torch.ones(act_dim), torch.ones(act_dim), cem=CEM, precision=precision)
+    updater = PolyakLagUpdate(loss, tau=0.005, lag=100)
+    optimizer = torch.optim.Adam(loss.parameters(), lr=3e-4)
+    data = make_data_buffer(50_000, BATCH)
+    data.extend(random_transitions(50_000, obs_dim, act_dim))
+    training = make_training_buffer(BATCH, BATCH)
+    bellman = BellmanUpdater(loss, [data], training, BATCH)
+
+    def step():
+        bellman.update()
+        out = loss(training.sample())
+        optimizer.zero_grad(set_to_none=True)
+        out["loss_value"].backward()
+        optimizer.step()
+        updater.step()
+
+    return step
+
+
+class ConcatCritic(torch.nn.Module):
+    """Q(s, a) = MLP(concat(s, a)), as most public implementations write it."""
+
+    def __init__(self, obs_dim, act_dim):
+        super().__init__()
+        layers, n_in = [], obs_dim + act_dim
+        for h in HIDDEN:
+            layers += [torch.nn.Linear(n_in, h), torch.nn.ReLU()]
+            n_in = h
+        self.net = torch.nn.Sequential(*layers, torch.nn.Linear(n_in, 1))
+
+    def forward(self, obs, act):
+        return self.net(torch.cat([obs, act], -1))
+
+
+def per_state_update(obs_dim: int, act_dim: int):
+    """Baseline: a QT-Opt update whose target CEM runs one state at a time, in fp32."""
+    import copy
+
+    critic = ConcatCritic(obs_dim, act_dim)
+    target1, target2 = copy.deepcopy(critic), copy.deepcopy(critic)
+    optimizer = torch.optim.Adam(critic.parameters(), lr=3e-4)
+    data = random_transitions(50_000, obs_dim, act_dim)
+
+    def cem_one_state(net, s):
+        mean, std = torch.zeros(act_dim), torch.ones(act_dim)
+        best_a, best_q = None, -float("inf")
+        for _ in range(CEM.num_iterations):
+            a = (mean + std * torch.randn(CEM.num_samples, act_dim)).clamp(-1, 1)
+            q = net(s.expand(CEM.num_samples, -1), a).squeeze(-1)
+            top_q, idx = q.topk(CEM.num_elites)
+            if top_q[0] > best_q:
+                best_q, best_a = top_q[0].item(), a[idx[0]]
+            mean, std = a[idx].mean(0), a[idx].std(0, unbiased=False).clamp_min(CEM.std_floor)
+        return best_a
+
+    def step():
+        batch = data[torch.randint(0, 50_000, (BATCH,))]
+        with torch.no_grad():
+            next_obs = batch["next", "observation"]
+            a_star = torch.stack([cem_one_state(target1, s) for s in next_obs])
+            v = torch.minimum(target1(next_obs, a_star), target2(next_obs, a_star)).squeeze(-1)
+            y = batch["next", "reward"].squeeze(-1) + 0.99 * (1 - batch["next", "terminated"].float().squeeze(-1)) * v
+        q = critic(batch["observation"], batch["action"]).squeeze(-1)
+        loss = torch.nn.functional.huber_loss(q, y)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        with torch.no_grad():
+            for p, p1 in zip(critic.parameters(), target1.parameters()):
+                p1.lerp_(p, 0.005)
+
+    return step
+
+
+def rate(step, seconds: float, warmup: int = 3) -> float:
+    for _ in range(warmup):
+        step()
+    n, start = 0, time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        step()
+        n += 1
+    return n / (time.perf_counter() - start)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seconds", type=float, default=10.0, help="timed seconds per variant")
+    parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+    parser.add_argument("--envs", default="halfcheetah,reacher", help="comma-separated: reacher, halfcheetah")
+    args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    dtype = scoring_dtype("auto", torch.device("cpu"))
+    print(
+        f"# machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cpus; torch {torch.__version__}, "
+        f"{torch.get_num_threads()} threads, OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', 'unset')}; "
+        f"auto precision -> {dtype or 'fp32'}"
+    )
+    print(f"# batch {BATCH}, CEM {CEM.num_samples}/{CEM.num_elites}/{CEM.num_iterations}, critic {HIDDEN}")
+    last = None
+    for env in args.envs.split(","):
+        obs_dim, act_dim = SIZES[env]
+        project = rate(project_update(obs_dim, act_dim, "auto"), args.seconds)
+        fp32 = rate(project_update(obs_dim, act_dim, "fp32"), args.seconds)
+        per_state = rate(per_state_update(obs_dim, act_dim), args.seconds, warmup=1)
+        print(
+            f"{env} (obs {obs_dim}, act {act_dim}): project {project:.1f} updates/s, fp32 {fp32:.1f}, "
+            f"per-state loop {per_state:.2f}"
+        )
+        if env == "reacher" or last is None:
+            last = (project, fp32, per_state)
+    project, fp32, per_state = last
+    print(f"updates_per_s={project:.1f} ratio_vs_fp32={project / fp32:.2f} ratio_vs_per_state={project / per_state:.1f}")
+
+
+if __name__ == "__main__":
+    main()

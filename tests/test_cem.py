@@ -1,0 +1,79 @@
+import torch
+
+from helpers import QuadraticCritic
+from qtopt_torchrl.modules import CEMActor, CEMConfig, cem_maximize, scoring_dtype
+
+
+def test_cem_finds_known_argmax_per_state():
+    # Each of 64 states has its own optimum inside the box: one batched call must find them all.
+    critic = QuadraticCritic(action_dim=3)
+    optimum = torch.rand(64, 3) * 1.6 - 0.8
+    actor = CEMActor(critic, -torch.ones(3), torch.ones(3), CEMConfig(num_samples=256, num_elites=16, num_iterations=5))
+    action = actor.act(optimum)
+    assert action.shape == (64, 3)
+    assert (action - optimum).abs().max() < 0.1
+    # The state half is computed once per call, not once per sample or per iteration.
+    assert critic.embed_calls == 1
+
+
+def test_cem_respects_bounds_and_clips_to_the_face():
+    # The optimum (3, -3) lies outside the box [-1, 2] x [-2, 0.5]: the best action is the corner (2, -2).
+    critic = QuadraticCritic(action_dim=2)
+    low, high = torch.tensor([-1.0, -2.0]), torch.tensor([2.0, 0.5])
+    actor = CEMActor(critic, low, high, CEMConfig(num_iterations=4))
+    actions = actor.act(torch.tensor([[3.0, -3.0]]).expand(1000, 2))
+    assert (actions >= low).all() and (actions <= high).all()
+    # Clipped samples land exactly on the faces, so the refit Gaussian settles on the corner
+    # (a few states converge early along one face: CEM's usual premature convergence).
+    err = (actions - torch.tensor([2.0, -2.0])).abs().max(dim=-1).values
+    assert err.quantile(0.95) < 0.02
+    assert (err < 1e-6).float().mean() > 0.9
+
+
+def test_cem_default_qtopt_settings_improve_on_random_search():
+    critic = QuadraticCritic(action_dim=2)
+    optimum = torch.rand(500, 2) * 2 - 1
+    actor = CEMActor(critic, -torch.ones(2), torch.ones(2), CEMConfig())  # 64 / 6 / 2
+    err = (actor.act(optimum) - optimum).norm(dim=-1)
+    # A single round of 64 uniform samples has a median nearest-sample error of ~0.12 in 2-D.
+    assert err.median() < 0.08
+
+
+def test_cem_one_elite_does_not_collapse_or_nan():
+    critic = QuadraticCritic(action_dim=2)
+    config = CEMConfig(num_samples=8, num_elites=1, num_iterations=6, std_floor=1e-3)
+    action, score = cem_maximize(
+        lambda a: critic.value_from_embedding(torch.zeros(4, 2), a).squeeze(-1),
+        -torch.ones(2), torch.ones(2), 4, config,
+    )
+    assert torch.isfinite(action).all() and torch.isfinite(score).all()
+
+
+def test_cem_returns_best_scored_action_over_iterations():
+    # Score that is best near +0.9 but noisy elsewhere: the returned score must equal the max seen.
+    seen = []
+
+    def score(a):
+        s = -(a - 0.9).pow(2).sum(-1)
+        seen.append(s.max(dim=-1).values)
+        return s
+
+    action, best = cem_maximize(score, -torch.ones(1), torch.ones(1), 10, CEMConfig(num_iterations=3))
+    assert torch.allclose(best, torch.stack(seen).max(dim=0).values)
+    assert torch.allclose(best, -(action - 0.9).pow(2).sum(-1))
+
+
+def test_cem_config_rejects_inconsistent_values():
+    import pytest
+
+    with pytest.raises(ValueError, match="num_elites"):
+        CEMConfig(num_samples=4, num_elites=5)
+    with pytest.raises(ValueError, match="num_iterations"):
+        CEMConfig(num_iterations=0)
+
+
+def test_scoring_dtype_choices():
+    cpu = torch.device("cpu")
+    assert scoring_dtype("fp32", cpu) is None
+    assert scoring_dtype("bf16", cpu) is torch.bfloat16
+    assert scoring_dtype("auto", cpu) in (None, torch.bfloat16)

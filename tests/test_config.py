@@ -1,0 +1,75 @@
+"""Every config option composes and builds; inconsistent values stop with one line naming the key."""
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+from omegaconf import open_dict
+
+from qtopt_torchrl.config import validate
+from qtopt_torchrl.errors import ConfigError
+
+CONF = Path(__file__).resolve().parents[1] / "conf"
+GROUPS = ["env", "agent", "loss", "replay", "exploration", "data"]
+
+
+def _compose(*overrides):
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        return compose(config_name="config", overrides=list(overrides))
+
+
+def test_default_is_vanilla_qtopt_on_reacher():
+    cfg = _compose()
+    assert cfg.env.id == "ReacherBulletEnv-v0" and cfg.agent.name == "qtopt"
+    assert cfg.total_frames == 300_000 and cfg.seed == 133156
+    assert (cfg.cem.num_samples, cfg.cem.num_elites, cfg.cem.num_iterations) == (64, 6, 2)
+    assert cfg.exploration.epsilon == 0.02 and cfg.training.updates_per_rollout == 32
+    validate(cfg)
+
+
+@pytest.mark.parametrize(
+    "override", [f"{g}={p.stem}" for g in GROUPS for p in sorted((CONF / g).glob("*.yaml"))]
+)
+def test_every_group_option_composes_and_validates(override):
+    validate(_compose(override))
+
+
+def test_every_env_option_builds_its_env():
+    from qtopt_torchrl.envs import env_dims, make_env
+
+    for path in sorted((CONF / "env").glob("*.yaml")):
+        cfg = _compose(f"env={path.stem}")
+        env = make_env(cfg.env.id, seed=0, max_episode_steps=cfg.env.max_episode_steps)
+        assert min(env_dims(env)) >= 1
+        env.close()
+
+
+@pytest.mark.parametrize(
+    "override, key",
+    [
+        ("cem.num_elites=100", "cem.num_elites"),
+        ("batch_size=-4", "batch_size"),
+        ("cem.num_samples=0", "cem.num_samples"),
+        ("target.tau=0", "target.tau"),
+        ("exploration.epsilon=1.5", "exploration.epsilon"),
+        ("loss.name=l1", "loss.name"),
+        ("training.gpb=3", "training.updates_per_rollout"),
+        ("precision.cem=fp16", "precision.cem"),
+        ("agent.hidden_sizes=[256,0]", "agent.hidden_sizes"),
+    ],
+)
+def test_inconsistent_values_name_the_key(override, key):
+    cfg = _compose(override)
+    with pytest.raises(ConfigError) as err:
+        validate(cfg)
+    assert key in str(err.value) and "\n" not in str(err.value)
+
+
+def test_every_field_has_a_comment():
+    # The config is the user's manual: every key of config.yaml and of the group files is commented
+    # (section headers and Hydra's own block excepted).
+    for path in [CONF / "config.yaml", *sorted(CONF.glob("*/*.yaml"))]:
+        for line in path.read_text().split("\nhydra:")[0].splitlines():
+            stripped = line.strip()
+            if not stripped or stripped.startswith(("#", "-")) or stripped.endswith(":"):
+                continue
+            assert "#" in line, f"{path.relative_to(CONF)}: {line!r} has no comment"

@@ -1,0 +1,82 @@
+"""The real entry point with tiny budgets: outputs, checkpoint, resume, reproducibility, bad input."""
+import csv
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = [
+    "batch_size=32", "agent.hidden_sizes=[32,32]", "cem.num_samples=16", "cem.num_elites=4",
+    "data.warmup_frames=300", "eval.interval_frames=300", "eval.episodes=2",
+    "checkpoint.interval_frames=300", "replay.capacity=5000", "training.updates_per_rollout=8",
+    "logging.progress=false", "threads=1",
+]
+
+
+def _run(run_dir, *overrides):
+    cmd = [sys.executable, str(ROOT / "run.py"), f"hydra.run.dir={run_dir}", *TINY, *overrides]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    return subprocess.run(cmd, capture_output=True, text=True, cwd="/", env=env, timeout=300)
+
+
+def _rows(run_dir):
+    with open(Path(run_dir) / "eval.csv") as f:
+        return list(csv.DictReader(f))
+
+
+def test_smoke_run_writes_outputs_and_resumes(tmp_path):
+    run_dir = tmp_path / "run"
+    proc = _run(run_dir, "total_frames=600")  # four Reacher episodes
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    rows = _rows(run_dir)
+    assert list(rows[0]) == [
+        "frames", "updates", "wall_time_s", "return_mean", "return_std", "reward_per_step",
+        "episode_length", "train_return",
+    ]
+    assert [int(r["frames"]) for r in rows] == [0, 300, 600]
+    # Training starts once the 300 warm-up frames are in: rollouts 2, 3 and 4, 8 updates each.
+    assert int(rows[-1]["updates"]) == 3 * 8
+    assert all(float(r["episode_length"]) == 150 for r in rows)
+    assert (run_dir / "checkpoint" / "state.pt").is_file()
+    assert (run_dir / "config.yaml").is_file() and any((run_dir / "tensorboard").rglob("events.*"))
+    state = torch.load(run_dir / "checkpoint" / "state.pt", weights_only=False)
+    assert state["counters"]["frames"] == 600 and state["counters"]["updates"] == 24
+
+    proc = _run(run_dir, "total_frames=900", "resume=true")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    rows = _rows(run_dir)
+    assert [int(r["frames"]) for r in rows] == [0, 300, 600, 900]
+    assert int(rows[-1]["updates"]) == 24 + 2 * 8  # counters continue from the checkpoint
+    assert float(rows[-1]["wall_time_s"]) > float(rows[2]["wall_time_s"])
+
+
+def test_bad_input_stops_with_one_line(tmp_path):
+    proc = _run(tmp_path / "bad", "cem.num_elites=99")
+    assert proc.returncode == 2
+    assert proc.stderr.strip().splitlines()[-1] == (
+        "error: cem.num_elites (99) must be <= cem.num_samples (16)"
+    )
+    proc = _run(tmp_path / "bad_env", "env.id=NoSuchEnv-v0")
+    assert proc.returncode == 2 and "unknown env id 'NoSuchEnv-v0'" in proc.stderr
+    proc = _run(tmp_path / "nothing", "resume=true")
+    assert proc.returncode == 2 and "holds no checkpoint" in proc.stderr
+
+
+def test_same_seed_same_numbers(tmp_path):
+    from hydra import compose, initialize_config_dir
+
+    from qtopt_torchrl.trainer import Trainer
+
+    def run(name, seed):
+        with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+            cfg = compose(config_name="config", overrides=[*TINY, "total_frames=600", f"seed={seed}", "logging.tensorboard=false"])
+        Trainer(cfg, tmp_path / name).train()
+        return [{k: v for k, v in r.items() if k != "wall_time_s"} for r in _rows(tmp_path / name)]
+
+    first, second, other = run("a", 1), run("b", 1), run("c", 2)
+    assert first == second
+    assert first != other
