@@ -2,13 +2,13 @@
 from __future__ import annotations
 
 import torch
-from tensordict.nn import TensorDictSequential
+from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
 from torchrl.modules import EGreedyModule
 
 from qtopt_torchrl.envs import action_bounds
 from qtopt_torchrl.modules.cem import CEMActor, CEMConfig, cem_maximize, critic_scorer, scoring_dtype
-from qtopt_torchrl.modules.critic import MLPCritic
+from qtopt_torchrl.modules.critic import MLPCritic, critic_module, network_of
 
 __all__ = [
     "CEMActor",
@@ -16,18 +16,20 @@ __all__ = [
     "MLPCritic",
     "cem_maximize",
     "critic_scorer",
+    "critic_module",
     "make_critic",
+    "network_of",
     "make_actor",
     "make_exploration_policy",
     "scoring_dtype",
 ]
 
 
-def make_critic(agent_cfg, observation_dim: int, action_dim: int) -> nn.Module:
-    """The critic named by ``agent.critic`` (this issue: ``mlp``)."""
+def make_critic(agent_cfg, observation_dim: int, action_dim: int) -> TensorDictModule:
+    """The critic named by ``agent.critic``, as ``(observation, action) -> state_action_value``."""
     if agent_cfg.critic != "mlp":
         raise ValueError(f"agent.critic must be 'mlp', got {agent_cfg.critic!r}")
-    return MLPCritic(observation_dim, action_dim, list(agent_cfg.hidden_sizes))
+    return critic_module(MLPCritic(observation_dim, action_dim, list(agent_cfg.hidden_sizes)))
 
 
 def make_actor(critic: nn.Module, action_spec, cem: CEMConfig, precision: str) -> CEMActor:

@@ -16,6 +16,8 @@ import torch
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
+from qtopt_torchrl.modules.critic import network_of
+
 Scorer = Callable[[torch.Tensor], torch.Tensor]  # actions [B, S, A] -> scores [B, S]
 
 
@@ -115,15 +117,15 @@ def _cpu_has_bf16() -> bool:
 
 
 def critic_scorer(critic: nn.Module, observation: torch.Tensor, dtype: torch.dtype | None) -> Scorer:
-    """The CEM scorer of ``critic`` for states ``observation``: every critic provides ``scorer``."""
-    return critic.scorer(observation, dtype)
+    """The CEM scorer of ``critic`` for states ``observation``: every critic network provides ``scorer``."""
+    return network_of(critic).scorer(observation, dtype)
 
 
 class CEMActor(TensorDictModuleBase):
     """Greedy QT-Opt policy: ``action = CEM argmax_a Q(observation, a)``.
 
     Args:
-        critic: a critic with ``embed_state`` / ``value_from_embedding`` (see ``modules.critic``).
+        critic: a critic (network or TensorDict module) whose network has ``scorer`` (see ``modules.critic``).
         low, high: action bounds.
         config: CEM hyper-parameters.
         precision: ``auto|fp32|bf16``, the dtype the candidates are scored in.

@@ -20,6 +20,7 @@ from typing import Callable, Sequence
 
 import torch
 from torch import nn
+from tensordict.nn import TensorDictModule
 from torch.nn import functional as F
 
 
@@ -101,3 +102,18 @@ class MLPCritic(nn.Module):
             return F.linear(x.float(), self.head.weight, self.head.bias).squeeze(-1)
 
         return score
+
+
+def critic_module(
+    network: nn.Module,
+    observation_key="observation",
+    action_key="action",
+    value_key="state_action_value",
+) -> TensorDictModule:
+    """The critic as a TensorDict module: ``(observation, action) -> state_action_value``."""
+    return TensorDictModule(network, in_keys=[observation_key, action_key], out_keys=[value_key])
+
+
+def network_of(critic: nn.Module) -> nn.Module:
+    """The tensor-level network of a critic (unwraps a ``TensorDictModule``)."""
+    return critic.module if isinstance(critic, TensorDictModule) else critic

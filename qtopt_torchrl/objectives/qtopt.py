@@ -21,6 +21,7 @@ from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.objectives import LossModule, SoftUpdate
 
+from qtopt_torchrl.modules.critic import network_of
 from qtopt_torchrl.modules.cem import CEMConfig, cem_maximize, critic_scorer, scoring_dtype
 from qtopt_torchrl.objectives.functional import ELEMENT_LOSSES
 
@@ -29,7 +30,7 @@ class QTOptLoss(LossModule):
     """QT-Opt critic loss (Huber or MSE element loss), writing ``td_error`` for priorities.
 
     Args:
-        critic: a scalar critic (``modules.critic.MLPCritic`` or compatible).
+        critic: a scalar critic: a TensorDict module from ``modules.make_critic``, or its network.
         action_low, action_high: action bounds ``[A]`` for the target CEM.
         cem: CEM hyper-parameters of the target maximisation.
         gamma: discount.
@@ -96,10 +97,6 @@ class QTOptLoss(LossModule):
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         self._set_in_keys()
 
-    @property
-    def critic(self) -> nn.Module:
-        return self.value_network
-
     def element_loss(self, delta: torch.Tensor) -> torch.Tensor:
         """Per-sample loss of TD errors ``[B]``."""
         return ELEMENT_LOSSES[self.loss_function](delta)
@@ -111,14 +108,14 @@ class QTOptLoss(LossModule):
         next_obs = tensordict.get(k.next_observation)
         reward = tensordict.get(k.reward).reshape(-1)
         terminated = tensordict.get(k.terminated).reshape(-1).float()
-        critic = self.value_network
-        with self.target_value_network_params.to_module(critic):
+        network = network_of(self.value_network)
+        with self.target_value_network_params.to_module(self.value_network):
             dtype = scoring_dtype(self.precision, next_obs.device)
-            scorer = critic_scorer(critic, next_obs, dtype)
+            scorer = critic_scorer(network, next_obs, dtype)
             a_star, _ = cem_maximize(scorer, self.action_low, self.action_high, next_obs.shape[0], self.cem)
-            q1 = critic(next_obs, a_star).squeeze(-1)  # fp32 re-score of the chosen action
-        with self.lagged_value_network_params.to_module(critic):
-            q2 = critic(next_obs, a_star).squeeze(-1)
+            q1 = network(next_obs, a_star).squeeze(-1)  # fp32 re-score of the chosen action
+        with self.lagged_value_network_params.to_module(self.value_network):
+            q2 = network(next_obs, a_star).squeeze(-1)
         return reward + self.gamma * (1.0 - terminated) * torch.minimum(q1, q2)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
@@ -128,7 +125,8 @@ class QTOptLoss(LossModule):
             target = self.compute_target(tensordict)
         target = target.reshape(-1)
         with self.value_network_params.to_module(self.value_network):
-            q = self.value_network(tensordict.get(k.observation), tensordict.get(k.action)).squeeze(-1)
+            q = network_of(self.value_network)(tensordict.get(k.observation), tensordict.get(k.action))
+        q = q.squeeze(-1)
         element = self.element_loss(q - target)  # [B]
         weight = tensordict.get(k.priority_weight, None)
         loss = (element * weight.reshape(-1)).mean() if weight is not None else element.mean()

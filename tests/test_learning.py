@@ -1,0 +1,34 @@
+"""An agent that learns: QT-Opt balances InvertedPendulumBulletEnv-v0 within a small budget.
+
+A random or untrained CEM policy keeps the pole up for ~10-40 steps (return = steps, cap 1000);
+the threshold is half the cap. The paper's schedule (32 updates per episode) gives few updates per
+frame once episodes get long, so this check collects fixed 50-frame rollouts (0.64 updates per
+frame) to stay within a CI budget of about a minute; seed 0 reached 1000 at 7000 frames here.
+"""
+import csv
+
+import pytest
+from hydra import compose, initialize_config_dir
+
+from qtopt_torchrl.trainer import Trainer
+
+from test_end_to_end import ROOT
+
+THRESHOLD = 500.0
+
+
+@pytest.mark.slow
+def test_qtopt_learns_inverted_pendulum(tmp_path):
+    overrides = [
+        "env=inverted_pendulum", "total_frames=10000", "batch_size=64", "agent.hidden_sizes=[64,64]",
+        "data.warmup_frames=500", "data.rollout_frames=50", "eval.interval_frames=1000", "eval.episodes=5",
+        "seed=0", "threads=1",
+        "logging.progress=false", "logging.tensorboard=false", "checkpoint.interval_frames=100000",
+    ]
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        cfg = compose(config_name="config", overrides=overrides)
+    Trainer(cfg, tmp_path).train()
+    with open(tmp_path / "eval.csv") as f:
+        returns = [float(r["return_mean"]) for r in csv.DictReader(f)]
+    assert returns[0] < 60, f"the untrained policy should fall quickly, got {returns[0]}"
+    assert max(returns) >= THRESHOLD, f"eval returns {returns} never reached {THRESHOLD}"
