@@ -4,6 +4,10 @@ It samples transitions from the data buffer(s), computes their targets with the 
 lagged target critics (no gradient), and writes transition + ``target_value`` + where each came
 from (``data_source``, ``data_index``) into the training buffer. It owns no parameters: the target
 critics live in the loss module, so a Ray actor (distributed mode) only needs the loss's weights.
+
+Importance weights (the paper, section 3.1): with only the data buffer prioritized, the weights of
+the data-buffer sampling travel with the transition (``priority_weight``) to the loss; when the
+training buffer is prioritized, its own sampling supplies them and the data-buffer ones are dropped.
 """
 from __future__ import annotations
 
@@ -11,6 +15,7 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.data import ReplayBuffer
 
+from qtopt_torchrl.data.buffers import is_prioritized
 from qtopt_torchrl.objectives.qtopt import QTOptLoss
 
 
@@ -41,6 +46,8 @@ class BellmanUpdater:
         batch = self.data_buffers[0].sample(self.batch_size)
         batch.set("data_index", batch.pop("index"))
         batch.set("data_source", torch.zeros(batch.shape, dtype=torch.long, device=batch.device))
+        if is_prioritized(self.training_buffer):
+            batch.pop("priority_weight", None)
         return batch
 
     @torch.no_grad()

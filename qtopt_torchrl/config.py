@@ -7,9 +7,9 @@ from qtopt_torchrl.errors import ConfigError
 
 CHOICES = {
     "agent.critic": ("mlp",),
-    "loss.name": ("huber", "mse"),
-    "replay.name": ("uniform",),
-    "exploration.name": ("epsilon",),
+    "loss.name": ("huber", "mse", "pal"),
+    "replay.name": ("uniform", "per"),
+    "exploration.name": ("epsilon", "noisy"),
     "data.mode": ("online",),
     "precision.cem": ("auto", "fp32", "bf16"),
 }
@@ -77,3 +77,35 @@ def validate(cfg: DictConfig) -> None:
         raise ConfigError(f"optim.max_grad_norm={cfg.optim.max_grad_norm} must be > 0 or null")
     if cfg.env.max_episode_steps is not None:
         positive("env.max_episode_steps")
+    _validate_extensions(cfg)
+
+
+def _validate_extensions(cfg: DictConfig) -> None:
+    """The Rainbow-style options: prioritized replay, PAL, noisy nets."""
+    if cfg.replay.name == "per":
+        if cfg.replay.prioritize not in ("data", "training", "both"):
+            raise ConfigError(f"replay.prioritize={cfg.replay.prioritize!r} is not one of data, training, both")
+        if not float(cfg.replay.alpha) >= 0:
+            raise ConfigError(f"replay.alpha={cfg.replay.alpha} must be >= 0")
+        for key in ("beta_start", "beta_end"):
+            if not 0.0 <= float(cfg.replay[key]) <= 1.0:
+                raise ConfigError(f"replay.{key}={cfg.replay[key]} must be in [0, 1]")
+        if not float(cfg.replay.eps) > 0:
+            raise ConfigError(f"replay.eps={cfg.replay.eps} must be > 0 (no priority may be zero)")
+        if cfg.loss.name == "pal":
+            raise ConfigError(
+                "loss=pal with replay=per corrects for prioritization twice: use loss=pal with "
+                "replay=uniform (PAL is the paper's alternative to PER), or PER with loss=huber|mse"
+            )
+    if cfg.loss.name in ("huber", "pal") and not float(cfg.loss.kappa) > 0:
+        raise ConfigError(f"loss.kappa={cfg.loss.kappa} must be > 0")
+    if cfg.loss.name == "pal" and not float(cfg.loss.alpha) >= 0:
+        raise ConfigError(f"loss.alpha={cfg.loss.alpha} must be >= 0")
+    if cfg.exploration.name == "noisy":
+        if not float(cfg.exploration.sigma_init) > 0:
+            raise ConfigError(f"exploration.sigma_init={cfg.exploration.sigma_init} must be > 0")
+        if float(cfg.exploration.epsilon) != 0.0:
+            raise ConfigError(
+                f"exploration.epsilon={cfg.exploration.epsilon} with exploration=noisy: noisy nets replace "
+                f"epsilon-greedy (the paper sets it to 0); use exploration=epsilon for epsilon-greedy"
+            )

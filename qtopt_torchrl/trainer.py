@@ -27,7 +27,15 @@ from tqdm import tqdm
 from qtopt_torchrl.bellman import BellmanUpdater
 from qtopt_torchrl.checkpoint import find_checkpoint, load_checkpoint, rng_state, save_checkpoint, set_rng_state
 from qtopt_torchrl.config import validate
-from qtopt_torchrl.data import make_data_buffer, make_training_buffer, select_transitions
+from qtopt_torchrl.data import (
+    PERConfig,
+    is_prioritized,
+    make_data_buffer,
+    make_training_buffer,
+    route_priorities,
+    select_transitions,
+    set_beta,
+)
 from qtopt_torchrl.envs import check_env_id, env_dims, make_env
 from qtopt_torchrl.errors import ConfigError
 from qtopt_torchrl.evaluation import EvalResult, evaluate, make_eval_env
@@ -44,6 +52,15 @@ EVAL_COLUMNS = (
 
 class TrainingDiverged(RuntimeError):
     """The loss became NaN or infinite; the last checkpoint on disk is left as it was."""
+
+
+def make_per_config(replay_cfg) -> PERConfig | None:
+    """Prioritized-replay settings of ``replay=per`` (``None`` for uniform replay)."""
+    if replay_cfg.name != "per":
+        return None
+    return PERConfig(
+        alpha=replay_cfg.alpha, beta_start=replay_cfg.beta_start, beta_end=replay_cfg.beta_end, eps=replay_cfg.eps
+    )
 
 
 def seed_everything(seed: int) -> None:
@@ -75,7 +92,7 @@ class Trainer:
         self.env = make_env(cfg.env.id, seed=cfg.seed, max_episode_steps=self.episode_cap)
         observation_dim, action_dim = env_dims(self.env)
         cem = CEMConfig(**cfg.cem)
-        critic = make_critic(cfg.agent, observation_dim, action_dim).to(self.device)
+        critic = make_critic(cfg.agent, observation_dim, action_dim, cfg.exploration).to(self.device)
         self.actor = make_actor(critic, self.env.action_spec, cem, cfg.precision.cem).to(self.device)
         self.policy = make_exploration_policy(self.actor, self.env.action_spec, cfg.exploration).to(self.device)
 
@@ -84,11 +101,16 @@ class Trainer:
         self.target_updater = make_target_updater(cfg, self.loss)
         self.optimizer = torch.optim.Adam(self.loss.parameters(), lr=cfg.optim.lr)
 
-        # Replay: data buffer -> Bellman updater -> training buffer.
-        self.data_buffer = make_data_buffer(cfg.replay.capacity, cfg.batch_size, device=self.device)
+        # Replay: data buffer -> Bellman updater -> training buffer (either or both prioritized).
+        self.per = make_per_config(cfg.replay)
+        where = cfg.replay.get("prioritize", "none")
+        data_per = self.per if where in ("data", "both") else None
+        training_per = self.per if where in ("training", "both") else None
+        self.data_buffer = make_data_buffer(cfg.replay.capacity, cfg.batch_size, self.device, data_per)
         training_size = cfg.training.buffer_size or cfg.batch_size
-        self.training_buffer = make_training_buffer(training_size, cfg.batch_size, device=self.device)
+        self.training_buffer = make_training_buffer(training_size, cfg.batch_size, self.device, training_per)
         self.bellman = BellmanUpdater(self.loss, [self.data_buffer], self.training_buffer, cfg.batch_size)
+        self.prioritized = is_prioritized(self.data_buffer) or is_prioritized(self.training_buffer)
 
         self.eval_env = make_eval_env(cfg.env.id, cfg.eval.episodes, cfg.seed + 10_000, self.episode_cap)
         self.frames = 0
@@ -125,6 +147,7 @@ class Trainer:
                 self.frames += rollout.numel()
                 progress.update(rollout.numel())
                 # 2-3. Bellman updates and gradient steps.
+                set_beta([self.data_buffer, self.training_buffer], self.per, self.frames / cfg.total_frames)
                 if len(self.data_buffer) >= max(cfg.data.warmup_frames, cfg.batch_size):
                     self._train_on_rollout()
                 # 4. Evaluate, log, checkpoint.
@@ -175,6 +198,9 @@ class Trainer:
                     torch.nn.utils.clip_grad_norm_(self.loss.parameters(), self.cfg.optim.max_grad_norm)
                 self.optimizer.step()
                 self.target_updater.step()
+                self.loss.reset_noise()  # noisy nets: fresh noise after every gradient step
+                if self.prioritized:
+                    route_priorities(batch, [self.data_buffer], self.training_buffer)
                 self.updates += 1
                 losses.append(loss.detach())
                 q_means.append(out["q_mean"])

@@ -1,2 +1,2 @@
 # Squared TD error, 0.5 * d^2.
-name: mse                   # element loss: huber, mse
+name: mse                   # element loss: huber, mse, pal

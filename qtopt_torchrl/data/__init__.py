@@ -1,9 +1,24 @@
 """Replay: the data buffer(s) the collector fills and the training buffer the Bellman updater fills."""
 from qtopt_torchrl.data.buffers import (
+    PERConfig,
+    PRIORITY_KEY,
     TRANSITION_KEYS,
+    is_prioritized,
     make_data_buffer,
     make_training_buffer,
+    route_priorities,
     select_transitions,
+    set_beta,
 )
 
-__all__ = ["TRANSITION_KEYS", "make_data_buffer", "make_training_buffer", "select_transitions"]
+__all__ = [
+    "PERConfig",
+    "PRIORITY_KEY",
+    "TRANSITION_KEYS",
+    "is_prioritized",
+    "make_data_buffer",
+    "make_training_buffer",
+    "route_priorities",
+    "select_transitions",
+    "set_beta",
+]

@@ -25,11 +25,16 @@ __all__ = [
 ]
 
 
-def make_critic(agent_cfg, observation_dim: int, action_dim: int) -> TensorDictModule:
-    """The critic named by ``agent.critic``, as ``(observation, action) -> state_action_value``."""
+def make_critic(agent_cfg, observation_dim: int, action_dim: int, exploration_cfg=None) -> TensorDictModule:
+    """The critic named by ``agent.critic``, as ``(observation, action) -> state_action_value``.
+
+    With ``exploration.name=noisy`` its last layer is a ``NoisyLinear`` of ``exploration.sigma_init``.
+    """
     if agent_cfg.critic != "mlp":
         raise ValueError(f"agent.critic must be 'mlp', got {agent_cfg.critic!r}")
-    return critic_module(MLPCritic(observation_dim, action_dim, list(agent_cfg.hidden_sizes)))
+    noisy = exploration_cfg is not None and exploration_cfg.name == "noisy"
+    sigma = float(exploration_cfg.sigma_init) if noisy else None
+    return critic_module(MLPCritic(observation_dim, action_dim, list(agent_cfg.hidden_sizes), noisy_sigma=sigma))
 
 
 def make_actor(critic: nn.Module, action_spec, cem: CEMConfig, precision: str) -> CEMActor:
@@ -41,11 +46,14 @@ def make_actor(critic: nn.Module, action_spec, cem: CEMConfig, precision: str) -
 def make_exploration_policy(actor: CEMActor, action_spec, exploration_cfg) -> nn.Module:
     """The acting policy: CEM, then epsilon-greedy (TorchRL's ``EGreedyModule``, uniform over the box).
 
-    ``EGreedyModule`` only acts under ``ExplorationType.RANDOM`` (the collector's default), so the
-    same policy is greedy under ``set_exploration_type(DETERMINISTIC)`` at evaluation.
+    ``EGreedyModule`` (like a noisy critic's noise) only acts under ``ExplorationType.RANDOM`` (the
+    collector's default), so the same policy is greedy under ``DETERMINISTIC`` at evaluation. With
+    noisy nets the exploration is the critic's noise and epsilon is 0 (the paper): the CEM alone.
     """
+    if exploration_cfg.name == "noisy":
+        return actor
     if exploration_cfg.name != "epsilon":
-        raise ValueError(f"exploration.name must be 'epsilon', got {exploration_cfg.name!r}")
+        raise ValueError(f"exploration.name must be epsilon or noisy, got {exploration_cfg.name!r}")
     eps = float(exploration_cfg.epsilon)
     if not 0.0 <= eps <= 1.0:
         raise ValueError(f"exploration.epsilon must be in [0, 1], got {eps}")

@@ -22,6 +22,7 @@ import torch
 from torch import nn
 from tensordict.nn import TensorDictModule
 from torch.nn import functional as F
+from torchrl.modules import NoisyLinear
 
 
 class MLPCritic(nn.Module):
@@ -32,6 +33,9 @@ class MLPCritic(nn.Module):
         action_dim: size of the flat action vector.
         hidden_sizes: widths of the hidden layers (QT-Opt-sized default: 256, 256).
         activation: activation class between layers.
+        noisy_sigma: if set, the last layer is TorchRL's factorised-Gaussian ``NoisyLinear`` with this
+            initial std (the paper's noisy nets: 0.01 on-policy, 0.05 mixed). Its noise is on under
+            ``ExplorationType.RANDOM`` (acting, loss) and off under ``DETERMINISTIC`` (evaluation).
     """
 
     def __init__(
@@ -40,6 +44,7 @@ class MLPCritic(nn.Module):
         action_dim: int,
         hidden_sizes: Sequence[int] = (256, 256),
         activation: type[nn.Module] = nn.ReLU,
+        noisy_sigma: float | None = None,
     ):
         super().__init__()
         hidden_sizes = list(hidden_sizes)
@@ -53,7 +58,10 @@ class MLPCritic(nn.Module):
         for n_in, n_out in zip(hidden_sizes[:-1], hidden_sizes[1:]):
             layers += [nn.Linear(n_in, n_out), activation()]
         self.torso = nn.Sequential(*layers)
-        self.head = nn.Linear(hidden_sizes[-1], 1)
+        if noisy_sigma is None:
+            self.head = nn.Linear(hidden_sizes[-1], 1)
+        else:
+            self.head = NoisyLinear(hidden_sizes[-1], 1, std_init=noisy_sigma)
 
     def embed_state(self, observation: torch.Tensor) -> torch.Tensor:
         """State half of the first layer: ``[*B, obs] -> [*B, H]``."""
@@ -99,7 +107,7 @@ class MLPCritic(nn.Module):
                     x.relu_()
                 else:
                     x = layer(x)
-            return F.linear(x.float(), self.head.weight, self.head.bias).squeeze(-1)
+            return F.linear(x.float(), self.head.weight, self.head.bias).squeeze(-1)  # noisy or not
 
         return score
 

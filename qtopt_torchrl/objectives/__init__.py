@@ -18,6 +18,8 @@ def make_loss(cfg, critic, action_spec, cem, precision: str) -> QTOptLoss:
         gamma=cfg.gamma,
         loss_function=cfg.loss.name,
         precision=precision,
+        kappa=cfg.loss.get("kappa", 1.0),
+        pal_alpha=cfg.loss.get("alpha", 0.4),
     )
 
 

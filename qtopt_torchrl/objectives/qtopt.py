@@ -9,6 +9,11 @@ The target is ``y = r + gamma * (1 - terminated) * min(Q_theta1, Q_theta2)(s', a
 ``a* = CEM argmax_a Q_theta1(s', a)``. Truncation is not termination: a truncated transition
 still bootstraps. The Bellman updater calls ``compute_target``; ``forward`` reuses a target already
 in the batch and computes one otherwise.
+
+Noise: TorchRL losses run their forward under ``ExplorationType.DETERMINISTIC``, which would switch a
+noisy critic's noise off. QT-Opt with noisy nets trains and bootstraps through the noisy weights
+(Fortunato et al. 2017), so this loss samples under ``ExplorationType.RANDOM``; ``reset_noise``
+resamples the noise of all three parameter sets and is called after every gradient step.
 """
 from __future__ import annotations
 
@@ -19,22 +24,28 @@ from tensordict import TensorDict, TensorDictBase, TensorDictParams
 from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey
 from torch import nn
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.modules import NoisyLinear
 from torchrl.objectives import LossModule, SoftUpdate
 
 from qtopt_torchrl.modules.critic import network_of
 from qtopt_torchrl.modules.cem import CEMConfig, cem_maximize, critic_scorer, scoring_dtype
-from qtopt_torchrl.objectives.functional import ELEMENT_LOSSES
+from qtopt_torchrl.objectives.functional import huber_element, mse_element, pal_element, pal_lambda
+
+LOSS_FUNCTIONS = ("huber", "mse", "pal")
 
 
 class QTOptLoss(LossModule):
-    """QT-Opt critic loss (Huber or MSE element loss), writing ``td_error`` for priorities.
+    """QT-Opt critic loss (Huber, MSE or PAL element loss), writing ``td_error`` for priorities.
 
     Args:
         critic: a scalar critic: a TensorDict module from ``modules.make_critic``, or its network.
         action_low, action_high: action bounds ``[A]`` for the target CEM.
         cem: CEM hyper-parameters of the target maximisation.
         gamma: discount.
-        loss_function: ``huber`` or ``mse``.
+        loss_function: ``huber``, ``mse`` or ``pal``.
+        kappa: Huber / PAL threshold between the quadratic and the linear (power) branch.
+        pal_alpha: PAL's exponent (Fujimoto et al.: 0.4; the paper: 0.5).
         precision: ``auto|fp32|bf16``, dtype the target CEM scores candidates in; the chosen
             action is always re-scored in fp32 by both target critics.
     """
@@ -55,6 +66,7 @@ class QTOptLoss(LossModule):
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
+    deterministic_sampling_mode = ExplorationType.RANDOM  # noisy critics keep their noise in the loss
 
     value_network: TensorDictModule
     value_network_params: TensorDictParams
@@ -69,10 +81,12 @@ class QTOptLoss(LossModule):
         gamma: float = 0.99,
         loss_function: str = "huber",
         precision: str = "fp32",
+        kappa: float = 1.0,
+        pal_alpha: float = 0.4,
     ):
         super().__init__()
-        if loss_function not in ELEMENT_LOSSES:
-            raise ValueError(f"loss.name must be one of {sorted(ELEMENT_LOSSES)}, got {loss_function!r}")
+        if loss_function not in LOSS_FUNCTIONS:
+            raise ValueError(f"loss.name must be one of {', '.join(LOSS_FUNCTIONS)}, got {loss_function!r}")
         if not 0.0 <= gamma <= 1.0:
             raise ValueError(f"loss.gamma must be in [0, 1], got {gamma}")
         self._set_in_keys()
@@ -88,6 +102,8 @@ class QTOptLoss(LossModule):
         self.gamma = gamma
         self.loss_function = loss_function
         self.precision = precision
+        self.kappa = kappa
+        self.pal_alpha = pal_alpha
 
     def _set_in_keys(self):
         k = self.tensor_keys
@@ -98,8 +114,33 @@ class QTOptLoss(LossModule):
         self._set_in_keys()
 
     def element_loss(self, delta: torch.Tensor) -> torch.Tensor:
-        """Per-sample loss of TD errors ``[B]``."""
-        return ELEMENT_LOSSES[self.loss_function](delta)
+        """Per-sample loss of TD errors ``[B]`` (for PAL, before its ``1 / lambda``)."""
+        if self.loss_function == "huber":
+            return huber_element(delta, self.kappa)
+        if self.loss_function == "mse":
+            return mse_element(delta)
+        return pal_element(delta, self.pal_alpha, self.kappa)
+
+    def reduce(self, element: torch.Tensor, delta: torch.Tensor, weight: torch.Tensor | None) -> torch.Tensor:
+        """The scalar loss: importance-weighted mean, or PAL's mean divided by its ``lambda``."""
+        if self.loss_function == "pal":
+            if weight is not None:
+                raise ValueError("PAL already corrects for prioritization: use it with uniform replay")
+            return element.mean() / pal_lambda(delta, self.pal_alpha, self.kappa)
+        return (element * weight.reshape(-1)).mean() if weight is not None else element.mean()
+
+    @torch.no_grad()
+    def reset_noise(self) -> None:
+        """Resample the noise of every ``NoisyLinear`` in theta, theta1 and theta2 (no-op without)."""
+        noisy = [m for m in network_of(self.value_network).modules() if isinstance(m, NoisyLinear)]
+        if not noisy:
+            return
+        for params in (
+            self.value_network_params, self.target_value_network_params, self.lagged_value_network_params
+        ):
+            with params.to_module(self.value_network):
+                for layer in noisy:
+                    layer.reset_noise()
 
     @torch.no_grad()
     def compute_target(self, tensordict: TensorDictBase) -> torch.Tensor:
@@ -109,12 +150,16 @@ class QTOptLoss(LossModule):
         reward = tensordict.get(k.reward).reshape(-1)
         terminated = tensordict.get(k.terminated).reshape(-1).float()
         network = network_of(self.value_network)
-        with self.target_value_network_params.to_module(self.value_network):
+        with set_exploration_type(ExplorationType.RANDOM), self.target_value_network_params.to_module(
+            self.value_network
+        ):
             dtype = scoring_dtype(self.precision, next_obs.device)
             scorer = critic_scorer(network, next_obs, dtype)
             a_star, _ = cem_maximize(scorer, self.action_low, self.action_high, next_obs.shape[0], self.cem)
             q1 = network(next_obs, a_star).squeeze(-1)  # fp32 re-score of the chosen action
-        with self.lagged_value_network_params.to_module(self.value_network):
+        with set_exploration_type(ExplorationType.RANDOM), self.lagged_value_network_params.to_module(
+            self.value_network
+        ):
             q2 = network(next_obs, a_star).squeeze(-1)
         return reward + self.gamma * (1.0 - terminated) * torch.minimum(q1, q2)
 
@@ -127,9 +172,9 @@ class QTOptLoss(LossModule):
         with self.value_network_params.to_module(self.value_network):
             q = network_of(self.value_network)(tensordict.get(k.observation), tensordict.get(k.action))
         q = q.squeeze(-1)
-        element = self.element_loss(q - target)  # [B]
-        weight = tensordict.get(k.priority_weight, None)
-        loss = (element * weight.reshape(-1)).mean() if weight is not None else element.mean()
+        delta = q - target
+        element = self.element_loss(delta)  # [B]
+        loss = self.reduce(element, delta, tensordict.get(k.priority_weight, None))
         tensordict.set(k.value, q.detach().unsqueeze(-1))
         # Priority = element-wise loss magnitude (Rainbow's choice, followed by the paper).
         tensordict.set(k.priority, element.detach().abs().unsqueeze(-1))
