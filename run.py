@@ -9,7 +9,7 @@ from omegaconf import DictConfig
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # runnable from any directory
 
-from qtopt_torchrl.cli import main_guard  # noqa: E402
+from qtopt_torchrl.cli import main_guard, silence_c_stdout  # noqa: E402
 
 
 @hydra.main(version_base="1.3", config_path="conf", config_name="config")
@@ -22,4 +22,5 @@ def main(cfg: DictConfig) -> float | None:
 
 
 if __name__ == "__main__":
+    silence_c_stdout()  # pybullet's C-level prints would interleave with the progress bar
     main()

@@ -44,6 +44,7 @@ training:
 eval:                       # the paper's protocol: every 2048 frames, 10 deterministic episodes
   interval_frames: 2048     # frames between evaluations
   episodes: 10              # episodes per evaluation (stepped together, one CEM call per step)
+  final_episodes: 100       # deterministic episodes of the final evaluation -> final_eval.json (0: none)
 
 checkpoint:
   interval_frames: 50000    # frames between checkpoints (one is also written at the end)

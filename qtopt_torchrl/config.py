@@ -42,6 +42,7 @@ def validate(cfg: DictConfig) -> None:
     ):
         positive(key)
     positive("data.warmup_frames", allow_zero=True)
+    positive("eval.final_episodes", allow_zero=True)
     if cfg.cem.num_elites > cfg.cem.num_samples:
         raise ConfigError(
             f"cem.num_elites ({cfg.cem.num_elites}) must be <= cem.num_samples ({cfg.cem.num_samples})"

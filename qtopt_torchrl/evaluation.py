@@ -6,10 +6,12 @@ run once per step for all of them, each copy stopping at its own end of episode.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from dataclasses import asdict, dataclass
 
+import numpy as np
 import torch
-from torchrl.envs import EnvBase, SerialEnv
+from torchrl.envs import EnvBase, SerialEnv  # noqa: F401  (SerialEnv: re-exported for tests)
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from qtopt_torchrl.envs import make_env, quiet_stdout
@@ -51,3 +53,70 @@ def evaluate(env: EnvBase, policy, max_steps: int) -> EvalResult:
         episode_length=lengths.mean().item(),
         returns=returns.tolist(),
     )
+
+
+@dataclass
+class FinalEval:
+    """Statistics of a many-episode evaluation (``final_eval.json``)."""
+
+    episodes: int
+    mean: float
+    std: float
+    stderr: float
+    median: float
+    min: float
+    max: float
+    solved_threshold: float | None
+    solved_share: float | None
+    mean_episode_length: float
+    frames: int | None = None
+    updates: int | None = None
+    seed: int | None = None
+    exploration: bool = False
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def summarize(returns, lengths, threshold: float | None, **extra) -> FinalEval:
+    """Mean, std, standard error, median, range and solved share of per-episode ``returns``."""
+    r = np.asarray(returns, dtype=float)
+    n = len(r)
+    std = float(r.std(ddof=1)) if n > 1 else 0.0
+    return FinalEval(
+        episodes=n,
+        mean=float(r.mean()),
+        std=std,
+        stderr=std / math.sqrt(n),
+        median=float(np.median(r)),
+        min=float(r.min()),
+        max=float(r.max()),
+        solved_threshold=threshold,
+        solved_share=None if threshold is None else float((r >= threshold).mean()),
+        mean_episode_length=float(np.mean(lengths)),
+        **extra,
+    )
+
+
+@torch.no_grad()
+def evaluate_episodes(env: EnvBase, policy, max_steps: int, episodes: int, seed: int, explore: bool = False):
+    """``episodes`` episodes with ``policy`` in rounds of the batched ``env``. The env and the CEM's
+    sampling are seeded with ``seed`` (on a forked torch RNG, so training's stream is untouched):
+    the same seed gives the same episodes, during a run or from its checkpoint later.
+    Returns ``(returns, lengths)``."""
+    with quiet_stdout():
+        env.set_seed(seed)
+    returns, lengths = [], []
+    mode = ExplorationType.RANDOM if explore else ExplorationType.DETERMINISTIC
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        while len(returns) < episodes:
+            with set_exploration_type(mode):
+                rollout = env.rollout(
+                    max_steps, policy, break_when_any_done=False, break_when_all_done=True,
+                    auto_cast_to_device=True,
+                )
+            last = rollout[:, -1]
+            returns += last["next", "episode_reward"].reshape(-1).tolist()
+            lengths += last["next", "step_count"].reshape(-1).tolist()
+    return returns[:episodes], lengths[:episodes]

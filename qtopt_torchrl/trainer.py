@@ -12,6 +12,7 @@ variant is a config, never a copied loop.
 from __future__ import annotations
 
 import csv
+import json
 import logging
 import math
 import random
@@ -24,6 +25,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
+from qtopt_torchrl import __version__
 from qtopt_torchrl.bellman import BellmanUpdater
 from qtopt_torchrl.checkpoint import find_checkpoint, load_checkpoint, rng_state, save_checkpoint, set_rng_state
 from qtopt_torchrl.config import validate
@@ -38,7 +40,7 @@ from qtopt_torchrl.data import (
 )
 from qtopt_torchrl.envs import check_env_id, env_dims, make_env
 from qtopt_torchrl.errors import ConfigError
-from qtopt_torchrl.evaluation import EvalResult, evaluate, make_eval_env
+from qtopt_torchrl.evaluation import EvalResult, evaluate, evaluate_episodes, make_eval_env, summarize
 from qtopt_torchrl.modules import CEMConfig, make_actor, make_critic, make_exploration_policy, resolve_device
 from qtopt_torchrl.objectives import make_loss, make_target_updater
 
@@ -52,6 +54,16 @@ EVAL_COLUMNS = (
 
 class TrainingDiverged(RuntimeError):
     """The loss became NaN or infinite; the last checkpoint on disk is left as it was."""
+
+
+def final_eval_seed(seed: int) -> int:
+    """Seed of the final evaluation's episodes (apart from training's and the curve's)."""
+    return seed + 20_000
+
+
+def solved_threshold(env_id: str) -> float | None:
+    """The env's registered ``reward_threshold`` ("solved"), if it defines one."""
+    return check_env_id(env_id).reward_threshold
 
 
 def make_per_config(replay_cfg) -> PERConfig | None:
@@ -168,6 +180,7 @@ class Trainer:
             if self.last_eval is None or self._last_eval_frames != self.frames:
                 self._evaluate(start)
             self._checkpoint(start)
+            self.final_evaluation()
         finally:
             progress.close()
             collector.shutdown()
@@ -269,6 +282,21 @@ class Trainer:
         self._log({f"eval/{k}": row[k] for k in ("return_mean", "return_std", "reward_per_step", "episode_length")})
         self._log({"time/wall_time_s": row["wall_time_s"], "time/updates": self.updates})
 
+    def final_evaluation(self):
+        """``eval.final_episodes`` deterministic episodes at the end of the run -> ``final_eval.json``."""
+        n = self.cfg.eval.final_episodes
+        if not n:
+            return None
+        seed = final_eval_seed(self.cfg.seed)
+        returns, lengths = evaluate_episodes(self.eval_env, self.actor, self.episode_cap, n, seed)
+        result = summarize(
+            returns, lengths, solved_threshold(self.cfg.env.id),
+            frames=self.frames, updates=self.updates, seed=seed,
+        )
+        (self.run_dir / "final_eval.json").write_text(json.dumps(result.to_dict(), indent=2) + "\n")
+        self._log({"eval/final_return_mean": result.mean})
+        return result
+
     def _make_logger(self):
         if not self.cfg.logging.tensorboard:
             return None
@@ -298,6 +326,7 @@ class Trainer:
             "train_returns": self.train_returns[-100:],
             "rng": rng_state(),
             "env_id": self.cfg.env.id,
+            "library_version": __version__,
             "config": OmegaConf.to_container(self.cfg, resolve=True),
         }
         save_checkpoint(self.run_dir, state, {"data_buffer": self.data_buffer})

@@ -1,0 +1,156 @@
+"""Evaluate and watch a trained agent.
+
+    python -m qtopt_torchrl.evaluate RUN_DIR_OR_CHECKPOINT [--episodes N] [--seed S]
+        [--video PATH.mp4] [--video-episodes K] [--exploration]
+
+Loads the checkpoint (the run's config comes from its ``config.yaml``, or the one stored in the
+checkpoint), evaluates ``N`` episodes with the deterministic policy (mean weights of a noisy
+critic; ``--exploration`` turns epsilon or the noise on), prints the statistics of
+``final_eval.json`` and can record ``K`` episodes to an MP4 with the env's RGB rendering (PyBullet's
+CPU renderer). With the run's seed, it reproduces the run's own final evaluation.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import torch
+from omegaconf import OmegaConf, open_dict
+
+from qtopt_torchrl.checkpoint import FORMAT_VERSION, find_checkpoint
+from qtopt_torchrl.cli import main_guard, silence_c_stdout
+from qtopt_torchrl.errors import ConfigError
+
+
+def load_agent(path: Path):
+    """``(cfg, trainer)`` rebuilt from a run directory or checkpoint, weights loaded (no data buffer)."""
+    from qtopt_torchrl.trainer import Trainer
+
+    path = Path(path)
+    checkpoint = path if (path / "state.pt").is_file() else find_checkpoint(path)
+    if checkpoint is None:
+        raise ConfigError(f"{path} is neither a run directory with a checkpoint nor a checkpoint directory")
+    try:
+        state = torch.load(checkpoint / "state.pt", map_location="cpu", weights_only=False)
+    except Exception as err:
+        raise ConfigError(f"checkpoint {checkpoint / 'state.pt'} cannot be read ({type(err).__name__}: {err})") from None
+    if state.get("format_version") != FORMAT_VERSION:
+        raise ConfigError(
+            f"checkpoint {checkpoint} has format version {state.get('format_version')}; this library reads "
+            f"{FORMAT_VERSION}: evaluate it with the version that wrote it"
+        )
+    cfg = OmegaConf.create(state["config"])
+    with open_dict(cfg):
+        cfg.resume = False
+        cfg.logging.tensorboard = False
+    run_dir = checkpoint.parent
+    trainer = Trainer(cfg, run_dir)
+    try:
+        trainer.loss.load_state_dict(state["loss"])
+    except RuntimeError as err:
+        first = str(err).strip().splitlines()[0]
+        raise ConfigError(f"checkpoint {checkpoint} does not fit its config's critic ({first})") from None
+    trainer.frames, trainer.updates = state["counters"]["frames"], state["counters"]["updates"]
+    return cfg, trainer
+
+
+def check_env(cfg, env_id: str | None) -> None:
+    if env_id is not None and env_id != cfg.env.id:
+        raise ConfigError(f"the checkpoint was trained on {cfg.env.id!r}, not {env_id!r}")
+
+
+def record_video(trainer, path: Path, episodes: int, seed: int, explore: bool, size=(320, 240)) -> int:
+    """Play ``episodes`` episodes in a rendering copy of the env and write them to ``path`` (MP4).
+
+    Returns the number of frames written.
+    """
+    import gymnasium as gym
+
+    try:
+        import imageio.v2 as imageio
+        import imageio_ffmpeg  # noqa: F401  (the MP4 writer imageio uses)
+    except ImportError:
+        raise ConfigError("--video needs imageio and imageio-ffmpeg: pip install -e '.[video]'") from None
+    from tensordict import TensorDict
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from qtopt_torchrl.envs import check_env_id, quiet_stdout
+
+    check_env_id(trainer.cfg.env.id)
+    with quiet_stdout():
+        env = gym.make(trainer.cfg.env.id, render_mode="rgb_array", max_episode_steps=trainer.episode_cap)
+    base = env.unwrapped
+    if hasattr(base, "_render_width"):  # PyBullet envs: camera image size
+        base._render_width, base._render_height = size
+    policy = trainer.policy if explore else trainer.actor
+    mode = ExplorationType.RANDOM if explore else ExplorationType.DETERMINISTIC
+    path.parent.mkdir(parents=True, exist_ok=True)
+    frames = 0
+    fps = env.metadata.get("render_fps", 30)
+    with imageio.get_writer(path, fps=fps, codec="libx264", macro_block_size=1) as writer:
+        for episode in range(episodes):
+            obs, _ = env.reset(seed=seed + episode)
+            done = False
+            while not done:
+                writer.append_data(env.render())
+                frames += 1
+                observation = torch.as_tensor(obs, dtype=torch.float32, device=trainer.device).unsqueeze(0)
+                with set_exploration_type(mode), torch.no_grad():
+                    td = policy(TensorDict({"observation": observation}, [1]))
+                obs, _, terminated, truncated, _ = env.step(td["action"][0].cpu().numpy())
+                done = terminated or truncated
+            writer.append_data(env.render())
+            frames += 1
+    env.close()
+    return frames
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m qtopt_torchrl.evaluate", description=__doc__.splitlines()[0])
+    parser.add_argument("path", type=Path, help="a run directory or its checkpoint directory")
+    parser.add_argument("--episodes", type=int, default=100, help="episodes to evaluate (default 100)")
+    parser.add_argument("--seed", type=int, default=None, help="episode seed (default: the run's final-evaluation seed)")
+    parser.add_argument("--video", type=Path, default=None, help="record episodes to this MP4 file")
+    parser.add_argument("--video-episodes", type=int, default=1, help="episodes to record (default 1)")
+    parser.add_argument("--video-size", default="320x240", help="video width x height (default 320x240)")
+    parser.add_argument("--exploration", action="store_true", help="evaluate the exploring policy (epsilon or noise on)")
+    parser.add_argument("--env", default=None, help="refuse the checkpoint unless it was trained on this env id")
+    parser.add_argument("--json", type=Path, default=None, help="also write the statistics to this JSON file")
+    args = parser.parse_args(argv)
+    silence_c_stdout()  # stdout carries the JSON statistics only
+    with main_guard():
+        if args.episodes < 1:
+            raise ConfigError(f"--episodes={args.episodes} must be >= 1")
+        from qtopt_torchrl.evaluation import evaluate_episodes, summarize
+        from qtopt_torchrl.trainer import final_eval_seed, solved_threshold
+
+        cfg, trainer = load_agent(args.path)
+        check_env(cfg, args.env)
+        seed = final_eval_seed(cfg.seed) if args.seed is None else args.seed
+        policy = trainer.policy if args.exploration else trainer.actor
+        returns, lengths = evaluate_episodes(
+            trainer.eval_env, policy, trainer.episode_cap, args.episodes, seed, explore=args.exploration
+        )
+        result = summarize(
+            returns, lengths, solved_threshold(cfg.env.id), frames=trainer.frames, updates=trainer.updates,
+            seed=seed, exploration=args.exploration,
+        )
+        text = json.dumps(result.to_dict(), indent=2)
+        print(text)
+        if args.json:
+            args.json.write_text(text + "\n")
+        if args.video:
+            try:
+                size = tuple(int(v) for v in args.video_size.lower().split("x"))
+                assert len(size) == 2 and min(size) > 0
+            except (ValueError, AssertionError):
+                raise ConfigError(f"--video-size={args.video_size!r} must look like 320x240") from None
+            n = record_video(trainer, args.video, args.video_episodes, seed, args.exploration, size)
+            print(f"wrote {args.video} ({n} frames)", file=sys.stderr)
+        trainer.eval_env.close()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,115 @@
+"""Final evaluation statistics, the evaluate command, videos, and refusals of bad checkpoints."""
+import json
+import subprocess
+import sys
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from tensordict.nn import TensorDictModule
+
+from qtopt_torchrl.envs import make_env
+from qtopt_torchrl.evaluation import SerialEnv, evaluate_episodes, summarize
+
+from test_end_to_end import ROOT, _run
+
+
+class ConstantRewardEnv(gym.Env):
+    """Reward = the action's first component at every step, 10 steps: return = 10 * action."""
+
+    observation_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+    action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+
+    def __init__(self, **kwargs):  # TorchRL's GymEnv passes frameskip
+        super().__init__()
+
+    def reset(self, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t = 0
+        return np.zeros(2, np.float32), {}
+
+    def step(self, action):
+        self.t += 1
+        return np.zeros(2, np.float32), float(action[0]), self.t >= 10, False, {}
+
+
+gym.register("ConstantRewardTest-v0", entry_point=ConstantRewardEnv, max_episode_steps=50, reward_threshold=5.0)
+
+
+def test_summary_statistics():
+    result = summarize([1.0, 2.0, 3.0, 10.0], [5, 5, 5, 5], threshold=2.5, frames=7, updates=3)
+    assert result.mean == 4.0 and result.median == 2.5 and result.min == 1.0 and result.max == 10.0
+    std = np.std([1, 2, 3, 10], ddof=1)
+    assert result.std == pytest.approx(std) and result.stderr == pytest.approx(std / 2)
+    assert result.solved_share == 0.5 and result.frames == 7 and result.updates == 3
+    assert summarize([1.0], [1], None).solved_share is None
+
+
+def test_scripted_policy_known_returns():
+    env = SerialEnv(3, lambda: make_env("ConstantRewardTest-v0"))
+    policy = TensorDictModule(lambda obs: torch.full((*obs.shape[:-1], 1), 0.7), ["observation"], ["action"])
+    returns, lengths = evaluate_episodes(env, policy, 50, episodes=7, seed=0)
+    assert returns == pytest.approx([7.0] * 7) and lengths == [10] * 7
+    result = summarize(returns, lengths, gym.spec("ConstantRewardTest-v0").reward_threshold)
+    assert result.mean == pytest.approx(7.0) and result.solved_share == 1.0 and result.std == pytest.approx(0, abs=1e-6)
+
+
+def _evaluate(*args):
+    cmd = [sys.executable, "-m", "qtopt_torchrl.evaluate", *map(str, args)]
+    return subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=300)
+
+
+@pytest.fixture(scope="module")
+def trained_run(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("eval") / "run"
+    proc = _run(run_dir, "total_frames=120", "env.max_episode_steps=20", "data.warmup_frames=40",
+                "eval.interval_frames=60", "checkpoint.interval_frames=60", "eval.final_episodes=4",
+                "replay.capacity=1000", "batch_size=16")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    return run_dir
+
+
+def test_checkpoint_reproduces_the_runs_final_evaluation(trained_run):
+    final = json.loads((trained_run / "final_eval.json").read_text())
+    assert final["episodes"] == 4 and final["frames"] == 120 and final["solved_threshold"] == 18.0
+    proc = _evaluate(trained_run, "--episodes", 4)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    again = json.loads(proc.stdout)
+    for key in ("mean", "std", "median", "min", "max", "episodes", "frames", "updates", "seed"):
+        assert again[key] == pytest.approx(final[key]), key
+    explored = json.loads(_evaluate(trained_run / "checkpoint", "--episodes", 4, "--exploration").stdout)
+    assert explored["exploration"] is True
+
+
+def test_video_has_expected_frames_and_size(trained_run, tmp_path):
+    import imageio_ffmpeg
+
+    video = tmp_path / "agent.mp4"
+    proc = _evaluate(trained_run, "--episodes", 1, "--video", video, "--video-episodes", 2, "--video-size", "64x48")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    reader = imageio_ffmpeg.read_frames(str(video))
+    meta = next(reader)
+    assert meta["size"] == (64, 48)
+    assert sum(1 for _ in reader) == 2 * (20 + 1)  # each episode: the reset frame and one per step
+
+
+def test_bad_checkpoints_are_refused_with_one_line(trained_run, tmp_path):
+    proc = _evaluate(trained_run, "--env", "HalfCheetahBulletEnv-v0")
+    assert proc.returncode == 2
+    assert proc.stderr.strip().splitlines()[-1] == (
+        "error: the checkpoint was trained on 'ReacherBulletEnv-v0', not 'HalfCheetahBulletEnv-v0'"
+    )
+    state = torch.load(trained_run / "checkpoint" / "state.pt", weights_only=False)
+    old = tmp_path / "old" / "checkpoint"
+    old.mkdir(parents=True)
+    torch.save({**state, "format_version": 0}, old / "state.pt")
+    proc = _evaluate(old.parent)
+    assert proc.returncode == 2 and "format version 0" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+    corrupt = tmp_path / "corrupt" / "checkpoint"
+    corrupt.mkdir(parents=True)
+    (corrupt / "state.pt").write_bytes(b"not a checkpoint")
+    proc = _evaluate(corrupt)
+    assert proc.returncode == 2 and "cannot be read" in proc.stderr
+    proc = _evaluate(tmp_path / "nowhere")
+    assert proc.returncode == 2 and "neither a run directory" in proc.stderr
