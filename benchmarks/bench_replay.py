@@ -51,7 +51,7 @@ def update_step(per: PERConfig | None):
     optimizer = torch.optim.Adam(loss.parameters(), lr=3e-4)
     data = filled_buffer(100_000, per)
     training = make_training_buffer(BATCH, BATCH)
-    bellman = BellmanUpdater(loss, [data], training, BATCH)
+    bellman = BellmanUpdater(loss, data, training, BATCH)
 
     def step():
         bellman.update()

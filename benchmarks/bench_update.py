@@ -62,7 +62,7 @@ def project_update(obs_dim: int, act_dim: int, precision: str):
     data = make_data_buffer(50_000, BATCH)
     data.extend(random_transitions(50_000, obs_dim, act_dim))
     training = make_training_buffer(BATCH, BATCH)
-    bellman = BellmanUpdater(loss, [data], training, BATCH)
+    bellman = BellmanUpdater(loss, data, training, BATCH)
 
     def step():
         bellman.update()

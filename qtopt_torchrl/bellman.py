@@ -16,6 +16,7 @@ from tensordict import TensorDictBase
 from torchrl.data import ReplayBuffer
 
 from qtopt_torchrl.data.buffers import is_prioritized
+from qtopt_torchrl.data.mixing import MixedReplay
 from qtopt_torchrl.objectives.qtopt import QTOptLoss
 
 
@@ -24,7 +25,7 @@ class BellmanUpdater:
 
     Args:
         loss: the loss module whose ``compute_target`` gives clipped double-Q targets.
-        data_buffers: the data buffers, indexed by ``data_source`` (0 = online, 1 = offline).
+        data: the data buffers (a ``MixedReplay``, or one buffer: online data only).
         training_buffer: where updated transitions go.
         batch_size: transitions per Bellman update.
     """
@@ -32,20 +33,23 @@ class BellmanUpdater:
     def __init__(
         self,
         loss: QTOptLoss,
-        data_buffers: list[ReplayBuffer],
+        data: MixedReplay | ReplayBuffer,
         training_buffer: ReplayBuffer,
         batch_size: int,
     ):
         self.loss = loss
-        self.data_buffers = data_buffers
+        self.data = data if isinstance(data, MixedReplay) else MixedReplay(data, None)
         self.training_buffer = training_buffer
         self.batch_size = batch_size
 
+    @property
+    def data_buffers(self) -> list[ReplayBuffer | None]:
+        """The data buffers indexed by ``data_source``, for priority routing."""
+        return self.data.buffers
+
     def sample(self) -> TensorDictBase:
-        """A Bellman batch from the data buffer, tagged with its source and index."""
-        batch = self.data_buffers[0].sample(self.batch_size)
-        batch.set("data_index", batch.pop("index"))
-        batch.set("data_source", torch.zeros(batch.shape, dtype=torch.long, device=batch.device))
+        """A Bellman batch from the data buffer(s), tagged with its source and index."""
+        batch = self.data.sample(self.batch_size)
         if is_prioritized(self.training_buffer):
             batch.pop("priority_weight", None)
         return batch

@@ -10,7 +10,7 @@ CHOICES = {
     "loss.name": ("huber", "mse", "pal"),
     "replay.name": ("uniform", "per"),
     "exploration.name": ("epsilon", "noisy"),
-    "data.mode": ("online",),
+    "data.mode": ("online", "mixed", "offline"),
     "precision.cem": ("auto", "fp32", "bf16"),
 }
 
@@ -79,6 +79,27 @@ def validate(cfg: DictConfig) -> None:
     if cfg.env.max_episode_steps is not None:
         positive("env.max_episode_steps")
     _validate_extensions(cfg)
+    _validate_data(cfg)
+
+
+def _validate_data(cfg: DictConfig) -> None:
+    """The data modes: online, mixed (offline dataset + online), offline."""
+    from omegaconf import OmegaConf
+
+    mode = cfg.data.mode
+    if mode in ("mixed", "offline"):
+        if OmegaConf.is_missing(cfg.data, "offline_path") or not cfg.data.offline_path:
+            raise ConfigError(
+                f"data={mode} needs a dataset: pass data.offline_path=<dataset dir> (make one with "
+                f"data.save_dataset=true or `python -m qtopt_torchrl.datasets from-checkpoint RUN_DIR OUT`)"
+            )
+    if mode == "mixed":
+        for key in ("start", "end", "ramp_fraction"):
+            value = float(cfg.data.online_fraction[key])
+            if not 0.0 <= value <= 1.0:
+                raise ConfigError(f"data.online_fraction.{key}={value} must be in [0, 1]")
+    if mode == "offline" and cfg.data.save_dataset:
+        raise ConfigError("data.save_dataset=true with data=offline: nothing is collected offline, so there is no buffer to save")
 
 
 def _validate_extensions(cfg: DictConfig) -> None:

@@ -38,6 +38,8 @@ from qtopt_torchrl.data import (
     select_transitions,
     set_beta,
 )
+from qtopt_torchrl.data.datasets import load_dataset, save_dataset
+from qtopt_torchrl.data.mixing import MixedReplay, OnlineFraction
 from qtopt_torchrl.envs import check_env_id, env_dims, make_env
 from qtopt_torchrl.errors import ConfigError
 from qtopt_torchrl.evaluation import EvalResult, evaluate, evaluate_episodes, make_eval_env, summarize
@@ -113,16 +115,18 @@ class Trainer:
         self.target_updater = make_target_updater(cfg, self.loss)
         self.optimizer = torch.optim.Adam(self.loss.parameters(), lr=cfg.optim.lr)
 
-        # Replay: data buffer -> Bellman updater -> training buffer (either or both prioritized).
+        # Replay: data buffer(s) -> Bellman updater -> training buffer (any of them prioritized).
         self.per = make_per_config(cfg.replay)
         where = cfg.replay.get("prioritize", "none")
         data_per = self.per if where in ("data", "both") else None
         training_per = self.per if where in ("training", "both") else None
-        self.data_buffer = make_data_buffer(cfg.replay.capacity, cfg.batch_size, self.device, data_per)
+        self.data = self._make_data(data_per, observation_dim, action_dim)
         training_size = cfg.training.buffer_size or cfg.batch_size
         self.training_buffer = make_training_buffer(training_size, cfg.batch_size, self.device, training_per)
-        self.bellman = BellmanUpdater(self.loss, [self.data_buffer], self.training_buffer, cfg.batch_size)
-        self.prioritized = is_prioritized(self.data_buffer) or is_prioritized(self.training_buffer)
+        self.bellman = BellmanUpdater(self.loss, self.data, self.training_buffer, cfg.batch_size)
+        self.prioritized = any(
+            b is not None and is_prioritized(b) for b in [*self.data.buffers, self.training_buffer]
+        )
 
         self.eval_env = make_eval_env(cfg.env.id, cfg.eval.episodes, cfg.seed + 10_000, self.episode_cap)
         self.frames = 0
@@ -134,6 +138,42 @@ class Trainer:
         self.last_eval: EvalResult | None = None
         self.logger = None
 
+    def _make_data(self, per: PERConfig | None, observation_dim: int, action_dim: int) -> MixedReplay:
+        """The data buffers of ``data.mode``: online (collected), offline (a dataset), or both (mixed)."""
+        cfg = self.cfg
+        online = offline = None
+        if cfg.data.mode != "offline":
+            online = make_data_buffer(cfg.replay.capacity, cfg.batch_size, self.device, per)
+        if cfg.data.mode in ("mixed", "offline"):
+            transitions, _ = load_dataset(
+                cfg.data.offline_path, env_id=cfg.env.id, observation_dim=observation_dim, action_dim=action_dim
+            )
+            # Offline priorities start fresh (the paper saves none): every transition at priority 1.
+            offline = make_data_buffer(transitions.numel(), cfg.batch_size, self.device, per)
+            offline.extend(transitions.to(self.device))
+        self.online_fraction = OnlineFraction(**cfg.data.online_fraction) if cfg.data.mode == "mixed" else None
+        return MixedReplay(online, offline, self.online_fraction(0.0) if self.online_fraction else 1.0)
+
+    @property
+    def data_buffer(self):
+        """The online data buffer (``None`` in offline mode)."""
+        return self.data.online
+
+    def _buffers_to_checkpoint(self) -> dict:
+        names = {"data_buffer": self.data.online, "offline_buffer": self.data.offline}
+        return {name: buffer for name, buffer in names.items() if buffer is not None}
+
+    def _rollouts(self):
+        """Collected rollouts; in offline mode, ``None`` forever (nothing is collected)."""
+        if self.cfg.data.mode == "offline":
+            while True:
+                yield None
+        collector = self._make_collector()
+        try:
+            yield from collector
+        finally:
+            collector.shutdown()
+
     # ----------------------------------------------------------------------------- the loop
     def train(self) -> EvalResult | None:
         """Run until ``total_frames``; returns the last evaluation."""
@@ -143,7 +183,10 @@ class Trainer:
         else:
             (self.run_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
         self.logger = self._make_logger()
-        collector = self._make_collector()
+        rollouts = self._rollouts()
+        # Offline mode collects nothing: each round of updates counts one rollout's worth of frames,
+        # so that its curves share the x-axis (and updates per frame) of online and mixed runs.
+        offline_frames = cfg.data.rollout_frames or self.episode_cap
         progress = tqdm(
             total=cfg.total_frames, initial=self.frames, unit="frame", dynamic_ncols=True,
             disable=not cfg.logging.progress, mininterval=1.0 if sys.stderr.isatty() else 30.0,
@@ -152,15 +195,20 @@ class Trainer:
         try:
             if self.frames >= self.next_eval:
                 self._evaluate(start)
-            for rollout in collector:
-                # 1. Collect: one rollout into the data buffer.
-                self._record_training_episodes(rollout)
-                self.data_buffer.extend(select_transitions(rollout).to(self.device))
-                self.frames += rollout.numel()
-                progress.update(rollout.numel())
-                # 2-3. Bellman updates and gradient steps.
-                set_beta([self.data_buffer, self.training_buffer], self.per, self.frames / cfg.total_frames)
-                if len(self.data_buffer) >= max(cfg.data.warmup_frames, cfg.batch_size):
+            for rollout in rollouts:
+                # 1. Collect: one rollout into the online data buffer.
+                if rollout is not None:
+                    self._record_training_episodes(rollout)
+                    self.data.extend(select_transitions(rollout).to(self.device))
+                frames = rollout.numel() if rollout is not None else offline_frames
+                self.frames += frames
+                progress.update(frames)
+                # 2-3. Bellman updates and gradient steps, on schedules that follow the frames.
+                fraction_done = self.frames / cfg.total_frames
+                set_beta([*self.data.buffers, self.training_buffer], self.per, fraction_done)
+                if self.online_fraction is not None:
+                    self.data.online_fraction = self.online_fraction(fraction_done)
+                if self._ready_to_train():
                     self._train_on_rollout()
                 # 4. Evaluate, log, checkpoint.
                 if self.frames >= self.next_eval:
@@ -180,14 +228,23 @@ class Trainer:
             if self.last_eval is None or self._last_eval_frames != self.frames:
                 self._evaluate(start)
             self._checkpoint(start)
+            if cfg.data.save_dataset:
+                self.save_dataset()
             self.final_evaluation()
         finally:
             progress.close()
-            collector.shutdown()
+            rollouts.close()
             self.eval_env.close()
             if self.logger is not None and hasattr(self.logger, "experiment"):
                 self.logger.experiment.flush()
         return self.last_eval
+
+    def _ready_to_train(self) -> bool:
+        cfg = self.cfg
+        online = len(self.data.online) if self.data.online is not None else 0
+        if self.data.offline is None and online < cfg.data.warmup_frames:
+            return False
+        return len(self.data) >= cfg.batch_size
 
     def _train_on_rollout(self) -> None:
         """``updates_per_rollout`` gradient steps: ``gpb`` per Bellman update (paper: 32 and 1)."""
@@ -213,7 +270,7 @@ class Trainer:
                 self.target_updater.step()
                 self.loss.reset_noise()  # noisy nets: fresh noise after every gradient step
                 if self.prioritized:
-                    route_priorities(batch, [self.data_buffer], self.training_buffer)
+                    route_priorities(batch, self.data.buffers, self.training_buffer)
                 self.updates += 1
                 losses.append(loss.detach())
                 q_means.append(out["q_mean"])
@@ -282,6 +339,18 @@ class Trainer:
         self._log({f"eval/{k}": row[k] for k in ("return_mean", "return_std", "reward_per_step", "episode_length")})
         self._log({"time/wall_time_s": row["wall_time_s"], "time/updates": self.updates})
 
+    def save_dataset(self, path: str | Path | None = None) -> Path:
+        """Save the online data buffer as an offline dataset (default: ``data.dataset_path`` or
+        ``RUN_DIR/dataset``)."""
+        path = Path(path or self.cfg.data.dataset_path or self.run_dir / "dataset")
+        transitions = self.data.online.storage[: len(self.data.online)]
+        save_dataset(
+            transitions, path, env_id=self.cfg.env.id, frames_collected=self.frames,
+            config=OmegaConf.to_container(self.cfg, resolve=True),
+        )
+        logging.getLogger(__name__).info("saved %d transitions as a dataset in %s", len(self.data.online), path)
+        return path
+
     def final_evaluation(self):
         """``eval.final_episodes`` deterministic episodes at the end of the run -> ``final_eval.json``."""
         n = self.cfg.eval.final_episodes
@@ -329,7 +398,7 @@ class Trainer:
             "library_version": __version__,
             "config": OmegaConf.to_container(self.cfg, resolve=True),
         }
-        save_checkpoint(self.run_dir, state, {"data_buffer": self.data_buffer})
+        save_checkpoint(self.run_dir, state, self._buffers_to_checkpoint())
 
     def _resume(self) -> None:
         path = find_checkpoint(self.run_dir)
@@ -337,7 +406,7 @@ class Trainer:
             raise ConfigError(
                 f"resume=true but {self.run_dir} holds no checkpoint: pass hydra.run.dir=<the run's directory>"
             )
-        state = load_checkpoint(path, {"data_buffer": self.data_buffer})
+        state = load_checkpoint(path, self._buffers_to_checkpoint())
         if state["env_id"] != self.cfg.env.id:
             raise ConfigError(
                 f"checkpoint {path} was trained on {state['env_id']!r}, not env.id={self.cfg.env.id!r}"

@@ -33,7 +33,7 @@ def test_bellman_updater_writes_targets_of_the_sampled_transitions():
     data = make_data_buffer(1000, batch_size=32)
     data.extend(_transitions(200))
     training = make_training_buffer(32, batch_size=32)
-    bellman = BellmanUpdater(loss, [data], training, batch_size=32)
+    bellman = BellmanUpdater(loss, data, training, batch_size=32)
 
     torch.manual_seed(1)
     pushed = bellman.update()

@@ -30,7 +30,14 @@ def test_default_is_vanilla_qtopt_on_reacher():
     "override", [f"{g}={p.stem}" for g in GROUPS for p in sorted((CONF / g).glob("*.yaml"))]
 )
 def test_every_group_option_composes_and_validates(override):
-    validate(_compose(override))
+    extra = ["data.offline_path=/datasets/reacher"] if override in ("data=mixed", "data=offline") else []
+    validate(_compose(override, *extra))
+
+
+@pytest.mark.parametrize("mode", ["mixed", "offline"])
+def test_mixed_and_offline_need_a_dataset(mode):
+    with pytest.raises(ConfigError, match=f"data={mode} needs a dataset: pass data.offline_path="):
+        validate(_compose(f"data={mode}"))
 
 
 def test_every_env_option_builds_its_env():
@@ -55,10 +62,11 @@ def test_every_env_option_builds_its_env():
         ("training.gpb=3", "training.updates_per_rollout"),
         ("precision.cem=fp16", "precision.cem"),
         ("agent.hidden_sizes=[256,0]", "agent.hidden_sizes"),
+        ("data=mixed data.offline_path=/x data.online_fraction.end=2", "data.online_fraction.end"),
     ],
 )
 def test_inconsistent_values_name_the_key(override, key):
-    cfg = _compose(override)
+    cfg = _compose(*override.split())
     with pytest.raises(ConfigError) as err:
         validate(cfg)
     assert key in str(err.value) and "\n" not in str(err.value)

@@ -116,7 +116,7 @@ def test_weights_come_from_the_prioritized_buffer(prioritize):
     training = make_training_buffer(16, 16, per=per if prioritize in ("training", "both") else None)
     loss = QTOptLoss(MLPCritic(3, 1, [8]), -torch.ones(1), torch.ones(1))
     PolyakLagUpdate(loss, tau=0.1, lag=5)
-    pushed = BellmanUpdater(loss, [data], training, 16).update()
+    pushed = BellmanUpdater(loss, data, training, 16).update()
     batch = training.sample()
     if prioritize == "data":
         # The data-buffer weights travelled through the Bellman updater with their transitions.

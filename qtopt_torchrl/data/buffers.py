@@ -140,13 +140,15 @@ def set_beta(buffers: list[ReplayBuffer], per: PERConfig | None, progress: float
             buffer.sampler.beta = per.beta(progress)
 
 
-def route_priorities(batch: TensorDictBase, data_buffers: list[ReplayBuffer], training_buffer: ReplayBuffer) -> None:
+def route_priorities(
+    batch: TensorDictBase, data_buffers: list[ReplayBuffer | None], training_buffer: ReplayBuffer
+) -> None:
     """Send the loss's priorities back to every prioritized buffer the samples of ``batch`` came from.
 
     Args:
         batch: a training batch after the loss: ``td_error``, ``data_source``, ``data_index`` (and the
             training buffer's own ``index``).
-        data_buffers: the data buffers, indexed by ``data_source``.
+        data_buffers: the data buffers, indexed by ``data_source`` (``None`` for an absent one).
         training_buffer: the training buffer the batch was sampled from.
     """
     priority = batch.get(PRIORITY_KEY).reshape(-1)
@@ -155,7 +157,7 @@ def route_priorities(batch: TensorDictBase, data_buffers: list[ReplayBuffer], tr
     source = batch.get("data_source").reshape(-1)
     index = batch.get("data_index").reshape(-1)
     for source_id, buffer in enumerate(data_buffers):
-        if is_prioritized(buffer):
+        if buffer is not None and is_prioritized(buffer):
             mask = source == source_id
             if mask.any():
                 buffer.update_priority(index[mask], priority[mask])

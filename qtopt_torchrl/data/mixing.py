@@ -1,0 +1,86 @@
+"""Online and offline data feeding one Bellman batch (the paper's mixed policy, section 4).
+
+``MixedReplay`` follows the shape of TorchRL's ``OfflineToOnlineReplayBuffer`` (``extend`` goes to
+the online buffer, ``sample`` draws an exact split per batch) but keeps two ordinary TorchRL buffers,
+either of which may be prioritized, and tags every sample with its source and index so that
+priorities can be routed back; TorchRL's class has neither prioritized sampling nor the routing.
+"""
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.data import ReplayBuffer
+
+ONLINE, OFFLINE = 0, 1  # data_source ids
+
+
+@dataclass(frozen=True)
+class OnlineFraction:
+    """Online share of each batch: linear from ``start`` to ``end`` over the first ``ramp_fraction``
+    of training, then constant (paper: 0 -> 0.5 over the first 50%)."""
+
+    start: float = 0.0
+    end: float = 0.5
+    ramp_fraction: float = 0.5
+
+    def __call__(self, progress: float) -> float:
+        if self.ramp_fraction <= 0:
+            return self.end
+        t = min(max(progress / self.ramp_fraction, 0.0), 1.0)
+        return self.start + (self.end - self.start) * t
+
+
+class MixedReplay:
+    """The data buffers behind the Bellman updater: ``online`` (source 0) and ``offline`` (source 1).
+
+    Args:
+        online: the buffer the collector fills (``None`` in offline mode).
+        offline: the buffer holding an offline dataset (``None`` in online mode).
+        online_fraction: the online share of each batch (set by the trainer as training goes on).
+    """
+
+    def __init__(self, online: ReplayBuffer | None, offline: ReplayBuffer | None, online_fraction: float = 1.0):
+        if online is None and offline is None:
+            raise ValueError("MixedReplay needs an online or an offline buffer")
+        self.online, self.offline = online, offline
+        self.online_fraction = online_fraction if offline is not None else 1.0
+
+    @property
+    def buffers(self) -> list[ReplayBuffer | None]:
+        """The buffers indexed by ``data_source``."""
+        return [self.online, self.offline]
+
+    def __len__(self) -> int:
+        return sum(len(b) for b in self.buffers if b is not None)
+
+    def extend(self, transitions: TensorDictBase):
+        if self.online is None:
+            raise RuntimeError("offline mode collects nothing: there is no online buffer to extend")
+        return self.online.extend(transitions)
+
+    def online_count(self, batch_size: int) -> int:
+        """Online samples in a batch of ``batch_size``: exact, ``round(fraction * batch_size)``."""
+        if self.online is None or len(self.online) == 0:
+            return 0
+        if self.offline is None:
+            return batch_size
+        return int(round(self.online_fraction * batch_size))
+
+    def sample(self, batch_size: int) -> TensorDictBase:
+        """A batch with ``online_count`` online and the rest offline samples, tagged with
+        ``data_source`` and ``data_index``."""
+        n_online = self.online_count(batch_size)
+        parts = []
+        for source, buffer, n in ((ONLINE, self.online, n_online), (OFFLINE, self.offline, batch_size - n_online)):
+            if n == 0 or buffer is None:
+                continue
+            with warnings.catch_warnings():  # the split changes from batch to batch, by design
+                warnings.filterwarnings("ignore", message="Got conflicting batch_sizes")
+                part = buffer.sample(n)
+            part.set("data_index", part.pop("index"))
+            part.set("data_source", torch.full(part.shape, source, dtype=torch.long, device=part.device))
+            parts.append(part)
+        return parts[0] if len(parts) == 1 else torch.cat(parts, dim=0)
