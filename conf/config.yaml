@@ -13,7 +13,7 @@ defaults:
 seed: 133156                # seeds Python, NumPy, torch and the envs (paper: 133156, 254306, 369070)
 total_frames: 300000        # environment frames to train for, the x-axis everywhere (paper: 300k Reacher, 1M others)
 batch_size: 256             # Bellman-update batch = gradient batch (paper: both equal the training-buffer size)
-gamma: 0.99                 # discount factor of the Bellman target
+gamma: 0.9                  # discount of the Bellman target (QT-Opt: 0.9; 0.99 overestimated on Reacher, see README)
 device: auto                # auto (CUDA when present, else CPU), cpu, cuda, cuda:N
 resume: false               # continue from the last checkpoint in this run dir (pass hydra.run.dir=<run dir>)
 threads: null               # torch intra-op threads (null: torch's default, all cores)

@@ -22,7 +22,7 @@ def test_default_is_vanilla_qtopt_on_reacher():
     assert cfg.env.id == "ReacherBulletEnv-v0" and cfg.agent.name == "qtopt"
     assert cfg.total_frames == 300_000 and cfg.seed == 133156
     assert (cfg.cem.num_samples, cfg.cem.num_elites, cfg.cem.num_iterations) == (64, 6, 2)
-    assert cfg.exploration.epsilon == 0.02 and cfg.training.updates_per_rollout == 32
+    assert cfg.exploration.epsilon == 0.02 and cfg.training.updates_per_rollout == 32 and cfg.gamma == 0.9
     validate(cfg)
 
 
