@@ -6,7 +6,7 @@ from omegaconf import DictConfig
 from qtopt_torchrl.errors import ConfigError
 
 CHOICES = {
-    "agent.critic": ("mlp",),
+    "agent.critic": ("mlp", "qr", "iqn"),
     "loss.name": ("huber", "mse", "pal"),
     "replay.name": ("uniform", "per"),
     "exploration.name": ("epsilon", "noisy"),
@@ -80,6 +80,28 @@ def validate(cfg: DictConfig) -> None:
         positive("env.max_episode_steps")
     _validate_extensions(cfg)
     _validate_data(cfg)
+    _validate_distributional(cfg)
+
+
+def _validate_distributional(cfg: DictConfig) -> None:
+    """Q2R-Opt and Q2F-Opt: quantile counts, risk distortion, and the element losses they support."""
+    from qtopt_torchrl.modules.risk import check_risk
+
+    if cfg.agent.critic == "mlp":
+        return
+    if cfg.loss.name == "mse":
+        raise ConfigError(f"loss=mse has no quantile form for agent={cfg.agent.name}: use loss=huber or loss=pal")
+    keys = ["num_quantiles"] if cfg.agent.critic == "qr" else ["num_cosines", "num_taus", "num_target_taus", "num_scoring_taus"]
+    for key in keys:
+        value = cfg.agent[key]
+        if not (isinstance(value, int) and value > 0):
+            raise ConfigError(f"agent.{key}={value!r} must be an integer > 0")
+    if cfg.agent.critic == "iqn" and len(cfg.agent.hidden_sizes) < 2:
+        raise ConfigError("agent.hidden_sizes needs at least 2 layers for q2f_opt (the tau embedding enters after the first)")
+    try:
+        check_risk(cfg.agent.risk, float(cfg.agent.risk_eta))
+    except ValueError as err:
+        raise ConfigError(str(err)) from None
 
 
 def _validate_data(cfg: DictConfig) -> None:

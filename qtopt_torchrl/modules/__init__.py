@@ -8,12 +8,14 @@ from torchrl.modules import EGreedyModule
 
 from qtopt_torchrl.envs import action_bounds
 from qtopt_torchrl.modules.cem import CEMActor, CEMConfig, cem_maximize, critic_scorer, scoring_dtype
-from qtopt_torchrl.modules.critic import MLPCritic, critic_module, network_of
+from qtopt_torchrl.modules.critic import IQNCritic, MLPCritic, QRCritic, critic_module, network_of
 
 __all__ = [
     "CEMActor",
     "CEMConfig",
+    "IQNCritic",
     "MLPCritic",
+    "QRCritic",
     "cem_maximize",
     "critic_scorer",
     "critic_module",
@@ -30,11 +32,20 @@ def make_critic(agent_cfg, observation_dim: int, action_dim: int, exploration_cf
 
     With ``exploration.name=noisy`` its last layer is a ``NoisyLinear`` of ``exploration.sigma_init``.
     """
-    if agent_cfg.critic != "mlp":
-        raise ValueError(f"agent.critic must be 'mlp', got {agent_cfg.critic!r}")
     noisy = exploration_cfg is not None and exploration_cfg.name == "noisy"
     sigma = float(exploration_cfg.sigma_init) if noisy else None
-    return critic_module(MLPCritic(observation_dim, action_dim, list(agent_cfg.hidden_sizes), noisy_sigma=sigma))
+    hidden = list(agent_cfg.hidden_sizes)
+    if agent_cfg.critic == "mlp":
+        network = MLPCritic(observation_dim, action_dim, hidden, noisy_sigma=sigma)
+    elif agent_cfg.critic == "qr":
+        network = QRCritic(observation_dim, action_dim, hidden, agent_cfg.num_quantiles, agent_cfg.risk,
+                           agent_cfg.risk_eta, noisy_sigma=sigma)
+    elif agent_cfg.critic == "iqn":
+        network = IQNCritic(observation_dim, action_dim, hidden, agent_cfg.num_cosines, agent_cfg.num_scoring_taus,
+                            agent_cfg.risk, agent_cfg.risk_eta, noisy_sigma=sigma)
+    else:
+        raise ValueError(f"agent.critic must be mlp, qr or iqn, got {agent_cfg.critic!r}")
+    return critic_module(network)
 
 
 def make_actor(critic: nn.Module, action_spec, cem: CEMConfig, precision: str) -> CEMActor:

@@ -38,6 +38,8 @@ class MLPCritic(nn.Module):
             ``ExplorationType.RANDOM`` (acting, loss) and off under ``DETERMINISTIC`` (evaluation).
     """
 
+    distributional = False
+
     def __init__(
         self,
         observation_dim: int,
@@ -89,27 +91,7 @@ class MLPCritic(nn.Module):
             observation: the states; their half of the first layer is computed here, once.
             dtype: ``None`` for fp32, or a low-precision dtype (bf16) for the action layer and torso.
         """
-        embedding = self.embed_state(observation).unsqueeze(-2)  # [B, 1, H], fp32
-        dtype = dtype or embedding.dtype
-        action_weight = self.action_layer.weight.to(dtype)
-        torso = [
-            (m.weight.to(dtype), m.bias.to(dtype)) if isinstance(m, nn.Linear) else m for m in self.torso
-        ]
-        embedding = embedding.to(dtype)
-
-        def score(actions: torch.Tensor) -> torch.Tensor:
-            x = F.linear(actions.to(dtype), action_weight)  # [B, S, H]
-            x += embedding
-            for layer in torso:
-                if isinstance(layer, tuple):
-                    x = F.linear(x, *layer)
-                elif isinstance(layer, nn.ReLU):
-                    x.relu_()
-                else:
-                    x = layer(x)
-            return F.linear(x.float(), self.head.weight, self.head.bias).squeeze(-1)  # noisy or not
-
-        return score
+        return _fast_scorer(self, observation, dtype, self.head.weight, self.head.bias, lambda x: x)
 
 
 def critic_module(
@@ -118,10 +100,155 @@ def critic_module(
     action_key="action",
     value_key="state_action_value",
 ) -> TensorDictModule:
-    """The critic as a TensorDict module: ``(observation, action) -> state_action_value``."""
-    return TensorDictModule(network, in_keys=[observation_key, action_key], out_keys=[value_key])
+    """The critic as a TensorDict module: ``(observation, action) -> state_action_value`` (and, for
+    distributional critics, ``quantiles`` and their ``quantile_taus``)."""
+    out_keys = [value_key, "quantiles", "quantile_taus"] if network.distributional else [value_key]
+    return TensorDictModule(network, in_keys=[observation_key, action_key], out_keys=out_keys)
 
 
 def network_of(critic: nn.Module) -> nn.Module:
     """The tensor-level network of a critic (unwraps a ``TensorDictModule``)."""
     return critic.module if isinstance(critic, TensorDictModule) else critic
+
+
+def midpoint_taus(n: int, device=None) -> torch.Tensor:
+    """The fixed fractions ``tau_i = (2i + 1) / (2n)``, ``[n]``."""
+    return (torch.arange(n, device=device, dtype=torch.float32) * 2 + 1) / (2 * n)
+
+
+class QRCritic(MLPCritic):
+    """Q2R-Opt's critic (QR-DQN head): N quantiles of Z(s, a) at the fixed midpoints ``tau_i``.
+
+    ``state_action_value`` is the risk-weighted mean of the quantiles (``modules.risk``); since the
+    head is linear, scoring folds the weights into it and costs what the scalar critic costs.
+
+    Args:
+        observation_dim, action_dim, hidden_sizes, noisy_sigma: as ``MLPCritic``.
+        num_quantiles: N (Q2-Opt: 100).
+        risk, risk_eta: distortion of the score (``neutral``: the mean, the paper's choice).
+    """
+
+    distributional = True
+
+    def __init__(self, observation_dim, action_dim, hidden_sizes=(256, 256), num_quantiles: int = 100,
+                 risk: str = "neutral", risk_eta: float = 0.0, noisy_sigma: float | None = None):
+        from qtopt_torchrl.modules.risk import check_risk, quantile_weights
+
+        check_risk(risk, risk_eta)
+        super().__init__(observation_dim, action_dim, hidden_sizes, noisy_sigma=noisy_sigma)
+        width = self.head.in_features
+        self.head = nn.Linear(width, num_quantiles) if noisy_sigma is None else NoisyLinear(
+            width, num_quantiles, std_init=noisy_sigma
+        )
+        self.num_quantiles = num_quantiles
+        self.register_buffer("taus", midpoint_taus(num_quantiles))
+        self.register_buffer("risk_weights", quantile_weights(num_quantiles, risk, risk_eta))
+
+    def quantiles(self, observation, action, taus=None, num_taus=None):
+        """``(z [*B, (S,) N], taus [N])``; the fractions are fixed (``taus``/``num_taus`` are ignored)."""
+        features = self.features(self.embed_state(observation), action)
+        return self.head(features), self.taus
+
+    def forward(self, observation, action):
+        z, taus = self.quantiles(observation, action)
+        return (z * self.risk_weights).sum(-1, keepdim=True), z, taus.expand_as(z)
+
+    def scorer(self, observation, dtype=None):
+        weight = self.risk_weights @ self.head.weight  # [H]: the score's head, folded
+        bias = self.risk_weights @ self.head.bias
+        return _fast_scorer(self, observation, dtype, weight.unsqueeze(0), bias.reshape(1), lambda x: x)
+
+
+class IQNCritic(MLPCritic):
+    """Q2F-Opt's critic (IQN head): quantiles of Z(s, a) at any fractions ``tau``.
+
+    The cosine embedding ``phi_j(tau) = ReLU(sum_{i<n} cos(pi i tau) w_ij + b_j)`` (n = 64) multiplies the
+    first hidden layer's state-action features element-wise; the remaining hidden layers and the head
+    then run once per fraction. Scoring (the CEM) uses ``num_scoring_taus`` fixed midpoint fractions,
+    distorted by the risk measure: a deterministic quadrature of ``E Z(beta(tau))`` whose cost grows
+    linearly with their number (see ``benchmarks/bench_update.py``).
+
+    Args:
+        observation_dim, action_dim, hidden_sizes, noisy_sigma: as ``MLPCritic`` (at least 2 hidden layers).
+        num_cosines: n of the embedding (IQN: 64).
+        num_scoring_taus: K of the CEM's score.
+        risk, risk_eta: distortion of the scoring fractions.
+    """
+
+    distributional = True
+
+    def __init__(self, observation_dim, action_dim, hidden_sizes=(256, 256), num_cosines: int = 64,
+                 num_scoring_taus: int = 8, risk: str = "neutral", risk_eta: float = 0.0,
+                 noisy_sigma: float | None = None):
+        from qtopt_torchrl.modules.risk import check_risk, distort
+
+        check_risk(risk, risk_eta)
+        if len(hidden_sizes) < 2:
+            raise ValueError("the IQN critic needs at least 2 hidden layers (the embedding enters after the first)")
+        super().__init__(observation_dim, action_dim, hidden_sizes, noisy_sigma=noisy_sigma)
+        self.cosine = nn.Linear(num_cosines, hidden_sizes[0])
+        self.register_buffer("cosine_i", torch.arange(num_cosines, dtype=torch.float32))
+        self.register_buffer("scoring_taus", distort(midpoint_taus(num_scoring_taus), risk, risk_eta))
+
+    def tau_embedding(self, taus: torch.Tensor) -> torch.Tensor:
+        """``phi(tau)``: ``[..., T] -> [..., T, H]``."""
+        return F.relu(self.cosine(torch.cos(torch.pi * taus.unsqueeze(-1) * self.cosine_i)))
+
+    def quantiles_at(self, first_hidden: torch.Tensor, taus: torch.Tensor) -> torch.Tensor:
+        """Quantiles from the first hidden layer ``[*B, H]`` at ``taus`` (``[T]`` or ``[*B, T]``): ``[*B, T]``."""
+        x = first_hidden.unsqueeze(-2) * self.tau_embedding(taus)  # [*B, T, H]
+        return self.head(self.torso[1:](x)).squeeze(-1)
+
+    def first_hidden(self, observation, action):
+        embedding = self.embed_state(observation)
+        if action.dim() == embedding.dim() + 1:
+            embedding = embedding.unsqueeze(-2)
+        return self.torso[0](embedding + self.action_layer(action))
+
+    def quantiles(self, observation, action, taus=None, num_taus: int = 32):
+        """``(z [*B, T], taus)``; ``taus`` default to ``num_taus`` fresh draws of U[0, 1] per sample."""
+        hidden = self.first_hidden(observation, action)
+        if taus is None:
+            taus = torch.rand(*hidden.shape[:-1], num_taus, device=hidden.device)
+        return self.quantiles_at(hidden, taus), taus
+
+    def forward(self, observation, action):
+        z = self.quantiles_at(self.first_hidden(observation, action), self.scoring_taus)
+        return z.mean(-1, keepdim=True), z, self.scoring_taus.expand_as(z)
+
+    def scorer(self, observation, dtype=None):
+        phi = self.tau_embedding(self.scoring_taus)  # [K, H]
+
+        def finish(x):  # [B, S, H] first hidden -> [B, S, K, H]
+            return x.unsqueeze(-2) * phi.to(x.dtype)
+
+        return _fast_scorer(self, observation, dtype, self.head.weight, self.head.bias, finish, first_only=True,
+                            reduce=lambda q: q.mean(-1))
+
+
+def _fast_scorer(critic, observation, dtype, head_weight, head_bias, after_first, first_only=False, reduce=None):
+    """The low-precision CEM scorer shared by the critics (see ``MLPCritic.scorer``)."""
+    embedding = critic.embed_state(observation).unsqueeze(-2)
+    dtype = dtype or embedding.dtype
+    action_weight = critic.action_layer.weight.to(dtype)
+    layers = [(m.weight.to(dtype), m.bias.to(dtype)) if isinstance(m, nn.Linear) else m for m in critic.torso]
+    embedding = embedding.to(dtype)
+
+    def score(actions):
+        x = F.linear(actions.to(dtype), action_weight)
+        x += embedding
+        for position, layer in enumerate(layers):
+            if isinstance(layer, tuple):
+                x = F.linear(x, *layer)
+            elif isinstance(layer, nn.ReLU):
+                x.relu_()
+            else:
+                x = layer(x)
+            if first_only and position == 0:
+                x = after_first(x)
+        if not first_only:
+            x = after_first(x)
+        q = F.linear(x.float(), head_weight, head_bias).squeeze(-1)
+        return reduce(q) if reduce is not None else q
+
+    return score

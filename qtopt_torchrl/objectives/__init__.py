@@ -2,25 +2,26 @@
 from __future__ import annotations
 
 from qtopt_torchrl.envs import action_bounds
+from qtopt_torchrl.modules.critic import network_of
 from qtopt_torchrl.objectives.qtopt import PolyakLagUpdate, QTOptLoss
+from qtopt_torchrl.objectives.quantile import QuantileQTOptLoss
 
-__all__ = ["PolyakLagUpdate", "QTOptLoss", "make_loss", "make_target_updater"]
+__all__ = ["PolyakLagUpdate", "QTOptLoss", "QuantileQTOptLoss", "make_loss", "make_target_updater"]
 
 
 def make_loss(cfg, critic, action_spec, cem, precision: str) -> QTOptLoss:
-    """The critic loss for ``cfg.loss`` over ``critic``."""
+    """The critic loss for ``cfg.loss`` over ``critic`` (``QuantileQTOptLoss`` for distributional critics)."""
     low, high = action_bounds(action_spec)
-    return QTOptLoss(
-        critic,
-        low,
-        high,
-        cem=cem,
-        gamma=cfg.gamma,
-        loss_function=cfg.loss.name,
-        precision=precision,
-        kappa=cfg.loss.get("kappa", 1.0),
-        pal_alpha=cfg.loss.get("alpha", 0.4),
+    common = dict(
+        cem=cem, gamma=cfg.gamma, loss_function=cfg.loss.name, precision=precision,
+        kappa=cfg.loss.get("kappa", 1.0), pal_alpha=cfg.loss.get("alpha", 0.4),
     )
+    if getattr(network_of(critic), "distributional", False):
+        return QuantileQTOptLoss(
+            critic, low, high, num_taus=cfg.agent.get("num_taus", 32),
+            num_target_taus=cfg.agent.get("num_target_taus", 32), **common,
+        )
+    return QTOptLoss(critic, low, high, **common)
 
 
 def make_target_updater(cfg, loss: QTOptLoss) -> PolyakLagUpdate:

@@ -45,3 +45,44 @@ def pal_loss(delta: torch.Tensor, alpha: float = 0.4, kappa: float = 1.0) -> tor
     weighted Huber loss (priorities ``max(|d|, kappa)**alpha``), up to the constant ``lambda``.
     """
     return pal_element(delta, alpha, kappa).mean() / pal_lambda(delta, alpha, kappa)
+
+
+def _pairwise(pred: torch.Tensor, target: torch.Tensor, taus: torch.Tensor):
+    """``u = target_j - pred_i`` ``[B, N, M]`` and the asymmetric weight ``|tau_i - 1{u < 0}|``."""
+    if pred.dim() != 2 or target.dim() != 2 or pred.shape[0] != target.shape[0]:
+        raise ValueError(f"expected pred [B, N] and target [B, M], got {tuple(pred.shape)} and {tuple(target.shape)}")
+    if taus.shape not in (pred.shape, pred.shape[-1:]):
+        raise ValueError(f"taus must be [B, N] or [N] for pred {tuple(pred.shape)}, got {tuple(taus.shape)}")
+    u = target.unsqueeze(-2) - pred.unsqueeze(-1)  # [B, N, M]
+    weight = (taus.expand_as(pred).unsqueeze(-1) - (u.detach() < 0).float()).abs()
+    return u, weight
+
+
+def quantile_huber_loss(pred: torch.Tensor, target: torch.Tensor, taus: torch.Tensor, kappa: float = 1.0) -> torch.Tensor:
+    """Quantile Huber loss per sample (Dabney et al. 2018): ``[B]``.
+
+    ``rho = |tau - 1{u < 0}| * L_kappa(u) / kappa`` with ``u = target_j - pred_i``, summed over the N
+    predicted quantiles and averaged over the M target samples. As ``kappa -> 0`` it tends to the
+    pinball (quantile regression) loss ``|tau - 1{u < 0}| * |u|``.
+
+    Args:
+        pred: predicted quantiles ``[B, N]`` at fractions ``taus``.
+        target: target samples ``[B, M]`` (no gradient is taken through them by the callers).
+        taus: fractions of ``pred``, ``[B, N]`` (sampled, IQN) or ``[N]`` (fixed, QR).
+        kappa: Huber threshold (Q2-Opt: 0.002 on [0, 1] rewards).
+    """
+    u, weight = _pairwise(pred, target, taus)
+    return (weight * huber_element(u, kappa) / kappa).mean(-1).sum(-1)
+
+
+def quantile_pal_loss(
+    pred: torch.Tensor, target: torch.Tensor, taus: torch.Tensor, alpha: float = 0.4, kappa: float = 1.0
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Quantile PAL (the paper's Eq. 3): ``rho = |tau - 1{u < 0}| * PAL(u)``.
+
+    Returns ``(per-sample loss [B], lambda)``: the scalar loss is ``per_sample.mean() / lambda`` with
+    ``lambda = mean(max(|u|, kappa)**alpha)`` over all pairs, detached.
+    """
+    u, weight = _pairwise(pred, target, taus)
+    per_sample = (weight * pal_element(u, alpha, kappa)).mean(-1).sum(-1)
+    return per_sample, pal_lambda(u, alpha, kappa)

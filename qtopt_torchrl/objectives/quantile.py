@@ -1,0 +1,79 @@
+"""``QuantileQTOptLoss``: QT-Opt's clipped double Q for distributional critics (Q2-Opt, Bodnar et al. 2020).
+
+With ``a* = CEM argmax_a score_theta1(s', a)`` (the critic's risk score), both lagged targets give a
+return distribution at ``a*`` (at the same fractions); per sample the one with the lower mean is
+kept, the distributional reading of ``min(Q_theta1, Q_theta2)`` (taking whole distributions keeps a
+valid quantile function, which an element-wise min of two sets of samples need not be). Then
+``y_j = r + gamma * (1 - terminated) * z_j(s', a*)`` and the loss is the quantile Huber loss (or the
+quantile PAL of the paper's Eq. 3) between the online critic's quantiles and ``y``.
+"""
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from qtopt_torchrl.modules.cem import cem_maximize, critic_scorer, scoring_dtype
+from qtopt_torchrl.modules.critic import network_of
+from qtopt_torchrl.objectives.functional import quantile_huber_loss, quantile_pal_loss
+from qtopt_torchrl.objectives.qtopt import QTOptLoss
+
+
+class QuantileQTOptLoss(QTOptLoss):
+    """QT-Opt loss over return distributions (``QRCritic`` or ``IQNCritic``).
+
+    Args:
+        critic, action_low, action_high, cem, gamma, precision: as ``QTOptLoss``.
+        loss_function: ``huber`` (quantile Huber) or ``pal`` (quantile PAL).
+        kappa: threshold of the element loss (default 1; Q2-Opt used 0.002 on [0, 1] rewards).
+        pal_alpha: PAL's exponent.
+        num_taus: N, fractions of the online prediction (IQN: sampled; QR: its fixed N).
+        num_target_taus: N', samples of the target distribution (IQN: sampled; QR: its fixed N).
+    """
+
+    def __init__(self, critic, action_low, action_high, *, num_taus: int = 32, num_target_taus: int = 32, **kwargs):
+        if kwargs.get("loss_function", "huber") == "mse":
+            raise ValueError("loss.name=mse has no quantile form: use loss=huber or loss=pal with a distributional agent")
+        super().__init__(critic, action_low, action_high, **kwargs)
+        self.num_taus, self.num_target_taus = num_taus, num_target_taus
+
+    @torch.no_grad()
+    def compute_target(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """Target samples ``y [B, N']`` of the lower-mean lagged target distribution (no gradient)."""
+        k = self.tensor_keys
+        next_obs = tensordict.get(k.next_observation)
+        reward = tensordict.get(k.reward).reshape(-1, 1)
+        terminated = tensordict.get(k.terminated).reshape(-1, 1).float()
+        network = network_of(self.value_network)
+        with set_exploration_type(ExplorationType.RANDOM):
+            with self.target_value_network_params.to_module(self.value_network):
+                scorer = critic_scorer(network, next_obs, scoring_dtype(self.precision, next_obs.device))
+                a_star, _ = cem_maximize(scorer, self.action_low, self.action_high, next_obs.shape[0], self.cem)
+                z1, taus = network.quantiles(next_obs, a_star, num_taus=self.num_target_taus)
+            with self.lagged_value_network_params.to_module(self.value_network):
+                z2, _ = network.quantiles(next_obs, a_star, taus=taus)
+        lower = (z1.mean(-1) <= z2.mean(-1)).unsqueeze(-1)
+        return reward + self.gamma * (1.0 - terminated) * torch.where(lower, z1, z2)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        k = self.tensor_keys
+        target = tensordict.get(k.target_value, None)
+        if target is None:
+            target = self.compute_target(tensordict)
+        with self.value_network_params.to_module(self.value_network):
+            z, taus = network_of(self.value_network).quantiles(
+                tensordict.get(k.observation), tensordict.get(k.action), num_taus=self.num_taus
+            )
+        weight = tensordict.get(k.priority_weight, None)
+        if self.loss_function == "pal":
+            if weight is not None:
+                raise ValueError("PAL already corrects for prioritization: use it with uniform replay")
+            element, lam = quantile_pal_loss(z, target, taus, self.pal_alpha, self.kappa)
+            loss = element.mean() / lam
+        else:
+            element = quantile_huber_loss(z, target, taus, self.kappa)
+            loss = (element * weight.reshape(-1)).mean() if weight is not None else element.mean()
+        q = z.detach().mean(-1)
+        tensordict.set(k.value, q.unsqueeze(-1))
+        tensordict.set(k.priority, element.detach().abs().unsqueeze(-1))  # per-sample loss (Rainbow)
+        return TensorDict({"loss_value": loss, "q_mean": q.mean(), "target_mean": target.mean()}, batch_size=[])
