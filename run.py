@@ -9,15 +9,24 @@ from omegaconf import DictConfig
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # runnable from any directory
 
+import qtopt_torchrl.config  # noqa: E402,F401  (registers the config resolvers)
 from qtopt_torchrl.cli import main_guard, silence_c_stdout  # noqa: E402
 
 
 @hydra.main(version_base="1.3", config_path="conf", config_name="config")
 def main(cfg: DictConfig) -> float | None:
     from qtopt_torchrl import train
+    from qtopt_torchrl.sweeps import in_multirun, record_failure
 
-    with main_guard():
-        result = train(cfg)
+    if in_multirun():  # one failed job must not stop the sweep: record it and go on
+        try:
+            result = train(cfg)
+        except Exception as err:  # noqa: BLE001
+            record_failure(err)
+            return None
+    else:
+        with main_guard():
+            result = train(cfg)
     return None if result is None else result.return_mean
 
 

@@ -11,6 +11,7 @@ Compared in the same process, on the same data:
   each scored by a full concat(s, a) MLP pass (the shape of public per-state implementations).
 
 Usage: python benchmarks/bench_update.py [--seconds S] [--threads T] [--envs reacher,halfcheetah]
+       [--agents q2r_opt,q2f_opt]   (the distributional agents' update cost relative to qtopt)
 The last line is ``updates_per_s=<x> ratio_vs_fp32=<y> ratio_vs_per_state=<z>`` for Reacher sizes.
 """
 from __future__ import annotations
@@ -28,8 +29,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from qtopt_torchrl.bellman import BellmanUpdater  # noqa: E402
 from qtopt_torchrl.data import make_data_buffer, make_training_buffer  # noqa: E402
-from qtopt_torchrl.modules import CEMConfig, MLPCritic, scoring_dtype  # noqa: E402
-from qtopt_torchrl.objectives import PolyakLagUpdate, QTOptLoss  # noqa: E402
+from qtopt_torchrl.modules import CEMConfig, IQNCritic, MLPCritic, QRCritic, scoring_dtype  # noqa: E402
+from qtopt_torchrl.objectives import PolyakLagUpdate, QTOptLoss, QuantileQTOptLoss  # noqa: E402
 from tensordict import TensorDict  # noqa: E402
 
 SIZES = {"reacher": (9, 2), "halfcheetah": (26, 6)}  # (observation_dim, action_dim)
@@ -53,10 +54,25 @@ def random_transitions(n: int, obs_dim: int, act_dim: int) -> TensorDict:
     )
 
 
-def project_update(obs_dim: int, act_dim: int, precision: str):
+def make_critic(agent: str, obs_dim: int, act_dim: int):
+    """Paper-sized critics: QT-Opt's scalar MLP, Q2R-Opt's 100 quantiles, Q2F-Opt's IQN (K = 8 scoring taus)."""
+    if agent == "qtopt":
+        return MLPCritic(obs_dim, act_dim, HIDDEN)
+    if agent == "q2r_opt":
+        return QRCritic(obs_dim, act_dim, HIDDEN, num_quantiles=100)
+    if agent == "q2f_opt":
+        return IQNCritic(obs_dim, act_dim, HIDDEN, num_scoring_taus=8)
+    raise ValueError(f"unknown agent {agent!r}")
+
+
+def project_update(obs_dim: int, act_dim: int, precision: str, agent: str = "qtopt"):
     """The library's own update step, built from its components."""
-    critic = MLPCritic(obs_dim, act_dim, HIDDEN)
-    loss = QTOptLoss(critic, -torch.ones(act_dim), torch.ones(act_dim), cem=CEM, precision=precision)
+    critic = make_critic(agent, obs_dim, act_dim)
+    low, high = -torch.ones(act_dim), torch.ones(act_dim)
+    if agent == "qtopt":
+        loss = QTOptLoss(critic, low, high, cem=CEM, precision=precision)
+    else:
+        loss = QuantileQTOptLoss(critic, low, high, cem=CEM, precision=precision)
     updater = PolyakLagUpdate(loss, tau=0.005, lag=100)
     optimizer = torch.optim.Adam(loss.parameters(), lr=3e-4)
     data = make_data_buffer(50_000, BATCH)
@@ -145,6 +161,7 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=10.0, help="timed seconds per variant")
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     parser.add_argument("--envs", default="halfcheetah,reacher", help="comma-separated: reacher, halfcheetah")
+    parser.add_argument("--agents", default="", help="also time these agents (q2r_opt, q2f_opt) against qtopt, Reacher sizes")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -168,6 +185,11 @@ def main() -> None:
         )
         if env == "reacher" or last is None:
             last = (project, fp32, per_state)
+    if args.agents:
+        base = rate(project_update(9, 2, "auto"), args.seconds)
+        for agent in args.agents.split(","):
+            other = rate(project_update(9, 2, "auto", agent), args.seconds)
+            print(f"{agent}: {other:.1f} updates/s, {base / other:.2f}x the cost of qtopt ({base:.1f} updates/s)")
     project, fp32, per_state = last
     print(f"updates_per_s={project:.1f} ratio_vs_fp32={project / fp32:.2f} ratio_vs_per_state={project / per_state:.1f}")
 

@@ -4,12 +4,17 @@
 defaults:
   - _self_                  # this file's keys first, so groups and experiments can override them
   - env: reacher            # task: reacher, halfcheetah, ant, hopper, walker2d, inverted_pendulum, pendulum
-  - agent: qtopt            # critic head: qtopt (scalar MLP critic)
-  - loss: huber             # element loss of the TD error: huber, mse
-  - replay: uniform         # data-buffer sampling: uniform
-  - exploration: epsilon    # exploration around the CEM policy: epsilon (-greedy)
-  - data: online            # where transitions come from: online (on-policy collection from scratch)
+  - agent: qtopt            # critic head: qtopt (scalar MLP), q2r_opt (QR quantiles), q2f_opt (IQN)
+  - loss: huber             # element loss of the TD error: huber, mse, pal
+  - replay: uniform         # data-buffer sampling: uniform, per
+  - exploration: epsilon    # exploration around the CEM policy: epsilon (-greedy), noisy
+  - data: online            # where transitions come from: online (collection from scratch), mixed, offline
+  - variant: vanilla        # a combination of the above under one curve name (experiments sweep it)
+  - optional experiment: null  # a paper figure: conf/experiment/*.yaml (run with -m)
 
+experiment_name: null       # the paper figure a run belongs to (set by conf/experiment/*.yaml)
+variant_name: vanilla       # the curve a run draws in its figure (set by conf/variant/*.yaml)
+frames_scale: 1.0           # experiments train for frames_scale x the paper's budget (outputs say so when < 1)
 seed: 133156                # seeds Python, NumPy, torch and the envs (paper: 133156, 254306, 369070)
 total_frames: 300000        # environment frames to train for, the x-axis everywhere (paper: 300k Reacher, 1M others)
 batch_size: 256             # Bellman-update batch = gradient batch (paper: both equal the training-buffer size)
@@ -54,6 +59,9 @@ logging:
   progress: true            # progress bar (frames, eval return, updates/s, ETA) on stderr
 
 hydra:
+  callbacks:
+    sweep_report:           # lists the failed jobs of a multirun at its end (a failed job does not stop it)
+      _target_: qtopt_torchrl.sweeps.SweepReport
   run:
     dir: outputs/${env.name}-${agent.name}/seed${seed}-${now:%Y%m%d-%H%M%S}
   sweep:

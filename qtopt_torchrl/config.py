@@ -1,9 +1,18 @@
 """Checks of a composed config, run before anything is built: one line per problem, naming the key."""
 from __future__ import annotations
 
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 
 from qtopt_torchrl.errors import ConfigError
+
+
+def scale_frames(frames, scale) -> int:
+    """``${scale_frames:F,S}``: a frame budget ``F`` scaled by ``S`` (experiments' ``frames_scale``)."""
+    return max(1, int(round(float(frames) * float(scale))))
+
+
+if not OmegaConf.has_resolver("scale_frames"):
+    OmegaConf.register_new_resolver("scale_frames", scale_frames)
 
 CHOICES = {
     "agent.critic": ("mlp", "qr", "iqn"),
@@ -42,6 +51,8 @@ def validate(cfg: DictConfig) -> None:
     ):
         positive(key)
     positive("data.warmup_frames", allow_zero=True)
+    if not 0 < float(cfg.frames_scale) <= 1:
+        raise ConfigError(f"frames_scale={cfg.frames_scale} must be in (0, 1]")
     positive("eval.final_episodes", allow_zero=True)
     if cfg.cem.num_elites > cfg.cem.num_samples:
         raise ConfigError(
@@ -106,8 +117,6 @@ def _validate_distributional(cfg: DictConfig) -> None:
 
 def _validate_data(cfg: DictConfig) -> None:
     """The data modes: online, mixed (offline dataset + online), offline."""
-    from omegaconf import OmegaConf
-
     mode = cfg.data.mode
     if mode in ("mixed", "offline"):
         if OmegaConf.is_missing(cfg.data, "offline_path") or not cfg.data.offline_path:

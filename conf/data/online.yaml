@@ -4,3 +4,4 @@ warmup_frames: 1500         # random-action frames collected before the CEM poli
 rollout_frames: null        # frames per rollout (null: one complete episode per rollout, as the paper)
 save_dataset: false         # at the end, save the online data buffer as an offline dataset
 dataset_path: null          # where (null: <run dir>/dataset); feed it to data=mixed data.offline_path=...
+offline_path: null          # unused online (mixed and offline modes read their dataset from here)

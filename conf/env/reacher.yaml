@@ -2,3 +2,4 @@
 name: reacher                    # short name used in run directories and plots
 id: ReacherBulletEnv-v0                      # Gymnasium id (any id with Box observations and actions works: env.id=...)
 max_episode_steps: 150       # episode cap for training and evaluation (paper: 150 Reacher, 1000 others)
+paper_frames: 300000  # the paper's training budget on this env (experiments scale it by frames_scale)

@@ -1,4 +1,13 @@
-"""Analysis: read runs, aggregate over seeds, smooth and plot the paper's curves."""
-from qtopt_torchrl.analysis.curves import RunCurve, find_runs, group_runs, load_run, plot_groups, smooth
+"""Analysis: read runs, group them into figures and curves, smooth, plot and tabulate."""
+from qtopt_torchrl.analysis.curves import (
+    RunCurve,
+    aggregate,
+    group_runs,
+    load_run,
+    plot_figure,
+    scan,
+    smooth,
+    table,
+)
 
-__all__ = ["RunCurve", "find_runs", "group_runs", "load_run", "plot_groups", "smooth"]
+__all__ = ["RunCurve", "aggregate", "group_runs", "load_run", "plot_figure", "scan", "smooth", "table"]

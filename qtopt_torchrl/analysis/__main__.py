@@ -1,31 +1,50 @@
-"""``python -m qtopt_torchrl.analysis plot DIR [--out FILE] [--title T]``: learning curves of the runs under DIR."""
+"""Figures and tables of a sweep (or of any directory of runs).
+
+    python -m qtopt_torchrl.analysis plot SWEEP_DIR [--out DIR]     one PNG per figure (experiment)
+    python -m qtopt_torchrl.analysis table SWEEP_DIR [--threshold R] a markdown table per figure
+
+Runs are grouped by their resolved configs (``experiment_name``, then every varying value but the
+seed); failed or unfinished jobs are listed, and what is there is still plotted.
+"""
 from __future__ import annotations
 
 import argparse
 import sys
 from pathlib import Path
 
-from qtopt_torchrl.analysis.curves import find_runs, group_runs, load_run, plot_groups
+from qtopt_torchrl.analysis.curves import default_threshold, group_runs, plot_figure, scan, table
 from qtopt_torchrl.cli import main_guard
-from qtopt_torchrl.errors import ConfigError
+
+
+def _report(found) -> None:
+    for path, error in found.failed:
+        print(f"failed run (not plotted): {path}: {error}", file=sys.stderr)
+    for path in found.missing:
+        print(f"unfinished run (no eval.csv, not plotted): {path}", file=sys.stderr)
 
 
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m qtopt_torchrl.analysis", description=__doc__)
+    parser = argparse.ArgumentParser(prog="python -m qtopt_torchrl.analysis", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
-    plot = sub.add_parser("plot", help="one PNG of the runs under DIR, grouped over seeds")
-    plot.add_argument("dir", type=Path, help="a run directory or a directory of runs (a sweep)")
-    plot.add_argument("--out", type=Path, default=None, help="PNG path (default: DIR/curves.png)")
-    plot.add_argument("--title", default=None, help="figure title (default: DIR's name)")
+    plot = sub.add_parser("plot", help="one PNG per figure of the runs under DIR")
+    plot.add_argument("dir", type=Path, help="a sweep directory, a run directory, or any directory of runs")
+    plot.add_argument("--out", type=Path, default=None, help="directory for the PNGs (default: DIR)")
+    tab = sub.add_parser("table", help="a markdown table per figure of the runs under DIR")
+    tab.add_argument("dir", type=Path)
+    tab.add_argument("--threshold", type=float, default=None, help="return for 'frames to threshold' (default: the env's solved threshold)")
     args = parser.parse_args(argv)
     with main_guard():
-        paths = find_runs(args.dir)
-        if not paths:
-            raise ConfigError(f"no run (a directory with eval.csv) under {args.dir}")
-        runs = [load_run(p) for p in paths]
-        out = plot_groups(group_runs(runs), args.out or args.dir / "curves.png", args.title or args.dir.name)
-        print(f"wrote {out} ({len(runs)} runs)")
+        found = scan(args.dir)
+        _report(found)
+        for figure, curves in sorted(group_runs(found.runs).items()):
+            if args.command == "plot":
+                out = plot_figure(curves, (args.out or args.dir) / f"{figure}.png", figure)
+                print(f"wrote {out} ({sum(len(r) for r in curves.values())} runs, {len(curves)} curves)")
+            else:
+                runs = [r for rs in curves.values() for r in rs]
+                threshold = args.threshold if args.threshold is not None else default_threshold(runs)
+                print(f"### {figure}\n\n{table(curves, threshold)}\n")
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    main()

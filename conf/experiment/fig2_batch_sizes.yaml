@@ -1,0 +1,17 @@
+# @package _global_
+# Figure 2 (top) of the paper: training efficiency against the gradient batch size, QT-Opt on-policy on
+# ReacherBulletEnv-v0 (training buffer = Bellman batch = gradient batch, as the paper then fixes).
+# Paper settings: 300k frames, seed 0. The batch sizes are not printed in the paper: 64, 128, 256, 512 here.
+# The bottom panel (training-buffer sizes at batch 256) is the same sweep over training.buffer_size:
+#   python run.py -m experiment=fig2_batch_sizes 'hydra.sweeper.params.batch_size=256' \
+#     '+hydra.sweeper.params.training.buffer_size="256,1024,4096"'
+# Run: python run.py -m experiment=fig2_batch_sizes [frames_scale=0.1] [hydra/launcher=joblib threads=1]
+defaults:
+  - override /env: reacher
+experiment_name: fig2_batch_sizes
+total_frames: ${scale_frames:${env.paper_frames},${frames_scale}}
+seed: 0
+hydra:
+  sweeper:
+    params:
+      batch_size: 64,128,256,512

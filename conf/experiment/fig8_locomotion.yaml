@@ -1,0 +1,18 @@
+# @package _global_
+# Figure 8 of the paper: QT-Opt, Q2R-Opt and Q2F-Opt, each with and without PER, mixed, on Ant,
+# HalfCheetah, Hopper and Walker2D.
+# Paper settings: 1M frames (Ant 839,680), seed 254306 only, no tuning. Mixed runs read datasets/<env>-online.
+# Run: python run.py -m experiment=fig8_locomotion [frames_scale=0.1]
+defaults:
+  - override /data: mixed
+experiment_name: fig8_locomotion
+total_frames: ${scale_frames:${env.paper_frames},${frames_scale}}
+seed: 254306
+data:
+  offline_path: datasets/${env.name}-online
+hydra:
+  sweeper:
+    params:
+      env: ant,halfcheetah,hopper,walker2d
+      agent: qtopt,q2r_opt,q2f_opt
+      variant: per,vanilla

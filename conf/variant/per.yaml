@@ -1,0 +1,5 @@
+# @package _global_
+# QT-Opt with prioritized replay on the data buffer(s) (paper section 3.1).
+defaults:
+  - override /replay: per
+variant_name: per  # curve name in the experiment plots
