@@ -113,3 +113,16 @@ def test_bad_checkpoints_are_refused_with_one_line(trained_run, tmp_path):
     assert proc.returncode == 2 and "cannot be read" in proc.stderr
     proc = _evaluate(tmp_path / "nowhere")
     assert proc.returncode == 2 and "neither a run directory" in proc.stderr
+
+
+@pytest.mark.parametrize("agent", ["q2r_opt", "q2f_opt"])
+def test_noisy_quantile_checkpoints_evaluate_and_reproduce(tmp_path, agent):
+    run_dir = tmp_path / agent
+    extra = ["agent.num_quantiles=8"] if agent == "q2r_opt" else ["agent.num_taus=8", "agent.num_target_taus=8"]
+    proc = _run(run_dir, "total_frames=80", "env.max_episode_steps=20", "data.warmup_frames=40",
+                "eval.interval_frames=80", "eval.final_episodes=2", "replay.capacity=500", "batch_size=16",
+                f"agent={agent}", "exploration=noisy", "agent.hidden_sizes=[16,16]", *extra)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    final = json.loads((run_dir / "final_eval.json").read_text())
+    again = json.loads(_evaluate(run_dir, "--episodes", 2).stdout)
+    assert again["mean"] == pytest.approx(final["mean"])  # noisy critics evaluate with their mean weights
