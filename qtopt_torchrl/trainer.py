@@ -181,6 +181,11 @@ class Trainer:
         if cfg.resume:
             self._resume()
         else:
+            if find_checkpoint(self.run_dir) is not None or (self.run_dir / "eval.csv").exists():
+                raise ConfigError(
+                    f"{self.run_dir} already holds a run: pass resume=true to continue it, or choose another "
+                    f"hydra.run.dir (nothing there was changed)"
+                )
             (self.run_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
         self.logger = self._make_logger()
         rollouts = self._rollouts()

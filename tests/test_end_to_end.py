@@ -66,6 +66,16 @@ def test_bad_input_stops_with_one_line(tmp_path):
     assert proc.returncode == 2 and "holds no checkpoint" in proc.stderr
 
 
+def test_a_new_run_never_overwrites_an_existing_one(tmp_path):
+    run_dir = tmp_path / "run"
+    assert _run(run_dir, "total_frames=300").returncode == 0
+    before = {p: p.read_bytes() for p in sorted(run_dir.rglob("*")) if p.is_file()}
+    proc = _run(run_dir, "total_frames=300")
+    assert proc.returncode == 2 and "already holds a run: pass resume=true" in proc.stderr
+    after = {p: p.read_bytes() for p in sorted(run_dir.rglob("*")) if p.is_file() and p.name != "run.log"}
+    assert after == {p: b for p, b in before.items() if p.name != "run.log"}
+
+
 def test_same_seed_same_numbers(tmp_path):
     from hydra import compose, initialize_config_dir
 
@@ -80,3 +90,16 @@ def test_same_seed_same_numbers(tmp_path):
     first, second, other = run("a", 1), run("b", 1), run("c", 2)
     assert first == second
     assert first != other
+
+
+def test_nan_in_training_stops_with_one_line_and_keeps_the_checkpoint(tmp_path):
+    run_dir = tmp_path / "run"
+    # lr 1e30 sends the weights to infinity within a few updates; the warm-up checkpoint at 300 frames
+    # (before any update) must survive untouched.
+    proc = _run(run_dir, "total_frames=1500", "optim.lr=1e30", "optim.max_grad_norm=null", "data.warmup_frames=450")
+    assert proc.returncode == 2
+    last = proc.stderr.strip().splitlines()[-1]
+    assert last.startswith("error: the loss became") and "the last checkpoint in" in last and "is intact" in last
+    state = torch.load(run_dir / "checkpoint" / "state.pt", weights_only=False)
+    assert state["counters"]["frames"] == 300
+    assert all(torch.isfinite(v).all() for v in state["loss"].values() if torch.is_tensor(v) and v.is_floating_point())
