@@ -66,14 +66,14 @@ def select_transitions(batch: TensorDictBase) -> TensorDictBase:
     return batch.select(*TRANSITION_KEYS).reshape(-1)
 
 
-def _prioritized(size: int, batch_size: int, per: PERConfig, device) -> TensorDictPrioritizedReplayBuffer:
+def _make_buffer(size: int, batch_size: int, device, per: PERConfig | None, sampler) -> TensorDictReplayBuffer:
+    """A TorchRL buffer over a ``LazyTensorStorage``: prioritized with ``per``, else with ``sampler``."""
+    storage = LazyTensorStorage(size, device=device)
+    if per is None:
+        return TensorDictReplayBuffer(storage=storage, sampler=sampler, batch_size=batch_size)
     # New transitions enter at the running max priority (TorchRL's default), as in Schaul et al.
     return TensorDictPrioritizedReplayBuffer(
-        alpha=per.alpha,
-        beta=per.beta_start,
-        eps=per.eps,
-        storage=LazyTensorStorage(size, device=device),
-        batch_size=batch_size,
+        alpha=per.alpha, beta=per.beta_start, eps=per.eps, storage=storage, batch_size=batch_size,
         priority_key=PRIORITY_KEY,
     )
 
@@ -95,13 +95,7 @@ def make_data_buffer(
     """
     if capacity < 1 or batch_size < 1:
         raise ValueError(f"replay.capacity and batch_size must be >= 1, got {capacity}, {batch_size}")
-    if per is not None:
-        return _prioritized(capacity, batch_size, per, device)
-    return TensorDictReplayBuffer(
-        storage=LazyTensorStorage(capacity, device=device),
-        sampler=RandomSampler(),
-        batch_size=batch_size,
-    )
+    return _make_buffer(capacity, batch_size, device, per, RandomSampler())
 
 
 def make_training_buffer(
@@ -118,13 +112,7 @@ def make_training_buffer(
     """
     if size < batch_size:
         raise ValueError(f"training_buffer.size ({size}) must be >= batch_size ({batch_size})")
-    if per is not None:
-        return _prioritized(size, batch_size, per, device)
-    return TensorDictReplayBuffer(
-        storage=LazyTensorStorage(size, device=device),
-        sampler=SamplerWithoutReplacement(),
-        batch_size=batch_size,
-    )
+    return _make_buffer(size, batch_size, device, per, SamplerWithoutReplacement())
 
 
 def set_beta(buffers: list[ReplayBuffer], per: PERConfig | None, progress: float) -> None:
