@@ -29,6 +29,7 @@ def main(argv=None) -> None:
     plot = sub.add_parser("plot", help="one PNG per figure of the runs under DIR")
     plot.add_argument("dir", type=Path, help="a sweep directory, a run directory, or any directory of runs")
     plot.add_argument("--out", type=Path, default=None, help="directory for the PNGs (default: DIR)")
+    plot.add_argument("--title", default=None, help="title (and file name) for runs without an experiment_name")
     tab = sub.add_parser("table", help="a markdown table per figure of the runs under DIR")
     tab.add_argument("dir", type=Path)
     tab.add_argument("--threshold", type=float, default=None, help="return for 'frames to threshold' (default: the env's solved threshold)")
@@ -38,7 +39,8 @@ def main(argv=None) -> None:
         _report(found)
         for figure, curves in sorted(group_runs(found.runs).items()):
             if args.command == "plot":
-                out = plot_figure(curves, (args.out or args.dir) / f"{figure}.png", figure)
+                name = args.title if figure == "runs" and args.title else figure
+                out = plot_figure(curves, (args.out or args.dir) / f"{name}.png", name)
                 print(f"wrote {out} ({sum(len(r) for r in curves.values())} runs, {len(curves)} curves)")
             else:
                 runs = [r for rs in curves.values() for r in rs]

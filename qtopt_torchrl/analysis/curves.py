@@ -146,7 +146,7 @@ def _label(flat: dict, varying: list[str]) -> str:
             continue
         value = flat.get(key)
         parts.append(str(value) if key in ("variant_name", "agent.name", "data.mode", "env.name") else f"{key}={value}")
-    return " ".join(parts) or str(flat.get("variant_name", "run"))
+    return " ".join(parts) or f"{flat.get('agent.name', 'run')} {flat.get('variant_name', '')}".strip()
 
 
 def smooth(values: np.ndarray, window: int = 15, order: int = 4) -> np.ndarray:
