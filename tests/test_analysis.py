@@ -107,7 +107,8 @@ def test_every_experiment_composes(experiment):
 
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
         cfg = compose(config_name="config", overrides=[f"experiment={experiment}", "frames_scale=0.5"])
-    assert cfg.experiment_name == experiment and cfg.total_frames > 0
+    assert cfg.experiment_name == experiment and isinstance(cfg.total_frames, int) and cfg.total_frames > 0
+    assert "#" not in str(cfg.data.get("offline_path"))
     text = (ROOT / "conf" / "experiment" / f"{experiment}.yaml").read_text()
     assert text.startswith("# @package _global_\n# Figure") and "Run: python run.py -m experiment=" in text
     if cfg.data.mode == "online":

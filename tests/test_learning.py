@@ -4,6 +4,8 @@ A random or untrained CEM policy keeps the pole up for ~10-40 steps (return = st
 the threshold is half the cap. The paper's schedule (32 updates per episode) gives few updates per
 frame once episodes get long, so this check collects fixed 50-frame rollouts (0.64 updates per
 frame) to stay within a CI budget of about a minute; seed 0 reached 1000 at 7000 frames here.
+The discount is 0.99 rather than the default 0.9: the reward is survival (1 per step), and at 0.9 a
+fall 20 steps ahead is barely visible in Q (seed 0 peaked at 386 within this budget).
 """
 import csv
 
@@ -22,7 +24,7 @@ def test_qtopt_learns_inverted_pendulum(tmp_path):
     overrides = [
         "env=inverted_pendulum", "total_frames=10000", "batch_size=64", "agent.hidden_sizes=[64,64]",
         "data.warmup_frames=500", "data.rollout_frames=50", "eval.interval_frames=1000", "eval.episodes=5",
-        "seed=0", "threads=1", "eval.final_episodes=0",
+        "seed=0", "threads=1", "eval.final_episodes=0", "gamma=0.99",
         "logging.progress=false", "logging.tensorboard=false", "checkpoint.interval_frames=100000",
     ]
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):

@@ -5,12 +5,12 @@
 defaults:
   - override /env: reacher
   - override /data: mixed
-experiment_name: fig7_q2opt
-total_frames: ${scale_frames:${env.paper_frames},${frames_scale}}
+experiment_name: fig7_q2opt # groups this sweep's runs into one figure
+total_frames: ${scale_frames:${env.paper_frames},${frames_scale}}  # the paper's budget for the env, times frames_scale
 exploration:
-  sigma_init: 0.05
+  sigma_init: 0.05          # the paper's noise std for mixed training
 data:
-  offline_path: datasets/${env.name}-online
+  offline_path: datasets/${env.name}-online  # mixed-data runs read the buffer of a full online run on this env
 hydra:
   sweeper:
     params:
