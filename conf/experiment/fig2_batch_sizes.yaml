@@ -8,7 +8,7 @@
 # Run: python run.py -m experiment=fig2_batch_sizes [frames_scale=0.1] [hydra/launcher=joblib threads=1]
 defaults:
   - override /env: reacher
-experiment_name: fig2_batch_sizes# groups this sweep's runs into one figure
+experiment_name: fig2_batch_sizes  # groups this sweep's runs into one figure
 total_frames: ${scale_frames:${env.paper_frames},${frames_scale}}  # the paper's budget for the env, times frames_scale
 seed: 0                     # the paper's seed for this figure
 hydra:

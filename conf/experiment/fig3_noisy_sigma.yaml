@@ -8,7 +8,7 @@
 defaults:
   - override /env: reacher
   - override /variant: noisy
-experiment_name: fig3_noisy_sigma# groups this sweep's runs into one figure
+experiment_name: fig3_noisy_sigma  # groups this sweep's runs into one figure
 total_frames: ${scale_frames:200000,${frames_scale}}  # the paper's budget for the env, times frames_scale
 data:
   offline_path: datasets/${env.name}-online  # mixed-data runs read the buffer of a full online run on this env

@@ -6,7 +6,7 @@
 # Run: python run.py -m experiment=fig6_integrated [frames_scale=0.1]
 defaults:
   - override /env: reacher
-experiment_name: fig6_integrated# groups this sweep's runs into one figure
+experiment_name: fig6_integrated  # groups this sweep's runs into one figure
 total_frames: ${scale_frames:${env.paper_frames},${frames_scale}}  # the paper's budget for the env, times frames_scale
 data:
   offline_path: datasets/${env.name}-online  # mixed-data runs read the buffer of a full online run on this env

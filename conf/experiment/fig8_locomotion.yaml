@@ -5,7 +5,7 @@
 # Run: python run.py -m experiment=fig8_locomotion [frames_scale=0.1]
 defaults:
   - override /data: mixed
-experiment_name: fig8_locomotion# groups this sweep's runs into one figure
+experiment_name: fig8_locomotion  # groups this sweep's runs into one figure
 total_frames: ${scale_frames:${env.paper_frames},${frames_scale}}  # the paper's budget for the env, times frames_scale
 seed: 254306                # the paper's seed for this figure
 data:
