@@ -81,3 +81,5 @@ def test_every_field_has_a_comment():
             if not stripped or stripped.startswith(("#", "-")) or stripped.endswith(":"):
                 continue
             assert "#" in line, f"{path.relative_to(CONF)}: {line!r} has no comment"
+            # YAML reads a '#' glued to a value as part of the value.
+            assert " #" in line, f"{path.relative_to(CONF)}: {line!r}: the comment is glued to the value"
