@@ -123,15 +123,23 @@ def group_runs(runs: list[RunCurve]) -> dict[str, dict[str, list[RunCurve]]]:
             k for k in keys if not _ignored(k) and len({json.dumps(f.get(k), default=str) for f in flat}) > 1
         ]
         signatures: dict[str, list[RunCurve]] = defaultdict(list)
-        short: dict[str, str] = {}
+        flats: dict[str, dict] = {}
         for run, f in zip(members, flat):
             signature = _label(f, varying)
             signatures[signature].append(run)
-            short[signature] = _label(f, [k for k in NAME_KEYS if k in varying]) if set(NAME_KEYS) & set(varying) else signature
-        collisions = {s for s in short.values() if list(short.values()).count(s) > 1}
-        grouped[figure] = {
-            (sig if short[sig] in collisions else short[sig]): runs for sig, runs in signatures.items()
-        }
+            flats[signature] = f
+        # Name each curve by the fewest name-like keys (variant, agent, data mode, ...) that tell the
+        # curves apart; fall back to every varying key when they do not.
+        def distinct(keys: list[str]) -> bool:
+            return bool(keys) and len({_label(f, keys) for f in flats.values()}) == len(flats)
+
+        chosen: list[str] = []
+        for key in (k for k in NAME_KEYS if k in varying):
+            chosen.append(key)
+            if distinct(chosen):
+                break
+        unique = distinct(chosen)
+        grouped[figure] = {(_label(flats[sig], chosen) if unique else sig): runs for sig, runs in signatures.items()}
     return grouped
 
 
