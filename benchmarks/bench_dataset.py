@@ -2,7 +2,7 @@
 
 For each size: write a synthetic dataset (the library's save_dataset), then in a fresh process measure
 (1) ``load_dataset`` with its checks (sizes + SHA-256) and (2) filling the offline replay buffer the mixed
-mode samples from, with the process's peak resident memory after each step. The baseline is the raw
+mode samples from, with the process's resident memory after each step (the copy in the buffer is what mixed mode keeps). The baseline is the raw
 size of the transitions in memory.
 
 Usage: python benchmarks/bench_dataset.py [--transitions 500000] [--dir /tmp/qtopt-bench-datasets]
@@ -27,16 +27,18 @@ from tensordict import TensorDict  # noqa: E402
 SIZES = {"reacher": (9, 2), "halfcheetah": (26, 6)}
 
 PROBE = r"""
-import json, resource, sys, time
+import json, sys, time
 sys.path.insert(0, sys.argv[2])
 from qtopt_torchrl.data.datasets import load_dataset
 from qtopt_torchrl.data import make_data_buffer
-rss = lambda: resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # MiB (peak)
+import os
+rss = lambda: int(open("/proc/self/statm").read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20  # MiB, current
 base = rss()
 t = time.perf_counter(); transitions, manifest = load_dataset(sys.argv[1]); load = time.perf_counter() - t
 after_load = rss()
 t = time.perf_counter(); buffer = make_data_buffer(transitions.numel(), 256); buffer.extend(transitions); fill = time.perf_counter() - t
 batch = buffer.sample()
+touched = float(transitions["observation"].sum())  # the memmap's pages are resident once read
 print(json.dumps({"load_s": load, "fill_s": fill, "rss_base_mib": base, "rss_after_load_mib": after_load,
                   "rss_after_fill_mib": rss(), "bytes": sum(f["bytes"] for f in manifest["files"].values())}))
 """
@@ -75,7 +77,7 @@ def main() -> None:
         r = json.loads(out.stdout.strip().splitlines()[-1])
         results[name] = r
         print(f"{name} ({args.transitions} transitions, {r['bytes'] / 2**20:.0f} MiB on disk): load+verify "
-              f"{r['load_s']:.2f} s, fill buffer {r['fill_s']:.2f} s; peak RSS {r['rss_base_mib']:.0f} -> "
+              f"{r['load_s']:.2f} s, fill buffer {r['fill_s']:.2f} s; RSS {r['rss_base_mib']:.0f} -> "
               f"{r['rss_after_load_mib']:.0f} -> {r['rss_after_fill_mib']:.0f} MiB")
     shutil.rmtree(args.dir, ignore_errors=True)
     hc = results["halfcheetah"]
