@@ -165,3 +165,23 @@ def test_dataset_from_checkpoint(tmp_path):
     assert proc.returncode == 0, proc.stderr[-2000:]
     transitions, manifest = load_dataset(out, env_id="ReacherBulletEnv-v0")
     assert manifest["num_transitions"] == 300 and manifest["frames_collected"] == 300
+
+
+def test_mixed_mode_with_the_other_options(tmp_path):
+    dataset = _make_dataset(tmp_path)
+    from hydra import compose, initialize_config_dir
+
+    from qtopt_torchrl.trainer import Trainer
+    from test_end_to_end import TINY
+
+    for i, extra in enumerate([
+        ["agent=q2f_opt", "exploration=noisy", "loss=pal", "agent.num_taus=8", "agent.num_target_taus=8",
+         "agent.num_scoring_taus=4", "agent.hidden_sizes=[16,16]"],
+        ["agent=q2r_opt", "replay=per", "replay.prioritize=both", "agent.num_quantiles=8"],
+        ["loss=mse", "replay=per", "replay.prioritize=training"],
+    ]):
+        with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+            cfg = compose(config_name="config", overrides=[*TINY, "total_frames=300", "data=mixed",
+                                                           f"data.offline_path={dataset}", "logging.tensorboard=false", *extra])
+        Trainer(cfg, tmp_path / f"run{i}").train()
+        assert int(_rows(tmp_path / f"run{i}")[-1]["updates"]) == 2 * 8
