@@ -11,7 +11,7 @@ Compared in the same process, on the same data:
   each scored by a full concat(s, a) MLP pass (the shape of public per-state implementations).
 
 Usage: python benchmarks/bench_update.py [--seconds S] [--threads T] [--envs reacher,halfcheetah]
-       [--agents q2r_opt,q2f_opt]   (the distributional agents' update cost relative to qtopt)
+       [--agents q2r_opt,q2f_opt,q2f_opt_first]   (the distributional agents' cost relative to qtopt)
 The last line is ``updates_per_s=<x> ratio_vs_fp32=<y> ratio_vs_per_state=<z>`` for Reacher sizes.
 """
 from __future__ import annotations
@@ -55,13 +55,17 @@ def random_transitions(n: int, obs_dim: int, act_dim: int) -> TensorDict:
 
 
 def make_critic(agent: str, obs_dim: int, act_dim: int):
-    """Paper-sized critics: QT-Opt's scalar MLP, Q2R-Opt's 100 quantiles, Q2F-Opt's IQN (K = 8 scoring taus)."""
+    """Paper-sized critics: QT-Opt's scalar MLP, Q2R-Opt's 100 quantiles, Q2F-Opt's IQN with K = 32 scoring
+    fractions and the embedding at the last hidden layer (``q2f_opt``, the default) or the first
+    (``q2f_opt_first``, K = 8: the CEM runs the second layer once per fraction)."""
     if agent == "qtopt":
         return MLPCritic(obs_dim, act_dim, HIDDEN)
     if agent == "q2r_opt":
         return QRCritic(obs_dim, act_dim, HIDDEN, num_quantiles=100)
     if agent == "q2f_opt":
-        return IQNCritic(obs_dim, act_dim, HIDDEN, num_scoring_taus=8)
+        return IQNCritic(obs_dim, act_dim, HIDDEN, num_scoring_taus=32)
+    if agent == "q2f_opt_first":
+        return IQNCritic(obs_dim, act_dim, HIDDEN, num_scoring_taus=8, embedding_layer="first")
     raise ValueError(f"unknown agent {agent!r}")
 
 
@@ -161,7 +165,7 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=10.0, help="timed seconds per variant")
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     parser.add_argument("--envs", default="halfcheetah,reacher", help="comma-separated: reacher, halfcheetah")
-    parser.add_argument("--agents", default="", help="also time these agents (q2r_opt, q2f_opt) against qtopt, Reacher sizes")
+    parser.add_argument("--agents", default="", help="also time these agents (q2r_opt, q2f_opt, q2f_opt_first) against qtopt, Reacher sizes")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)

@@ -107,8 +107,12 @@ def _validate_distributional(cfg: DictConfig) -> None:
         value = cfg.agent[key]
         if not (isinstance(value, int) and value > 0):
             raise ConfigError(f"agent.{key}={value!r} must be an integer > 0")
-    if cfg.agent.critic == "iqn" and len(cfg.agent.hidden_sizes) < 2:
-        raise ConfigError("agent.hidden_sizes needs at least 2 layers for q2f_opt (the tau embedding enters after the first)")
+    if cfg.agent.critic == "iqn":
+        layer = cfg.agent.get("embedding_layer", "last")
+        if layer not in ("first", "last"):
+            raise ConfigError(f"agent.embedding_layer={layer!r} is not one of first, last")
+        if layer == "first" and len(cfg.agent.hidden_sizes) < 2:
+            raise ConfigError("agent.embedding_layer=first needs agent.hidden_sizes with at least 2 layers")
     try:
         check_risk(cfg.agent.risk, float(cfg.agent.risk_eta))
     except ValueError as err:

@@ -85,9 +85,14 @@ def test_distortions_closed_forms():
     assert torch.allclose(quantile_weights(8, "wang", 0.0), torch.full((8,), 1 / 8), atol=1e-4)
 
 
-@pytest.mark.parametrize("cls", [QRCritic, IQNCritic])
-def test_head_shapes_with_the_cem_sample_dimension(cls):
-    critic = cls(5, 2, [16, 16])
+@pytest.mark.parametrize(
+    "make",
+    [lambda: QRCritic(5, 2, [16, 16]), lambda: IQNCritic(5, 2, [16, 16], embedding_layer="first"),
+     lambda: IQNCritic(5, 2, [16, 16]), lambda: IQNCritic(5, 2, [16, 16], noisy_sigma=0.5)],
+    ids=["qr", "iqn-first", "iqn-last", "iqn-last-noisy"],
+)
+def test_head_shapes_with_the_cem_sample_dimension(make):
+    critic = make()
     obs, actions = torch.randn(4, 5), torch.rand(4, 7, 2) * 2 - 1
     value, z, taus = critic(obs, actions)
     assert value.shape == (4, 7, 1) and z.shape[:2] == (4, 7) and taus.shape == z.shape
@@ -101,8 +106,28 @@ def test_head_shapes_with_the_cem_sample_dimension(cls):
     assert actor.act(obs).shape == (4, 2)
 
 
+@pytest.mark.parametrize("layer", ["first", "last"])
+def test_iqn_score_is_the_mean_of_its_quantiles_at_the_scoring_fractions(layer):
+    """The folded scorer (embedding at the last layer) equals the explicit mean over the K fractions
+    of the quantiles, themselves w.(h * phi(tau)) + b, under a risk distortion too."""
+    torch.manual_seed(0)
+    critic = IQNCritic(4, 2, [12, 10], num_scoring_taus=5, risk="cvar", risk_eta=0.4, embedding_layer=layer)
+    obs, actions = torch.randn(3, 4), torch.rand(3, 6, 2) * 2 - 1
+    hidden = critic.hidden(obs, actions)
+    assert hidden.shape == (3, 6, 12 if layer == "first" else 10)
+    taus = 0.4 * midpoint_taus(5)
+    z = critic.quantiles_at(hidden, taus)
+    if layer == "last":  # by hand: no hidden layer after the embedding
+        phi = torch.relu(critic.cosine(torch.cos(torch.pi * taus[:, None] * torch.arange(64.0))))
+        by_hand = (hidden.unsqueeze(-2) * phi * critic.head.weight[0]).sum(-1) + critic.head.bias
+        assert torch.allclose(z, by_hand, atol=1e-5)
+    assert torch.allclose(critic.scorer(obs)(actions), z.mean(-1), atol=1e-5)
+    # Different fractions give different quantiles: the embedding is used.
+    assert (critic.quantiles_at(hidden, torch.tensor([0.1, 0.9])).diff(dim=-1).abs() > 0).any()
+
+
 def test_iqn_scoring_uses_distorted_midpoints():
-    neutral, averse = IQNCritic(3, 1, [8, 8]), IQNCritic(3, 1, [8, 8], num_scoring_taus=4, risk="cvar", risk_eta=0.5)
+    neutral, averse = IQNCritic(3, 1, [8, 8], num_scoring_taus=8), IQNCritic(3, 1, [8, 8], num_scoring_taus=4, risk="cvar", risk_eta=0.5)
     assert torch.allclose(neutral.scoring_taus, midpoint_taus(8))
     assert torch.allclose(averse.scoring_taus, 0.5 * midpoint_taus(4))
 

@@ -42,7 +42,8 @@ def make_critic(agent_cfg, observation_dim: int, action_dim: int, exploration_cf
                            agent_cfg.risk_eta, noisy_sigma=sigma)
     elif agent_cfg.critic == "iqn":
         network = IQNCritic(observation_dim, action_dim, hidden, agent_cfg.num_cosines, agent_cfg.num_scoring_taus,
-                            agent_cfg.risk, agent_cfg.risk_eta, noisy_sigma=sigma)
+                            agent_cfg.risk, agent_cfg.risk_eta, noisy_sigma=sigma,
+                            embedding_layer=agent_cfg.get("embedding_layer", "last"))
     else:
         raise ValueError(f"agent.critic must be mlp, qr or iqn, got {agent_cfg.critic!r}")
     return critic_module(network)

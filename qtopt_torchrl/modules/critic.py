@@ -162,31 +162,43 @@ class QRCritic(MLPCritic):
 class IQNCritic(MLPCritic):
     """Q2F-Opt's critic (IQN head): quantiles of Z(s, a) at any fractions ``tau``.
 
-    The cosine embedding ``phi_j(tau) = ReLU(sum_{i<n} cos(pi i tau) w_ij + b_j)`` (n = 64) multiplies the
-    first hidden layer's state-action features element-wise; the remaining hidden layers and the head
-    then run once per fraction. Scoring (the CEM) uses ``num_scoring_taus`` fixed midpoint fractions,
-    distorted by the risk measure: a deterministic quadrature of ``E Z(beta(tau))`` whose cost grows
-    linearly with their number (see ``benchmarks/bench_update.py``).
+    The cosine embedding ``phi_j(tau) = ReLU(sum_{i<n} cos(pi i tau) w_ij + b_j)`` (n = 64) multiplies
+    the state-action features element-wise, at one of two places (``embedding_layer``):
+
+    - ``last`` (default): the last hidden layer, right before the linear head, so
+      ``Z(s, a; tau) = w . (h(s, a) * phi(tau)) + b``. The torso runs once per (s, a) whatever the number
+      of fractions, and the CEM's score, the mean over ``num_scoring_taus`` fixed (risk-distorted)
+      fractions, folds exactly into one head vector ``w * mean_k phi(tau_k)``: scoring costs what the
+      scalar critic's costs, so K can be Q2-Opt's 32.
+    - ``first``: the first hidden layer, as IQN's torso/head split puts it in front of a hidden layer; the
+      rest of the torso then runs once per fraction and the CEM pays K times the scalar critic's cost.
 
     Args:
-        observation_dim, action_dim, hidden_sizes, noisy_sigma: as ``MLPCritic`` (at least 2 hidden layers).
+        observation_dim, action_dim, hidden_sizes, noisy_sigma: as ``MLPCritic``.
         num_cosines: n of the embedding (IQN: 64).
-        num_scoring_taus: K of the CEM's score.
+        num_scoring_taus: K midpoint fractions of the CEM's score (Q2-Opt: 32).
         risk, risk_eta: distortion of the scoring fractions.
+        embedding_layer: ``last`` or ``first`` hidden layer (``first`` needs at least 2 hidden layers).
     """
 
     distributional = True
 
     def __init__(self, observation_dim, action_dim, hidden_sizes=(256, 256), num_cosines: int = 64,
-                 num_scoring_taus: int = 8, risk: str = "neutral", risk_eta: float = 0.0,
-                 noisy_sigma: float | None = None):
+                 num_scoring_taus: int = 32, risk: str = "neutral", risk_eta: float = 0.0,
+                 noisy_sigma: float | None = None, embedding_layer: str = "last"):
         from qtopt_torchrl.modules.risk import check_risk, distort
 
         check_risk(risk, risk_eta)
-        if len(hidden_sizes) < 2:
-            raise ValueError("the IQN critic needs at least 2 hidden layers (the embedding enters after the first)")
+        if embedding_layer not in ("first", "last"):
+            raise ValueError(f"the IQN embedding_layer must be first or last, got {embedding_layer!r}")
+        if embedding_layer == "first" and len(hidden_sizes) < 2:
+            raise ValueError("an IQN critic with embedding_layer=first needs at least 2 hidden layers")
         super().__init__(observation_dim, action_dim, hidden_sizes, noisy_sigma=noisy_sigma)
-        self.cosine = nn.Linear(num_cosines, hidden_sizes[0])
+        self.embedding_layer = embedding_layer
+        # torso = [act, Linear, act, ...]: the embedding enters after torso[:split]
+        self.split = 1 if embedding_layer == "first" else len(self.torso)
+        width = hidden_sizes[0] if embedding_layer == "first" else hidden_sizes[-1]
+        self.cosine = nn.Linear(num_cosines, width)
         self.register_buffer("cosine_i", torch.arange(num_cosines, dtype=torch.float32))
         self.register_buffer("scoring_taus", distort(midpoint_taus(num_scoring_taus), risk, risk_eta))
 
@@ -194,30 +206,34 @@ class IQNCritic(MLPCritic):
         """``phi(tau)``: ``[..., T] -> [..., T, H]``."""
         return F.relu(self.cosine(torch.cos(torch.pi * taus.unsqueeze(-1) * self.cosine_i)))
 
-    def quantiles_at(self, first_hidden: torch.Tensor, taus: torch.Tensor) -> torch.Tensor:
-        """Quantiles from the first hidden layer ``[*B, H]`` at ``taus`` (``[T]`` or ``[*B, T]``): ``[*B, T]``."""
-        x = first_hidden.unsqueeze(-2) * self.tau_embedding(taus)  # [*B, T, H]
-        return self.head(self.torso[1:](x)).squeeze(-1)
-
-    def first_hidden(self, observation, action):
+    def hidden(self, observation, action):
+        """The state-action features the embedding multiplies: ``[*B, (S,) H]``."""
         embedding = self.embed_state(observation)
         if action.dim() == embedding.dim() + 1:
             embedding = embedding.unsqueeze(-2)
-        return self.torso[0](embedding + self.action_layer(action))
+        return self.torso[: self.split](embedding + self.action_layer(action))
+
+    def quantiles_at(self, hidden: torch.Tensor, taus: torch.Tensor) -> torch.Tensor:
+        """Quantiles from ``hidden [*B, H]`` at ``taus`` (``[T]`` or ``[*B, T]``): ``[*B, T]``."""
+        x = hidden.unsqueeze(-2) * self.tau_embedding(taus)  # [*B, T, H]
+        return self.head(self.torso[self.split:](x)).squeeze(-1)
 
     def quantiles(self, observation, action, taus=None, num_taus: int = 32):
         """``(z [*B, T], taus)``; ``taus`` default to ``num_taus`` fresh draws of U[0, 1] per sample."""
-        hidden = self.first_hidden(observation, action)
+        hidden = self.hidden(observation, action)
         if taus is None:
             taus = torch.rand(*hidden.shape[:-1], num_taus, device=hidden.device)
         return self.quantiles_at(hidden, taus), taus
 
     def forward(self, observation, action):
-        z = self.quantiles_at(self.first_hidden(observation, action), self.scoring_taus)
+        z = self.quantiles_at(self.hidden(observation, action), self.scoring_taus)
         return z.mean(-1, keepdim=True), z, self.scoring_taus.expand_as(z)
 
     def scorer(self, observation, dtype=None):
         phi = self.tau_embedding(self.scoring_taus)  # [K, H]
+        if self.embedding_layer == "last":  # mean_k w.(h * phi_k) + b = (w * mean_k phi_k).h + b
+            weight = self.head.weight * phi.mean(0)
+            return _fast_scorer(self, observation, dtype, weight, self.head.bias, lambda x: x)
 
         def finish(x):  # [B, S, H] first hidden -> [B, S, K, H]
             return x.unsqueeze(-2) * phi.to(x.dtype)
