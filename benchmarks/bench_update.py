@@ -6,6 +6,7 @@ write to the training buffer) plus one gradient step on the 256x256 critic and o
 
 Compared in the same process, on the same data:
 - ``project``: the library's update with ``precision.cem=auto`` (bf16 scoring where supported);
+- ``precision.compile``: the same with the scorer's element-wise stages compiled (``torch.compile``);
 - ``fp32``: the same code with ``precision.cem=fp32``;
 - ``per_state``: a naive QT-Opt update whose target CEM loops over the states of the batch,
   each scored by a full concat(s, a) MLP pass (the shape of public per-state implementations).
@@ -29,7 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from qtopt_torchrl.bellman import BellmanUpdater  # noqa: E402
 from qtopt_torchrl.data import make_data_buffer, make_training_buffer  # noqa: E402
-from qtopt_torchrl.modules import CEMConfig, IQNCritic, MLPCritic, QRCritic, scoring_dtype  # noqa: E402
+from qtopt_torchrl.modules import CEMConfig, IQNCritic, MLPCritic, QRCritic, compile_scoring, scoring_dtype  # noqa: E402
 from qtopt_torchrl.objectives import PolyakLagUpdate, QTOptLoss, QuantileQTOptLoss  # noqa: E402
 from tensordict import TensorDict  # noqa: E402
 
@@ -150,19 +151,33 @@ def per_state_update(obs_dim: int, act_dim: int):
     return step
 
 
-def rate(step, seconds: float, warmup: int = 3) -> float:
-    for _ in range(warmup):
-        step()
-    n, start = 0, time.perf_counter()
-    while time.perf_counter() - start < seconds:
-        step()
-        n += 1
-    return n / (time.perf_counter() - start)
+def compare(variants: dict, seconds: float, rounds: int = 5) -> dict[str, float]:
+    """Updates/s of each variant, timed round-robin in ``rounds`` windows of ``seconds / rounds`` each;
+    a variant's rate is its best window. The machine is shared: interleaving gives every variant the
+    same background load, and the best window is the least disturbed one.
+
+    ``variants`` maps a name to ``(step, compiled)``: ``compiled`` switches ``precision.compile``.
+    """
+    best = dict.fromkeys(variants, 0.0)
+    for name, (step, compiled) in variants.items():  # warm-up (and compilation)
+        compile_scoring(compiled)
+        for _ in range(10 if compiled else 3):
+            step()
+    for _ in range(rounds):
+        for name, (step, compiled) in variants.items():
+            compile_scoring(compiled)
+            n, start = 0, time.perf_counter()
+            while time.perf_counter() - start < seconds / rounds or n == 0:
+                step()
+                n += 1
+            best[name] = max(best[name], n / (time.perf_counter() - start))
+    compile_scoring(False)
+    return best
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seconds", type=float, default=10.0, help="timed seconds per variant")
+    parser.add_argument("--seconds", type=float, default=10.0, help="timed seconds per variant (in 5 interleaved windows)")
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     parser.add_argument("--envs", default="halfcheetah,reacher", help="comma-separated: reacher, halfcheetah")
     parser.add_argument("--agents", default="", help="also time these agents (q2r_opt, q2f_opt, q2f_opt_first) against qtopt, Reacher sizes")
@@ -180,20 +195,26 @@ def main() -> None:
     last = None
     for env in args.envs.split(","):
         obs_dim, act_dim = SIZES[env]
-        project = rate(project_update(obs_dim, act_dim, "auto"), args.seconds)
-        fp32 = rate(project_update(obs_dim, act_dim, "fp32"), args.seconds)
-        per_state = rate(per_state_update(obs_dim, act_dim), args.seconds, warmup=1)
+        r = compare(
+            {
+                "project": (project_update(obs_dim, act_dim, "auto"), False),
+                "compiled": (project_update(obs_dim, act_dim, "auto"), True),
+                "fp32": (project_update(obs_dim, act_dim, "fp32"), False),
+                "per_state": (per_state_update(obs_dim, act_dim), False),
+            },
+            args.seconds,
+        )
         print(
-            f"{env} (obs {obs_dim}, act {act_dim}): project {project:.1f} updates/s, fp32 {fp32:.1f}, "
-            f"per-state loop {per_state:.2f}"
+            f"{env} (obs {obs_dim}, act {act_dim}): project {r['project']:.1f} updates/s, with precision.compile "
+            f"{r['compiled']:.1f}, fp32 {r['fp32']:.1f}, per-state loop {r['per_state']:.2f}"
         )
         if env == "reacher" or last is None:
-            last = (project, fp32, per_state)
+            last = (r["project"], r["fp32"], r["per_state"])
     if args.agents:
-        base = rate(project_update(9, 2, "auto"), args.seconds)
-        for agent in args.agents.split(","):
-            other = rate(project_update(9, 2, "auto", agent), args.seconds)
-            print(f"{agent}: {other:.1f} updates/s, {base / other:.2f}x the cost of qtopt ({base:.1f} updates/s)")
+        agents = ["qtopt", *args.agents.split(",")]
+        r = compare({agent: (project_update(9, 2, "auto", agent), False) for agent in agents}, args.seconds)
+        for agent in agents[1:]:
+            print(f"{agent}: {r[agent]:.1f} updates/s, {r['qtopt'] / r[agent]:.2f}x the cost of qtopt ({r['qtopt']:.1f} updates/s)")
     project, fp32, per_state = last
     print(f"updates_per_s={project:.1f} ratio_vs_fp32={project / fp32:.2f} ratio_vs_per_state={project / per_state:.1f}")
 

@@ -32,6 +32,7 @@ cem:                        # the CEM maximiser of Q over actions (QT-Opt: 64 / 
 
 precision:
   cem: auto                 # dtype CEM scores candidates in: auto (bf16 on AMX/AVX512-BF16 CPUs and CUDA), fp32, bf16
+  compile: false            # fuse the CEM scorer's element-wise stages with torch.compile (needs a C++ compiler)
 
 target:                     # QT-Opt's lagged targets: theta1 = Polyak(theta), theta2 = lagged copy of theta1
   tau: 0.005                # Polyak step of theta1 (QT-Opt: 1e-4 over millions of steps; see README)

@@ -54,6 +54,8 @@ def validate(cfg: DictConfig) -> None:
     if not 0 < float(cfg.frames_scale) <= 1:
         raise ConfigError(f"frames_scale={cfg.frames_scale} must be in (0, 1]")
     positive("eval.final_episodes", allow_zero=True)
+    if not isinstance(cfg.precision.get("compile", False), bool):
+        raise ConfigError(f"precision.compile={cfg.precision.compile!r} must be true or false")
     if cfg.cem.num_elites > cfg.cem.num_samples:
         raise ConfigError(
             f"cem.num_elites ({cfg.cem.num_elites}) must be <= cem.num_samples ({cfg.cem.num_samples})"

@@ -8,7 +8,7 @@ from torchrl.modules import EGreedyModule
 
 from qtopt_torchrl.envs import action_bounds
 from qtopt_torchrl.modules.cem import CEMActor, CEMConfig, cem_maximize, critic_scorer, scoring_dtype
-from qtopt_torchrl.modules.critic import IQNCritic, MLPCritic, QRCritic, critic_module, network_of
+from qtopt_torchrl.modules.critic import IQNCritic, MLPCritic, QRCritic, compile_scoring, critic_module, network_of
 
 __all__ = [
     "CEMActor",
@@ -17,6 +17,7 @@ __all__ = [
     "MLPCritic",
     "QRCritic",
     "cem_maximize",
+    "compile_scoring",
     "critic_scorer",
     "critic_module",
     "make_critic",

@@ -9,13 +9,15 @@ exact, and lets the state half be computed once per state and broadcast over the
 ``embed_state(s)`` returns ``W_s s + b`` and ``value_from_embedding(e, a)`` finishes the pass.
 
 ``scorer(s, dtype)`` is what the CEM calls: a closure that scores ``[B, S, A]`` candidates. In bf16 it
-casts the weights once per call (autocast would cast them at every layer of every iteration), runs
-the action layer and torso in bf16 with in-place adds and activations, and the scalar head in fp32:
-a bf16 output would round Q to 3 significant digits, coarser than the differences between
-candidate actions once Q is large (e.g. steps 0.25 apart at Q = 50).
+casts the weights once per call (autocast would cast them at every layer of every iteration), runs the
+action layer and torso in bf16 (oneDNN's fused linear + ReLU on CPU), and the scalar head in fp32: a
+bf16 output would round Q to 3 significant digits, coarser than the differences between candidate
+actions once Q is large (e.g. steps 0.25 apart at Q = 50). ``compile_scoring`` fuses the element-wise
+stages with ``torch.compile``.
 """
 from __future__ import annotations
 
+import functools
 from typing import Callable, Sequence
 
 import torch
@@ -91,7 +93,7 @@ class MLPCritic(nn.Module):
             observation: the states; their half of the first layer is computed here, once.
             dtype: ``None`` for fp32, or a low-precision dtype (bf16) for the action layer and torso.
         """
-        return _fast_scorer(self, observation, dtype, self.head.weight, self.head.bias, lambda x: x)
+        return _fast_scorer(self, observation, dtype, self.head.weight, self.head.bias)
 
 
 def critic_module(
@@ -156,7 +158,7 @@ class QRCritic(MLPCritic):
     def scorer(self, observation, dtype=None):
         weight = self.risk_weights @ self.head.weight  # [H]: the score's head, folded
         bias = self.risk_weights @ self.head.bias
-        return _fast_scorer(self, observation, dtype, weight.unsqueeze(0), bias.reshape(1), lambda x: x)
+        return _fast_scorer(self, observation, dtype, weight.unsqueeze(0), bias.reshape(1))
 
 
 class IQNCritic(MLPCritic):
@@ -233,38 +235,129 @@ class IQNCritic(MLPCritic):
         phi = self.tau_embedding(self.scoring_taus)  # [K, H]
         if self.embedding_layer == "last":  # mean_k w.(h * phi_k) + b = (w * mean_k phi_k).h + b
             weight = self.head.weight * phi.mean(0)
-            return _fast_scorer(self, observation, dtype, weight, self.head.bias, lambda x: x)
+            return _fast_scorer(self, observation, dtype, weight, self.head.bias)
 
         def finish(x):  # [B, S, H] first hidden -> [B, S, K, H]
             return x.unsqueeze(-2) * phi.to(x.dtype)
 
-        return _fast_scorer(self, observation, dtype, self.head.weight, self.head.bias, finish, first_only=True,
-                            reduce=lambda q: q.mean(-1))
+        return _per_fraction_scorer(self, observation, dtype, finish)
 
 
-def _fast_scorer(critic, observation, dtype, head_weight, head_bias, after_first, first_only=False, reduce=None):
-    """The low-precision CEM scorer shared by the critics (see ``MLPCritic.scorer``)."""
-    embedding = critic.embed_state(observation).unsqueeze(-2)
-    dtype = dtype or embedding.dtype
+_COMPILE = {"enabled": False}
+
+
+def compile_scoring(enabled: bool = True) -> None:
+    """Fuse the element-wise stages of the CEM scorer with ``torch.compile`` (process-wide switch,
+    ``precision.compile``). The first layer (a 2-6 wide action matmul, the broadcast state half and the
+    ReLU) becomes one pass, and the fp32 head over bf16 features a fused reduction; the big matmuls stay
+    oneDNN's. It needs a C++ compiler and compiles once per batch shape (about a second each when cached).
+    """
+    _COMPILE["enabled"] = bool(enabled)
+
+
+def _first_layer_eager(actions, embedding, action_weight):
+    """``relu(W_a a + e(s))``: ``[B, S, A], [B, 1, H], [H, A] -> [B, S, H]`` (the add fused in the bmm)."""
+    return torch.relu(torch.baddbmm(embedding, actions, action_weight.t().expand(actions.shape[0], -1, -1)))
+
+
+def _head_eager(x, weight, bias):
+    """The one-output fp32 head over (low-precision) features ``[N, H] -> [N]``."""
+    return F.linear(x.float(), weight, bias).squeeze(-1)
+
+
+def _first_layer_fusable(actions, embedding, action_weight):
+    return torch.relu(F.linear(actions, action_weight) + embedding)
+
+
+def _head_fusable(x, weight, bias):
+    return (x.float() * weight[0]).sum(-1) + bias
+
+
+_COMPILED: dict = {}
+
+
+def _stage(name):
+    """The eager stage, or its compiled twin when ``compile_scoring`` is on (eager if compiling fails)."""
+    eager = {"first": _first_layer_eager, "head": _head_eager}[name]
+    if not _COMPILE["enabled"]:
+        return eager
+    if name not in _COMPILED:
+        fusable = {"first": _first_layer_fusable, "head": _head_fusable}[name]
+        _COMPILED[name] = torch.compile(fusable, dynamic=None)
+    compiled = _COMPILED[name]
+
+    def run(*args):
+        try:
+            return compiled(*args)
+        except Exception as err:  # no C++ compiler, unsupported backend: stay correct, say it once
+            import warnings
+
+            warnings.warn(f"precision.compile: torch.compile failed ({type(err).__name__}); scoring eagerly")
+            _COMPILE["enabled"] = False
+            return eager(*args)
+
+    return run
+
+
+@functools.cache
+def _onednn_linear_relu_works() -> bool:
+    """Whether oneDNN's fused linear + bias + ReLU (``torch.ops.mkldnn._linear_pointwise``) runs in bf16 here."""
+    try:
+        x, w, b = torch.randn(4, 8), torch.randn(3, 8), torch.randn(3)
+        fused = torch.ops.mkldnn._linear_pointwise(x.bfloat16(), w.bfloat16(), b.bfloat16(), "relu", [], "")
+        return torch.allclose(fused.float(), torch.relu(F.linear(x, w, b)), atol=0.1, rtol=0.05)
+    except (RuntimeError, AttributeError):
+        return False
+
+
+def _linear_relu(x, weight, bias):
+    """``relu(x W^T + b)`` for 2-d ``x``; one oneDNN call (AMX) on CPU in bf16, a plain pair otherwise."""
+    if x.dtype == torch.bfloat16 and x.device.type == "cpu" and _onednn_linear_relu_works():
+        return torch.ops.mkldnn._linear_pointwise(x, weight, bias, "relu", [], "")
+    return torch.relu(F.linear(x, weight, bias))
+
+
+def _fast_scorer(critic, observation, dtype, head_weight, head_bias):
+    """The CEM scorer shared by the critics whose score is one linear head over the last hidden layer
+    (see ``MLPCritic.scorer``): ``actions [B, S, A] -> [B, S]`` in fp32.
+
+    Casts the weights once per call; in bf16 the layers run as oneDNN fused linear + ReLU and the first
+    layer as one batched ``baddbmm`` with the state half as its addend. In-place bf16 ReLU is avoided: on
+    CPU it is several times slower than the out-of-place one. ``benchmarks/bench_update.py`` measures it.
+    """
+    dtype = dtype or torch.float32
+    embedding = critic.embed_state(observation).unsqueeze(-2).to(dtype)
     action_weight = critic.action_layer.weight.to(dtype)
-    layers = [(m.weight.to(dtype), m.bias.to(dtype)) if isinstance(m, nn.Linear) else m for m in critic.torso]
-    embedding = embedding.to(dtype)
+    linears = [m for m in critic.torso if isinstance(m, nn.Linear)]
+    if not all(isinstance(m, (nn.Linear, nn.ReLU)) for m in critic.torso):
+        raise NotImplementedError("the fast CEM scorer supports ReLU critics only")
+    layers = [(m.weight.to(dtype), m.bias.to(dtype)) for m in linears]
+    first, head = _stage("first"), _stage("head")
 
     def score(actions):
-        x = F.linear(actions.to(dtype), action_weight)
-        x += embedding
-        for position, layer in enumerate(layers):
-            if isinstance(layer, tuple):
-                x = F.linear(x, *layer)
-            elif isinstance(layer, nn.ReLU):
-                x.relu_()
-            else:
-                x = layer(x)
-            if first_only and position == 0:
-                x = after_first(x)
-        if not first_only:
-            x = after_first(x)
-        q = F.linear(x.float(), head_weight, head_bias).squeeze(-1)
-        return reduce(q) if reduce is not None else q
+        batch, samples = actions.shape[:2]
+        x = first(actions.to(dtype), embedding, action_weight).reshape(batch * samples, -1)
+        for weight, bias in layers:
+            x = _linear_relu(x, weight, bias)
+        return head(x, head_weight, head_bias).view(batch, samples)
+
+    return score
+
+
+def _per_fraction_scorer(critic, observation, dtype, after_first):
+    """The scorer of an IQN critic whose embedding enters after the first hidden layer: the rest of the
+    torso runs once per scoring fraction and the score is the mean over the fractions."""
+    dtype = dtype or torch.float32
+    embedding = critic.embed_state(observation).unsqueeze(-2).to(dtype)
+    action_weight = critic.action_layer.weight.to(dtype)
+    layers = [(m.weight.to(dtype), m.bias.to(dtype)) for m in critic.torso if isinstance(m, nn.Linear)]
+
+    def score(actions):
+        x = after_first(_first_layer_eager(actions.to(dtype), embedding, action_weight))  # [B, S, K, H]
+        shape = x.shape[:-1]
+        x = x.reshape(-1, x.shape[-1])
+        for weight, bias in layers:
+            x = _linear_relu(x, weight, bias)
+        return _head_eager(x, critic.head.weight, critic.head.bias).view(shape).mean(-1)
 
     return score

@@ -1,0 +1,162 @@
+"""Guards of the fast CEM path (bf16 scoring, oneDNN fused layers, torch.compile) against fp32.
+
+On the same candidates, bf16 scores pick the fp32 argmax (or one within ``TOL`` of the Q spread) on at
+least 98% of states. Over a whole CEM run the two paths part ways: where two candidates are within
+bf16's resolution the elites differ, and so do the next iteration's samples, so the final actions are
+the same (within 1e-3) on only 40-80% of states of a random critic. The guard there is the value of
+the choice: bf16 must lose less than the CEM's own sampling noise (fp32, another seed) does.
+"""
+import pytest
+import torch
+from tensordict import TensorDict
+from torch.nn import functional as F
+
+from qtopt_torchrl.modules import CEMConfig, IQNCritic, MLPCritic, QRCritic, cem_maximize
+from qtopt_torchrl.modules.cem import scoring_dtype
+from qtopt_torchrl.modules.critic import compile_scoring
+from qtopt_torchrl.objectives import PolyakLagUpdate, QTOptLoss
+
+TOL = 0.01  # of the per-state Q spread over 64 uniform candidate actions
+STATES, OBS, ACT = 1000, 9, 2  # Reacher sizes, paper-sized critics
+LOW, HIGH = -torch.ones(ACT), torch.ones(ACT)
+
+needs_bf16 = pytest.mark.skipif(
+    scoring_dtype("auto", torch.device("cpu")) is None, reason="this CPU has no native bf16 (AMX / AVX512-BF16)"
+)
+
+CRITICS = {
+    "mlp": lambda: MLPCritic(OBS, ACT, [256, 256]),
+    "qr": lambda: QRCritic(OBS, ACT, [256, 256]),
+    "iqn": lambda: IQNCritic(OBS, ACT, [256, 256]),
+    "iqn-first": lambda: IQNCritic(OBS, ACT, [256, 256], num_scoring_taus=8, embedding_layer="first"),
+}
+
+
+def _critic(name: str, seed: int = 0):
+    torch.manual_seed(seed)
+    critic = CRITICS[name]()
+    with torch.no_grad():  # a trained critic's scale: Q of order 10, clearly action-dependent
+        critic.action_layer.weight.mul_(5)
+        critic.head.weight.mul_(20)
+    return critic
+
+
+def _cem(critic, obs, dtype, seed):
+    torch.manual_seed(seed)
+    action, _ = cem_maximize(critic.scorer(obs, dtype), LOW, HIGH, obs.shape[0], CEMConfig())
+    return action
+
+
+@torch.no_grad()
+def _value_gaps(critic, dtype, seed_a=100, seed_b=100):
+    """Per state: fp32 Q of the fp32 CEM's choice (seed_a) minus fp32 Q of the ``dtype`` CEM's choice
+    (seed_b)."""
+    obs = torch.randn(STATES, OBS)
+    rescore = critic.scorer(obs)
+    reference = rescore(_cem(critic, obs, None, seed_a).unsqueeze(1)).squeeze(1)
+    other = rescore(_cem(critic, obs, dtype, seed_b).unsqueeze(1)).squeeze(1)
+    return reference - other
+
+
+@needs_bf16
+@pytest.mark.parametrize("name", list(CRITICS))
+def test_bf16_picks_the_fp32_best_candidate_on_98_percent_of_states(name):
+    """Scoring the same 64 candidates per state, the bf16 argmax is the fp32 argmax, or within TOL of
+    the state's Q spread of it (measured: 99.9-100% within TOL, 97-99% the very same candidate)."""
+    critic = _critic(name)
+    obs, candidates = torch.randn(STATES, OBS), torch.rand(STATES, 64, ACT) * 2 - 1
+    with torch.no_grad():
+        low, exact = critic.scorer(obs, torch.bfloat16)(candidates), critic.scorer(obs)(candidates)
+    best = exact.max(1).values
+    gap = best - exact.gather(1, low.argmax(1, keepdim=True)).squeeze(1)
+    spread = best - exact.min(1).values
+    share = (gap <= TOL * spread).float().mean().item()
+    assert share >= 0.98, f"{name}: bf16 argmax within {TOL:.0%} of the spread on only {share:.1%} of states"
+    assert (low.argmax(1) == exact.argmax(1)).float().mean() >= 0.95
+
+
+@needs_bf16
+@pytest.mark.parametrize("name", ["mlp", "iqn"])
+def test_bf16_moves_the_cem_choice_less_than_its_own_sampling_noise(name):
+    """Over the whole CEM the trajectories part (other elites, then other samples), but the value lost
+    to bf16 is smaller than what another seed of the fp32 CEM loses (measured: 3-10x smaller)."""
+    critic = _critic(name)
+    bf16_gap = _value_gaps(critic, torch.bfloat16).abs().mean()
+    seed_gap = _value_gaps(critic, None, seed_b=101).abs().mean()
+    assert bf16_gap < 0.5 * seed_gap
+
+
+@needs_bf16
+def test_bf16_targets_agree_with_fp32_targets():
+    """The loss's targets: the chosen action is re-scored in fp32 by both target critics, so bf16
+    only enters through a*; y agrees within TOL * gamma * spread on >= 98% of transitions."""
+    critic = _critic("mlp")
+    targets, batch = {}, _transitions()
+    for precision in ("fp32", "bf16"):
+        loss = QTOptLoss(critic, LOW, HIGH, gamma=0.9, cem=CEMConfig(), precision=precision)
+        PolyakLagUpdate(loss, tau=0.005, lag=100)  # theta1 = theta2 = theta at construction
+        torch.manual_seed(7)
+        targets[precision] = loss.compute_target(batch)
+    with torch.no_grad():
+        q = critic.scorer(batch["next", "observation"])(torch.rand(STATES, 64, ACT) * 2 - 1)
+    spread = q.max(1).values - q.min(1).values
+    diff = (targets["fp32"] - targets["bf16"]).abs()
+    assert (diff <= TOL * 0.9 * spread).float().mean() >= 0.98
+    assert diff.mean() < 1e-3 * targets["fp32"].abs().mean()
+
+
+def _transitions() -> TensorDict:
+    return TensorDict(
+        {
+            "observation": torch.randn(STATES, OBS),
+            "action": torch.rand(STATES, ACT) * 2 - 1,
+            "next": {
+                "observation": torch.randn(STATES, OBS),
+                "reward": torch.randn(STATES, 1),
+                "terminated": torch.zeros(STATES, 1, dtype=torch.bool),
+            },
+        },
+        [STATES],
+    )
+
+
+def _plain_bf16_scores(critic, obs, actions, head_weight, head_bias):
+    """The reference bf16 pass: bf16-rounded weights and inputs, F.linear and ReLU layer by layer."""
+    bf16 = torch.bfloat16
+    x = F.linear(actions.to(bf16), critic.action_layer.weight.to(bf16)) + critic.embed_state(obs).unsqueeze(1).to(bf16)
+    x = torch.relu(x)
+    for layer in critic.torso:
+        if isinstance(layer, torch.nn.Linear):
+            x = torch.relu(F.linear(x, layer.weight.to(bf16), layer.bias.to(bf16)))
+    return F.linear(x.float(), head_weight, head_bias).squeeze(-1)
+
+
+@needs_bf16
+def test_fused_bf16_scorer_matches_the_plain_bf16_pass():
+    """oneDNN's fused linear + ReLU and the baddbmm first layer (which adds the state half before
+    rounding) are at least as close to fp32 as the plain bf16 layers are."""
+    critic = _critic("mlp")
+    obs, actions = torch.randn(32, OBS), torch.rand(32, 16, ACT) * 2 - 1
+    with torch.no_grad():
+        fast = critic.scorer(obs, torch.bfloat16)(actions)
+        plain = _plain_bf16_scores(critic, obs, actions, critic.head.weight, critic.head.bias)
+        exact = critic.scorer(obs)(actions)
+    assert torch.allclose(exact, critic(obs, actions).squeeze(-1), atol=1e-4)
+    assert (fast - exact).abs().mean() <= 1.1 * (plain - exact).abs().mean()
+    assert (fast - exact).abs().max() < 0.02 * exact.abs().max()
+
+
+def test_compiled_scoring_equals_eager_scoring():
+    """``precision.compile`` fuses the element-wise stages; the scores are the eager ones."""
+    critic = _critic("mlp")
+    obs, actions = torch.randn(8, OBS), torch.rand(8, 16, ACT) * 2 - 1
+    dtype = scoring_dtype("auto", torch.device("cpu"))
+    with torch.no_grad():
+        eager = critic.scorer(obs, dtype)(actions)
+        try:
+            compile_scoring(True)
+            compiled = critic.scorer(obs, dtype)(actions)
+        finally:
+            compile_scoring(False)
+    tol = 1e-5 if dtype is None else 0.02 * eager.abs().max().item()
+    assert torch.allclose(compiled, eager, atol=tol)
