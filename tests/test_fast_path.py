@@ -160,3 +160,17 @@ def test_compiled_scoring_equals_eager_scoring():
             compile_scoring(False)
     tol = 1e-5 if dtype is None else 0.02 * eager.abs().max().item()
     assert torch.allclose(compiled, eager, atol=tol)
+
+
+def test_scoring_leaves_the_global_rng_alone():
+    """Seeded evaluation relies on the CEM being the only consumer of the RNG: the first scoring call of
+    a process (which probes oneDNN) must not draw from it."""
+    from qtopt_torchrl.modules import critic as critic_module
+
+    critic = _critic("mlp")
+    obs, actions = torch.randn(4, OBS), torch.rand(4, 8, ACT) * 2 - 1
+    critic_module._onednn_linear_relu_works.cache_clear()
+    state = torch.get_rng_state()
+    with torch.no_grad():
+        critic.scorer(obs, torch.bfloat16)(actions)
+    assert torch.equal(torch.get_rng_state(), state)

@@ -303,7 +303,10 @@ def _stage(name):
 def _onednn_linear_relu_works() -> bool:
     """Whether oneDNN's fused linear + bias + ReLU (``torch.ops.mkldnn._linear_pointwise``) runs in bf16 here."""
     try:
-        x, w, b = torch.randn(4, 8), torch.randn(3, 8), torch.randn(3)
+        # Fixed inputs: a probe that drew from the global RNG would shift the CEM's samples of the
+        # first scoring call in a process (and break seeded evaluation).
+        x = torch.linspace(-1, 1, 32).reshape(4, 8)
+        w, b = torch.linspace(-0.5, 0.7, 24).reshape(3, 8), torch.tensor([0.1, -0.2, 0.3])
         fused = torch.ops.mkldnn._linear_pointwise(x.bfloat16(), w.bfloat16(), b.bfloat16(), "relu", [], "")
         return torch.allclose(fused.float(), torch.relu(F.linear(x, w, b)), atol=0.1, rtol=0.05)
     except (RuntimeError, AttributeError):
