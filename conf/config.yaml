@@ -10,6 +10,7 @@ defaults:
   - exploration: epsilon    # exploration around the CEM policy: epsilon (-greedy), noisy
   - data: online            # where transitions come from: online (collection from scratch), mixed, offline
   - variant: vanilla        # a combination of the above under one curve name (experiments sweep it)
+  - distributed: none       # placement: none (one process), ray (Ray actors; pip install -e ".[distributed]")
   - optional experiment: null  # a paper figure: conf/experiment/*.yaml (run with -m)
 
 experiment_name: null       # the paper figure a run belongs to (set by conf/experiment/*.yaml)

@@ -94,6 +94,7 @@ def validate(cfg: DictConfig) -> None:
     _validate_extensions(cfg)
     _validate_data(cfg)
     _validate_distributional(cfg)
+    _validate_distributed(cfg)
 
 
 def _validate_distributional(cfg: DictConfig) -> None:
@@ -168,3 +169,38 @@ def _validate_extensions(cfg: DictConfig) -> None:
                 f"exploration.epsilon={cfg.exploration.epsilon} with exploration=noisy: noisy nets replace "
                 f"epsilon-greedy (the paper sets it to 0); use exploration=epsilon for epsilon-greedy"
             )
+
+
+def _validate_distributed(cfg: DictConfig) -> None:
+    """``distributed=ray``: Ray installed, actor counts, intervals, resources (conf/distributed/ray.yaml)."""
+    dist = cfg.get("distributed")
+    if dist is None or dist.get("name", "none") == "none":
+        return
+    if dist.name != "ray":
+        raise ConfigError(f"distributed.name={dist.name!r} is not one of none, ray")
+    from qtopt_torchrl.distributed import require_ray
+
+    require_ray()
+
+    def integer(key: str, low: int):
+        value = dist[key]
+        if not (isinstance(value, int) and not isinstance(value, bool) and value >= low):
+            raise ConfigError(f"distributed.{key}={value!r} must be an integer >= {low}")
+
+    for key in ("collectors", "bellman_updaters", "bellman_inflight", "policy_sync_interval",
+                "target_sync_interval", "threads"):
+        integer(key, 1)
+    integer("max_restarts", -1)
+    if dist.num_cpus is not None and not (isinstance(dist.num_cpus, int) and dist.num_cpus > 0):
+        raise ConfigError(f"distributed.num_cpus={dist.num_cpus!r} must be an integer > 0 or null")
+    if dist.address is None or not isinstance(dist.address, str):
+        raise ConfigError(f"distributed.address={dist.address!r} must be empty, auto or host:port")
+    for group in ("collector_resources", "bellman_resources", "buffer_resources"):
+        for key, value in dist[group].items():
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or value < 0:
+                raise ConfigError(f"distributed.{group}.{key}={value!r} must be a number >= 0")
+    if cfg.data.save_dataset:
+        raise ConfigError(
+            "data.save_dataset=true is not supported with distributed=ray: make the dataset from the run's "
+            "checkpoint with `python -m qtopt_torchrl.datasets from-checkpoint RUN_DIR OUT`"
+        )

@@ -203,15 +203,12 @@ class Trainer:
                 self._evaluate(start)
             for rollout in rollouts:
                 # 1. Collect: one rollout into the online data buffer.
-                if rollout is not None:
-                    self._record_training_episodes(rollout)
-                    self.data.extend(select_transitions(rollout).to(self.device))
-                frames = rollout.numel() if rollout is not None else offline_frames
+                frames = self._ingest(rollout, offline_frames)
                 self.frames += frames
                 progress.update(frames)
                 # 2-3. Bellman updates and gradient steps, on schedules that follow the frames.
                 fraction_done = self.frames / cfg.total_frames
-                set_beta([*self.data.buffers, self.training_buffer], self.per, fraction_done)
+                self._set_beta(fraction_done)
                 if self.online_fraction is not None:
                     self.data.online_fraction = self.online_fraction(fraction_done)
                 if self._ready_to_train():
@@ -257,7 +254,7 @@ class Trainer:
         cfg = self.cfg.training
         losses, q_means, target_means = [], [], []
         for _ in range(cfg.updates_per_rollout // cfg.gpb):
-            self.bellman.update()
+            self._bellman_update()
             for _ in range(cfg.gpb):
                 batch = self.training_buffer.sample()
                 out = self.loss(batch)
@@ -288,6 +285,23 @@ class Trainer:
                 "train/target_mean": torch.stack(target_means).mean().item(),
             }
         )
+
+    # ------------------------------------------------------- hooks (distributed mode overrides them)
+    def _ingest(self, rollout, offline_frames: int) -> int:
+        """Take one rollout into the online data buffer; returns the frames it counts."""
+        if rollout is None:
+            return offline_frames
+        self._record_training_episodes(rollout)
+        self.data.extend(select_transitions(rollout).to(self.device))
+        return rollout.numel()
+
+    def _bellman_update(self) -> None:
+        """Put one Bellman-updated batch into the training buffer."""
+        self.bellman.update()
+
+    def _set_beta(self, fraction_done: float) -> None:
+        """Anneal the importance-sampling exponent of every prioritized buffer."""
+        set_beta([*self.data.buffers, self.training_buffer], self.per, fraction_done)
 
     # ----------------------------------------------------------------------------- pieces
     def _make_collector(self):
@@ -447,4 +461,8 @@ def train(cfg: DictConfig, run_dir: str | Path | None = None) -> EvalResult | No
         from hydra.core.hydra_config import HydraConfig
 
         run_dir = HydraConfig.get().runtime.output_dir if HydraConfig.initialized() else Path.cwd()
+    if OmegaConf.select(cfg, "distributed.name", default="none") == "ray":
+        from qtopt_torchrl.distributed import distributed_trainer
+
+        return distributed_trainer()(cfg, run_dir).train()
     return Trainer(cfg, run_dir).train()

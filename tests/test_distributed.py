@@ -1,0 +1,169 @@
+"""Distributed QT-Opt on a local Ray instance (2 CPUs): a run through run.py, priority routing to the
+right buffer actor, a Bellman updater killed mid-run, and resuming across modes."""
+import csv
+import importlib.util
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+ray = pytest.importorskip("ray")
+
+from tensordict import TensorDict  # noqa: E402
+
+from qtopt_torchrl.config import validate  # noqa: E402
+from qtopt_torchrl.data import PERConfig  # noqa: E402
+from qtopt_torchrl.errors import ConfigError  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = [
+    "batch_size=32", "agent.hidden_sizes=[32,32]", "cem.num_samples=16", "cem.num_elites=4",
+    "data.warmup_frames=300", "eval.interval_frames=300", "eval.episodes=2",
+    "checkpoint.interval_frames=300", "replay.capacity=5000", "training.updates_per_rollout=8",
+    "logging.progress=false", "threads=1", "eval.final_episodes=0",
+]
+# Two collectors and two Bellman updaters share the 2 CPUs of CI's local Ray instance.
+RAY = [
+    "distributed=ray", "distributed.num_cpus=2", "distributed.collector_resources.num_cpus=0.5",
+    "distributed.bellman_resources.num_cpus=0.5",
+]
+
+
+def _run(run_dir, *overrides):
+    cmd = [sys.executable, str(ROOT / "run.py"), f"hydra.run.dir={run_dir}", *TINY, *overrides]
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "OMP_WAIT_POLICY": "PASSIVE"}
+    return subprocess.run(cmd, capture_output=True, text=True, cwd="/", env=env, timeout=300)
+
+
+def _rows(run_dir):
+    with open(Path(run_dir) / "eval.csv") as f:
+        return list(csv.DictReader(f))
+
+
+def _compose(*overrides):
+    from hydra import compose, initialize_config_dir
+
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        return compose(config_name="config", overrides=list(overrides))
+
+
+@pytest.fixture(scope="module")
+def distributed_run(tmp_path_factory):
+    """One tiny distributed run through run.py (its own local Ray instance): 4 Reacher episodes."""
+    run_dir = tmp_path_factory.mktemp("distributed") / "run"
+    proc = _run(run_dir, "total_frames=600", "replay=per", *RAY)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return run_dir
+
+
+@pytest.fixture(scope="module")
+def local_ray():
+    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
+    yield
+    ray.shutdown()
+
+
+@pytest.mark.slow
+def test_distributed_run_through_run_py_writes_eval_csv_and_a_checkpoint_single_process_resumes(
+    distributed_run, tmp_path
+):
+    rows = _rows(distributed_run)
+    assert [int(r["frames"]) for r in rows] == [0, 300, 600]
+    # The single-process schedule: training starts once the 300 warm-up frames (150 per collector) are
+    # in, then 8 updates per rollout: rollouts 2, 3 and 4.
+    assert int(rows[-1]["updates"]) == 3 * 8
+    assert all(float(r["episode_length"]) == 150 for r in rows)
+    state = torch.load(distributed_run / "checkpoint" / "state.pt", weights_only=False)
+    assert state["counters"]["frames"] == 600 and state["counters"]["updates"] == 24
+    assert (distributed_run / "checkpoint" / "data_buffer").is_dir()
+
+    copy = tmp_path / "run"
+    shutil.copytree(distributed_run, copy)
+    proc = _run(copy, "total_frames=750", "replay=per", "resume=true", "distributed=none")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    rows = _rows(copy)
+    assert [int(r["frames"]) for r in rows] == [0, 300, 600, 750]
+    assert int(rows[-1]["updates"]) == 24 + 8
+
+
+@pytest.mark.slow
+def test_killing_a_bellman_updater_mid_run_does_not_stop_a_resumed_distributed_run(
+    distributed_run, tmp_path, local_ray
+):
+    from qtopt_torchrl.distributed.trainer import DistributedTrainer
+
+    copy = tmp_path / "run"
+    shutil.copytree(distributed_run, copy)
+    cfg = _compose(*TINY, *RAY, "replay=per", "total_frames=900", "resume=true", "logging.tensorboard=false")
+    trainer = DistributedTrainer(cfg, copy)
+    original, calls = trainer._bellman_update, []
+
+    def bellman_update_with_a_kill():
+        calls.append(1)
+        if len(calls) == 2:  # SIGKILL of the actor process; Ray restarts it (max_restarts=-1)
+            ray.kill(trainer._workers["bellman_updaters"][0], no_restart=False)
+        original()
+
+    trainer._bellman_update = bellman_update_with_a_kill
+    trainer.train()
+    assert trainer.restarts["bellman_updaters"] >= 1
+    rows = _rows(copy)
+    assert [int(r["frames"]) for r in rows] == [0, 300, 600, 900]
+    assert int(rows[-1]["updates"]) == 24 + 2 * 8  # no update lost to the dead actor
+    assert ray.is_initialized()  # a Ray the trainer did not start is left running
+
+
+def test_priorities_reach_the_source_buffer_actor(local_ray):
+    from qtopt_torchrl.data import route_priorities
+    from qtopt_torchrl.distributed.buffers import make_ray_buffer
+
+    per = PERConfig(alpha=1.0)
+    online, offline = (make_ray_buffer(64, 16, per, False, {"num_cpus": 0}) for _ in range(2))
+    training = make_ray_buffer(16, 16, None, True, {"num_cpus": 0})
+    try:
+        for buffer in (online, offline):
+            buffer.extend(TensorDict({"observation": torch.randn(64, 3)}, [64]))
+        # A trained batch: samples 0-1 came from the online buffer (index 3), 2-3 from the offline one (index 5).
+        batch = TensorDict(
+            {
+                "td_error": torch.tensor([1e6, 1e6, 1e6, 1e6]),
+                "data_source": torch.tensor([0, 0, 1, 1]),
+                "data_index": torch.tensor([3, 3, 5, 5]),
+                "index": torch.arange(4),
+            },
+            [4],
+        )
+        route_priorities(batch, [online, offline], training)  # what the distributed trainer calls
+        # Priority 1e6 against 63 others at 1: each buffer now samples its own prioritized index.
+        assert (online.sample(256)["index"] == 3).float().mean() > 0.99
+        assert (offline.sample(256)["index"] == 5).float().mean() > 0.99
+    finally:
+        for buffer in (online, offline, training):
+            buffer.close()
+
+
+def test_missing_ray_stops_with_one_line_naming_the_install(monkeypatch):
+    find_spec = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "ray" else find_spec(name, *a))
+    with pytest.raises(ConfigError) as err:
+        validate(_compose("distributed=ray"))
+    assert str(err.value) == 'distributed=ray needs Ray, an optional extra: pip install -e ".[distributed]"'
+
+
+@pytest.mark.parametrize(
+    "override, key",
+    [
+        ("distributed.bellman_updaters=0", "distributed.bellman_updaters"),
+        ("distributed.collector_resources.num_cpus=-1", "distributed.collector_resources.num_cpus"),
+        ("distributed.max_restarts=-2", "distributed.max_restarts"),
+        ("data.save_dataset=true", "data.save_dataset"),
+    ],
+)
+def test_bad_distributed_values_name_the_key(override, key):
+    with pytest.raises(ConfigError) as err:
+        validate(_compose("distributed=ray", override))
+    assert key in str(err.value) and "\n" not in str(err.value)
