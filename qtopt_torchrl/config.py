@@ -54,6 +54,13 @@ def validate(cfg: DictConfig) -> None:
     if not 0 < float(cfg.frames_scale) <= 1:
         raise ConfigError(f"frames_scale={cfg.frames_scale} must be in (0, 1]")
     positive("eval.final_episodes", allow_zero=True)
+    if "collector" in cfg:
+        positive("collector.num_envs")
+        if cfg.collector.kind not in ("vector", "serial", "parallel"):
+            raise ConfigError(f"collector.kind={cfg.collector.kind!r} is not one of vector, serial, parallel")
+        if cfg.collector.num_envs > 1 and OmegaConf.select(cfg, "distributed.name", default="none") != "none":
+            raise ConfigError("collector.num_envs > 1 is for the single-process loop: with distributed=ray "
+                              "scale out with distributed.collectors")
     if not isinstance(cfg.precision.get("compile", False), bool):
         raise ConfigError(f"precision.compile={cfg.precision.compile!r} must be true or false")
     if cfg.cem.num_elites > cfg.cem.num_samples:

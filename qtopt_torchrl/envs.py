@@ -7,6 +7,7 @@ the episode return (``episode_reward``) and a step counter that caps episodes.
 from __future__ import annotations
 
 import contextlib
+import functools
 import ctypes
 import os
 import sys
@@ -15,7 +16,18 @@ import warnings
 import gymnasium as gym
 import numpy as np
 import torch
-from torchrl.envs import Compose, DoubleToFloat, GymEnv, RewardSum, StepCounter, TransformedEnv
+from torchrl.envs import (
+    Compose,
+    DoubleToFloat,
+    EnvBase,
+    GymEnv,
+    GymWrapper,
+    ParallelEnv,
+    RewardSum,
+    SerialEnv,
+    StepCounter,
+    TransformedEnv,
+)
 
 from qtopt_torchrl.errors import ConfigError
 
@@ -113,6 +125,49 @@ def make_env(
     )
     if seed is not None:
         env.set_seed(seed)
+    return env
+
+
+BATCHED_KINDS = ("vector", "serial", "parallel")
+
+
+def make_batched_env(
+    env_id: str,
+    num_envs: int,
+    seed: int | None,
+    max_episode_steps: int | None = None,
+    kind: str = "serial",
+) -> EnvBase:
+    """``num_envs`` copies of the env stepped together as one batched TorchRL env.
+
+    The policy then sees a ``[num_envs, obs]`` batch, so the CEM runs once per step for all of them.
+
+    Args:
+        kind: ``vector``: Gymnasium's ``SyncVectorEnv`` under one TorchRL ``GymWrapper`` (one tensordict
+            per batched step; the fastest in one process, see ``benchmarks/bench_collect.py``);
+            ``serial``: TorchRL's ``SerialEnv`` of ``make_env`` copies (a tensordict per env and step);
+            ``parallel``: TorchRL's ``ParallelEnv`` (one worker process per env).
+    """
+    if num_envs < 1:
+        raise ConfigError(f"num_envs={num_envs} must be >= 1")
+    if kind not in BATCHED_KINDS:
+        raise ConfigError(f"batched env kind {kind!r} is not one of {', '.join(BATCHED_KINDS)}")
+    spec = check_env_id(env_id)
+    if kind == "vector":
+        cap = max_episode_steps or spec.max_episode_steps or 1000
+        with warnings.catch_warnings(), quiet_stdout():
+            warnings.simplefilter("ignore")
+            vector = gym.vector.SyncVectorEnv(
+                [functools.partial(gym.make, env_id, max_episode_steps=cap)] * num_envs,
+                autoreset_mode=gym.vector.AutoresetMode.DISABLED,  # TorchRL resets the done copies itself
+            )
+        env = TransformedEnv(GymWrapper(vector), Compose(DoubleToFloat(), StepCounter(max_steps=cap), RewardSum()))
+    else:
+        factory = functools.partial(make_env, env_id, max_episode_steps=max_episode_steps)
+        env = (ParallelEnv if kind == "parallel" else SerialEnv)(num_envs, factory)
+    if seed is not None:
+        with quiet_stdout():  # serial and vector envs create their copies here, in-process
+            env.set_seed(seed)
     return env
 
 

@@ -14,7 +14,7 @@ import torch
 from torchrl.envs import EnvBase, SerialEnv  # noqa: F401  (SerialEnv: re-exported for tests)
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from qtopt_torchrl.envs import make_env, quiet_stdout
+from qtopt_torchrl.envs import make_batched_env, quiet_stdout
 
 
 @dataclass
@@ -30,10 +30,7 @@ class EvalResult:
 
 def make_eval_env(env_id: str, episodes: int, seed: int, max_episode_steps: int | None) -> EnvBase:
     """``episodes`` copies of the env in one batched TorchRL env, seeded apart from training."""
-    env = SerialEnv(episodes, lambda: make_env(env_id, max_episode_steps=max_episode_steps))
-    with quiet_stdout():  # the copies are created here, in-process
-        env.set_seed(seed)
-    return env
+    return make_batched_env(env_id, episodes, seed, max_episode_steps)
 
 
 @torch.no_grad()

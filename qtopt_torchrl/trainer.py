@@ -40,7 +40,7 @@ from qtopt_torchrl.data import (
 )
 from qtopt_torchrl.data.datasets import load_dataset, save_dataset
 from qtopt_torchrl.data.mixing import MixedReplay, OnlineFraction
-from qtopt_torchrl.envs import check_env_id, env_dims, make_env
+from qtopt_torchrl.envs import check_env_id, env_dims, make_batched_env, make_env
 from qtopt_torchrl.errors import ConfigError
 from qtopt_torchrl.evaluation import EvalResult, evaluate, evaluate_episodes, make_eval_env, summarize
 from qtopt_torchrl.modules import CEMConfig, compile_scoring, make_actor, make_critic, make_exploration_policy, resolve_device
@@ -66,6 +66,15 @@ def final_eval_seed(seed: int) -> int:
 def solved_threshold(env_id: str) -> float | None:
     """The env's registered ``reward_threshold`` ("solved"), if it defines one."""
     return check_env_id(env_id).reward_threshold
+
+
+def collector_envs(cfg: DictConfig) -> int:
+    """Envs the collector steps together (``collector.num_envs``; 1 in configs that predate it).
+
+    With N > 1, a rollout holds one episode (or ``data.rollout_frames``) per env and is followed by
+    N x ``training.updates_per_rollout`` gradient steps: the paper's updates per frame, N episodes staler.
+    """
+    return int(OmegaConf.select(cfg, "collector.num_envs", default=1))
 
 
 def make_per_config(replay_cfg) -> PERConfig | None:
@@ -103,7 +112,11 @@ class Trainer:
         self.episode_cap = cfg.env.max_episode_steps or check_env_id(cfg.env.id).max_episode_steps or 1000
 
         # Environment and the DNN model / CEM blocks.
-        self.env = make_env(cfg.env.id, seed=cfg.seed, max_episode_steps=self.episode_cap)
+        self.num_envs = collector_envs(cfg)
+        if self.num_envs == 1:
+            self.env = make_env(cfg.env.id, seed=cfg.seed, max_episode_steps=self.episode_cap)
+        else:  # one CEM call per step for the whole batch of states
+            self.env = make_batched_env(cfg.env.id, self.num_envs, cfg.seed, self.episode_cap, cfg.collector.kind)
         observation_dim, action_dim = env_dims(self.env)
         cem = CEMConfig(**cfg.cem)
         critic = make_critic(cfg.agent, observation_dim, action_dim, cfg.exploration).to(self.device)
@@ -253,7 +266,7 @@ class Trainer:
         """``updates_per_rollout`` gradient steps: ``gpb`` per Bellman update (paper: 32 and 1)."""
         cfg = self.cfg.training
         losses, q_means, target_means = [], [], []
-        for _ in range(cfg.updates_per_rollout // cfg.gpb):
+        for _ in range(cfg.updates_per_rollout * collector_envs(self.cfg) // cfg.gpb):
             self._bellman_update()
             for _ in range(cfg.gpb):
                 batch = self.training_buffer.sample()
@@ -291,6 +304,7 @@ class Trainer:
         """Take one rollout into the online data buffer; returns the frames it counts."""
         if rollout is None:
             return offline_frames
+        rollout = rollout.reshape(-1)  # [num_envs, T] from a batched env
         self._record_training_episodes(rollout)
         self.data.extend(select_transitions(rollout).to(self.device))
         return rollout.numel()
@@ -314,6 +328,10 @@ class Trainer:
             total_frames=-1, init_random_frames=warmup_left or None, device=self.device,
             storing_device="cpu", env_device="cpu", auto_register_policy_transforms=False,
         )
+        num_envs = collector_envs(cfg)
+        if num_envs > 1:  # a rollout per env: num_envs episodes (fixed-length envs) or rollouts of rollout_frames
+            frames = num_envs * (rollout_frames or self.episode_cap)
+            return Collector(self.env, self.policy, frames_per_batch=frames, **common)
         if rollout_frames:  # fixed-size rollouts
             return Collector(self.env, self.policy, frames_per_batch=rollout_frames, **common)
         # One complete episode per rollout; the env is polled in small steps so short episodes

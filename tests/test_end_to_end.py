@@ -103,3 +103,14 @@ def test_nan_in_training_stops_with_one_line_and_keeps_the_checkpoint(tmp_path):
     state = torch.load(run_dir / "checkpoint" / "state.pt", weights_only=False)
     assert state["counters"]["frames"] == 300
     assert all(torch.isfinite(v).all() for v in state["loss"].values() if torch.is_tensor(v) and v.is_floating_point())
+
+
+def test_batched_collection_steps_envs_together_at_the_papers_updates_per_frame(tmp_path):
+    """``collector.num_envs=2``: a rollout is one episode per env (2 x 150 frames) and is followed by
+    2 x ``updates_per_rollout`` updates; both envs' episodes reach the buffer and the training returns."""
+    run_dir = tmp_path / "run"
+    proc = _run(run_dir, "total_frames=600", "collector.num_envs=2")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    rows = _rows(run_dir)
+    assert [(int(r["frames"]), int(r["updates"])) for r in rows] == [(0, 0), (300, 16), (600, 32)]
+    assert rows[-1]["train_return"] not in ("", "nan")

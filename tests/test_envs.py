@@ -34,3 +34,41 @@ def test_bad_env_ids_give_one_line(env_id, needle):
     with pytest.raises(ConfigError) as err:
         make_env(env_id)
     assert needle in str(err.value) and "\n" not in str(err.value)
+
+
+def test_vector_env_transitions_equal_single_gymnasium_envs_across_the_autoreset():
+    """``make_batched_env(kind="vector")``: every transition of every copy, including the truncating
+    step (whose next observation must be the final one, not the reset one) and the steps after the
+    reset, equals the one a plain Gymnasium env gives for the same actions, stepped the way the
+    collector steps it."""
+    import gymnasium as gym
+    import numpy as np
+
+    from qtopt_torchrl.envs import make_batched_env, quiet_stdout
+
+    env = make_batched_env("ReacherBulletEnv-v0", 2, seed=5, max_episode_steps=20, kind="vector")
+    actions = torch.rand(25, 2, 2) * 2 - 1
+    td = env.reset()
+    first, steps = td["observation"].clone(), []
+    for t in range(25):
+        td["action"] = actions[t]
+        td, td_next = env.step_and_maybe_reset(td)  # what the collector does
+        steps.append(td.clone())
+        td = td_next
+    env.close()
+    with quiet_stdout():
+        refs = [gym.make("ReacherBulletEnv-v0", max_episode_steps=20) for _ in range(2)]
+        for k, ref in enumerate(refs):
+            ref.reset(seed=5 + k)  # TorchRL's set_seed resets with the seed; its reset() draws the next one
+    for k, ref in enumerate(refs):
+        with quiet_stdout():
+            obs, _ = ref.reset()
+        assert np.allclose(obs, first[k].numpy(), atol=1e-6)
+        for t in range(25):
+            obs, reward, terminated, truncated, _ = ref.step(actions[t, k].numpy())
+            assert np.allclose(obs, steps[t]["next", "observation"][k].numpy(), atol=1e-5), t
+            assert reward == pytest.approx(steps[t]["next", "reward"][k].item(), abs=1e-5)
+            assert truncated == steps[t]["next", "truncated"][k].item() == (t == 19), (t, truncated)
+            if terminated or truncated:  # TorchRL resets the done copy (Gymnasium's autoreset is off)
+                with quiet_stdout():
+                    ref.reset()
