@@ -1,12 +1,7 @@
 """Distributed QT-Opt on a local Ray instance (2 CPUs): a run through run.py, priority routing to the
 right buffer actor, a Bellman updater killed mid-run, and resuming across modes."""
-import csv
 import importlib.util
-import os
 import shutil
-import subprocess
-import sys
-from pathlib import Path
 
 import pytest
 import torch
@@ -15,17 +10,13 @@ ray = pytest.importorskip("ray")
 
 from tensordict import TensorDict  # noqa: E402
 
+from test_end_to_end import ROOT, TINY, _rows  # noqa: E402
+from test_end_to_end import _run as run_tiny  # noqa: E402
+
 from qtopt_torchrl.config import validate  # noqa: E402
 from qtopt_torchrl.data import PERConfig  # noqa: E402
 from qtopt_torchrl.errors import ConfigError  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
-TINY = [
-    "batch_size=32", "agent.hidden_sizes=[32,32]", "cem.num_samples=16", "cem.num_elites=4",
-    "data.warmup_frames=300", "eval.interval_frames=300", "eval.episodes=2",
-    "checkpoint.interval_frames=300", "replay.capacity=5000", "training.updates_per_rollout=8",
-    "logging.progress=false", "threads=1", "eval.final_episodes=0",
-]
 # Two collectors and two Bellman updaters share the 2 CPUs of CI's local Ray instance.
 RAY = [
     "distributed=ray", "distributed.num_cpus=2", "distributed.collector_resources.num_cpus=0.5",
@@ -34,14 +25,8 @@ RAY = [
 
 
 def _run(run_dir, *overrides):
-    cmd = [sys.executable, str(ROOT / "run.py"), f"hydra.run.dir={run_dir}", *TINY, *overrides]
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "OMP_WAIT_POLICY": "PASSIVE"}
-    return subprocess.run(cmd, capture_output=True, text=True, cwd="/", env=env, timeout=300)
-
-
-def _rows(run_dir):
-    with open(Path(run_dir) / "eval.csv") as f:
-        return list(csv.DictReader(f))
+    """The single-process tests' tiny run, without the final evaluation."""
+    return run_tiny(run_dir, "eval.final_episodes=0", *overrides)
 
 
 def _compose(*overrides):
@@ -98,7 +83,8 @@ def test_killing_a_bellman_updater_mid_run_does_not_stop_a_resumed_distributed_r
 
     copy = tmp_path / "run"
     shutil.copytree(distributed_run, copy)
-    cfg = _compose(*TINY, *RAY, "replay=per", "total_frames=900", "resume=true", "logging.tensorboard=false")
+    cfg = _compose(*TINY, *RAY, "replay=per", "total_frames=900", "resume=true", "logging.tensorboard=false",
+                   "eval.final_episodes=0")
     trainer = DistributedTrainer(cfg, copy)
     original, calls = trainer._bellman_update, []
 

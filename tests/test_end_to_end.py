@@ -19,7 +19,7 @@ TINY = [
 
 def _run(run_dir, *overrides):
     cmd = [sys.executable, str(ROOT / "run.py"), f"hydra.run.dir={run_dir}", *TINY, *overrides]
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "OMP_WAIT_POLICY": "PASSIVE"}
     return subprocess.run(cmd, capture_output=True, text=True, cwd="/", env=env, timeout=300)
 
 
