@@ -57,6 +57,17 @@ def test_aggregation_known_mean_min_max(sweep):
     assert np.allclose(high - low, 2.0)
 
 
+def test_an_option_added_after_some_runs_does_not_split_their_curve(sweep):
+    """Runs made before an option existed lack its key; with one value among the others it is no curve."""
+    root, _ = sweep
+    for name in ("0", "3"):  # vanilla seed 1 and pal seed 1 were made by a newer version
+        config = yaml.safe_load((root / name / "config.yaml").read_text())
+        config["collector"] = {"num_envs": 1}
+        (root / name / "config.yaml").write_text(yaml.safe_dump(config))
+    grouped = group_runs(scan(root).runs)["figX"]
+    assert {label: len(runs) for label, runs in grouped.items()} == {"vanilla": 3, "pal": 3}
+
+
 def test_smoothing_equals_scipy():
     values = np.random.default_rng(1).normal(size=40)
     assert np.allclose(smooth(values), savgol_filter(values, 15, 4))

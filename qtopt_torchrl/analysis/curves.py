@@ -119,8 +119,10 @@ def group_runs(runs: list[RunCurve]) -> dict[str, dict[str, list[RunCurve]]]:
     for figure, members in figures.items():
         flat = [flatten(r.config) for r in members]
         keys = sorted({k for f in flat for k in f})
+        # A key some runs lack (an option added after they ran) varies only if the runs that have it differ.
         varying = [
-            k for k in keys if not _ignored(k) and len({json.dumps(f.get(k), default=str) for f in flat}) > 1
+            k for k in keys
+            if not _ignored(k) and len({json.dumps(f[k], default=str) for f in flat if k in f}) > 1
         ]
         signatures: dict[str, list[RunCurve]] = defaultdict(list)
         flats: dict[str, dict] = {}

@@ -16,6 +16,7 @@ cem:
   std_floor: 0.01
 precision:
   cem: auto
+  compile: false
 target:
   tau: 0.005
   lag: 100
@@ -46,10 +47,11 @@ agent:
   hidden_sizes:
   - 256
   - 256
+  embedding_layer: last
   num_cosines: 64
   num_taus: 32
   num_target_taus: 32
-  num_scoring_taus: 8
+  num_scoring_taus: 32
   risk: neutral
   risk_eta: 0.0
 loss:
@@ -68,3 +70,5 @@ data:
   save_dataset: false
   dataset_path: null
   offline_path: null
+distributed:
+  name: none
