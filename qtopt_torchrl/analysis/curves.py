@@ -186,28 +186,45 @@ def budget_note(runs: list[RunCurve]) -> str:
     return text
 
 
+def _mode(runs: list[RunCurve]) -> str:
+    return str(runs[0].config.get("data", {}).get("mode", "online"))
+
+
 def plot_figure(curves: dict[str, list[RunCurve]], out: Path, title: str) -> Path:
-    """One PNG: each curve's smoothed mean over seeds with its smoothed min-max band."""
+    """One PNG: each curve's smoothed mean over seeds with its smoothed min-max band. A figure whose
+    curves come in several data modes with more than one curve each (the paper's Fig. 5: on-policy
+    above, mixed below) gets one panel per mode."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     everything = [r for runs in curves.values() for r in runs]
-    fig, ax = plt.subplots(figsize=(7.5, 4.5), dpi=120)
-    for label, runs in sorted(curves.items()):
-        frames, mean, low, high = aggregate(runs)
-        seeds = len(runs)
-        (line,) = ax.plot(frames, smooth(mean), label=f"{label} ({seeds} seed{'s' * (seeds > 1)})")
-        if seeds > 1:
-            ax.fill_between(frames, smooth(low), smooth(high), color=line.get_color(), alpha=0.2)
-        ax.plot(frames, mean, color=line.get_color(), alpha=0.25, linewidth=0.7)
-    ax.set_xlabel("environment frames")
-    ax.set_ylabel("evaluation return")
+    modes = sorted({_mode(runs) for runs in curves.values()}, key=lambda m: (m != "online", m))
+    per_mode = {m: {k: v for k, v in curves.items() if _mode(v) == m} for m in modes}
+    panels = list(per_mode.items()) if len(modes) > 1 and min(map(len, per_mode.values())) > 1 else [(None, curves)]
+    def base(label: str) -> str:  # the curve's name without its data mode: one colour across panels
+        return " ".join(w for w in label.split() if w not in modes)
+
+    palette = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    colours = {b: palette[i % len(palette)] for i, b in enumerate(sorted({base(k) for k in curves}))}
+    fig, axes = plt.subplots(len(panels), 1, figsize=(7.5, 4.5 if len(panels) == 1 else 3.4 * len(panels)),
+                             dpi=120, sharex=True, sharey=True, squeeze=False)
+    for ax, (mode, members) in zip(axes[:, 0], panels):
+        for label, runs in sorted(members.items()):
+            frames, mean, low, high = aggregate(runs)
+            seeds = len(runs)
+            (line,) = ax.plot(frames, smooth(mean), label=f"{label} ({seeds} seed{'s' * (seeds > 1)})",
+                              color=colours[base(label)])
+            if seeds > 1:
+                ax.fill_between(frames, smooth(low), smooth(high), color=line.get_color(), alpha=0.2)
+            ax.plot(frames, mean, color=line.get_color(), alpha=0.25, linewidth=0.7)
+        ax.set_ylabel("evaluation return" if mode is None else f"evaluation return ({mode})")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    axes[-1, 0].set_xlabel("environment frames")
     env_names = sorted({str(r.config.get("env", {}).get("id")) for r in everything})
-    ax.set_title(f"{title}\n{', '.join(env_names)}, {budget_note(everything)}", fontsize=10)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
+    axes[0, 0].set_title(f"{title}\n{', '.join(env_names)}, {budget_note(everything)}", fontsize=10)
     fig.tight_layout()
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
