@@ -7,8 +7,8 @@ the episode return (``episode_reward``) and a step counter that caps episodes.
 from __future__ import annotations
 
 import contextlib
-import functools
 import ctypes
+import functools
 import os
 import sys
 import warnings

@@ -266,7 +266,7 @@ class Trainer:
         """``updates_per_rollout`` gradient steps: ``gpb`` per Bellman update (paper: 32 and 1)."""
         cfg = self.cfg.training
         losses, q_means, target_means = [], [], []
-        for _ in range(cfg.updates_per_rollout * collector_envs(self.cfg) // cfg.gpb):
+        for _ in range(cfg.updates_per_rollout * self.num_envs // cfg.gpb):
             self._bellman_update()
             for _ in range(cfg.gpb):
                 batch = self.training_buffer.sample()

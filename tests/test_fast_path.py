@@ -148,6 +148,8 @@ def test_fused_bf16_scorer_matches_the_plain_bf16_pass():
 
 def test_compiled_scoring_equals_eager_scoring():
     """``precision.compile`` fuses the element-wise stages; the scores are the eager ones."""
+    from qtopt_torchrl.modules import critic as critic_module
+
     critic = _critic("mlp")
     obs, actions = torch.randn(8, OBS), torch.rand(8, 16, ACT) * 2 - 1
     dtype = scoring_dtype("auto", torch.device("cpu"))
@@ -156,6 +158,8 @@ def test_compiled_scoring_equals_eager_scoring():
         try:
             compile_scoring(True)
             compiled = critic.scorer(obs, dtype)(actions)
+            if not critic_module._COMPILE["enabled"]:  # the stages fell back to eager: nothing compared
+                pytest.skip("torch.compile is unavailable here (no C++ compiler?)")
         finally:
             compile_scoring(False)
     tol = 1e-5 if dtype is None else 0.02 * eager.abs().max().item()

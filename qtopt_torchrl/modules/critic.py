@@ -287,6 +287,8 @@ def _stage(name):
     compiled = _COMPILED[name]
 
     def run(*args):
+        if not _COMPILE["enabled"]:  # compilation failed earlier in this process
+            return eager(*args)
         try:
             return compiled(*args)
         except Exception as err:  # no C++ compiler, unsupported backend: stay correct, say it once
@@ -320,6 +322,17 @@ def _linear_relu(x, weight, bias):
     return torch.relu(F.linear(x, weight, bias))
 
 
+def _cast_layers(critic, observation, dtype):
+    """What a scorer needs, cast to ``dtype`` once per call: the state half of the first layer
+    ``[B, 1, H]``, the action weight and the torso's ``(weight, bias)`` pairs (ReLU critics only)."""
+    if not all(isinstance(m, (nn.Linear, nn.ReLU)) for m in critic.torso):
+        raise NotImplementedError("the fast CEM scorer supports ReLU critics only")
+    embedding = critic.embed_state(observation).unsqueeze(-2).to(dtype)
+    action_weight = critic.action_layer.weight.to(dtype)
+    layers = [(m.weight.to(dtype), m.bias.to(dtype)) for m in critic.torso if isinstance(m, nn.Linear)]
+    return embedding, action_weight, layers
+
+
 def _fast_scorer(critic, observation, dtype, head_weight, head_bias):
     """The CEM scorer shared by the critics whose score is one linear head over the last hidden layer
     (see ``MLPCritic.scorer``): ``actions [B, S, A] -> [B, S]`` in fp32.
@@ -329,12 +342,7 @@ def _fast_scorer(critic, observation, dtype, head_weight, head_bias):
     CPU it is several times slower than the out-of-place one. ``benchmarks/bench_update.py`` measures it.
     """
     dtype = dtype or torch.float32
-    embedding = critic.embed_state(observation).unsqueeze(-2).to(dtype)
-    action_weight = critic.action_layer.weight.to(dtype)
-    linears = [m for m in critic.torso if isinstance(m, nn.Linear)]
-    if not all(isinstance(m, (nn.Linear, nn.ReLU)) for m in critic.torso):
-        raise NotImplementedError("the fast CEM scorer supports ReLU critics only")
-    layers = [(m.weight.to(dtype), m.bias.to(dtype)) for m in linears]
+    embedding, action_weight, layers = _cast_layers(critic, observation, dtype)
     first, head = _stage("first"), _stage("head")
 
     def score(actions):
@@ -351,9 +359,7 @@ def _per_fraction_scorer(critic, observation, dtype, after_first):
     """The scorer of an IQN critic whose embedding enters after the first hidden layer: the rest of the
     torso runs once per scoring fraction and the score is the mean over the fractions."""
     dtype = dtype or torch.float32
-    embedding = critic.embed_state(observation).unsqueeze(-2).to(dtype)
-    action_weight = critic.action_layer.weight.to(dtype)
-    layers = [(m.weight.to(dtype), m.bias.to(dtype)) for m in critic.torso if isinstance(m, nn.Linear)]
+    embedding, action_weight, layers = _cast_layers(critic, observation, dtype)
 
     def score(actions):
         x = after_first(_first_layer_eager(actions.to(dtype), embedding, action_weight))  # [B, S, K, H]
