@@ -25,6 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from torchrl.collectors import Collector  # noqa: E402
 
+from qtopt_torchrl.allocator import keep_freed_memory  # noqa: E402
 from qtopt_torchrl.envs import env_dims, make_batched_env, make_env  # noqa: E402
 from qtopt_torchrl.modules import CEMConfig, make_actor, make_critic  # noqa: E402
 from omegaconf import OmegaConf  # noqa: E402
@@ -54,6 +55,7 @@ def main() -> None:
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
+    keep_freed_memory()  # as the trainer does
     torch.manual_seed(0)
     print(
         f"# machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cpus; torch {torch.__version__}, "

@@ -26,6 +26,7 @@ from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
 from qtopt_torchrl import __version__
+from qtopt_torchrl.allocator import keep_freed_memory
 from qtopt_torchrl.bellman import BellmanUpdater
 from qtopt_torchrl.checkpoint import find_checkpoint, load_checkpoint, rng_state, save_checkpoint, set_rng_state
 from qtopt_torchrl.config import validate
@@ -44,7 +45,7 @@ from qtopt_torchrl.envs import check_env_id, env_dims, make_batched_env, make_en
 from qtopt_torchrl.errors import ConfigError
 from qtopt_torchrl.evaluation import EvalResult, evaluate, evaluate_episodes, make_eval_env, summarize
 from qtopt_torchrl.modules import CEMConfig, compile_scoring, make_actor, make_critic, make_exploration_policy, resolve_device
-from qtopt_torchrl.objectives import make_loss, make_target_updater
+from qtopt_torchrl.objectives import make_loss, make_optimizer, make_target_updater
 
 logging.getLogger("torchrl").setLevel(logging.WARNING)  # it logs every storage allocation at INFO
 
@@ -107,6 +108,7 @@ class Trainer:
         self.run_dir.mkdir(parents=True, exist_ok=True)
         if cfg.threads:
             torch.set_num_threads(int(cfg.threads))
+        keep_freed_memory()
         seed_everything(cfg.seed)
         self.device = resolve_device(cfg.device)
         self.episode_cap = cfg.env.max_episode_steps or check_env_id(cfg.env.id).max_episode_steps or 1000
@@ -127,7 +129,7 @@ class Trainer:
         # Loss, targets, optimizer.
         self.loss = make_loss(cfg, critic, self.env.action_spec, cem, cfg.precision.cem).to(self.device)
         self.target_updater = make_target_updater(cfg, self.loss)
-        self.optimizer = torch.optim.Adam(self.loss.parameters(), lr=cfg.optim.lr)
+        self.optimizer = make_optimizer(self.loss.parameters(), cfg.optim.lr, self.device)
 
         # Replay: data buffer(s) -> Bellman updater -> training buffer (any of them prioritized).
         self.per = make_per_config(cfg.replay)

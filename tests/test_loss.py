@@ -130,6 +130,19 @@ def test_polyak_and_lag_semantics():
     assert updater.state_dict()["counter"] == 3
 
 
+def test_polyak_keeps_stepping_the_live_parameters_after_a_state_load():
+    """The updater gathers its tensors once; loading a checkpoint into the loss must not orphan them."""
+    loss = QTOptLoss(MLPCritic(2, 1, [4]), -torch.ones(1), torch.ones(1))
+    updater = PolyakLagUpdate(loss, tau=0.5, lag=100)
+    updater.step()
+    loss.load_state_dict(QTOptLoss(MLPCritic(2, 1, [4]), -torch.ones(1), torch.ones(1)).state_dict())
+    theta = loss.value_network_params.detach().clone()
+    theta1 = loss.target_value_network_params.detach().clone()
+    updater.step()
+    for key, value in loss.target_value_network_params.items(True, True):
+        assert torch.allclose(value, (theta1.get(key) + theta.get(key)) / 2), key
+
+
 def test_bad_loss_arguments():
     with pytest.raises(ValueError, match="loss.name"):
         QTOptLoss(MLPCritic(1, 1, [2]), -torch.ones(1), torch.ones(1), loss_function="l1")

@@ -65,9 +65,11 @@ def _pull(store, name: str, module: torch.nn.Module, have_version: int) -> int:
 
 def _worker_setup(cfg, seed: int) -> None:
     import qtopt_torchrl.modules as modules
+    from qtopt_torchrl.allocator import keep_freed_memory
     from qtopt_torchrl.trainer import seed_everything
 
     torch.set_num_threads(int(cfg.distributed.threads))
+    keep_freed_memory()
     seed_everything(seed)
     if hasattr(modules, "compile_scoring"):  # precision.compile, where this version has it
         modules.compile_scoring(bool(cfg.precision.get("compile", False)))

@@ -1,0 +1,88 @@
+"""Where one QT-Opt update's time goes: wall time per phase of the library's update, paper settings.
+
+The phases are the trainer's, in its order: sample the data buffer, compute the Bellman targets (the CEM
+over theta1, the fp32 re-score by theta1 and theta2), write the training buffer, sample it, the loss,
+backward, gradient clipping, Adam, the Polyak / lag update. Unlike ``bench_update.py`` this runs one
+variant per process, as the trainer does, so allocation effects show as they would in a run:
+compare with ``--system-malloc``.
+
+Usage: python benchmarks/profile_update.py [--updates N] [--env reacher|halfcheetah] [--system-malloc]
+       [--precision auto|fp32|bf16] [--threads T]
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from bench_update import BATCH, CEM, HIDDEN, SIZES, random_transitions  # noqa: E402
+
+from qtopt_torchrl.allocator import keep_freed_memory  # noqa: E402
+from qtopt_torchrl.bellman import BellmanUpdater  # noqa: E402
+from qtopt_torchrl.data import make_data_buffer, make_training_buffer  # noqa: E402
+from qtopt_torchrl.modules import MLPCritic  # noqa: E402
+from qtopt_torchrl.objectives import PolyakLagUpdate, QTOptLoss, make_optimizer  # noqa: E402
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--updates", type=int, default=300, help="timed updates (after 30 warm-up ones)")
+    parser.add_argument("--env", default="reacher", choices=sorted(SIZES))
+    parser.add_argument("--precision", default="auto", choices=["auto", "fp32", "bf16"])
+    parser.add_argument("--system-malloc", action="store_true", help="leave glibc's allocator thresholds alone")
+    parser.add_argument("--threads", type=int, default=None)
+    args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    kept = False if args.system_malloc else keep_freed_memory()
+    torch.manual_seed(0)
+    obs_dim, act_dim = SIZES[args.env]
+    loss = QTOptLoss(MLPCritic(obs_dim, act_dim, HIDDEN), -torch.ones(act_dim), torch.ones(act_dim), cem=CEM,
+                     precision=args.precision)
+    updater = PolyakLagUpdate(loss, tau=0.005, lag=100)
+    optimizer = make_optimizer(loss.parameters(), 3e-4, torch.device("cpu"))
+    data = make_data_buffer(50_000, BATCH)
+    data.extend(random_transitions(50_000, obs_dim, act_dim))
+    training = make_training_buffer(BATCH, BATCH)
+    bellman = BellmanUpdater(loss, data, training, BATCH)
+
+    phases: dict[str, float] = {}
+
+    def timed(name, fn):
+        start = time.perf_counter()
+        out = fn()
+        phases[name] = phases.get(name, 0.0) + time.perf_counter() - start
+        return out
+
+    def update():
+        batch = timed("sample data buffer", bellman.sample)
+        batch.set("target_value", timed("Bellman targets (CEM + re-score)", lambda: loss.compute_target(batch)))
+        timed("write training buffer", lambda: training.extend(batch))
+        sample = timed("sample training buffer", training.sample)
+        out = timed("loss", lambda: loss(sample))
+        timed("zero_grad", lambda: optimizer.zero_grad(set_to_none=True))
+        timed("backward", out["loss_value"].backward)
+        timed("clip_grad_norm", lambda: torch.nn.utils.clip_grad_norm_(loss.parameters(), 10.0))
+        timed("Adam", optimizer.step)
+        timed("Polyak / lag", updater.step)
+
+    for _ in range(30):
+        update()
+    phases.clear()
+    for _ in range(args.updates):
+        update()
+    total = sum(phases.values())
+    print(f"# {args.env}, precision {args.precision}, {torch.get_num_threads()} threads, freed memory kept: {kept}")
+    for name, seconds in phases.items():
+        print(f"{name:34s} {seconds / args.updates * 1e3:6.2f} ms  {seconds / total:5.1%}")
+    print(f"{'total':34s} {total / args.updates * 1e3:6.2f} ms  -> {args.updates / total:.1f} updates/s")
+
+
+if __name__ == "__main__":
+    main()
