@@ -5,8 +5,10 @@ transitions from the data buffer, CEM 64/6/2 over theta1 for a*, re-score with t
 write to the training buffer) plus one gradient step on the 256x256 critic and one target update.
 
 Compared in the same process, on the same data:
-- ``project``: the library's update with ``precision.cem=auto`` (bf16 scoring where supported);
-- ``precision.compile``: the same with the scorer's element-wise stages compiled (``torch.compile``);
+- ``project``: the library's update with ``precision.cem=auto`` (bf16 scoring where supported: on an
+  AMX / AVX512-BF16 CPU, the oneDNN scorer);
+- ``generic``: the same with the generic bf16 scorer (broadcast state half, fp32 head), and
+  ``generic+compile`` with its element-wise stages compiled (``precision.compile``);
 - ``fp32``: the same code with ``precision.cem=fp32``;
 - ``per_state``: a naive QT-Opt update whose target CEM loops over the states of the batch,
   each scored by a full concat(s, a) MLP pass (the shape of public per-state implementations).
@@ -18,6 +20,7 @@ The last line is ``updates_per_s=<x> ratio_vs_fp32=<y> ratio_vs_per_state=<z>`` 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import platform
 import sys
@@ -28,10 +31,12 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from qtopt_torchrl.allocator import keep_freed_memory  # noqa: E402
 from qtopt_torchrl.bellman import BellmanUpdater  # noqa: E402
 from qtopt_torchrl.data import make_data_buffer, make_training_buffer  # noqa: E402
 from qtopt_torchrl.modules import CEMConfig, IQNCritic, MLPCritic, QRCritic, compile_scoring, scoring_dtype  # noqa: E402
-from qtopt_torchrl.objectives import PolyakLagUpdate, QTOptLoss, QuantileQTOptLoss  # noqa: E402
+from qtopt_torchrl.modules import critic as critic_module  # noqa: E402
+from qtopt_torchrl.objectives import PolyakLagUpdate, QTOptLoss, QuantileQTOptLoss, make_optimizer  # noqa: E402
 from tensordict import TensorDict  # noqa: E402
 
 SIZES = {"reacher": (9, 2), "halfcheetah": (26, 6)}  # (observation_dim, action_dim)
@@ -79,7 +84,7 @@ def project_update(obs_dim: int, act_dim: int, precision: str, agent: str = "qto
     else:
         loss = QuantileQTOptLoss(critic, low, high, cem=CEM, precision=precision)
     updater = PolyakLagUpdate(loss, tau=0.005, lag=100)
-    optimizer = torch.optim.Adam(loss.parameters(), lr=3e-4)
+    optimizer = make_optimizer(loss.parameters(), 3e-4, torch.device("cpu"))
     data = make_data_buffer(50_000, BATCH)
     data.extend(random_transitions(50_000, obs_dim, act_dim))
     training = make_training_buffer(BATCH, BATCH)
@@ -90,6 +95,7 @@ def project_update(obs_dim: int, act_dim: int, precision: str, agent: str = "qto
         out = loss(training.sample())
         optimizer.zero_grad(set_to_none=True)
         out["loss_value"].backward()
+        torch.nn.utils.clip_grad_norm_(loss.parameters(), 10.0)  # the trainer's default optim.max_grad_norm
         optimizer.step()
         updater.step()
 
@@ -151,27 +157,42 @@ def per_state_update(obs_dim: int, act_dim: int):
     return step
 
 
+@contextlib.contextmanager
+def scorer_path(path: str):
+    """Which bf16 CEM scorer the project's update uses: ``onednn`` (the default on AMX / AVX512-BF16
+    CPUs), ``generic`` (the state half broadcast into the first layer, an fp32 head: what every other
+    device runs, and the CPU default until session 3) or ``generic+compile`` (that, with
+    ``precision.compile``)."""
+    width = critic_module._CONCAT_MAX_WIDTH
+    critic_module._CONCAT_MAX_WIDTH = width if path == "onednn" else 0  # 0: no input is narrow enough
+    compile_scoring(path == "generic+compile")
+    try:
+        yield
+    finally:
+        critic_module._CONCAT_MAX_WIDTH = width
+        compile_scoring(False)
+
+
 def compare(variants: dict, seconds: float, rounds: int = 5) -> dict[str, float]:
     """Updates/s of each variant, timed round-robin in ``rounds`` windows of ``seconds / rounds`` each;
     a variant's rate is its best window. The machine is shared: interleaving gives every variant the
     same background load, and the best window is the least disturbed one.
 
-    ``variants`` maps a name to ``(step, compiled)``: ``compiled`` switches ``precision.compile``.
+    ``variants`` maps a name to ``(step, path)``: ``path`` is the ``scorer_path`` it runs under.
     """
     best = dict.fromkeys(variants, 0.0)
-    for name, (step, compiled) in variants.items():  # warm-up (and compilation)
-        compile_scoring(compiled)
-        for _ in range(10 if compiled else 3):
-            step()
-    for _ in range(rounds):
-        for name, (step, compiled) in variants.items():
-            compile_scoring(compiled)
-            n, start = 0, time.perf_counter()
-            while time.perf_counter() - start < seconds / rounds or n == 0:
+    for name, (step, path) in variants.items():  # warm-up (and compilation)
+        with scorer_path(path):
+            for _ in range(10 if "compile" in path else 3):
                 step()
-                n += 1
+    for _ in range(rounds):
+        for name, (step, path) in variants.items():
+            with scorer_path(path):
+                n, start = 0, time.perf_counter()
+                while time.perf_counter() - start < seconds / rounds or n == 0:
+                    step()
+                    n += 1
             best[name] = max(best[name], n / (time.perf_counter() - start))
-    compile_scoring(False)
     return best
 
 
@@ -180,16 +201,20 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=10.0, help="timed seconds per variant (in 5 interleaved windows)")
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     parser.add_argument("--envs", default="halfcheetah,reacher", help="comma-separated: reacher, halfcheetah")
+    parser.add_argument(
+        "--system-malloc", action="store_true", help="leave glibc's allocator thresholds alone (qtopt_torchrl.allocator)"
+    )
     parser.add_argument("--agents", default="", help="also time these agents (q2r_opt, q2f_opt, q2f_opt_first) against qtopt, Reacher sizes")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
+    kept = False if args.system_malloc else keep_freed_memory()
     torch.manual_seed(0)
     dtype = scoring_dtype("auto", torch.device("cpu"))
     print(
         f"# machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cpus; torch {torch.__version__}, "
         f"{torch.get_num_threads()} threads, OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', 'unset')}; "
-        f"auto precision -> {dtype or 'fp32'}"
+        f"auto precision -> {dtype or 'fp32'}; freed memory kept for reuse: {kept}"
     )
     print(f"# batch {BATCH}, CEM {CEM.num_samples}/{CEM.num_elites}/{CEM.num_iterations}, critic {HIDDEN}")
     last = None
@@ -197,22 +222,24 @@ def main() -> None:
         obs_dim, act_dim = SIZES[env]
         r = compare(
             {
-                "project": (project_update(obs_dim, act_dim, "auto"), False),
-                "compiled": (project_update(obs_dim, act_dim, "auto"), True),
-                "fp32": (project_update(obs_dim, act_dim, "fp32"), False),
-                "per_state": (per_state_update(obs_dim, act_dim), False),
+                "project": (project_update(obs_dim, act_dim, "auto"), "onednn"),
+                "generic": (project_update(obs_dim, act_dim, "auto"), "generic"),
+                "generic+compile": (project_update(obs_dim, act_dim, "auto"), "generic+compile"),
+                "fp32": (project_update(obs_dim, act_dim, "fp32"), "onednn"),
+                "per_state": (per_state_update(obs_dim, act_dim), "onednn"),
             },
             args.seconds,
         )
         print(
-            f"{env} (obs {obs_dim}, act {act_dim}): project {r['project']:.1f} updates/s, with precision.compile "
-            f"{r['compiled']:.1f}, fp32 {r['fp32']:.1f}, per-state loop {r['per_state']:.2f}"
+            f"{env} (obs {obs_dim}, act {act_dim}): project {r['project']:.1f} updates/s; generic bf16 scorer "
+            f"{r['generic']:.1f}, with precision.compile {r['generic+compile']:.1f}; fp32 {r['fp32']:.1f}; "
+            f"per-state loop {r['per_state']:.2f}"
         )
         if env == "reacher" or last is None:
             last = (r["project"], r["fp32"], r["per_state"])
     if args.agents:
         agents = ["qtopt", *args.agents.split(",")]
-        r = compare({agent: (project_update(9, 2, "auto", agent), False) for agent in agents}, args.seconds)
+        r = compare({agent: (project_update(9, 2, "auto", agent), "onednn") for agent in agents}, args.seconds)
         for agent in agents[1:]:
             print(f"{agent}: {r[agent]:.1f} updates/s, {r['qtopt'] / r[agent]:.2f}x the cost of qtopt ({r['qtopt']:.1f} updates/s)")
     project, fp32, per_state = last

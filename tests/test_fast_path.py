@@ -178,3 +178,46 @@ def test_scoring_leaves_the_global_rng_alone():
     with torch.no_grad():
         critic.scorer(obs, torch.bfloat16)(actions)
     assert torch.equal(torch.get_rng_state(), state)
+
+
+@needs_bf16
+def test_bf16_scores_keep_their_resolution_when_q_is_large():
+    """At Q ~ 1000 bf16 steps are 4 apart, 40% of a state's spread of ~10: a head that rounds Q itself
+    often picks the wrong candidate, the scorer (which rounds only Q minus a per-state reference) still
+    picks the fp32 best within TOL of the spread on >= 98% of states."""
+    critic = _critic("mlp")
+    with torch.no_grad():
+        critic.head.bias.fill_(1000.0)
+    obs, candidates = torch.randn(STATES, OBS), torch.rand(STATES, 64, ACT) * 2 - 1
+    with torch.no_grad():
+        low, exact = critic.scorer(obs, torch.bfloat16)(candidates), critic.scorer(obs)(candidates)
+    best, spread = exact.max(1).values, exact.max(1).values - exact.min(1).values
+    assert 4.0 > 10 * TOL * spread.median()  # the premise: bf16's step at 1000 dwarfs the tolerance
+
+    def share_within_tol(scores):
+        gap = best - exact.gather(1, scores.argmax(1, keepdim=True)).squeeze(1)
+        return (gap <= TOL * spread).float().mean().item()
+
+    assert share_within_tol(low) >= 0.98
+    assert share_within_tol(exact.bfloat16().float()) < 0.9  # rounding Q itself fails this guard
+
+
+def test_bellman_targets_reuse_freed_memory():
+    """With ``keep_freed_memory`` (the trainer calls it), a CEM iteration's activations come from memory
+    freed before, not from fresh pages (measured without it: about 3,700 page faults per target batch)."""
+    import resource
+
+    from qtopt_torchrl.allocator import keep_freed_memory
+
+    if not keep_freed_memory():
+        pytest.skip("not glibc: its allocator is left alone")
+    loss = QTOptLoss(MLPCritic(OBS, ACT, [256, 256]), LOW, HIGH, cem=CEMConfig(), precision="auto")
+    PolyakLagUpdate(loss, tau=0.005, lag=100)
+    batch = _transitions()[:256]
+    for _ in range(3):
+        loss.compute_target(batch)
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    for _ in range(10):
+        loss.compute_target(batch)
+    faults = (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) / 10
+    assert faults < 200, f"{faults:.0f} page faults per Bellman target batch"

@@ -9,6 +9,7 @@ Everything is batched over states: one call scores a ``[B, S, A]`` tensor of can
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Callable
 
@@ -75,19 +76,19 @@ def cem_maximize(
     std = low.new_full((batch_size, 1, action_dim), config.init_std)
     best_score = low.new_full((batch_size,), -float("inf"))
     best_u = low.new_zeros(batch_size, action_dim)
-    rows = torch.arange(batch_size, device=low.device)
+    # (addcmul and the explicit std: at these sizes each op is dispatch overhead, and these are fewer)
     for _ in range(config.num_iterations):
         noise = torch.randn(batch_size, config.num_samples, action_dim, device=low.device, dtype=low.dtype)
-        u = (mean + std * noise).clamp_(-1.0, 1.0)  # [B, S, A], in box units
-        scores = score(centre + half * u).float()  # [B, S]
-        elite_scores, elite_idx = scores.topk(config.num_elites, dim=-1)  # [B, E]
+        u = torch.addcmul(mean, std, noise).clamp_(-1.0, 1.0)  # [B, S, A], in box units
+        scores = score(torch.addcmul(centre, half, u)).float()  # [B, S]
+        elite_scores, elite_idx = scores.topk(config.num_elites, dim=-1)  # [B, E], best first
         elites = u.gather(1, elite_idx.unsqueeze(-1).expand(-1, -1, action_dim))  # [B, E, A]
         improved = elite_scores[:, 0] > best_score
-        best_u = torch.where(improved.unsqueeze(-1), elites[rows, 0], best_u)
+        best_u = torch.where(improved.unsqueeze(-1), elites[:, 0], best_u)
         best_score = torch.where(improved, elite_scores[:, 0], best_score)
         mean = elites.mean(dim=1, keepdim=True)
-        std = elites.std(dim=1, unbiased=False, keepdim=True).clamp_min(config.std_floor)
-    return centre + half * best_u, best_score
+        std = (elites - mean).square_().mean(dim=1, keepdim=True).sqrt_().clamp_min_(config.std_floor)
+    return torch.addcmul(centre, half, best_u), best_score
 
 
 def scoring_dtype(precision: str, device: torch.device) -> torch.dtype | None:
@@ -107,6 +108,7 @@ def scoring_dtype(precision: str, device: torch.device) -> torch.dtype | None:
     return torch.bfloat16 if _cpu_has_bf16() else None
 
 
+@functools.cache
 def _cpu_has_bf16() -> bool:
     try:
         with open("/proc/cpuinfo") as f:

@@ -8,12 +8,13 @@ The first layer of an MLP over ``concat(s, a)`` is ``W_s s + W_a a + b``. Splitt
 exact, and lets the state half be computed once per state and broadcast over the CEM samples:
 ``embed_state(s)`` returns ``W_s s + b`` and ``value_from_embedding(e, a)`` finishes the pass.
 
-``scorer(s, dtype)`` is what the CEM calls: a closure that scores ``[B, S, A]`` candidates. In bf16 it
-casts the weights once per call (autocast would cast them at every layer of every iteration), runs the
-action layer and torso in bf16 (oneDNN's fused linear + ReLU on CPU), and the scalar head in fp32: a
-bf16 output would round Q to 3 significant digits, coarser than the differences between candidate
-actions once Q is large (e.g. steps 0.25 apart at Q = 50). ``compile_scoring`` fuses the element-wise
-stages with ``torch.compile``.
+``scorer(s, dtype)`` is what the CEM calls: a closure that scores ``[B, S, A]`` candidates. It casts the
+weights once per call (autocast would cast them at every layer of every iteration). In bf16 on CPU
+(``_onednn_scorer``) every layer, the head included, is one oneDNN call with its bias and ReLU fused;
+the head rounds only ``Q`` minus a per-state reference to bf16, since rounding Q itself would leave 3
+significant digits, coarser than the differences between candidate actions once Q is large (steps 0.25
+apart at Q = 50). Elsewhere (fp32, CUDA) the state half is broadcast into the first layer and the head
+runs in fp32; ``compile_scoring`` fuses that path's element-wise stages with ``torch.compile``.
 """
 from __future__ import annotations
 
@@ -247,10 +248,10 @@ _COMPILE = {"enabled": False}
 
 
 def compile_scoring(enabled: bool = True) -> None:
-    """Fuse the element-wise stages of the CEM scorer with ``torch.compile`` (process-wide switch,
+    """Fuse the element-wise stages of the generic CEM scorer with ``torch.compile`` (process-wide switch,
     ``precision.compile``). The first layer (a 2-6 wide action matmul, the broadcast state half and the
-    ReLU) becomes one pass, and the fp32 head over bf16 features a fused reduction; the big matmuls stay
-    oneDNN's. It needs a C++ compiler and compiles once per batch shape (about a second each when cached).
+    ReLU) becomes one pass, and the fp32 head a fused reduction. The bf16 oneDNN scorer has no element-wise
+    stage left to fuse and ignores it. It needs a C++ compiler and compiles once per batch shape.
     """
     _COMPILE["enabled"] = bool(enabled)
 
@@ -303,14 +304,19 @@ def _stage(name):
 
 @functools.cache
 def _onednn_linear_relu_works() -> bool:
-    """Whether oneDNN's fused linear + bias + ReLU (``torch.ops.mkldnn._linear_pointwise``) runs in bf16 here."""
+    """Whether oneDNN's fused linear + bias + ReLU and linear + bias + add (``torch.ops.mkldnn._linear_pointwise``
+    and its ``binary`` overload) run in bf16 here."""
     try:
         # Fixed inputs: a probe that drew from the global RNG would shift the CEM's samples of the
         # first scoring call in a process (and break seeded evaluation).
         x = torch.linspace(-1, 1, 32).reshape(4, 8)
         w, b = torch.linspace(-0.5, 0.7, 24).reshape(3, 8), torch.tensor([0.1, -0.2, 0.3])
-        fused = torch.ops.mkldnn._linear_pointwise(x.bfloat16(), w.bfloat16(), b.bfloat16(), "relu", [], "")
-        return torch.allclose(fused.float(), torch.relu(F.linear(x, w, b)), atol=0.1, rtol=0.05)
+        other = torch.linspace(-2, 2, 12).reshape(4, 3)
+        linear, args = torch.ops.mkldnn._linear_pointwise, (x.bfloat16(), w.bfloat16(), b.bfloat16())
+        fused = linear(*args, "relu", [], "")
+        added = linear.binary(args[0], other.bfloat16(), *args[1:], "add")
+        close = functools.partial(torch.allclose, atol=0.1, rtol=0.05)
+        return close(fused.float(), torch.relu(F.linear(x, w, b))) and close(added.float(), F.linear(x, w, b) + other)
     except (RuntimeError, AttributeError):
         return False
 
@@ -333,15 +339,73 @@ def _cast_layers(critic, observation, dtype):
     return embedding, action_weight, layers
 
 
+# Up to this input width the oneDNN scorer recomputes the state half of the first layer for every
+# candidate instead of broadcasting it: in bf16 on AMX the K dimension is processed in tiles of 32, so a
+# [s, a] input of 11 (Reacher) or 32 (HalfCheetah) costs one tile pass, 0.4 ms per CEM iteration against
+# 1.2-1.8 ms for the broadcast add + ReLU it replaces (``benchmarks/bench_update.py``). Beyond it, the
+# recomputation's FLOPs start to matter and the state half is computed once per state.
+_CONCAT_MAX_WIDTH = 128
+
+
+def _onednn_scorer(critic, observation, head_weight, head_bias):
+    """The bf16 CEM scorer on CPU: three oneDNN calls per CEM iteration and no element-wise pass over
+    the ``[B * S, H]`` activations.
+
+    - First layer: ``relu([s, a] W^T + b)`` as one fused linear + ReLU over the concatenated input.
+    - Torso: fused linear + ReLU per layer.
+    - Head: a bf16 output would round Q to 3 significant digits, coarser than the differences between
+      candidates once Q is large. So the head subtracts, inside oneDNN's fp32 accumulator (a binary
+      post-op), a per-state reference ``c_s`` (the fp32 score of the state's first candidate): what gets
+      rounded to bf16 is ``Q - c_s``, of the order of the state's Q spread, not Q. Its weight is split
+      into ``hi + lo`` bf16 halves (two output columns), so the weights are as exact as fp32's. The
+      error is then about 2^-9 of a state's spread, where an fp32 head over bf16 features has none, at
+      half the cost: the fp32 head reads a 2x larger copy of the features.
+    """
+    bf16 = torch.bfloat16
+    linear = torch.ops.mkldnn._linear_pointwise
+    first_weight = torch.cat([critic.state_layer.weight, critic.action_layer.weight], 1).to(bf16)
+    first_bias = critic.state_layer.bias.to(bf16)
+    layers = [(m.weight.to(bf16), m.bias.to(bf16)) for m in critic.torso if isinstance(m, nn.Linear)]
+    if not all(isinstance(m, (nn.Linear, nn.ReLU)) for m in critic.torso):
+        raise NotImplementedError("the fast CEM scorer supports ReLU critics only")
+    head_weight = head_weight.reshape(1, -1)
+    hi = head_weight.to(bf16)
+    split_weight = torch.cat([hi, (head_weight - hi.float()).to(bf16)])  # [2, H]: hi + lo = w
+    no_bias = split_weight.new_zeros(2)
+    states = observation.to(bf16).unsqueeze(1)  # [B, 1, obs]
+
+    def score(actions):
+        batch, samples = actions.shape[:2]
+        x = torch.cat([states.expand(-1, samples, -1), actions.to(bf16)], -1).view(batch * samples, -1)
+        x = linear(x, first_weight, first_bias, "relu", [], "")
+        for weight, bias in layers:
+            x = linear(x, weight, bias, "relu", [], "")
+        reference = F.linear(x.view(batch, samples, -1)[:, 0].float(), head_weight).to(bf16)  # [B, 1]
+        offset = torch.cat([-reference, torch.zeros_like(reference)], 1)  # [B, 2]
+        offset = offset.unsqueeze(1).expand(-1, samples, -1).reshape(batch * samples, 2)
+        centred = linear.binary(x, offset, split_weight, no_bias, "add").view(batch, samples, 2).float()
+        return centred.sum(-1) + (reference.float() + head_bias)
+
+    return score
+
+
 def _fast_scorer(critic, observation, dtype, head_weight, head_bias):
     """The CEM scorer shared by the critics whose score is one linear head over the last hidden layer
     (see ``MLPCritic.scorer``): ``actions [B, S, A] -> [B, S]`` in fp32.
 
-    Casts the weights once per call; in bf16 the layers run as oneDNN fused linear + ReLU and the first
-    layer as one batched ``baddbmm`` with the state half as its addend. In-place bf16 ReLU is avoided: on
-    CPU it is several times slower than the out-of-place one. ``benchmarks/bench_update.py`` measures it.
+    In bf16 on a CPU with oneDNN this is ``_onednn_scorer``. Otherwise (fp32, CUDA, wide observations) it
+    casts the weights once per call, runs the first layer as one batched ``baddbmm`` with the state half
+    as its addend, the torso as fused linear + ReLU and the head in fp32. In-place bf16 ReLU is avoided:
+    on CPU it is several times slower than the out-of-place one.
     """
     dtype = dtype or torch.float32
+    if (
+        dtype == torch.bfloat16
+        and observation.device.type == "cpu"
+        and critic.observation_dim + critic.action_dim <= _CONCAT_MAX_WIDTH
+        and _onednn_linear_relu_works()
+    ):
+        return _onednn_scorer(critic, observation, head_weight, head_bias)
     embedding, action_weight, layers = _cast_layers(critic, observation, dtype)
     first, head = _stage("first"), _stage("head")
 
