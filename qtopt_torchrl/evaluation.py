@@ -2,7 +2,10 @@
 
 Every ``eval.interval_frames`` frames, ``eval.episodes`` episodes with the deterministic policy
 (CEM without epsilon or noise), stepped together: one batched env of ``episodes`` copies, the CEM
-run once per step for all of them, each copy stopping at its own end of episode.
+run once per step for all of them. Each copy's result is its first episode: the rollout runs for the
+episode cap, and a copy that ends earlier is reset and plays on, unrecorded. (Stopping the copies that
+are done instead would need partial steps, which Gymnasium's vector env refuses: it will not step a
+finished copy before its reset.)
 """
 from __future__ import annotations
 
@@ -29,20 +32,19 @@ class EvalResult:
 
 
 def make_eval_env(env_id: str, episodes: int, seed: int, max_episode_steps: int | None) -> EnvBase:
-    """``episodes`` copies of the env in one batched TorchRL env, seeded apart from training."""
-    return make_batched_env(env_id, episodes, seed, max_episode_steps)
+    """``episodes`` copies of the env in one batched TorchRL env, seeded apart from training: a Gymnasium
+    ``SyncVectorEnv`` under one TorchRL wrapper: 0.44 s per evaluation of 10 Reacher episodes, against
+    1.0 s for TorchRL's ``SerialEnv`` (1.2 ms of wrapper per copy and step), which spent 150 s of the
+    default run's 16 minutes on its ~150 evaluations."""
+    return make_batched_env(env_id, episodes, seed, max_episode_steps, kind="vector")
 
 
 @torch.no_grad()
 def evaluate(env: EnvBase, policy, max_steps: int) -> EvalResult:
     """One evaluation: every copy of the batched ``env`` plays one episode with ``policy``."""
     with set_exploration_type(ExplorationType.DETERMINISTIC):
-        rollout = env.rollout(
-            max_steps, policy, break_when_any_done=False, break_when_all_done=True, auto_cast_to_device=True
-        )
-    last = rollout[:, -1]  # finished copies hold their last step (partial steps)
-    returns = last["next", "episode_reward"].reshape(-1).float()
-    lengths = last["next", "step_count"].reshape(-1).float()
+        rollout = env.rollout(max_steps, policy, break_when_any_done=False, auto_cast_to_device=True)
+    returns, lengths = first_episodes(rollout)
     return EvalResult(
         return_mean=returns.mean().item(),
         return_std=returns.std(unbiased=False).item(),
@@ -50,6 +52,15 @@ def evaluate(env: EnvBase, policy, max_steps: int) -> EvalResult:
         episode_length=lengths.mean().item(),
         returns=returns.tolist(),
     )
+
+
+def first_episodes(rollout) -> tuple[torch.Tensor, torch.Tensor]:
+    """Return and length of each copy's first episode in a ``[copies, T]`` rollout (the last step for a
+    copy that never ended)."""
+    done = rollout["next", "done"].reshape(*rollout.shape[:2], -1).any(-1)  # [copies, T]
+    end = torch.where(done.any(1), done.float().argmax(1), done.shape[1] - 1)  # first done step
+    first = rollout[torch.arange(rollout.shape[0]), end]
+    return first["next", "episode_reward"].reshape(-1).float(), first["next", "step_count"].reshape(-1).float()
 
 
 @dataclass
@@ -109,11 +120,8 @@ def evaluate_episodes(env: EnvBase, policy, max_steps: int, episodes: int, seed:
         torch.manual_seed(seed)
         while len(returns) < episodes:
             with set_exploration_type(mode):
-                rollout = env.rollout(
-                    max_steps, policy, break_when_any_done=False, break_when_all_done=True,
-                    auto_cast_to_device=True,
-                )
-            last = rollout[:, -1]
-            returns += last["next", "episode_reward"].reshape(-1).tolist()
-            lengths += last["next", "step_count"].reshape(-1).tolist()
+                rollout = env.rollout(max_steps, policy, break_when_any_done=False, auto_cast_to_device=True)
+            round_returns, round_lengths = first_episodes(rollout)
+            returns += round_returns.tolist()
+            lengths += [int(n) for n in round_lengths.tolist()]
     return returns[:episodes], lengths[:episodes]

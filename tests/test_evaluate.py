@@ -55,6 +55,40 @@ def test_scripted_policy_known_returns():
     assert result.mean == pytest.approx(7.0) and result.solved_share == 1.0 and result.std == pytest.approx(0, abs=1e-6)
 
 
+def test_vector_evaluation_ends_each_copy_at_its_own_termination():
+    """The evaluation env is Gymnasium's SyncVectorEnv under one TorchRL wrapper. Copies that terminate
+    early (an inverted pendulum falling) keep their last step while the others play on: each copy's
+    return and length equal a plain Gymnasium env's under the same seed and policy."""
+    from qtopt_torchrl.envs import quiet_stdout
+    from qtopt_torchrl.evaluation import make_eval_env
+
+    env_id, copies, seed = "InvertedPendulumBulletEnv-v0", 4, 3
+    weights = torch.tensor([0.3, -1.0, 2.0, 0.5, -0.7])  # a poor, deterministic policy: episodes differ
+
+    def act(obs):
+        return torch.tanh(obs @ weights).unsqueeze(-1)
+
+    env = make_eval_env(env_id, copies, seed, max_episode_steps=200)
+    policy = TensorDictModule(act, ["observation"], ["action"])
+    returns, lengths = evaluate_episodes(env, policy, 200, episodes=copies, seed=seed)
+    env.close()
+    expected = []
+    for k in range(copies):
+        with quiet_stdout():
+            ref = gym.make(env_id, max_episode_steps=200)
+            ref.reset(seed=seed + k)  # TorchRL's set_seed resets with the seed; its reset() draws the next one
+            obs, _ = ref.reset()
+        total, steps, done = 0.0, 0, False
+        while not done:
+            obs, reward, terminated, truncated, _ = ref.step(act(torch.as_tensor(obs, dtype=torch.float32)).numpy())
+            total, steps, done = total + reward, steps + 1, terminated or truncated
+        ref.close()
+        expected.append((total, steps))
+    assert len(set(lengths)) > 1, "the premise: copies end at different steps"
+    assert lengths == [n for _, n in expected]
+    assert returns == pytest.approx([r for r, _ in expected], abs=1e-4)
+
+
 def _evaluate(*args):
     cmd = [sys.executable, "-m", "qtopt_torchrl.evaluate", *map(str, args)]
     return subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=300)
