@@ -31,8 +31,8 @@ cem:                        # the CEM maximiser of Q over actions (QT-Opt: 64 / 
   init_std: 1.0             # initial std in action-box units (1 = half the box width; mean starts at the centre)
   std_floor: 0.01           # lower bound of the refit std in box units (no collapse, no NaN with one elite)
 
-collector:                  # acting: the CEM policy over one env, or over a batch of envs stepped together
-  num_envs: 1               # envs stepped together, one CEM call per step for all (1: the paper's loop)
+collector:                  # acting: the CEM policy over a batch of envs stepped together (or over one env)
+  num_envs: 8               # envs stepped together, one CEM call per step for all; a rollout is one episode per env
   kind: vector              # batch for num_envs > 1: vector (Gymnasium SyncVectorEnv; fastest), serial, parallel
 
 precision:

@@ -13,7 +13,7 @@ TINY = [
     "batch_size=32", "agent.hidden_sizes=[32,32]", "cem.num_samples=16", "cem.num_elites=4",
     "data.warmup_frames=300", "eval.interval_frames=300", "eval.episodes=2",
     "checkpoint.interval_frames=300", "replay.capacity=5000", "training.updates_per_rollout=8",
-    "logging.progress=false", "threads=1", "eval.final_episodes=3",
+    "logging.progress=false", "threads=1", "eval.final_episodes=3", "collector.num_envs=1",
 ]
 
 
