@@ -333,6 +333,8 @@ class Trainer:
         num_envs = collector_envs(cfg)
         if num_envs > 1:  # a rollout per env: num_envs episodes (fixed-length envs) or rollouts of rollout_frames
             frames = num_envs * (rollout_frames or self.episode_cap)
+            # TorchRL collects random frames in whole batches: say so rather than have it warn
+            common["init_random_frames"] = math.ceil(warmup_left / frames) * frames or None
             return Collector(self.env, self.policy, frames_per_batch=frames, **common)
         if rollout_frames:  # fixed-size rollouts
             return Collector(self.env, self.policy, frames_per_batch=rollout_frames, **common)

@@ -3,7 +3,9 @@
 A random or untrained CEM policy keeps the pole up for ~10-40 steps (return = steps, cap 1000);
 the threshold is half the cap. The paper's schedule (32 updates per episode) gives few updates per
 frame once episodes get long, so this check collects fixed 50-frame rollouts (0.64 updates per
-frame) to stay within a CI budget of about a minute; seed 0 reached 1000 at 7000 frames here.
+frame) from one env (``collector.num_envs=1``: with the default 8, the policy would change only every
+400 frames of this 10k budget) to stay within a CI budget of about a minute; seed 0 reached 1000 at
+7000 frames here.
 The discount is 0.99 rather than the default 0.9: the reward is survival (1 per step), and at 0.9 a
 fall 20 steps ahead is barely visible in Q (seed 0 peaked at 386 within this budget).
 """
@@ -24,7 +26,7 @@ def test_qtopt_learns_inverted_pendulum(tmp_path):
     overrides = [
         "env=inverted_pendulum", "total_frames=10000", "batch_size=64", "agent.hidden_sizes=[64,64]",
         "data.warmup_frames=500", "data.rollout_frames=50", "eval.interval_frames=1000", "eval.episodes=5",
-        "seed=0", "threads=1", "eval.final_episodes=0", "gamma=0.99",
+        "seed=0", "threads=1", "eval.final_episodes=0", "gamma=0.99", "collector.num_envs=1",
         "logging.progress=false", "logging.tensorboard=false", "checkpoint.interval_frames=100000",
     ]
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
