@@ -75,8 +75,9 @@ def make_critic(agent: str, obs_dim: int, act_dim: int):
     raise ValueError(f"unknown agent {agent!r}")
 
 
-def project_update(obs_dim: int, act_dim: int, precision: str, agent: str = "qtopt"):
-    """The library's own update step, built from its components."""
+def update_parts(obs_dim: int, act_dim: int, precision: str, agent: str = "qtopt"):
+    """The library's components of one update: ``(loss, target updater, optimizer, training buffer,
+    Bellman updater)`` over a data buffer of 50k random transitions."""
     critic = make_critic(agent, obs_dim, act_dim)
     low, high = -torch.ones(act_dim), torch.ones(act_dim)
     if agent == "qtopt":
@@ -88,7 +89,12 @@ def project_update(obs_dim: int, act_dim: int, precision: str, agent: str = "qto
     data = make_data_buffer(50_000, BATCH)
     data.extend(random_transitions(50_000, obs_dim, act_dim))
     training = make_training_buffer(BATCH, BATCH)
-    bellman = BellmanUpdater(loss, data, training, BATCH)
+    return loss, updater, optimizer, training, BellmanUpdater(loss, data, training, BATCH)
+
+
+def project_update(obs_dim: int, act_dim: int, precision: str, agent: str = "qtopt"):
+    """The library's own update step, built from its components."""
+    loss, updater, optimizer, training, bellman = update_parts(obs_dim, act_dim, precision, agent)
 
     def step():
         bellman.update()

@@ -21,13 +21,9 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from bench_update import BATCH, CEM, HIDDEN, SIZES, random_transitions  # noqa: E402
+from bench_update import SIZES, update_parts  # noqa: E402
 
 from qtopt_torchrl.allocator import keep_freed_memory  # noqa: E402
-from qtopt_torchrl.bellman import BellmanUpdater  # noqa: E402
-from qtopt_torchrl.data import make_data_buffer, make_training_buffer  # noqa: E402
-from qtopt_torchrl.modules import MLPCritic  # noqa: E402
-from qtopt_torchrl.objectives import PolyakLagUpdate, QTOptLoss, make_optimizer  # noqa: E402
 
 
 def main() -> None:
@@ -42,15 +38,7 @@ def main() -> None:
         torch.set_num_threads(args.threads)
     kept = False if args.system_malloc else keep_freed_memory()
     torch.manual_seed(0)
-    obs_dim, act_dim = SIZES[args.env]
-    loss = QTOptLoss(MLPCritic(obs_dim, act_dim, HIDDEN), -torch.ones(act_dim), torch.ones(act_dim), cem=CEM,
-                     precision=args.precision)
-    updater = PolyakLagUpdate(loss, tau=0.005, lag=100)
-    optimizer = make_optimizer(loss.parameters(), 3e-4, torch.device("cpu"))
-    data = make_data_buffer(50_000, BATCH)
-    data.extend(random_transitions(50_000, obs_dim, act_dim))
-    training = make_training_buffer(BATCH, BATCH)
-    bellman = BellmanUpdater(loss, data, training, BATCH)
+    loss, updater, optimizer, training, bellman = update_parts(*SIZES[args.env], args.precision)
 
     phases: dict[str, float] = {}
 
