@@ -3,9 +3,9 @@
 Every CEM iteration allocates and frees a few ``[B * S, H]`` activations (8 MB each at paper settings).
 glibc serves blocks that large with ``mmap`` and unmaps them when freed (or, once its adaptive
 threshold has grown past them, trims them off the top of its heap), so the next iteration's tensors land
-on fresh pages that the kernel must fault in and zero: about 4,000 page faults per scoring call. That
-made a Bellman target 2.4x slower (16.8 against 7.1 ms at paper settings on the 2-core machine of
-``docs/performance.md``). Raising glibc's mmap and trim thresholds keeps those blocks on the heap
+on fresh pages that the kernel must fault in and zero: about 3,700 page faults per Bellman target batch,
+which then took 13.4 against 7.1 ms at paper settings (``benchmarks/profile_update.py`` with and without
+``--system-malloc``, on the 2-core machine of ``docs/performance.md``). Raising glibc's mmap and trim thresholds keeps those blocks on the heap
 for reuse; tensors above the mmap threshold (replay storage, datasets) are still mapped and unmapped.
 
 This is what jemalloc or tcmalloc under ``LD_PRELOAD`` do for PyTorch CPU workloads, without a
@@ -19,7 +19,7 @@ import functools
 
 _M_TRIM_THRESHOLD = -1
 _M_MMAP_THRESHOLD = -3
-MMAP_THRESHOLD = 32 << 20  # glibc's largest allowed value on 64-bit; the scorer's blocks are 8-16 MB
+MMAP_THRESHOLD = 32 << 20  # above the scorer's 8-16 MB blocks, below replay storage and datasets
 TRIM_THRESHOLD = 256 << 20  # free memory at the heap's top kept for reuse before trimming
 
 

@@ -2,10 +2,10 @@
 
 Every ``eval.interval_frames`` frames, ``eval.episodes`` episodes with the deterministic policy
 (CEM without epsilon or noise), stepped together: one batched env of ``episodes`` copies, the CEM
-run once per step for all of them. Each copy's result is its first episode: the rollout runs for the
-episode cap, and a copy that ends earlier is reset and plays on, unrecorded. (Stopping the copies that
-are done instead would need partial steps, which Gymnasium's vector env refuses: it will not step a
-finished copy before its reset.)
+run once per step for all of them. Each copy's result is its first episode; the copies play until all
+of them have finished one, and a copy that ends earlier is reset and plays on, unrecorded. (Stopping the
+finished copies instead would need TorchRL's partial steps, which Gymnasium's vector env refuses: it will
+not step a finished copy before its reset.)
 """
 from __future__ import annotations
 
@@ -14,6 +14,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch
+from torch import nn
 from torchrl.envs import EnvBase, SerialEnv  # noqa: F401  (SerialEnv: re-exported for tests)
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
@@ -43,8 +44,7 @@ def make_eval_env(env_id: str, episodes: int, seed: int, max_episode_steps: int 
 def evaluate(env: EnvBase, policy, max_steps: int) -> EvalResult:
     """One evaluation: every copy of the batched ``env`` plays one episode with ``policy``."""
     with set_exploration_type(ExplorationType.DETERMINISTIC):
-        rollout = env.rollout(max_steps, policy, break_when_any_done=False, auto_cast_to_device=True)
-    returns, lengths = first_episodes(rollout)
+        returns, lengths = play_first_episodes(env, policy, max_steps)
     return EvalResult(
         return_mean=returns.mean().item(),
         return_std=returns.std(unbiased=False).item(),
@@ -54,13 +54,28 @@ def evaluate(env: EnvBase, policy, max_steps: int) -> EvalResult:
     )
 
 
-def first_episodes(rollout) -> tuple[torch.Tensor, torch.Tensor]:
-    """Return and length of each copy's first episode in a ``[copies, T]`` rollout (the last step for a
-    copy that never ended)."""
-    done = rollout["next", "done"].reshape(*rollout.shape[:2], -1).any(-1)  # [copies, T]
-    end = torch.where(done.any(1), done.float().argmax(1), done.shape[1] - 1)  # first done step
-    first = rollout[torch.arange(rollout.shape[0]), end]
-    return first["next", "episode_reward"].reshape(-1).float(), first["next", "step_count"].reshape(-1).float()
+@torch.no_grad()
+def play_first_episodes(env: EnvBase, policy, max_steps: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Step every copy of the batched ``env`` with ``policy`` until each has finished one episode (or for
+    ``max_steps``); returns each copy's first-episode return and length (its last step's, if unfinished).
+    Copies that finish early are reset by TorchRL and step on, unrecorded, so the vector env never sees
+    a finished copy stepped."""
+    device = next((p.device for p in policy.parameters()), None) if isinstance(policy, nn.Module) else None
+    td = env.reset()
+    copies = td.batch_size.numel()
+    returns, lengths = torch.zeros(copies), torch.zeros(copies)
+    playing = torch.ones(copies, dtype=torch.bool)
+    for _ in range(max_steps):
+        td = policy(td) if device is None else policy(td.to(device)).to(env.device)
+        td, following = env.step_and_maybe_reset(td)
+        step = td["next"]
+        returns = torch.where(playing, step["episode_reward"].reshape(copies).float(), returns)
+        lengths = torch.where(playing, step["step_count"].reshape(copies).float(), lengths)
+        playing &= ~step["done"].reshape(copies, -1).any(-1)
+        if not playing.any():
+            break
+        td = following
+    return returns, lengths
 
 
 @dataclass
@@ -120,8 +135,7 @@ def evaluate_episodes(env: EnvBase, policy, max_steps: int, episodes: int, seed:
         torch.manual_seed(seed)
         while len(returns) < episodes:
             with set_exploration_type(mode):
-                rollout = env.rollout(max_steps, policy, break_when_any_done=False, auto_cast_to_device=True)
-            round_returns, round_lengths = first_episodes(rollout)
+                round_returns, round_lengths = play_first_episodes(env, policy, max_steps)
             returns += round_returns.tolist()
             lengths += [int(n) for n in round_lengths.tolist()]
     return returns[:episodes], lengths[:episodes]

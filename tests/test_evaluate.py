@@ -57,8 +57,9 @@ def test_scripted_policy_known_returns():
 
 def test_vector_evaluation_ends_each_copy_at_its_own_termination():
     """The evaluation env is Gymnasium's SyncVectorEnv under one TorchRL wrapper. Copies that terminate
-    early (an inverted pendulum falling) keep their last step while the others play on: each copy's
-    return and length equal a plain Gymnasium env's under the same seed and policy."""
+    early (an inverted pendulum falling) are reset and play on unrecorded while the others finish: each
+    copy's return and length equal a plain Gymnasium env's under the same seed and policy, and the
+    evaluation stops at the longest episode."""
     from qtopt_torchrl.envs import quiet_stdout
     from qtopt_torchrl.evaluation import make_eval_env
 
@@ -68,8 +69,14 @@ def test_vector_evaluation_ends_each_copy_at_its_own_termination():
     def act(obs):
         return torch.tanh(obs @ weights).unsqueeze(-1)
 
+    calls = []
+
+    def counted(obs):
+        calls.append(1)
+        return act(obs)
+
     env = make_eval_env(env_id, copies, seed, max_episode_steps=200)
-    policy = TensorDictModule(act, ["observation"], ["action"])
+    policy = TensorDictModule(counted, ["observation"], ["action"])
     returns, lengths = evaluate_episodes(env, policy, 200, episodes=copies, seed=seed)
     env.close()
     expected = []
@@ -86,6 +93,7 @@ def test_vector_evaluation_ends_each_copy_at_its_own_termination():
         expected.append((total, steps))
     assert len(set(lengths)) > 1, "the premise: copies end at different steps"
     assert lengths == [n for _, n in expected]
+    assert len(calls) == max(lengths) < 200  # it stops once every copy has finished, not at the cap
     assert returns == pytest.approx([r for r, _ in expected], abs=1e-4)
 
 

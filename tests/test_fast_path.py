@@ -133,8 +133,8 @@ def _plain_bf16_scores(critic, obs, actions, head_weight, head_bias):
 
 @needs_bf16
 def test_fused_bf16_scorer_matches_the_plain_bf16_pass():
-    """oneDNN's fused linear + ReLU and the baddbmm first layer (which adds the state half before
-    rounding) are at least as close to fp32 as the plain bf16 layers are."""
+    """The oneDNN scorer (fused layers over ``[s, a]``, the head's offset and hi + lo weights) is about as
+    close to fp32 as the plain bf16 layers with an fp32 head are (mean error within 1.1x)."""
     critic = _critic("mlp")
     obs, actions = torch.randn(32, OBS), torch.rand(32, 16, ACT) * 2 - 1
     with torch.no_grad():
@@ -146,10 +146,12 @@ def test_fused_bf16_scorer_matches_the_plain_bf16_pass():
     assert (fast - exact).abs().max() < 0.02 * exact.abs().max()
 
 
-def test_compiled_scoring_equals_eager_scoring():
-    """``precision.compile`` fuses the element-wise stages; the scores are the eager ones."""
+def test_compiled_scoring_equals_eager_scoring(monkeypatch):
+    """``precision.compile`` fuses the element-wise stages of the generic scorer (the oneDNN one has none,
+    so it is switched off here); the scores are the eager ones."""
     from qtopt_torchrl.modules import critic as critic_module
 
+    monkeypatch.setattr(critic_module, "_CONCAT_MAX_WIDTH", 0)  # no input is narrow enough: generic path
     critic = _critic("mlp")
     obs, actions = torch.randn(8, OBS), torch.rand(8, 16, ACT) * 2 - 1
     dtype = scoring_dtype("auto", torch.device("cpu"))
@@ -160,6 +162,7 @@ def test_compiled_scoring_equals_eager_scoring():
             compiled = critic.scorer(obs, dtype)(actions)
             if not critic_module._COMPILE["enabled"]:  # the stages fell back to eager: nothing compared
                 pytest.skip("torch.compile is unavailable here (no C++ compiler?)")
+            assert {"first", "head"} <= set(critic_module._COMPILED)  # the scorer was built on compiled stages
         finally:
             compile_scoring(False)
     tol = 1e-5 if dtype is None else 0.02 * eager.abs().max().item()
@@ -173,7 +176,7 @@ def test_scoring_leaves_the_global_rng_alone():
 
     critic = _critic("mlp")
     obs, actions = torch.randn(4, OBS), torch.rand(4, 8, ACT) * 2 - 1
-    critic_module._onednn_linear_relu_works.cache_clear()
+    critic_module._onednn_works.cache_clear()
     state = torch.get_rng_state()
     with torch.no_grad():
         critic.scorer(obs, torch.bfloat16)(actions)

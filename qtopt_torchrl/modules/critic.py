@@ -303,7 +303,7 @@ def _stage(name):
 
 
 @functools.cache
-def _onednn_linear_relu_works() -> bool:
+def _onednn_works() -> bool:
     """Whether oneDNN's fused linear + bias + ReLU and linear + bias + add (``torch.ops.mkldnn._linear_pointwise``
     and its ``binary`` overload) run in bf16 here."""
     try:
@@ -323,20 +323,24 @@ def _onednn_linear_relu_works() -> bool:
 
 def _linear_relu(x, weight, bias):
     """``relu(x W^T + b)`` for 2-d ``x``; one oneDNN call (AMX) on CPU in bf16, a plain pair otherwise."""
-    if x.dtype == torch.bfloat16 and x.device.type == "cpu" and _onednn_linear_relu_works():
+    if x.dtype == torch.bfloat16 and x.device.type == "cpu" and _onednn_works():
         return torch.ops.mkldnn._linear_pointwise(x, weight, bias, "relu", [], "")
     return torch.relu(F.linear(x, weight, bias))
 
 
-def _cast_layers(critic, observation, dtype):
-    """What a scorer needs, cast to ``dtype`` once per call: the state half of the first layer
-    ``[B, 1, H]``, the action weight and the torso's ``(weight, bias)`` pairs (ReLU critics only)."""
+def _torso_layers(critic, dtype):
+    """The torso's ``(weight, bias)`` pairs cast to ``dtype`` (ReLU critics only)."""
     if not all(isinstance(m, (nn.Linear, nn.ReLU)) for m in critic.torso):
         raise NotImplementedError("the fast CEM scorer supports ReLU critics only")
+    return [(m.weight.to(dtype), m.bias.to(dtype)) for m in critic.torso if isinstance(m, nn.Linear)]
+
+
+def _cast_layers(critic, observation, dtype):
+    """What a scorer needs, cast to ``dtype`` once per call: the state half of the first layer
+    ``[B, 1, H]``, the action weight and the torso's ``(weight, bias)`` pairs."""
+    layers = _torso_layers(critic, dtype)
     embedding = critic.embed_state(observation).unsqueeze(-2).to(dtype)
-    action_weight = critic.action_layer.weight.to(dtype)
-    layers = [(m.weight.to(dtype), m.bias.to(dtype)) for m in critic.torso if isinstance(m, nn.Linear)]
-    return embedding, action_weight, layers
+    return embedding, critic.action_layer.weight.to(dtype), layers
 
 
 # Up to this input width the oneDNN scorer recomputes the state half of the first layer for every
@@ -365,9 +369,7 @@ def _onednn_scorer(critic, observation, head_weight, head_bias):
     linear = torch.ops.mkldnn._linear_pointwise
     first_weight = torch.cat([critic.state_layer.weight, critic.action_layer.weight], 1).to(bf16)
     first_bias = critic.state_layer.bias.to(bf16)
-    layers = [(m.weight.to(bf16), m.bias.to(bf16)) for m in critic.torso if isinstance(m, nn.Linear)]
-    if not all(isinstance(m, (nn.Linear, nn.ReLU)) for m in critic.torso):
-        raise NotImplementedError("the fast CEM scorer supports ReLU critics only")
+    layers = _torso_layers(critic, bf16)
     head_weight = head_weight.reshape(1, -1)
     hi = head_weight.to(bf16)
     split_weight = torch.cat([hi, (head_weight - hi.float()).to(bf16)])  # [2, H]: hi + lo = w
@@ -403,7 +405,7 @@ def _fast_scorer(critic, observation, dtype, head_weight, head_bias):
         dtype == torch.bfloat16
         and observation.device.type == "cpu"
         and critic.observation_dim + critic.action_dim <= _CONCAT_MAX_WIDTH
-        and _onednn_linear_relu_works()
+        and _onednn_works()
     ):
         return _onednn_scorer(critic, observation, head_weight, head_bias)
     embedding, action_weight, layers = _cast_layers(critic, observation, dtype)

@@ -205,7 +205,7 @@ class PolyakLagUpdate(SoftUpdate):
 
     def step(self) -> None:
         # One foreach lerp over all parameters: SoftUpdate.step looks each one up in a TensorDict and
-        # lerps it alone, 0.33 ms a step at QT-Opt's sizes against 0.05 ms.
+        # lerps it alone, 0.33 ms a step at QT-Opt's sizes against 0.04 ms.
         if not self.initialized:
             super().step()  # raises its "must be initialized" error
         if self._pairs is None:
