@@ -1,8 +1,10 @@
 """Gradient updates per second at paper settings: this project's update against baselines, one run.
 
 An *update* is what the trainer does per gradient step with gpb = 1: one Bellman update (sample 256
-transitions from the data buffer, CEM 64/6/2 over theta1 for a*, re-score with theta1 and theta2,
-write to the training buffer) plus one gradient step on the 256x256 critic and one target update.
+transitions from the data buffer, CEM 64/6/2 over theta1 for a*, re-score with theta1 and theta2)
+plus one gradient step on the 256x256 critic over that batch and one target update. (The paper's
+training buffer holds exactly one batch, so the trainer trains on the batch itself:
+``BellmanUpdater.holds_one_batch``; ``profile_update.py --through-buffer`` times the round trip.)
 
 Compared in the same process, on the same data:
 - ``project``: the library's update with ``precision.cem=auto`` (bf16 scoring where supported: on an
@@ -97,8 +99,9 @@ def project_update(obs_dim: int, act_dim: int, precision: str, agent: str = "qto
     loss, updater, optimizer, training, bellman = update_parts(obs_dim, act_dim, precision, agent)
 
     def step():
-        bellman.update()
-        out = loss(training.sample())
+        # as the trainer: the paper's one-batch training buffer is skipped (BellmanUpdater.holds_one_batch)
+        latest = bellman.update(push=not bellman.holds_one_batch)
+        out = loss(latest if bellman.holds_one_batch else training.sample())
         optimizer.zero_grad(set_to_none=True)
         out["loss_value"].backward()
         torch.nn.utils.clip_grad_norm_(loss.parameters(), 10.0)  # the trainer's default optim.max_grad_norm

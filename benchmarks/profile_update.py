@@ -2,12 +2,13 @@
 
 The phases are the trainer's, in its order: sample the data buffer, compute the Bellman targets (the CEM
 over theta1, the fp32 re-score by theta1 and theta2), write the training buffer, sample it, the loss,
-backward, gradient clipping, Adam, the Polyak / lag update. Unlike ``bench_update.py`` this runs one
+backward, gradient clipping, Adam, the Polyak / lag update (the training-buffer write and sample only
+with ``--through-buffer``: the trainer skips them for the paper's one-batch buffer). Unlike ``bench_update.py`` this runs one
 variant per process, as the trainer does, so allocation effects show as they would in a run:
 compare with ``--system-malloc``.
 
 Usage: python benchmarks/profile_update.py [--updates N] [--env reacher|halfcheetah] [--system-malloc]
-       [--precision auto|fp32|bf16] [--threads T]
+       [--precision auto|fp32|bf16] [--threads T] [--through-buffer]
 """
 from __future__ import annotations
 
@@ -33,6 +34,11 @@ def main() -> None:
     parser.add_argument("--precision", default="auto", choices=["auto", "fp32", "bf16"])
     parser.add_argument("--system-malloc", action="store_true", help="leave glibc's allocator thresholds alone")
     parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument(
+        "--through-buffer", action="store_true",
+        help="write each Bellman batch to the training buffer and sample it back, as before session 4 "
+        "(the trainer skips that round trip for the paper's one-batch buffer)",
+    )
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -48,12 +54,15 @@ def main() -> None:
         phases[name] = phases.get(name, 0.0) + time.perf_counter() - start
         return out
 
+    through = args.through_buffer or not bellman.holds_one_batch
+
     def update():
         batch = timed("sample data buffer", bellman.sample)
         batch.set("target_value", timed("Bellman targets (CEM + re-score)", lambda: loss.compute_target(batch)))
-        timed("write training buffer", lambda: training.extend(batch))
-        sample = timed("sample training buffer", training.sample)
-        out = timed("loss", lambda: loss(sample))
+        if through:
+            timed("write training buffer", lambda: training.extend(batch))
+            batch = timed("sample training buffer", training.sample)
+        out = timed("loss", lambda: loss(batch))
         timed("zero_grad", lambda: optimizer.zero_grad(set_to_none=True))
         timed("backward", out["loss_value"].backward)
         timed("clip_grad_norm", lambda: torch.nn.utils.clip_grad_norm_(loss.parameters(), 10.0))

@@ -8,12 +8,19 @@ critics live in the loss module, so a Ray actor (distributed mode) only needs th
 Importance weights (the paper, section 3.1): with only the data buffer prioritized, the weights of
 the data-buffer sampling travel with the transition (``priority_weight``) to the loss; when the
 training buffer is prioritized, its own sampling supplies them and the data-buffer ones are dropped.
+
+The paper's training buffer is one Bellman batch large and sampled uniformly without replacement, so
+each of its samples is the latest Bellman batch in a new order. ``holds_one_batch`` says when that is
+so; the trainer then trains on the batch ``update(push=False)`` returns and skips the buffer's write and
+read (0.6 ms of a 10 ms update at paper settings, ``benchmarks/profile_update.py``). The loss is a mean
+over the batch, so only the order of a floating-point sum differs.
 """
 from __future__ import annotations
 
 import torch
 from tensordict import TensorDictBase
 from torchrl.data import ReplayBuffer
+from torchrl.data.replay_buffers import SamplerWithoutReplacement
 
 from qtopt_torchrl.data.buffers import is_prioritized
 from qtopt_torchrl.data.mixing import MixedReplay
@@ -54,10 +61,23 @@ class BellmanUpdater:
             batch.pop("priority_weight", None)
         return batch
 
+    @property
+    def holds_one_batch(self) -> bool:
+        """Whether every sample of the training buffer is a reordering of the latest Bellman batch: a
+        uniform buffer sampled without replacement, exactly one batch large (the paper's setting)."""
+        buffer = self.training_buffer
+        return (
+            isinstance(getattr(buffer, "sampler", None), SamplerWithoutReplacement)
+            and getattr(buffer.storage, "max_size", None) == self.batch_size
+            and getattr(buffer, "batch_size", None) == self.batch_size
+        )
+
     @torch.no_grad()
-    def update(self) -> TensorDictBase:
-        """One Bellman update: sample, compute targets, push to the training buffer."""
+    def update(self, push: bool = True) -> TensorDictBase:
+        """One Bellman update: sample, compute targets, push to the training buffer (unless ``push``
+        is false: see ``holds_one_batch``). Returns the updated batch."""
         batch = self.sample()
         batch.set(self.loss.tensor_keys.target_value, self.loss.compute_target(batch))
-        self.training_buffer.extend(batch)
+        if push:
+            self.training_buffer.extend(batch)
         return batch

@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
+from tensordict import TensorDictBase
 from tqdm import tqdm
 
 from qtopt_torchrl import __version__
@@ -269,9 +270,9 @@ class Trainer:
         cfg = self.cfg.training
         losses, q_means, target_means = [], [], []
         for _ in range(cfg.updates_per_rollout * self.num_envs // cfg.gpb):
-            self._bellman_update()
+            latest = self._bellman_update()
             for _ in range(cfg.gpb):
-                batch = self.training_buffer.sample()
+                batch = latest if latest is not None else self.training_buffer.sample()
                 out = self.loss(batch)
                 loss = out["loss_value"]
                 if not torch.isfinite(loss):
@@ -311,9 +312,13 @@ class Trainer:
         self.data.extend(select_transitions(rollout).to(self.device))
         return rollout.numel()
 
-    def _bellman_update(self) -> None:
-        """Put one Bellman-updated batch into the training buffer."""
+    def _bellman_update(self) -> TensorDictBase | None:
+        """Put one Bellman-updated batch into the training buffer; or, where that buffer would only hand
+        the batch back reordered (``BellmanUpdater.holds_one_batch``), return the batch to train on."""
+        if self.bellman.holds_one_batch:
+            return self.bellman.update(push=False)
         self.bellman.update()
+        return None
 
     def _set_beta(self, fraction_done: float) -> None:
         """Anneal the importance-sampling exponent of every prioritized buffer."""

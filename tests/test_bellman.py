@@ -58,3 +58,40 @@ def test_training_buffer_equal_to_batch_trains_each_transition_once():
     training = make_training_buffer(8, batch_size=8)
     training.extend(TensorDict({"x": torch.arange(8)}, [8]))
     assert sorted(training.sample()["x"].tolist()) == list(range(8))
+
+
+def _updater(training_size, batch=32, per=None):
+    loss = QTOptLoss(MLPCritic(3, 2, [16]), -torch.ones(2), torch.ones(2), gamma=0.9)
+    PolyakLagUpdate(loss, tau=0.5, lag=10)
+    data = make_data_buffer(1000, batch_size=batch)
+    data.extend(_transitions(200))
+    return BellmanUpdater(loss, data, make_training_buffer(training_size, batch, per=per), batch)
+
+
+def test_a_one_batch_training_buffer_is_skipped_without_changing_the_gradient_step():
+    from qtopt_torchrl.data import PERConfig
+
+    assert _updater(32).holds_one_batch
+    assert not _updater(64).holds_one_batch  # a larger buffer mixes older batches in
+    assert not _updater(32, per=PERConfig()).holds_one_batch  # its sampling sets the weights
+
+    bellman = _updater(32)
+    latest = bellman.update(push=False)
+    assert len(bellman.training_buffer) == 0
+    # What the trainer would otherwise have trained on: the same batch, written and sampled back.
+    bellman.training_buffer.extend(latest.clone())
+    sampled = bellman.training_buffer.sample()
+    assert not torch.equal(sampled["data_index"], latest["data_index"])  # reordered...
+    assert torch.equal(sampled["data_index"].sort().values, latest["data_index"].sort().values)  # ...not changed
+
+    grads = []
+    for batch in (latest, sampled):
+        bellman.loss.zero_grad(set_to_none=True)
+        out = bellman.loss(batch)
+        out["loss_value"].backward()
+        grads.append((out["loss_value"].detach(), [p.grad.clone() for p in bellman.loss.parameters() if p.grad is not None]))
+    (loss_a, grads_a), (loss_b, grads_b) = grads
+    torch.testing.assert_close(loss_a, loss_b, rtol=1e-6, atol=1e-7)
+    assert len(grads_a) == 5  # the online critic: state layer (weight, bias), action layer, head (weight, bias)
+    for a, b in zip(grads_a, grads_b):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-7)

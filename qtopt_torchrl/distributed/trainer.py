@@ -269,7 +269,8 @@ class DistributedTrainer(Trainer):
             client.set_beta(beta)
 
     def _bellman_update(self) -> None:
-        """Wait for the oldest queued Bellman update, keeping every updater's queue full."""
+        """Wait for the oldest queued Bellman update, keeping every updater's queue full (the batch
+        reaches the training-buffer actor, and is sampled from there)."""
         self._maybe_publish()
         workers = self._workers["bellman_updaters"]
         while True:

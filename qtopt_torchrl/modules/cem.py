@@ -72,22 +72,26 @@ def cem_maximize(
     """
     centre, half = (high + low) / 2, (high - low) / 2
     action_dim = low.shape[-1]
-    mean = low.new_zeros(batch_size, 1, action_dim)
-    std = low.new_full((batch_size, 1, action_dim), config.init_std)
-    best_score = low.new_full((batch_size,), -float("inf"))
-    best_u = low.new_zeros(batch_size, action_dim)
-    # (addcmul and the explicit std: at these sizes each op is dispatch overhead, and these are fewer)
-    for _ in range(config.num_iterations):
+    # (addcmul, the explicit std, no refit after the last round and no comparison in the first: at these
+    # sizes each op is mostly dispatch overhead, and these are fewer)
+    for it in range(config.num_iterations):
         noise = torch.randn(batch_size, config.num_samples, action_dim, device=low.device, dtype=low.dtype)
-        u = torch.addcmul(mean, std, noise).clamp_(-1.0, 1.0)  # [B, S, A], in box units
+        if it == 0:  # the initial Gaussian: mean 0 (the box centre), std init_std
+            u = noise.mul_(config.init_std).clamp_(-1.0, 1.0)  # [B, S, A], in box units
+        else:
+            u = torch.addcmul(mean, std, noise).clamp_(-1.0, 1.0)
         scores = score(torch.addcmul(centre, half, u)).float()  # [B, S]
         elite_scores, elite_idx = scores.topk(config.num_elites, dim=-1)  # [B, E], best first
         elites = u.gather(1, elite_idx.unsqueeze(-1).expand(-1, -1, action_dim))  # [B, E, A]
-        improved = elite_scores[:, 0] > best_score
-        best_u = torch.where(improved.unsqueeze(-1), elites[:, 0], best_u)
-        best_score = torch.where(improved, elite_scores[:, 0], best_score)
-        mean = elites.mean(dim=1, keepdim=True)
-        std = (elites - mean).square_().mean(dim=1, keepdim=True).sqrt_().clamp_min_(config.std_floor)
+        if it == 0:
+            best_u, best_score = elites[:, 0], elite_scores[:, 0]
+        else:
+            improved = elite_scores[:, 0] > best_score
+            best_u = torch.where(improved.unsqueeze(-1), elites[:, 0], best_u)
+            best_score = torch.where(improved, elite_scores[:, 0], best_score)
+        if it + 1 < config.num_iterations:
+            mean = elites.mean(dim=1, keepdim=True)
+            std = (elites - mean).square_().mean(dim=1, keepdim=True).sqrt_().clamp_min_(config.std_floor)
     return torch.addcmul(centre, half, best_u), best_score
 
 

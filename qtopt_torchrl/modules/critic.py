@@ -304,7 +304,7 @@ def _stage(name):
 
 @functools.cache
 def _onednn_works() -> bool:
-    """Whether oneDNN's fused linear + bias + ReLU and linear + bias + add (``torch.ops.mkldnn._linear_pointwise``
+    """Whether oneDNN's fused linear + bias + ReLU and linear + bias - other (``torch.ops.mkldnn._linear_pointwise``
     and its ``binary`` overload) run in bf16 here."""
     try:
         # Fixed inputs: a probe that drew from the global RNG would shift the CEM's samples of the
@@ -314,9 +314,9 @@ def _onednn_works() -> bool:
         other = torch.linspace(-2, 2, 12).reshape(4, 3)
         linear, args = torch.ops.mkldnn._linear_pointwise, (x.bfloat16(), w.bfloat16(), b.bfloat16())
         fused = linear(*args, "relu", [], "")
-        added = linear.binary(args[0], other.bfloat16(), *args[1:], "add")
+        subtracted = linear.binary(args[0], other.bfloat16(), *args[1:], "sub")
         close = functools.partial(torch.allclose, atol=0.1, rtol=0.05)
-        return close(fused.float(), torch.relu(F.linear(x, w, b))) and close(added.float(), F.linear(x, w, b) + other)
+        return close(fused.float(), torch.relu(F.linear(x, w, b))) and close(subtracted.float(), F.linear(x, w, b) - other)
     except (RuntimeError, AttributeError):
         return False
 
@@ -375,6 +375,7 @@ def _onednn_scorer(critic, observation, head_weight, head_bias):
     split_weight = torch.cat([hi, (head_weight - hi.float()).to(bf16)])  # [2, H]: hi + lo = w
     no_bias = split_weight.new_zeros(2)
     states = observation.to(bf16).unsqueeze(1)  # [B, 1, obs]
+    offsets: dict[int, torch.Tensor] = {}  # [B, S, 2] per sample count: (c_s, 0), the hi and lo columns' offsets
 
     def score(actions):
         batch, samples = actions.shape[:2]
@@ -383,10 +384,14 @@ def _onednn_scorer(critic, observation, head_weight, head_bias):
         for weight, bias in layers:
             x = linear(x, weight, bias, "relu", [], "")
         reference = F.linear(x.view(batch, samples, -1)[:, 0].float(), head_weight).to(bf16)  # [B, 1]
-        offset = torch.cat([-reference, torch.zeros_like(reference)], 1)  # [B, 2]
-        offset = offset.unsqueeze(1).expand(-1, samples, -1).reshape(batch * samples, 2)
-        centred = linear.binary(x, offset, split_weight, no_bias, "add").view(batch, samples, 2).float()
-        return centred.sum(-1) + (reference.float() + head_bias)
+        if samples not in offsets:
+            offsets[samples] = x.new_zeros(batch, samples, 2)
+        offset = offsets[samples]
+        offset[:, :, 0] = reference  # (the lo column's offset stays 0)
+        centred = linear.binary(x, offset.view(batch * samples, 2), split_weight, no_bias, "sub")
+        centred = centred.view(batch, samples, 2)
+        # (two strided columns added: a third of the time of a conversion and a sum over the last dim)
+        return (centred[..., 0].float() + centred[..., 1]).add_(reference.float() + head_bias)
 
     return score
 
