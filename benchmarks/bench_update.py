@@ -173,8 +173,8 @@ def scorer_path(path: str):
     device runs, and the CPU default until session 3) or ``generic+compile`` (that, with
     ``precision.compile``)."""
     width = critic_module._CONCAT_MAX_WIDTH
-    critic_module._CONCAT_MAX_WIDTH = width if path == "onednn" else 0  # 0: no input is narrow enough
-    compile_scoring(path == "generic+compile")
+    critic_module._CONCAT_MAX_WIDTH = width if path.startswith("onednn") else 0  # 0: no input is narrow enough
+    compile_scoring(path.endswith("+compile"))
     try:
         yield
     finally:
@@ -232,6 +232,7 @@ def main() -> None:
         r = compare(
             {
                 "project": (project_update(obs_dim, act_dim, "auto"), "onednn"),
+                "project+compile": (project_update(obs_dim, act_dim, "auto"), "onednn+compile"),
                 "generic": (project_update(obs_dim, act_dim, "auto"), "generic"),
                 "generic+compile": (project_update(obs_dim, act_dim, "auto"), "generic+compile"),
                 "fp32": (project_update(obs_dim, act_dim, "fp32"), "onednn"),
@@ -240,7 +241,7 @@ def main() -> None:
             args.seconds,
         )
         print(
-            f"{env} (obs {obs_dim}, act {act_dim}): project {r['project']:.1f} updates/s; generic bf16 scorer "
+            f"{env} (obs {obs_dim}, act {act_dim}): project {r['project']:.1f} updates/s, with precision.compile {r['project+compile']:.1f}; generic bf16 scorer "
             f"{r['generic']:.1f}, with precision.compile {r['generic+compile']:.1f}; fp32 {r['fp32']:.1f}; "
             f"per-state loop {r['per_state']:.2f}"
         )

@@ -1,7 +1,9 @@
 import os
+import random
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -13,4 +15,8 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 @pytest.fixture(autouse=True)
 def _seed():
+    # (numpy too: TorchRL's prioritized sampler draws from np.random, and a statistical PER test failed
+    # about one run in twenty on whatever state earlier tests had left)
+    random.seed(0)
+    np.random.seed(0)
     torch.manual_seed(0)

@@ -87,16 +87,31 @@ def test_bf16_moves_the_cem_choice_less_than_its_own_sampling_noise(name):
 
 
 @needs_bf16
-def test_bf16_targets_agree_with_fp32_targets():
+@pytest.mark.parametrize("compiled", [False, True], ids=["eager", "compiled"])
+def test_bf16_targets_agree_with_fp32_targets(compiled):
     """The loss's targets: the chosen action is re-scored in fp32 by both target critics, so bf16
-    only enters through a*; y agrees within TOL * gamma * spread on >= 98% of transitions."""
+    only enters through a*; y agrees within TOL * gamma * spread on >= 98% of transitions. With
+    ``precision.compile`` the CEM and theta1's re-score are one compiled graph (``compiled_target_cem``),
+    which draws the eager CEM's random numbers."""
+    from qtopt_torchrl.modules import cem as cem_module
+
     critic = _critic("mlp")
-    targets, batch = {}, _transitions()
+    targets, batch, rng_after = {}, _transitions(), {}
     for precision in ("fp32", "bf16"):
         loss = QTOptLoss(critic, LOW, HIGH, gamma=0.9, cem=CEMConfig(), precision=precision)
         PolyakLagUpdate(loss, tau=0.005, lag=100)  # theta1 = theta2 = theta at construction
         torch.manual_seed(7)
-        targets[precision] = loss.compute_target(batch)
+        try:
+            compile_scoring(compiled and precision == "bf16")
+            targets[precision] = loss.compute_target(batch)
+        finally:
+            compile_scoring(False)
+        rng_after[precision] = torch.get_rng_state()
+    if compiled:
+        if cem_module._COMPILED_CEM.get("failed"):
+            pytest.skip("torch.compile is unavailable here (no C++ compiler?)")
+        assert "fn" in cem_module._COMPILED_CEM  # the targets came from the compiled graph
+        assert torch.equal(rng_after["fp32"], rng_after["bf16"])  # as many draws as the eager CEM's
     with torch.no_grad():
         q = critic.scorer(batch["next", "observation"])(torch.rand(STATES, 64, ACT) * 2 - 1)
     spread = q.max(1).values - q.min(1).values
@@ -205,22 +220,41 @@ def test_bf16_scores_keep_their_resolution_when_q_is_large():
     assert share_within_tol(exact.bfloat16().float()) < 0.9  # rounding Q itself fails this guard
 
 
-def test_bellman_targets_reuse_freed_memory():
-    """With ``keep_freed_memory`` (the trainer calls it), a CEM iteration's activations come from memory
-    freed before, not from fresh pages (measured without it: about 3,700 page faults per target batch)."""
-    import resource
-
-    from qtopt_torchrl.allocator import keep_freed_memory
-
-    if not keep_freed_memory():
-        pytest.skip("not glibc: its allocator is left alone")
-    loss = QTOptLoss(MLPCritic(OBS, ACT, [256, 256]), LOW, HIGH, cem=CEMConfig(), precision="auto")
-    PolyakLagUpdate(loss, tau=0.005, lag=100)
-    batch = _transitions()[:256]
-    for _ in range(3):
-        loss.compute_target(batch)
+_FAULTS_SCRIPT = """
+import resource, torch
+from qtopt_torchrl.allocator import keep_freed_memory
+if not keep_freed_memory():
+    print("no-glibc"); raise SystemExit
+from qtopt_torchrl.modules import CEMConfig, MLPCritic
+from qtopt_torchrl.objectives import PolyakLagUpdate, QTOptLoss
+from tensordict import TensorDict
+loss = QTOptLoss(MLPCritic(9, 2, [256, 256]), -torch.ones(2), torch.ones(2), cem=CEMConfig(), precision="auto")
+PolyakLagUpdate(loss, tau=0.005, lag=100)
+batch = TensorDict({"next": {"observation": torch.randn(256, 9), "reward": torch.randn(256, 1),
+                             "terminated": torch.zeros(256, 1, dtype=torch.bool)}}, [256])
+for _ in range(3):
+    loss.compute_target(batch)
+windows = []
+for _ in range(3):
     before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-    for _ in range(10):
+    for _ in range(5):
         loss.compute_target(batch)
-    faults = (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) / 10
+    windows.append((resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) / 5)
+print(min(windows))
+"""
+
+
+def test_bellman_targets_reuse_freed_memory():
+    """With ``keep_freed_memory`` (the trainer calls it first), a CEM iteration's activations come from
+    memory freed before, not from fresh pages (measured without it: 3,700 to 8,100 page faults per target
+    batch, in every window). Measured in a fresh process, as a run is (what earlier tests left in this
+    one's heap varies), in three windows of 5 batches: the best one, since an unrelated burst of faults
+    (about 400 per batch, one window in ten) hits one window, not all of them."""
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-c", _FAULTS_SCRIPT], capture_output=True, text=True, check=True).stdout
+    if "no-glibc" in out:
+        pytest.skip("not glibc: its allocator is left alone")
+    faults = float(out.split()[-1])
     assert faults < 200, f"{faults:.0f} page faults per Bellman target batch"

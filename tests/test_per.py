@@ -58,7 +58,7 @@ def test_updated_priorities_change_later_sampling_and_new_items_get_max_priority
     before = (buffer.sample()["index"] == 3).float().mean()
     buffer.update_priority(torch.tensor([3]), torch.tensor([1000.0]))
     after = (buffer.sample()["index"] == 3).float().mean()
-    assert before < 0.15 and after > 0.6  # sqrt(1000) / (sqrt(1000) + 19) = 0.62
+    assert before < 0.15 and after > 0.55  # sqrt(1000) / (sqrt(1000) + 19) = 0.62, +- 0.015 over 1000 draws
     buffer.extend(TensorDict({"x": torch.tensor([99])}, [1]))  # enters at the max priority
     share = (buffer.sample()["index"] == N).float().mean()
     assert 0.2 < share < 0.45  # two items of priority 1000 among 21: ~0.31 each

@@ -58,6 +58,7 @@ def cem_maximize(
     high: torch.Tensor,
     batch_size: int,
     config: CEMConfig,
+    noise: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Maximise ``score`` over the box ``[low, high]`` for ``batch_size`` independent states.
 
@@ -66,6 +67,9 @@ def cem_maximize(
         low, high: action bounds ``[A]``.
         batch_size: number of states B.
         config: CEM hyper-parameters.
+        noise: the standard-normal draws of every round ``[num_iterations, B, S, A]``; drawn round by
+            round when ``None``. (``compiled_target_cem`` draws them eagerly: Inductor's own CPU random
+            numbers take 9x as long.)
 
     Returns:
         ``(best_action [B, A], best_score [B])``: the best candidate scored in any iteration.
@@ -75,11 +79,14 @@ def cem_maximize(
     # (addcmul, the explicit std, no refit after the last round and no comparison in the first: at these
     # sizes each op is mostly dispatch overhead, and these are fewer)
     for it in range(config.num_iterations):
-        noise = torch.randn(batch_size, config.num_samples, action_dim, device=low.device, dtype=low.dtype)
-        if it == 0:  # the initial Gaussian: mean 0 (the box centre), std init_std
-            u = noise.mul_(config.init_std).clamp_(-1.0, 1.0)  # [B, S, A], in box units
+        if noise is None:
+            draws = torch.randn(batch_size, config.num_samples, action_dim, device=low.device, dtype=low.dtype)
         else:
-            u = torch.addcmul(mean, std, noise).clamp_(-1.0, 1.0)
+            draws = noise[it]
+        if it == 0:  # the initial Gaussian: mean 0 (the box centre), std init_std
+            u = (draws * config.init_std).clamp_(-1.0, 1.0)  # [B, S, A], in box units
+        else:
+            u = torch.addcmul(mean, std, draws).clamp_(-1.0, 1.0)
         scores = score(torch.addcmul(centre, half, u)).float()  # [B, S]
         elite_scores, elite_idx = scores.topk(config.num_elites, dim=-1)  # [B, E], best first
         elites = u.gather(1, elite_idx.unsqueeze(-1).expand(-1, -1, action_dim))  # [B, E, A]
@@ -120,6 +127,55 @@ def _cpu_has_bf16() -> bool:
     except OSError:
         return False
     return "amx_bf16" in flags or "avx512_bf16" in flags
+
+
+_COMPILED_CEM: dict = {}  # "fn": the compiled CEM, "failed": compilation failed in this process
+
+
+def compiled_target_cem(
+    network: nn.Module, observation: torch.Tensor, dtype: torch.dtype | None, low: torch.Tensor,
+    high: torch.Tensor, config: CEMConfig,
+) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """The CEM's best actions ``[B, A]`` for the Bellman targets and their fp32 values under ``network``
+    ``[B]``, from one compiled graph; or ``None`` where
+    it does not apply: it needs ``precision.compile`` on, and a critic the oneDNN bf16 scorer serves
+    (a scalar ReLU ``MLPCritic`` with a plain linear head, bf16 on an AMX / AVX512-BF16 CPU).
+
+    ``torch.compile`` fuses the CEM's sampling, elite refits and the scorer's input and head arithmetic
+    between the three oneDNN calls of each round (opaque custom ops). At paper settings this takes a
+    Bellman target from 6.0 to 5.0 ms (``benchmarks/bench_update.py``). It compiles once per batch
+    shape (about 6 s); the random draws stay eager, so the samples are those of the eager CEM.
+    """
+    from qtopt_torchrl.modules import critic as critic_module
+
+    if (
+        not critic_module._COMPILE["enabled"]
+        or _COMPILED_CEM.get("failed")
+        or dtype != torch.bfloat16
+        or observation.device.type != "cpu"
+        or type(network) is not critic_module.MLPCritic
+        or type(network.head) is not nn.Linear
+        or network.observation_dim + network.action_dim > critic_module._CONCAT_MAX_WIDTH
+        or not critic_module._onednn_works()
+    ):
+        return None
+    if "fn" not in _COMPILED_CEM:
+        def target_cem(network, observation, low, high, config, noise):
+            score = critic_module._onednn_scorer(network, observation, network.head.weight, network.head.bias)
+            action = cem_maximize(score, low, high, observation.shape[0], config, noise)[0]
+            return action, network(observation, action).squeeze(-1)
+
+        _COMPILED_CEM["fn"] = torch.compile(target_cem, fullgraph=True, dynamic=False)
+    shape = (config.num_iterations, observation.shape[0], config.num_samples, low.shape[-1])
+    noise = torch.randn(shape, device=low.device, dtype=low.dtype)
+    try:
+        return _COMPILED_CEM["fn"](network, observation, low, high, config, noise)
+    except Exception as err:  # no C++ compiler, an unsupported torch: stay correct, say it once
+        import warnings
+
+        warnings.warn(f"precision.compile: compiling the target CEM failed ({type(err).__name__}); it runs eagerly")
+        _COMPILED_CEM["failed"] = True
+        return None
 
 
 def critic_scorer(critic: nn.Module, observation: torch.Tensor, dtype: torch.dtype | None) -> Scorer:

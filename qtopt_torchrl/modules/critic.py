@@ -14,7 +14,8 @@ weights once per call (autocast would cast them at every layer of every iteratio
 the head rounds only ``Q`` minus a per-state reference to bf16, since rounding Q itself would leave 3
 significant digits, coarser than the differences between candidate actions once Q is large (steps 0.25
 apart at Q = 50). Elsewhere (fp32, CUDA) the state half is broadcast into the first layer and the head
-runs in fp32; ``compile_scoring`` fuses that path's element-wise stages with ``torch.compile``.
+runs in fp32. ``compile_scoring`` (``precision.compile``) compiles the targets' CEM over the oneDNN
+scorer, and the generic scorer's element-wise stages.
 """
 from __future__ import annotations
 
@@ -248,10 +249,14 @@ _COMPILE = {"enabled": False}
 
 
 def compile_scoring(enabled: bool = True) -> None:
-    """Fuse the element-wise stages of the generic CEM scorer with ``torch.compile`` (process-wide switch,
-    ``precision.compile``). The first layer (a 2-6 wide action matmul, the broadcast state half and the
-    ReLU) becomes one pass, and the fp32 head a fused reduction. The bf16 oneDNN scorer has no element-wise
-    stage left to fuse and ignores it. It needs a C++ compiler and compiles once per batch shape.
+    """``torch.compile`` the CEM where it pays (process-wide switch, ``precision.compile``; it needs a C++
+    compiler and compiles once per batch shape):
+
+    - with the bf16 oneDNN scorer, the Bellman targets' CEM and theta1's re-score become one graph
+      (``cem.compiled_target_cem``): the element-wise work between the oneDNN calls is fused;
+    - on the generic scorer (fp32, CUDA, wide inputs), its element-wise stages are: the first layer (a
+      2-6 wide action matmul, the broadcast state half and the ReLU) becomes one pass, and the fp32 head
+      a fused reduction.
     """
     _COMPILE["enabled"] = bool(enabled)
 
@@ -321,6 +326,30 @@ def _onednn_works() -> bool:
         return False
 
 
+@torch.library.custom_op("qtopt_torchrl::onednn_linear_relu", mutates_args=())
+def _traced_linear_relu(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+    """``mkldnn._linear_pointwise`` with ReLU, as an opaque op for ``torch.compile``: Inductor's own lowering
+    of it wants the weight to be a graph constant, which a trained critic's is not."""
+    return torch.ops.mkldnn._linear_pointwise(x, weight, bias, "relu", [], "")
+
+
+@_traced_linear_relu.register_fake
+def _(x, weight, bias):
+    return x.new_empty((x.shape[0], weight.shape[0]))
+
+
+@torch.library.custom_op("qtopt_torchrl::onednn_linear_sub", mutates_args=())
+def _traced_linear_sub(x: torch.Tensor, other: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+    """``x W^T + b - other`` (``mkldnn._linear_pointwise.binary``), opaque to ``torch.compile`` (no fake
+    implementation of its own)."""
+    return torch.ops.mkldnn._linear_pointwise.binary(x, other, weight, bias, "sub")
+
+
+@_traced_linear_sub.register_fake
+def _(x, other, weight, bias):
+    return x.new_empty((x.shape[0], weight.shape[0]))
+
+
 def _linear_relu(x, weight, bias):
     """``relu(x W^T + b)`` for 2-d ``x``; one oneDNN call (AMX) on CPU in bf16, a plain pair otherwise."""
     if x.dtype == torch.bfloat16 and x.device.type == "cpu" and _onednn_works():
@@ -364,9 +393,16 @@ def _onednn_scorer(critic, observation, head_weight, head_bias):
       into ``hi + lo`` bf16 halves (two output columns), so the weights are as exact as fp32's. The
       error is then about 2^-9 of a state's spread, where an fp32 head over bf16 features has none, at
       half the cost: the fp32 head reads a 2x larger copy of the features.
+
+    Inside ``torch.compile`` (``cem.compiled_target_cem``) the oneDNN calls go through opaque custom ops.
     """
     bf16 = torch.bfloat16
-    linear = torch.ops.mkldnn._linear_pointwise
+    if torch.compiler.is_compiling():  # (inside ``compiled_target_cem``)
+        linear_relu, linear_sub = _traced_linear_relu, _traced_linear_sub
+    else:
+        pointwise = torch.ops.mkldnn._linear_pointwise
+        linear_relu = functools.partial(pointwise, attr="relu", scalars=[], algorithm="")
+        linear_sub = functools.partial(pointwise.binary, attr="sub")
     first_weight = torch.cat([critic.state_layer.weight, critic.action_layer.weight], 1).to(bf16)
     first_bias = critic.state_layer.bias.to(bf16)
     layers = _torso_layers(critic, bf16)
@@ -380,15 +416,15 @@ def _onednn_scorer(critic, observation, head_weight, head_bias):
     def score(actions):
         batch, samples = actions.shape[:2]
         x = torch.cat([states.expand(-1, samples, -1), actions.to(bf16)], -1).view(batch * samples, -1)
-        x = linear(x, first_weight, first_bias, "relu", [], "")
+        x = linear_relu(x, first_weight, first_bias)
         for weight, bias in layers:
-            x = linear(x, weight, bias, "relu", [], "")
+            x = linear_relu(x, weight, bias)
         reference = F.linear(x.view(batch, samples, -1)[:, 0].float(), head_weight).to(bf16)  # [B, 1]
         if samples not in offsets:
             offsets[samples] = x.new_zeros(batch, samples, 2)
         offset = offsets[samples]
         offset[:, :, 0] = reference  # (the lo column's offset stays 0)
-        centred = linear.binary(x, offset.view(batch * samples, 2), split_weight, no_bias, "sub")
+        centred = linear_sub(x, offset.view(batch * samples, 2), split_weight, no_bias)
         centred = centred.view(batch, samples, 2)
         # (two strided columns added: a third of the time of a conversion and a sum over the last dim)
         return (centred[..., 0].float() + centred[..., 1]).add_(reference.float() + head_bias)

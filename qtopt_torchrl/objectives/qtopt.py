@@ -29,7 +29,7 @@ from torchrl.modules import NoisyLinear
 from torchrl.objectives import LossModule, SoftUpdate
 
 from qtopt_torchrl.modules.critic import network_of
-from qtopt_torchrl.modules.cem import CEMConfig, cem_maximize, critic_scorer, scoring_dtype
+from qtopt_torchrl.modules.cem import CEMConfig, cem_maximize, compiled_target_cem, critic_scorer, scoring_dtype
 from qtopt_torchrl.objectives.functional import huber_element, mse_element, pal_element, pal_lambda
 
 LOSS_FUNCTIONS = ("huber", "mse", "pal")
@@ -154,9 +154,13 @@ class QTOptLoss(LossModule):
             self.value_network
         ):
             dtype = scoring_dtype(self.precision, next_obs.device)
-            scorer = critic_scorer(network, next_obs, dtype)
-            a_star, _ = cem_maximize(scorer, self.action_low, self.action_high, next_obs.shape[0], self.cem)
-            q1 = network(next_obs, a_star).squeeze(-1)  # fp32 re-score of the chosen action
+            compiled = compiled_target_cem(network, next_obs, dtype, self.action_low, self.action_high, self.cem)
+            if compiled is not None:
+                a_star, q1 = compiled
+            else:  # (precision.compile off, or a critic it does not cover)
+                scorer = critic_scorer(network, next_obs, dtype)
+                a_star, _ = cem_maximize(scorer, self.action_low, self.action_high, next_obs.shape[0], self.cem)
+                q1 = network(next_obs, a_star).squeeze(-1)  # fp32 re-score of the chosen action
         with set_exploration_type(ExplorationType.RANDOM), self.lagged_value_network_params.to_module(
             self.value_network
         ):
