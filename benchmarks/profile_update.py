@@ -8,7 +8,7 @@ variant per process, as the trainer does, so allocation effects show as they wou
 compare with ``--system-malloc``.
 
 Usage: python benchmarks/profile_update.py [--updates N] [--env reacher|halfcheetah] [--system-malloc]
-       [--precision auto|fp32|bf16] [--threads T] [--through-buffer]
+       [--precision auto|fp32|bf16] [--threads T] [--through-buffer] [--compile]
 """
 from __future__ import annotations
 
@@ -25,6 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_update import SIZES, update_parts  # noqa: E402
 
 from qtopt_torchrl.allocator import keep_freed_memory  # noqa: E402
+from qtopt_torchrl.modules import compile_scoring  # noqa: E402
 
 
 def main() -> None:
@@ -34,6 +35,7 @@ def main() -> None:
     parser.add_argument("--precision", default="auto", choices=["auto", "fp32", "bf16"])
     parser.add_argument("--system-malloc", action="store_true", help="leave glibc's allocator thresholds alone")
     parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--compile", action="store_true", help="precision.compile (compiled_target_cem)")
     parser.add_argument(
         "--through-buffer", action="store_true",
         help="write each Bellman batch to the training buffer and sample it back, as before session 4 "
@@ -43,6 +45,7 @@ def main() -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     kept = False if args.system_malloc else keep_freed_memory()
+    compile_scoring(args.compile)
     torch.manual_seed(0)
     loss, updater, optimizer, training, bellman = update_parts(*SIZES[args.env], args.precision)
 
@@ -75,7 +78,10 @@ def main() -> None:
     for _ in range(args.updates):
         update()
     total = sum(phases.values())
-    print(f"# {args.env}, precision {args.precision}, {torch.get_num_threads()} threads, freed memory kept: {kept}")
+    print(
+        f"# {args.env}, precision {args.precision}, compile {args.compile}, {torch.get_num_threads()} threads, "
+        f"freed memory kept: {kept}, training buffer {'written and sampled' if through else 'skipped (one batch)'}"
+    )
     for name, seconds in phases.items():
         print(f"{name:34s} {seconds / args.updates * 1e3:6.2f} ms  {seconds / total:5.1%}")
     print(f"{'total':34s} {total / args.updates * 1e3:6.2f} ms  -> {args.updates / total:.1f} updates/s")

@@ -17,7 +17,7 @@ import torch
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
-from qtopt_torchrl.modules.critic import network_of
+from qtopt_torchrl.modules.critic import MLPCritic, compiling_enabled, network_of, onednn_scorer, onednn_scores
 
 Scorer = Callable[[torch.Tensor], torch.Tensor]  # actions [B, S, A] -> scores [B, S]
 
@@ -137,32 +137,27 @@ def compiled_target_cem(
     high: torch.Tensor, config: CEMConfig,
 ) -> tuple[torch.Tensor, torch.Tensor] | None:
     """The CEM's best actions ``[B, A]`` for the Bellman targets and their fp32 values under ``network``
-    ``[B]``, from one compiled graph; or ``None`` where
-    it does not apply: it needs ``precision.compile`` on, and a critic the oneDNN bf16 scorer serves
-    (a scalar ReLU ``MLPCritic`` with a plain linear head, bf16 on an AMX / AVX512-BF16 CPU).
+    ``[B]``, from one compiled graph. ``None`` where it does not apply: it needs ``precision.compile`` on
+    and a critic the oneDNN bf16 scorer serves (a scalar ReLU ``MLPCritic`` with a plain linear head, bf16
+    on an AMX / AVX512-BF16 CPU).
 
     ``torch.compile`` fuses the CEM's sampling, elite refits and the scorer's input and head arithmetic
-    between the three oneDNN calls of each round (opaque custom ops). At paper settings this takes a
-    Bellman target from 6.0 to 5.0 ms (``benchmarks/bench_update.py``). It compiles once per batch
+    between the three oneDNN calls of each round (opaque custom ops), and theta1's fp32 re-score. At
+    paper settings that is 1.5% (Reacher sizes) to 6% (HalfCheetah) more updates/s (``bench_update.py``,
+    session 4). It compiles once per batch
     shape (about 6 s); the random draws stay eager, so the samples are those of the eager CEM.
     """
-    from qtopt_torchrl.modules import critic as critic_module
-
     if (
-        not critic_module._COMPILE["enabled"]
+        not compiling_enabled()
         or _COMPILED_CEM.get("failed")
-        or dtype != torch.bfloat16
-        or observation.device.type != "cpu"
-        or type(network) is not critic_module.MLPCritic
+        or type(network) is not MLPCritic
         or type(network.head) is not nn.Linear
-        or network.observation_dim + network.action_dim > critic_module._CONCAT_MAX_WIDTH
-        or not critic_module._onednn_works()
+        or not onednn_scores(network, observation, dtype)
     ):
         return None
     if "fn" not in _COMPILED_CEM:
         def target_cem(network, observation, low, high, config, noise):
-            score = critic_module._onednn_scorer(network, observation, network.head.weight, network.head.bias)
-            action = cem_maximize(score, low, high, observation.shape[0], config, noise)[0]
+            action = cem_maximize(onednn_scorer(network, observation), low, high, observation.shape[0], config, noise)[0]
             return action, network(observation, action).squeeze(-1)
 
         _COMPILED_CEM["fn"] = torch.compile(target_cem, fullgraph=True, dynamic=False)

@@ -380,6 +380,28 @@ def _cast_layers(critic, observation, dtype):
 _CONCAT_MAX_WIDTH = 128
 
 
+def onednn_scores(critic, observation: torch.Tensor, dtype: torch.dtype | None) -> bool:
+    """Whether ``critic``'s CEM scoring of ``observation`` in ``dtype`` runs on ``_onednn_scorer``: bf16 on
+    a CPU whose oneDNN runs the fused calls, inputs ``[s, a]`` at most ``_CONCAT_MAX_WIDTH`` wide."""
+    return (
+        dtype == torch.bfloat16
+        and observation.device.type == "cpu"
+        and critic.observation_dim + critic.action_dim <= _CONCAT_MAX_WIDTH
+        and _onednn_works()
+    )
+
+
+def compiling_enabled() -> bool:
+    """Whether ``precision.compile`` is on in this process (``compile_scoring``)."""
+    return _COMPILE["enabled"]
+
+
+def onednn_scorer(critic: MLPCritic, observation: torch.Tensor) -> Callable[[torch.Tensor], torch.Tensor]:
+    """The bf16 oneDNN scorer of a scalar critic (where ``onednn_scores``): what ``compiled_target_cem``
+    compiles."""
+    return _onednn_scorer(critic, observation, critic.head.weight, critic.head.bias)
+
+
 def _onednn_scorer(critic, observation, head_weight, head_bias):
     """The bf16 CEM scorer on CPU: three oneDNN calls per CEM iteration and no element-wise pass over
     the ``[B * S, H]`` activations.
@@ -442,12 +464,7 @@ def _fast_scorer(critic, observation, dtype, head_weight, head_bias):
     on CPU it is several times slower than the out-of-place one.
     """
     dtype = dtype or torch.float32
-    if (
-        dtype == torch.bfloat16
-        and observation.device.type == "cpu"
-        and critic.observation_dim + critic.action_dim <= _CONCAT_MAX_WIDTH
-        and _onednn_works()
-    ):
+    if onednn_scores(critic, observation, dtype):
         return _onednn_scorer(critic, observation, head_weight, head_bias)
     embedding, action_weight, layers = _cast_layers(critic, observation, dtype)
     first, head = _stage("first"), _stage("head")
