@@ -144,8 +144,8 @@ def compiled_target_cem(
     ``torch.compile`` fuses the CEM's sampling, elite refits and the scorer's input and head arithmetic
     between the three oneDNN calls of each round (opaque custom ops), and theta1's fp32 re-score. At
     paper settings that is 1.5% (Reacher sizes) to 6% (HalfCheetah) more updates/s (``bench_update.py``,
-    session 4). It compiles once per batch
-    shape (about 6 s); the random draws stay eager, so the samples are those of the eager CEM.
+    session 4). It compiles once per batch shape (about 6 s); the random draws stay eager, so the samples
+    are those of the eager CEM.
     """
     if (
         not compiling_enabled()
