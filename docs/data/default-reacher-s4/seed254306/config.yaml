@@ -1,7 +1,7 @@
 experiment_name: null
 variant_name: vanilla
 frames_scale: 1.0
-seed: 369070
+seed: 254306
 total_frames: 300000
 batch_size: 256
 gamma: 0.9
@@ -35,7 +35,7 @@ eval:
   episodes: 10
   final_episodes: 100
 checkpoint:
-  interval_frames: 25000
+  interval_frames: 50000
 logging:
   tensorboard: true
   progress: true
