@@ -88,15 +88,17 @@ def test_bf16_moves_the_cem_choice_less_than_its_own_sampling_noise(name):
 
 @needs_bf16
 @pytest.mark.parametrize("compiled", [False, True], ids=["eager", "compiled"])
-def test_bf16_targets_agree_with_fp32_targets(compiled):
+def test_bf16_targets_agree_with_fp32_targets(compiled, monkeypatch):
     """The loss's targets: the chosen action is re-scored in fp32 by both target critics, so bf16
     only enters through a*; y agrees within TOL * gamma * spread on >= 98% of transitions. With
     ``precision.compile`` the CEM and theta1's re-score are one compiled graph (``compiled_target_cem``),
     which draws the eager CEM's random numbers."""
     from qtopt_torchrl.modules import cem as cem_module
+    from qtopt_torchrl.modules import critic as critic_module
 
+    monkeypatch.setattr(cem_module, "_COMPILED_CEM", {})  # what gets compiled below is this test's doing
     critic = _critic("mlp")
-    targets, batch, rng_after = {}, _transitions(), {}
+    targets, batch, rng_after, compile_held = {}, _transitions(), {}, False
     for precision in ("fp32", "bf16"):
         loss = QTOptLoss(critic, LOW, HIGH, gamma=0.9, cem=CEMConfig(), precision=precision)
         PolyakLagUpdate(loss, tau=0.005, lag=100)  # theta1 = theta2 = theta at construction
@@ -104,13 +106,16 @@ def test_bf16_targets_agree_with_fp32_targets(compiled):
         try:
             compile_scoring(compiled and precision == "bf16")
             targets[precision] = loss.compute_target(batch)
+            if precision == "bf16":
+                compile_held = critic_module.compiling_enabled()  # (a failed compile switches it off)
         finally:
             compile_scoring(False)
         rng_after[precision] = torch.get_rng_state()
     if compiled:
-        if cem_module._COMPILED_CEM.get("failed"):
+        if not compile_held:  # compiling failed and the targets were computed eagerly
             pytest.skip("torch.compile is unavailable here (no C++ compiler?)")
-        assert "fn" in cem_module._COMPILED_CEM  # the targets came from the compiled graph
+        # Built by this test's call, which then returned without failing: the targets are the graph's.
+        assert "fn" in cem_module._COMPILED_CEM
         assert torch.equal(rng_after["fp32"], rng_after["bf16"])  # as many draws as the eager CEM's
     with torch.no_grad():
         q = critic.scorer(batch["next", "observation"])(torch.rand(STATES, 64, ACT) * 2 - 1)

@@ -17,7 +17,14 @@ import torch
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
-from qtopt_torchrl.modules.critic import MLPCritic, compiling_enabled, network_of, onednn_scorer, onednn_scores
+from qtopt_torchrl.modules.critic import (
+    MLPCritic,
+    compile_failed,
+    compiling_enabled,
+    network_of,
+    onednn_scorer,
+    onednn_scores,
+)
 
 Scorer = Callable[[torch.Tensor], torch.Tensor]  # actions [B, S, A] -> scores [B, S]
 
@@ -129,7 +136,7 @@ def _cpu_has_bf16() -> bool:
     return "amx_bf16" in flags or "avx512_bf16" in flags
 
 
-_COMPILED_CEM: dict = {}  # "fn": the compiled CEM, "failed": compilation failed in this process
+_COMPILED_CEM: dict = {}  # "fn": the compiled CEM, built at its first use
 
 
 def compiled_target_cem(
@@ -149,7 +156,6 @@ def compiled_target_cem(
     """
     if (
         not compiling_enabled()
-        or _COMPILED_CEM.get("failed")
         or type(network) is not MLPCritic
         or type(network.head) is not nn.Linear
         or not onednn_scores(network, observation, dtype)
@@ -166,10 +172,7 @@ def compiled_target_cem(
     try:
         return _COMPILED_CEM["fn"](network, observation, low, high, config, noise)
     except Exception as err:  # no C++ compiler, an unsupported torch: stay correct, say it once
-        import warnings
-
-        warnings.warn(f"precision.compile: compiling the target CEM failed ({type(err).__name__}); it runs eagerly")
-        _COMPILED_CEM["failed"] = True
+        compile_failed("the target CEM", err)
         return None
 
 

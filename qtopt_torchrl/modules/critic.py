@@ -298,13 +298,19 @@ def _stage(name):
         try:
             return compiled(*args)
         except Exception as err:  # no C++ compiler, unsupported backend: stay correct, say it once
-            import warnings
-
-            warnings.warn(f"precision.compile: torch.compile failed ({type(err).__name__}); scoring eagerly")
-            _COMPILE["enabled"] = False
+            compile_failed("the CEM scorer's stages", err)
             return eager(*args)
 
     return run
+
+
+def compile_failed(what: str, err: Exception) -> None:
+    """A ``torch.compile`` failure (no C++ compiler, an unsupported backend): say so once and switch
+    ``precision.compile`` off for the rest of the process, so every compiled path runs eagerly."""
+    import warnings
+
+    warnings.warn(f"precision.compile: compiling {what} failed ({type(err).__name__}); it runs eagerly")
+    _COMPILE["enabled"] = False
 
 
 @functools.cache
