@@ -8,7 +8,9 @@ training buffer holds exactly one batch, so the trainer trains on the batch itse
 
 Compared in the same process, on the same data:
 - ``project``: the library's update with ``precision.cem=auto`` (bf16 scoring where supported: on an
-  AMX / AVX512-BF16 CPU, the oneDNN scorer);
+  AMX CPU, the fused AMX kernel), and ``project+compile`` with ``precision.compile``;
+- ``onednn``: the same with ``precision.fused=false``, the scorer of three oneDNN calls per pass (the
+  default until session 5; where the kernel cannot run, on AVX512-BF16 CPUs without AMX, the default);
 - ``generic``: the same with the generic bf16 scorer (broadcast state half, fp32 head), and
   ``generic+compile`` with its element-wise stages compiled (``precision.compile``);
 - ``fp32``: the same code with ``precision.cem=fp32``;
@@ -38,6 +40,7 @@ from qtopt_torchrl.bellman import BellmanUpdater  # noqa: E402
 from qtopt_torchrl.data import make_data_buffer, make_training_buffer  # noqa: E402
 from qtopt_torchrl.modules import CEMConfig, IQNCritic, MLPCritic, QRCritic, compile_scoring, scoring_dtype  # noqa: E402
 from qtopt_torchrl.modules import critic as critic_module  # noqa: E402
+from qtopt_torchrl.modules.fused import fused_scoring  # noqa: E402
 from qtopt_torchrl.objectives import PolyakLagUpdate, QTOptLoss, QuantileQTOptLoss, make_optimizer  # noqa: E402
 from tensordict import TensorDict  # noqa: E402
 
@@ -168,17 +171,20 @@ def per_state_update(obs_dim: int, act_dim: int):
 
 @contextlib.contextmanager
 def scorer_path(path: str):
-    """Which bf16 CEM scorer the project's update uses: ``onednn`` (the default on AMX / AVX512-BF16
-    CPUs), ``generic`` (the state half broadcast into the first layer, an fp32 head: what every other
-    device runs, and the CPU default until session 3) or ``generic+compile`` (that, with
-    ``precision.compile``)."""
+    """Which bf16 CEM scorer the project's update uses: ``fused`` (the default on AMX CPUs: the fused AMX
+    kernel, ``modules/fused.py``), ``onednn`` (three oneDNN calls per scoring pass: the default on AMX /
+    AVX512-BF16 CPUs until session 5, and where the kernel cannot run), ``generic`` (the state half
+    broadcast into the first layer, an fp32 head: what every other device runs, and the CPU default until
+    session 3); ``+compile`` adds ``precision.compile``."""
     width = critic_module._CONCAT_MAX_WIDTH
-    critic_module._CONCAT_MAX_WIDTH = width if path.startswith("onednn") else 0  # 0: no input is narrow enough
+    critic_module._CONCAT_MAX_WIDTH = 0 if path.startswith("generic") else width  # 0: no input is narrow enough
+    fused_scoring(path.startswith("fused"))
     compile_scoring(path.endswith("+compile"))
     try:
         yield
     finally:
         critic_module._CONCAT_MAX_WIDTH = width
+        fused_scoring(True)
         compile_scoring(False)
 
 
@@ -231,25 +237,26 @@ def main() -> None:
         obs_dim, act_dim = SIZES[env]
         r = compare(
             {
-                "project": (project_update(obs_dim, act_dim, "auto"), "onednn"),
-                "project+compile": (project_update(obs_dim, act_dim, "auto"), "onednn+compile"),
+                "project": (project_update(obs_dim, act_dim, "auto"), "fused"),
+                "project+compile": (project_update(obs_dim, act_dim, "auto"), "fused+compile"),
+                "onednn": (project_update(obs_dim, act_dim, "auto"), "onednn"),
                 "generic": (project_update(obs_dim, act_dim, "auto"), "generic"),
                 "generic+compile": (project_update(obs_dim, act_dim, "auto"), "generic+compile"),
-                "fp32": (project_update(obs_dim, act_dim, "fp32"), "onednn"),
-                "per_state": (per_state_update(obs_dim, act_dim), "onednn"),
+                "fp32": (project_update(obs_dim, act_dim, "fp32"), "fused"),
+                "per_state": (per_state_update(obs_dim, act_dim), "fused"),
             },
             args.seconds,
         )
         print(
-            f"{env} (obs {obs_dim}, act {act_dim}): project {r['project']:.1f} updates/s, with precision.compile {r['project+compile']:.1f}; generic bf16 scorer "
-            f"{r['generic']:.1f}, with precision.compile {r['generic+compile']:.1f}; fp32 {r['fp32']:.1f}; "
-            f"per-state loop {r['per_state']:.2f}"
+            f"{env} (obs {obs_dim}, act {act_dim}): project {r['project']:.1f} updates/s, with precision.compile "
+            f"{r['project+compile']:.1f}; oneDNN scorer {r['onednn']:.1f}; generic bf16 scorer {r['generic']:.1f}, "
+            f"with precision.compile {r['generic+compile']:.1f}; fp32 {r['fp32']:.1f}; per-state loop {r['per_state']:.2f}"
         )
         if env == "reacher" or last is None:
             last = (r["project"], r["fp32"], r["per_state"])
     if args.agents:
         agents = ["qtopt", *args.agents.split(",")]
-        r = compare({agent: (project_update(9, 2, "auto", agent), "onednn") for agent in agents}, args.seconds)
+        r = compare({agent: (project_update(9, 2, "auto", agent), "fused") for agent in agents}, args.seconds)
         for agent in agents[1:]:
             print(f"{agent}: {r[agent]:.1f} updates/s, {r['qtopt'] / r[agent]:.2f}x the cost of qtopt ({r['qtopt']:.1f} updates/s)")
     project, fp32, per_state = last

@@ -37,7 +37,8 @@ collector:                  # acting: the CEM policy over a batch of envs steppe
 
 precision:
   cem: auto                 # dtype CEM scores candidates in: auto (bf16 on AMX/AVX512-BF16 CPUs and CUDA), fp32, bf16
-  compile: false            # torch.compile the targets' CEM (bf16 oneDNN path) or the generic scorer's element-wise stages (a C++ compiler, ~6 s)
+  fused: true               # bf16 on AMX CPUs: score CEM candidates with the fused AMX kernel (built with the system C compiler at first use, ~1 s, cached); false: oneDNN's calls
+  compile: false            # torch.compile the targets' CEM (bf16 CPU path) or the generic scorer's element-wise stages (a C++ compiler, ~6 s)
 
 target:                     # QT-Opt's lagged targets: theta1 = Polyak(theta), theta2 = lagged copy of theta1
   tau: 0.005                # Polyak step of theta1 (QT-Opt: 1e-4 over millions of steps; see README)

@@ -61,8 +61,9 @@ def validate(cfg: DictConfig) -> None:
         if cfg.collector.num_envs > 1 and OmegaConf.select(cfg, "distributed.name", default="none") != "none":
             raise ConfigError("collector.num_envs > 1 is for the single-process loop: with distributed=ray "
                               "scale out with distributed.collectors")
-    if not isinstance(cfg.precision.get("compile", False), bool):
-        raise ConfigError(f"precision.compile={cfg.precision.compile!r} must be true or false")
+    for key, default in (("compile", False), ("fused", True)):
+        if not isinstance(cfg.precision.get(key, default), bool):
+            raise ConfigError(f"precision.{key}={cfg.precision[key]!r} must be true or false")
     if cfg.cem.num_elites > cfg.cem.num_samples:
         raise ConfigError(
             f"cem.num_elites ({cfg.cem.num_elites}) must be <= cem.num_samples ({cfg.cem.num_samples})"

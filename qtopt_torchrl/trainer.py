@@ -45,7 +45,7 @@ from qtopt_torchrl.data.mixing import MixedReplay, OnlineFraction
 from qtopt_torchrl.envs import check_env_id, env_dims, make_batched_env, make_env
 from qtopt_torchrl.errors import ConfigError
 from qtopt_torchrl.evaluation import EvalResult, evaluate, evaluate_episodes, make_eval_env, summarize
-from qtopt_torchrl.modules import CEMConfig, compile_scoring, make_actor, make_critic, make_exploration_policy, resolve_device
+from qtopt_torchrl.modules import CEMConfig, compile_scoring, fused_scoring, make_actor, make_critic, make_exploration_policy, resolve_device
 from qtopt_torchrl.objectives import make_loss, make_optimizer, make_target_updater
 
 logging.getLogger("torchrl").setLevel(logging.WARNING)  # it logs every storage allocation at INFO
@@ -124,6 +124,7 @@ class Trainer:
         cem = CEMConfig(**cfg.cem)
         critic = make_critic(cfg.agent, observation_dim, action_dim, cfg.exploration).to(self.device)
         compile_scoring(cfg.precision.get("compile", False))
+        fused_scoring(cfg.precision.get("fused", True))
         self.actor = make_actor(critic, self.env.action_spec, cem, cfg.precision.cem).to(self.device)
         self.policy = make_exploration_policy(self.actor, self.env.action_spec, cfg.exploration).to(self.device)
 

@@ -62,6 +62,7 @@ def test_every_env_option_builds_its_env():
         ("training.gpb=3", "training.updates_per_rollout"),
         ("precision.cem=fp16", "precision.cem"),
         ("precision.compile=maybe", "precision.compile"),
+        ("precision.fused=yes", "precision.fused"),
         ("agent.hidden_sizes=[256,0]", "agent.hidden_sizes"),
         ("agent=q2f_opt agent.embedding_layer=middle", "agent.embedding_layer"),
         ("agent=q2f_opt agent.embedding_layer=first agent.hidden_sizes=[64]", "agent.embedding_layer"),

@@ -1,4 +1,5 @@
-"""Guards of the fast CEM path (bf16 scoring, oneDNN fused layers, torch.compile) against fp32.
+"""Guards of the fast CEM path (bf16 scoring: the fused AMX kernel, oneDNN's fused layers; torch.compile)
+against fp32. The guards that matter run on both CPU bf16 scorers (``cpu_scorer``).
 
 On the same candidates, bf16 scores pick the fp32 argmax (or one within ``TOL`` of the Q spread) on at
 least 98% of states. Over a whole CEM run the two paths part ways: where two candidates are within
@@ -13,6 +14,7 @@ from torch.nn import functional as F
 
 from qtopt_torchrl.modules import CEMConfig, IQNCritic, MLPCritic, QRCritic, cem_maximize
 from qtopt_torchrl.modules.cem import scoring_dtype
+from qtopt_torchrl.modules import fused, fused_scoring
 from qtopt_torchrl.modules.critic import compile_scoring
 from qtopt_torchrl.objectives import PolyakLagUpdate, QTOptLoss
 
@@ -23,6 +25,19 @@ LOW, HIGH = -torch.ones(ACT), torch.ones(ACT)
 needs_bf16 = pytest.mark.skipif(
     scoring_dtype("auto", torch.device("cpu")) is None, reason="this CPU has no native bf16 (AMX / AVX512-BF16)"
 )
+
+
+
+@pytest.fixture(params=["fused", "onednn"])
+def cpu_scorer(request):
+    """The bf16 CPU scorer under test: the fused AMX kernel (the default where it runs) or oneDNN's calls
+    (``precision.fused=false``, and the default on AVX512-BF16 CPUs without AMX)."""
+    if request.param == "fused" and fused._library() is None:
+        pytest.skip("the fused AMX kernel does not run here")
+    fused_scoring(request.param == "fused")
+    yield request.param
+    fused_scoring(True)
+
 
 CRITICS = {
     "mlp": lambda: MLPCritic(OBS, ACT, [256, 256]),
@@ -60,7 +75,7 @@ def _value_gaps(critic, dtype, seed_a=100, seed_b=100):
 
 @needs_bf16
 @pytest.mark.parametrize("name", list(CRITICS))
-def test_bf16_picks_the_fp32_best_candidate_on_98_percent_of_states(name):
+def test_bf16_picks_the_fp32_best_candidate_on_98_percent_of_states(name, cpu_scorer):
     """Scoring the same 64 candidates per state, the bf16 argmax is the fp32 argmax, or within TOL of
     the state's Q spread of it (measured: 99.9-100% within TOL, 97-99% the very same candidate)."""
     critic = _critic(name)
@@ -88,7 +103,7 @@ def test_bf16_moves_the_cem_choice_less_than_its_own_sampling_noise(name):
 
 @needs_bf16
 @pytest.mark.parametrize("compiled", [False, True], ids=["eager", "compiled"])
-def test_bf16_targets_agree_with_fp32_targets(compiled, monkeypatch):
+def test_bf16_targets_agree_with_fp32_targets(compiled, cpu_scorer, monkeypatch):
     """The loss's targets: the chosen action is re-scored in fp32 by both target critics, so bf16
     only enters through a*; y agrees within TOL * gamma * spread on >= 98% of transitions. With
     ``precision.compile`` the CEM and theta1's re-score are one compiled graph (``compiled_target_cem``),
@@ -152,9 +167,10 @@ def _plain_bf16_scores(critic, obs, actions, head_weight, head_bias):
 
 
 @needs_bf16
-def test_fused_bf16_scorer_matches_the_plain_bf16_pass():
-    """The oneDNN scorer (fused layers over ``[s, a]``, the head's offset and hi + lo weights) is about as
-    close to fp32 as the plain bf16 layers with an fp32 head are (mean error within 1.1x)."""
+def test_cpu_bf16_scorer_is_as_close_to_fp32_as_the_plain_bf16_pass(cpu_scorer):
+    """The CPU scorer (the kernel; oneDNN's fused layers over ``[s, a]`` with the head's offset and hi + lo
+    weights) is about as close to fp32 as the plain bf16 layers with an fp32 head are (mean error within
+    1.1x)."""
     critic = _critic("mlp")
     obs, actions = torch.randn(32, OBS), torch.rand(32, 16, ACT) * 2 - 1
     with torch.no_grad():
@@ -204,10 +220,10 @@ def test_scoring_leaves_the_global_rng_alone():
 
 
 @needs_bf16
-def test_bf16_scores_keep_their_resolution_when_q_is_large():
+def test_bf16_scores_keep_their_resolution_when_q_is_large(cpu_scorer):
     """At Q ~ 1000 bf16 steps are 4 apart, 40% of a state's spread of ~10: a head that rounds Q itself
-    often picks the wrong candidate, the scorer (which rounds only Q minus a per-state reference) still
-    picks the fp32 best within TOL of the spread on >= 98% of states."""
+    often picks the wrong candidate, the scorers (the kernel's head is fp32; oneDNN's rounds only Q minus
+    a per-state reference) still pick the fp32 best within TOL of the spread on >= 98% of states."""
     critic = _critic("mlp")
     with torch.no_grad():
         critic.head.bias.fill_(1000.0)
@@ -230,7 +246,8 @@ import resource, torch
 from qtopt_torchrl.allocator import keep_freed_memory
 if not keep_freed_memory():
     print("no-glibc"); raise SystemExit
-from qtopt_torchrl.modules import CEMConfig, MLPCritic
+from qtopt_torchrl.modules import CEMConfig, MLPCritic, fused_scoring
+fused_scoring(False)  # oneDNN's layer-at-a-time calls: 8 MB of activations per layer (the kernel keeps none)
 from qtopt_torchrl.objectives import PolyakLagUpdate, QTOptLoss
 from tensordict import TensorDict
 loss = QTOptLoss(MLPCritic(9, 2, [256, 256]), -torch.ones(2), torch.ones(2), cem=CEMConfig(), precision="auto")
@@ -250,8 +267,8 @@ print(min(windows))
 
 
 def test_bellman_targets_reuse_freed_memory():
-    """With ``keep_freed_memory`` (the trainer calls it first), a CEM iteration's activations come from
-    memory freed before, not from fresh pages (measured without it: 3,700 to 8,100 page faults per target
+    """With ``keep_freed_memory`` (the trainer calls it first), a CEM iteration's activations (oneDNN's
+    scorer, the generic one) come from memory freed before, not from fresh pages (measured without it: 3,700 to 8,100 page faults per target
     batch, in every window). Measured in a fresh process, as a run is (what earlier tests left in this
     one's heap varies), in three windows of 5 batches: the best one, since an unrelated burst of faults
     (about 400 per batch, one window in ten) hits one window, not all of them."""

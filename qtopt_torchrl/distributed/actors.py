@@ -73,6 +73,7 @@ def _worker_setup(cfg, seed: int) -> None:
     seed_everything(seed)
     if hasattr(modules, "compile_scoring"):  # precision.compile, where this version has it
         modules.compile_scoring(bool(cfg.precision.get("compile", False)))
+    modules.fused_scoring(bool(cfg.precision.get("fused", True)))
 
 
 class CollectorWorker:

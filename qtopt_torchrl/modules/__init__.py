@@ -9,6 +9,7 @@ from torchrl.modules import EGreedyModule
 from qtopt_torchrl.envs import action_bounds
 from qtopt_torchrl.modules.cem import CEMActor, CEMConfig, cem_maximize, critic_scorer, scoring_dtype
 from qtopt_torchrl.modules.critic import IQNCritic, MLPCritic, QRCritic, compile_scoring, critic_module, network_of
+from qtopt_torchrl.modules.fused import fused_scoring
 
 __all__ = [
     "CEMActor",
@@ -18,6 +19,7 @@ __all__ = [
     "QRCritic",
     "cem_maximize",
     "compile_scoring",
+    "fused_scoring",
     "critic_scorer",
     "critic_module",
     "make_critic",

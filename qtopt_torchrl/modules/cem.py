@@ -21,8 +21,9 @@ from qtopt_torchrl.modules.critic import (
     MLPCritic,
     compile_failed,
     compiling_enabled,
+    cpu_bf16_scorer,
+    fused_critic,
     network_of,
-    onednn_scorer,
     onednn_scores,
 )
 
@@ -80,7 +81,18 @@ def cem_maximize(
 
     Returns:
         ``(best_action [B, A], best_score [B])``: the best candidate scored in any iteration.
+
+    A scorer with a ``maximize`` method (the fused AMX kernel's, ``modules.fused.FusedScorer``) runs this
+    whole loop itself, one state per thread, from the same draws (one ``randn`` of all rounds, which
+    advances the generator as the round-by-round draws do).
     """
+    maximize = getattr(score, "maximize", None)
+    if maximize is not None:
+        if noise is None:
+            noise = torch.randn(
+                config.num_iterations, batch_size, config.num_samples, low.shape[-1], device=low.device, dtype=low.dtype
+            )
+        return maximize(low, high, config.num_elites, config.init_std, config.std_floor, noise)
     centre, half = (high + low) / 2, (high - low) / 2
     action_dim = low.shape[-1]
     # (addcmul, the explicit std, no refit after the last round and no comparison in the first: at these
@@ -162,15 +174,16 @@ def compiled_target_cem(
     ):
         return None
     if "fn" not in _COMPILED_CEM:
-        def target_cem(network, observation, low, high, config, noise):
-            action = cem_maximize(onednn_scorer(network, observation), low, high, observation.shape[0], config, noise)[0]
+        def target_cem(network, observation, low, high, config, noise, fused):
+            scorer = cpu_bf16_scorer(network, observation, fused)
+            action = cem_maximize(scorer, low, high, observation.shape[0], config, noise)[0]
             return action, network(observation, action).squeeze(-1)
 
         _COMPILED_CEM["fn"] = torch.compile(target_cem, fullgraph=True, dynamic=False)
     shape = (config.num_iterations, observation.shape[0], config.num_samples, low.shape[-1])
     noise = torch.randn(shape, device=low.device, dtype=low.dtype)
-    try:
-        return _COMPILED_CEM["fn"](network, observation, low, high, config, noise)
+    try:  # (which scorer is decided here, eagerly: the fused kernel's build is no part of a graph)
+        return _COMPILED_CEM["fn"](network, observation, low, high, config, noise, fused_critic(network))
     except Exception as err:  # no C++ compiler, an unsupported torch: stay correct, say it once
         compile_failed("the target CEM", err)
         return None

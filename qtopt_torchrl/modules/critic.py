@@ -9,7 +9,8 @@ exact, and lets the state half be computed once per state and broadcast over the
 ``embed_state(s)`` returns ``W_s s + b`` and ``value_from_embedding(e, a)`` finishes the pass.
 
 ``scorer(s, dtype)`` is what the CEM calls: a closure that scores ``[B, S, A]`` candidates. It casts the
-weights once per call (autocast would cast them at every layer of every iteration). In bf16 on CPU
+weights once per call (autocast would cast them at every layer of every iteration). In bf16 on an AMX CPU
+it is one fused kernel over all layers (``modules.fused``, ``precision.fused``); otherwise in bf16 on CPU
 (``_onednn_scorer``) every layer, the head included, is one oneDNN call with its bias and ReLU fused;
 the head rounds only ``Q`` minus a per-state reference to bf16, since rounding Q itself would leave 3
 significant digits, coarser than the differences between candidate actions once Q is large (steps 0.25
@@ -27,6 +28,8 @@ from torch import nn
 from tensordict.nn import TensorDictModule
 from torch.nn import functional as F
 from torchrl.modules import NoisyLinear
+
+from qtopt_torchrl.modules.fused import FusedScorer, fused_scores
 
 
 class MLPCritic(nn.Module):
@@ -402,10 +405,28 @@ def compiling_enabled() -> bool:
     return _COMPILE["enabled"]
 
 
-def onednn_scorer(critic: MLPCritic, observation: torch.Tensor) -> Callable[[torch.Tensor], torch.Tensor]:
-    """The bf16 oneDNN scorer of a scalar critic (where ``onednn_scores``): what ``compiled_target_cem``
-    compiles."""
-    return _onednn_scorer(critic, observation, critic.head.weight, critic.head.bias)
+def fused_critic(critic) -> bool:
+    """Whether ``critic``'s bf16 CPU scoring (where ``onednn_scores``) runs on the fused AMX kernel
+    (``modules.fused``) rather than on oneDNN's calls."""
+    widths = [m.out_features for m in critic.torso if isinstance(m, nn.Linear)]
+    return fused_scores(critic.observation_dim + critic.action_dim, [critic.state_layer.out_features, *widths])
+
+
+def cpu_bf16_scorer(critic: MLPCritic, observation: torch.Tensor, fused: bool) -> Callable[[torch.Tensor], torch.Tensor]:
+    """The bf16 CPU scorer of a scalar critic (where ``onednn_scores``): the fused kernel where ``fused``
+    (``fused_critic``), else oneDNN's calls. What ``compiled_target_cem`` compiles."""
+    return _cpu_bf16_scorer(critic, observation, critic.head.weight, critic.head.bias, fused)
+
+
+def _cpu_bf16_scorer(critic, observation, head_weight, head_bias, fused):
+    if not fused:
+        return _onednn_scorer(critic, observation, head_weight, head_bias)
+    layers = [m for m in critic.torso if isinstance(m, nn.Linear)]
+    first = torch.cat([critic.state_layer.weight, critic.action_layer.weight], 1)
+    return FusedScorer(
+        observation, [first, *(m.weight for m in layers)], [critic.state_layer.bias, *(m.bias for m in layers)],
+        head_weight, head_bias,
+    )
 
 
 def _onednn_scorer(critic, observation, head_weight, head_bias):
@@ -471,7 +492,7 @@ def _fast_scorer(critic, observation, dtype, head_weight, head_bias):
     """
     dtype = dtype or torch.float32
     if onednn_scores(critic, observation, dtype):
-        return _onednn_scorer(critic, observation, head_weight, head_bias)
+        return _cpu_bf16_scorer(critic, observation, head_weight, head_bias, fused_critic(critic))
     embedding, action_weight, layers = _cast_layers(critic, observation, dtype)
     first, head = _stage("first"), _stage("head")
 

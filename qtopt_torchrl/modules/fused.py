@@ -1,0 +1,242 @@
+"""The CEM's bf16 scoring pass as one fused AMX kernel (``fused_mlp.c``), on CPUs with AMX-BF16.
+
+oneDNN runs a ReLU MLP a layer at a time: at paper sizes (256 states x 64 candidates, 256x256 critic) each
+layer writes its ``[16384, 256]`` bf16 activations, 8 MB, to memory and the next layer reads them back, so
+a scoring pass is bound by memory traffic as much as by AMX (1.7 ms, session 4). The kernel instead takes
+32 candidates through every layer and the head before it moves on: activations never leave the core's
+L1 / L2. The head is fp32 over the last layer's fp32 outputs, so Q is not rounded to bf16 at all (the oneDNN
+scorer needs a per-state reference for that). What is rounded to bf16 is what the oneDNN scorer rounds:
+the ``[s, a]`` input, the weights and the hidden activations between layers.
+
+The kernel is C with AMX intrinsics, compiled with the system C compiler (``$CC``, else ``cc``) at first use
+and cached under ``$XDG_CACHE_HOME/qtopt_torchrl`` (about a second, once per machine and source version).
+Where the CPU lacks AMX, no compiler is found or the build fails, ``fused_scores`` is false and the CEM
+uses the oneDNN scorer; a failed build or a kernel that disagrees with the fp32 reference on a probe says
+so once. ``precision.fused=false`` (``fused_scoring(False)``) turns it off.
+
+Layouts (the AMX B operand holds pairs of consecutive K entries together, "VNNI"):
+- layer weight ``[N, K]`` -> ``[K_pad / 2, N_pad, 2]`` bf16, K and N zero-padded to multiples of 32 (a
+  padded unit has zero weights and bias, so it outputs ReLU(0) = 0 and changes nothing downstream);
+- layer bias ``[N]`` -> ``[16, N_pad]`` fp32 (the 16 rows of an accumulator tile start from it);
+- head ``[H]`` -> ``[H_pad]`` fp32; the head bias a one-element fp32 tensor.
+"""
+from __future__ import annotations
+
+import ctypes
+import functools
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+import warnings
+from pathlib import Path
+from typing import Callable, Sequence
+
+import torch
+from torch.nn import functional as F
+
+_SOURCE = Path(__file__).with_name("fused_mlp.c")
+_FLAGS = ("-O3", "-shared", "-fPIC", "-fopenmp", "-mavx512f", "-mavx512bw", "-mavx512vl", "-mavx512bf16",
+          "-mamx-tile", "-mamx-bf16")
+_STATE = {"enabled": True}  # precision.fused
+_ALIGN = 32  # tile width in bf16 K entries and in fp32 output columns
+
+
+def fused_scoring(enabled: bool) -> None:
+    """``precision.fused``: score CEM candidates with the fused AMX kernel where it runs (the default), or
+    with the oneDNN calls (``False``). Process-wide, like ``precision.compile``."""
+    _STATE["enabled"] = bool(enabled)
+
+
+def fused_scores(width: int, hidden_sizes: Sequence[int]) -> bool:
+    """Whether a bf16 CPU scoring pass over ``[s, a]`` inputs ``width`` wide through ``hidden_sizes`` runs
+    on the fused kernel: it is on, it built and passed its probe here, and every padded layer fits."""
+    if not _STATE["enabled"]:
+        return False
+    lib = _library()
+    return lib is not None and max(_pad(width), *map(_pad, hidden_sizes)) <= lib.qt_max_width()
+
+
+def _pad(n: int) -> int:
+    return -(-n // _ALIGN) * _ALIGN
+
+
+def _cache_dir() -> Path:
+    root = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(root) / "qtopt_torchrl"
+
+
+def _cpu_has_amx() -> bool:
+    try:
+        with open("/proc/cpuinfo") as f:
+            flags = f.read()
+    except OSError:
+        return False
+    return all(flag in flags for flag in ("amx_tile", "amx_bf16", "avx512_bf16", "avx512bw", "avx512vl"))
+
+
+def _build(compiler: str) -> Path:
+    """The kernel's shared library, compiled once per source, flags and compiler (atomically, so parallel
+    processes may race to build it)."""
+    source = _SOURCE.read_bytes()
+    key = hashlib.sha256(source + " ".join((compiler, *_FLAGS)).encode()).hexdigest()[:16]
+    target = _cache_dir() / f"fused_mlp-{key}.so"
+    if target.exists():
+        return target
+    target.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(suffix=".so", dir=target.parent)
+    os.close(fd)
+    try:
+        command = [compiler, *_FLAGS, str(_SOURCE), "-o", tmp, "-lm"]
+        done = subprocess.run(command, capture_output=True, text=True, timeout=300)
+        if done.returncode != 0:
+            raise RuntimeError(done.stderr.strip().splitlines()[-1] if done.stderr.strip() else f"exit {done.returncode}")
+        os.replace(tmp, target)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return target
+
+
+@functools.cache
+def _library() -> ctypes.CDLL | None:
+    """The loaded kernel, or ``None`` where it cannot run here (said once where it should have)."""
+    compiler = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
+    if not _cpu_has_amx() or compiler is None:
+        return None
+    try:
+        lib = ctypes.CDLL(str(_build(compiler)))
+    except (OSError, RuntimeError, subprocess.SubprocessError) as err:
+        warnings.warn(f"precision.fused: building the fused AMX scorer failed ({err}); the CEM uses oneDNN's calls")
+        return None
+    pointer, i32, i64, f32 = ctypes.c_void_p, ctypes.c_int, ctypes.c_int64, ctypes.c_float
+    lib.qt_score.restype = lib.qt_cem.restype = None
+    lib.qt_score.argtypes = [pointer, pointer, i64, i64, i32, i32, i32] + [pointer] * 6
+    lib.qt_cem.argtypes = [pointer, pointer, i64, i32, i32, i32, f32, f32, pointer, pointer, i32, i32, i32] + [pointer] * 7
+    if lib.qt_request_amx() != 0:  # the kernel refused AMX state (an old kernel, a sandbox)
+        return None
+    if not _probe(lib):
+        warnings.warn("precision.fused: the fused AMX scorer disagrees with fp32 on its probe; the CEM uses oneDNN's calls")
+        return None
+    return lib
+
+
+def _probe(lib) -> bool:
+    """The kernel against an fp32 pass on a small fixed critic (its own generator: the global RNG, and so
+    the runs' samples, stay untouched); padding in every dimension and a partial last block."""
+    g = torch.Generator().manual_seed(0)
+    obs_dim, act_dim, sizes, batch, samples = 5, 3, (40, 24), 7, 5
+    weights = [torch.randn(sizes[0], obs_dim + act_dim, generator=g) / 3, torch.randn(sizes[1], sizes[0], generator=g) / 6]
+    biases = [torch.randn(n, generator=g) * 0.1 for n in sizes]
+    head, head_bias = torch.randn(sizes[1], generator=g) / 5, torch.tensor([0.25])
+    states, actions = torch.randn(batch, obs_dim, generator=g), torch.rand(batch, samples, act_dim, generator=g) * 2 - 1
+    kernel = _kernel_inputs(weights, biases, head, head_bias)
+    got = _run(lib, states, actions, *kernel)
+    x = torch.cat([states.unsqueeze(1).expand(-1, samples, -1), actions], -1)
+    for w, b in zip(weights, biases):
+        x = torch.relu(F.linear(x, w, b))
+    want = x @ head + head_bias
+    return bool(torch.allclose(got, want, atol=0.05, rtol=0.02))
+
+
+def _vnni(weight: torch.Tensor) -> torch.Tensor:
+    """``[N, K]`` fp32 -> ``[K_pad / 2, N_pad, 2]`` bf16, zero-padded."""
+    n, k = weight.shape
+    padded = F.pad(weight.to(torch.bfloat16), (0, _pad(k) - k, 0, _pad(n) - n))  # [N_pad, K_pad]
+    return padded.t().reshape(-1, 2, padded.shape[0]).transpose(1, 2).contiguous()
+
+
+def _kernel_inputs(weights, biases, head, head_bias):
+    """The layers in the kernel's layouts: ``(packed, bias rows, head, head bias)``."""
+    packed = [_vnni(w) for w in weights]
+    rows = [F.pad(b.float(), (0, _pad(b.shape[0]) - b.shape[0])).expand(16, -1).contiguous() for b in biases]
+    head = head.reshape(-1).float()
+    return packed, rows, F.pad(head, (0, _pad(head.shape[0]) - head.shape[0])), head_bias.reshape(1).float()
+
+
+def _arrays(packed, biases):
+    """The layers' widths and pointers as the kernel takes them (ctypes arrays)."""
+    widths = (ctypes.c_int * (len(packed) + 1))(2 * packed[0].shape[0], *(p.shape[1] for p in packed))
+    pointers = (ctypes.c_void_p * len(packed))(*(p.data_ptr() for p in packed))
+    return widths, pointers, (ctypes.c_void_p * len(biases))(*(b.data_ptr() for b in biases))
+
+
+def _run(lib, states, actions, packed, biases, head, head_bias) -> torch.Tensor:
+    """``[B, obs]``, ``[B, S, A]`` fp32 -> ``[B, S]`` scores, by the kernel."""
+    states, actions = states.float().contiguous(), actions.float().contiguous()
+    batch, samples, act_dim = actions.shape
+    scores = torch.empty(batch, samples)
+    lib.qt_score(states.data_ptr(), actions.data_ptr(), batch, samples, states.shape[1], act_dim, len(packed),
+                 *_arrays(packed, biases), head.data_ptr(), head_bias.data_ptr(), scores.data_ptr())
+    return scores
+
+
+def _run_cem(lib, states, noise, low, high, elites, init_std, std_floor, packed, biases, head, head_bias):
+    """The kernel's CEM: ``(best action [B, A], its score [B])`` from the draws ``noise [I, B, S, A]``."""
+    states, noise = states.float().contiguous(), noise.float().contiguous()
+    low, high = low.float().contiguous(), high.float().contiguous()
+    iterations, batch, samples, act_dim = noise.shape
+    action, score = torch.empty(batch, act_dim), torch.empty(batch)
+    lib.qt_cem(states.data_ptr(), noise.data_ptr(), batch, samples, iterations, elites, init_std, std_floor,
+               low.data_ptr(), high.data_ptr(), states.shape[1], act_dim, len(packed), *_arrays(packed, biases),
+               head.data_ptr(), head_bias.data_ptr(), action.data_ptr(), score.data_ptr())
+    return action, score
+
+
+@torch.library.custom_op("qtopt_torchrl::fused_score", mutates_args=())
+def _traced_score(states: torch.Tensor, actions: torch.Tensor, packed: list[torch.Tensor], biases: list[torch.Tensor],
+                  head: torch.Tensor, head_bias: torch.Tensor) -> torch.Tensor:
+    """The kernel's scoring as an opaque op for ``torch.compile`` (``cem.compiled_target_cem``)."""
+    return _run(_library(), states, actions, packed, biases, head, head_bias)
+
+
+@_traced_score.register_fake
+def _(states, actions, packed, biases, head, head_bias):
+    return actions.new_empty(actions.shape[:2])
+
+
+@torch.library.custom_op("qtopt_torchrl::fused_cem", mutates_args=())
+def _traced_cem(states: torch.Tensor, noise: torch.Tensor, low: torch.Tensor, high: torch.Tensor, elites: int,
+                init_std: float, std_floor: float, packed: list[torch.Tensor], biases: list[torch.Tensor],
+                head: torch.Tensor, head_bias: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The kernel's CEM as an opaque op for ``torch.compile``."""
+    return _run_cem(_library(), states, noise, low, high, elites, init_std, std_floor, packed, biases, head, head_bias)
+
+
+@_traced_cem.register_fake
+def _(states, noise, low, high, elites, init_std, std_floor, packed, biases, head, head_bias):
+    return noise.new_empty(noise.shape[1], noise.shape[3]), noise.new_empty(noise.shape[1])
+
+
+class FusedScorer:
+    """The CEM scorer ``actions [B, S, A] -> Q [B, S]`` (fp32) on the kernel, for states ``observation
+    [B, obs]``; ``maximize`` runs the whole CEM in it (``cem.cem_maximize`` hands it over).
+
+    Args:
+        observation: the states.
+        weights, biases: the ReLU MLP's layers, ``[N, K]`` and ``[N]``, the first over ``[s, a]``.
+        head_weight, head_bias: its linear head, ``[H]`` (or ``[1, H]``) and one element.
+    Needs ``fused_scores``.
+    """
+
+    def __init__(self, observation, weights: Sequence[torch.Tensor], biases: Sequence[torch.Tensor],
+                 head_weight: torch.Tensor, head_bias: torch.Tensor):
+        with torch.no_grad():
+            self.kernel = _kernel_inputs(weights, biases, head_weight, head_bias)
+        self.states = observation.detach().float().contiguous()
+        self.traced = torch.compiler.is_compiling()  # (inside compiled_target_cem: the custom ops)
+        self.lib = None if self.traced else _library()
+
+    def __call__(self, actions: torch.Tensor) -> torch.Tensor:
+        if self.traced:
+            return _traced_score(self.states, actions, *self.kernel)
+        return _run(self.lib, self.states, actions, *self.kernel)
+
+    def maximize(self, low: torch.Tensor, high: torch.Tensor, num_elites: int, init_std: float, std_floor: float,
+                 noise: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``cem_maximize`` over the box ``[low, high]`` with the standard-normal draws ``noise [I, B, S, A]``:
+        ``(best action [B, A], its score [B])``."""
+        args = (self.states, noise, low, high, num_elites, init_std, std_floor, *self.kernel)
+        return _traced_cem(*args) if self.traced else _run_cem(self.lib, *args)
+

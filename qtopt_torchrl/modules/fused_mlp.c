@@ -1,0 +1,264 @@
+// The CEM's bf16 scoring pass on AMX CPUs: Q([s, a]) through a ReLU MLP and a linear head, 32 rows at a time,
+// every layer of a block done before the next block starts (see fused.py for why, and for the layouts).
+//
+// Per block of 32 candidate rows: the [s, a] inputs are built in bf16 in a per-thread buffer; each hidden layer
+// is AMX tile products (2 x 2 tiles of 16 x 16 fp32 accumulators, started from the bias) whose ReLU'd bf16
+// output becomes the next layer's input in the other buffer; the last layer's fp32 outputs are ReLU'd and
+// dotted with the fp32 head weight without leaving registers. Activations stay in L1 / L2: oneDNN's
+// layer-at-a-time calls write and re-read 8 MB per layer at paper sizes.
+#include <immintrin.h>
+#include <math.h>
+#include <stdint.h>
+#include <stdlib.h>
+#include <string.h>
+#include <sys/syscall.h>
+#include <unistd.h>
+
+#define ROWS 32         // candidate rows per block: two A tiles of 16 rows
+#define MAX_WIDTH 1024  // widest padded layer (the per-thread buffers live on the stack: 2 x 64 KB)
+
+#define ARCH_REQ_XCOMP_PERM 0x1023
+#define XFEATURE_XTILEDATA 18
+
+typedef struct {
+    uint8_t palette_id, start_row, reserved[14];
+    uint16_t colsb[16];
+    uint8_t rows[16];
+} tile_config;
+
+// Linux hands AMX tile state to a process only on request; 0 on success.
+int qt_request_amx(void) { return (int)syscall(SYS_arch_prctl, ARCH_REQ_XCOMP_PERM, XFEATURE_XTILEDATA); }
+
+int qt_max_width(void) { return MAX_WIDTH; }
+
+static void configure_tiles(void) {  // 8 tiles of 16 rows x 64 bytes
+    tile_config cfg;
+    memset(&cfg, 0, sizeof cfg);
+    cfg.palette_id = 1;
+    for (int t = 0; t < 8; ++t) {
+        cfg.colsb[t] = 64;
+        cfg.rows[t] = 16;
+    }
+    _tile_loadconfig(&cfg);
+}
+
+// One layer over a block: in [ROWS, k] bf16 (k a multiple of 32); packed [k / 2, n, 2] bf16 (VNNI pairs);
+// bias [16, n] fp32 (the bias in every row: tile 0-3 start from it); c [ROWS, 32] fp32 scratch.
+// A hidden layer writes relu(...) as bf16 [ROWS, n] to out; the last one (out == NULL) adds
+// relu(...) * head, 16 lanes per row, to acc [ROWS, 16].
+static void layer(const uint16_t *in, int k, const uint16_t *packed, const float *bias, int n, uint16_t *out,
+                  const float *head, float *acc, float *c) {
+    for (int n0 = 0; n0 < n; n0 += 32) {
+        _tile_loadd(0, bias + n0, n * 4);
+        _tile_loadd(1, bias + n0 + 16, n * 4);
+        _tile_loadd(2, bias + n0, n * 4);
+        _tile_loadd(3, bias + n0 + 16, n * 4);
+        for (int k0 = 0; k0 < k; k0 += 32) {
+            const uint16_t *b = packed + ((int64_t)(k0 / 2) * n + n0) * 2;
+            _tile_loadd(4, in + k0, k * 2);
+            _tile_loadd(5, in + 16 * k + k0, k * 2);
+            _tile_loadd(6, b, n * 4);
+            _tile_loadd(7, b + 32, n * 4);
+            _tile_dpbf16ps(0, 4, 6);
+            _tile_dpbf16ps(1, 4, 7);
+            _tile_dpbf16ps(2, 5, 6);
+            _tile_dpbf16ps(3, 5, 7);
+        }
+        _tile_stored(0, c, 128);
+        _tile_stored(1, c + 16, 128);
+        _tile_stored(2, c + 16 * 32, 128);
+        _tile_stored(3, c + 16 * 32 + 16, 128);
+        if (out) {
+            const __m512i zero = _mm512_setzero_si512();
+            for (int r = 0; r < ROWS; ++r) {
+                __m512i v = (__m512i)_mm512_cvtne2ps_pbh(_mm512_loadu_ps(c + r * 32 + 16), _mm512_loadu_ps(c + r * 32));
+                _mm512_storeu_si512((void *)(out + r * n + n0), _mm512_max_epi16(v, zero));  // ReLU on the bf16 bits
+            }
+        } else {
+            const __m512 zero = _mm512_setzero_ps();
+            const __m512 h0 = _mm512_loadu_ps(head + n0), h1 = _mm512_loadu_ps(head + n0 + 16);
+            for (int r = 0; r < ROWS; ++r) {
+                __m512 a = _mm512_loadu_ps(acc + r * 16);
+                a = _mm512_fmadd_ps(_mm512_max_ps(_mm512_loadu_ps(c + r * 32), zero), h0, a);
+                a = _mm512_fmadd_ps(_mm512_max_ps(_mm512_loadu_ps(c + r * 32 + 16), zero), h1, a);
+                _mm512_storeu_ps(acc + r * 16, a);
+            }
+        }
+    }
+}
+
+// The input layout of a block: which of the 16 lanes of input chunk j hold state values, which action values,
+// and where in the action the chunk's action values start (an expand-load fills the masked lanes from
+// consecutive floats).
+typedef struct {
+    int width, obs_dim, act_dim;
+    __mmask16 state_lanes[MAX_WIDTH / 16], action_lanes[MAX_WIDTH / 16];
+    int action_from[MAX_WIDTH / 16];
+} input_layout;
+
+static void make_layout(input_layout *in, int width, int obs_dim, int act_dim) {
+    in->width = width, in->obs_dim = obs_dim, in->act_dim = act_dim;
+    for (int j = 0; j < width / 16; ++j) {
+        uint32_t s = 0, a = 0;
+        for (int i = 0; i < 16; ++i) {
+            const int col = j * 16 + i;
+            if (col < obs_dim)
+                s |= 1u << i;
+            else if (col < obs_dim + act_dim)
+                a |= 1u << i;
+        }
+        in->state_lanes[j] = (__mmask16)s;
+        in->action_lanes[j] = (__mmask16)a;
+        in->action_from[j] = j * 16 > obs_dim ? j * 16 - obs_dim : 0;
+    }
+}
+
+// Row r of a block's input: [state, action] in bf16, zero-padded to the layout's width.
+static inline void input_row(const input_layout *in, const float *state, const float *action, uint16_t *x) {
+    for (int j = 0; j < in->width / 16; j += 2) {
+        __m512 lo = _mm512_maskz_loadu_ps(in->state_lanes[j], state + j * 16);
+        lo = _mm512_mask_expandloadu_ps(lo, in->action_lanes[j], action + in->action_from[j]);
+        __m512 hi = _mm512_maskz_loadu_ps(in->state_lanes[j + 1], state + j * 16 + 16);
+        hi = _mm512_mask_expandloadu_ps(hi, in->action_lanes[j + 1], action + in->action_from[j + 1]);
+        _mm512_storeu_si512((void *)(x + j * 16), (__m512i)_mm512_cvtne2ps_pbh(hi, lo));
+    }
+}
+
+// The critic, in the layouts of `layer`: widths[0] the padded input width (a multiple of 32, >= obs_dim +
+// act_dim), widths[1..layers] the padded hidden widths (multiples of 32, <= MAX_WIDTH); head [widths[layers]].
+typedef struct {
+    int layers;
+    const int *widths;
+    const uint16_t *const *packed;
+    const float *const *biases;
+    const float *head, *head_bias;
+} mlp;
+
+typedef struct {  // one thread's buffers
+    __attribute__((aligned(64))) uint16_t x[2][ROWS * MAX_WIDTH];
+    __attribute__((aligned(64))) float c[ROWS * 32], acc[ROWS * 16];
+} scratch;
+
+// The scores of the block whose input rows are in t->x[0]: scores[0..valid).
+static void score_block(const mlp *net, scratch *t, int valid, float *scores) {
+    memset(t->acc, 0, sizeof t->acc);
+    for (int l = 0; l < net->layers; ++l)
+        layer(t->x[l & 1], net->widths[l], net->packed[l], net->biases[l], net->widths[l + 1],
+              l + 1 < net->layers ? t->x[(l + 1) & 1] : NULL, net->head, t->acc, t->c);
+    for (int r = 0; r < valid; ++r) scores[r] = _mm512_reduce_add_ps(_mm512_loadu_ps(t->acc + r * 16)) + net->head_bias[0];
+}
+
+// scores[b * samples + s] = Q(states[b], actions[b, s]) for all B x S candidates. Threads: OpenMP's (the
+// process's, torch's: libgomp is loaded once).
+void qt_score(const float *states, const float *actions, int64_t batch, int64_t samples, int obs_dim, int act_dim,
+              int layers, const int *widths, const uint16_t *const *packed, const float *const *biases,
+              const float *head, const float *head_bias, float *scores) {
+    const mlp net = {layers, widths, packed, biases, head, head_bias};
+    const int64_t rows = batch * samples, blocks = (rows + ROWS - 1) / ROWS;
+    input_layout in;
+    make_layout(&in, widths[0], obs_dim, act_dim);
+#pragma omp parallel
+    {
+        scratch t;
+        configure_tiles();
+#pragma omp for schedule(static)
+        for (int64_t block = 0; block < blocks; ++block) {
+            const int64_t first = block * ROWS;
+            const int valid = rows - first < ROWS ? (int)(rows - first) : ROWS;
+            int64_t b = first / samples, s = first % samples;
+            for (int r = 0; r < ROWS; ++r) {
+                uint16_t *x = t.x[0] + r * in.width;
+                if (r >= valid) {
+                    memset(x, 0, (size_t)in.width * 2);
+                    continue;
+                }
+                input_row(&in, states + b * obs_dim, actions + (first + r) * act_dim, x);
+                if (++s == samples) s = 0, ++b;
+            }
+            score_block(&net, &t, valid, scores + first);
+        }
+        _tile_release();
+    }
+}
+
+static inline float clampf(float v) { return v < -1.0f ? -1.0f : (v > 1.0f ? 1.0f : v); }
+
+// The whole CEM of cem.cem_maximize for every state, one state at a time on one thread: draw (from the given
+// standard normals), clip to the box, score, keep the elites (best first; of equal scores the earlier
+// candidate), refit, for `iterations` rounds; the best candidate of any round is the answer. Candidates live
+// in box units u (u = 0 the box centre, +-1 its faces), as there.
+// noise: [iterations, batch, samples, act_dim]; low, high: [act_dim]; best_action: [batch, act_dim];
+// best_score: [batch].
+void qt_cem(const float *states, const float *noise, int64_t batch, int samples, int iterations, int elites,
+            float init_std, float std_floor, const float *low, const float *high, int obs_dim, int act_dim,
+            int layers, const int *widths, const uint16_t *const *packed, const float *const *biases,
+            const float *head, const float *head_bias, float *best_action, float *best_score) {
+    const mlp net = {layers, widths, packed, biases, head, head_bias};
+    const int blocks = (samples + ROWS - 1) / ROWS;
+    input_layout in;
+    make_layout(&in, widths[0], obs_dim, act_dim);
+#pragma omp parallel
+    {
+        scratch t;
+        float *u = malloc(sizeof(float) * ((size_t)samples * act_dim * 2 + (size_t)blocks * ROWS + act_dim * 5));
+        float *action = u + (size_t)samples * act_dim, *scores = action + (size_t)samples * act_dim;
+        float *centre = scores + (size_t)blocks * ROWS, *half = centre + act_dim, *mean = half + act_dim;
+        float *std = mean + act_dim, *best_u = std + act_dim;
+        int *top = malloc(sizeof(int) * elites);
+        for (int j = 0; j < act_dim; ++j) centre[j] = (high[j] + low[j]) / 2, half[j] = (high[j] - low[j]) / 2;
+        configure_tiles();
+#pragma omp for schedule(static)
+        for (int64_t b = 0; b < batch; ++b) {
+            const float *state = states + b * obs_dim;
+            float best = 0.0f;
+            for (int it = 0; it < iterations; ++it) {
+                const float *draws = noise + ((int64_t)it * batch + b) * samples * act_dim;
+                for (int s = 0; s < samples; ++s)
+                    for (int j = 0; j < act_dim; ++j) {
+                        const int i = s * act_dim + j;
+                        u[i] = clampf(it == 0 ? draws[i] * init_std : mean[j] + std[j] * draws[i]);
+                        action[i] = centre[j] + half[j] * u[i];
+                    }
+                for (int blk = 0; blk < blocks; ++blk) {
+                    const int first = blk * ROWS, valid = samples - first < ROWS ? samples - first : ROWS;
+                    for (int r = 0; r < ROWS; ++r) {
+                        uint16_t *x = t.x[0] + r * in.width;
+                        if (r < valid)
+                            input_row(&in, state, action + (first + r) * act_dim, x);
+                        else
+                            memset(x, 0, (size_t)in.width * 2);
+                    }
+                    score_block(&net, &t, valid, scores + first);
+                }
+                int kept = 0;  // top[0..kept): the best candidates so far, best first
+                for (int s = 0; s < samples; ++s) {
+                    if (kept == elites && !(scores[s] > scores[top[kept - 1]])) continue;
+                    int pos = kept < elites ? kept++ : elites - 1;
+                    while (pos > 0 && scores[s] > scores[top[pos - 1]]) top[pos] = top[pos - 1], --pos;
+                    top[pos] = s;
+                }
+                if (it == 0 || scores[top[0]] > best) {
+                    best = scores[top[0]];
+                    memcpy(best_u, u + top[0] * act_dim, sizeof(float) * act_dim);
+                }
+                if (it + 1 == iterations) break;
+                for (int j = 0; j < act_dim; ++j) {  // the refit: the elites' mean and (population) std
+                    float m = 0.0f, v = 0.0f;
+                    for (int e = 0; e < elites; ++e) m += u[top[e] * act_dim + j];
+                    m /= elites;
+                    for (int e = 0; e < elites; ++e) {
+                        const float d = u[top[e] * act_dim + j] - m;
+                        v += d * d;
+                    }
+                    mean[j] = m;
+                    std[j] = fmaxf(sqrtf(v / elites), std_floor);
+                }
+            }
+            for (int j = 0; j < act_dim; ++j) best_action[b * act_dim + j] = centre[j] + half[j] * best_u[j];
+            best_score[b] = best;
+        }
+        _tile_release();
+        free(top);
+        free(u);
+    }
+}

@@ -1,0 +1,153 @@
+"""The fused AMX scoring kernel (``modules/fused.py``, ``fused_mlp.c``): its arithmetic, its build and its
+fallback. The CEM-level guards against fp32 (98% of choices, the targets) are in ``test_fast_path.py`` and
+run on it there, since it is the default bf16 CPU scorer."""
+import warnings
+
+import pytest
+import torch
+
+from qtopt_torchrl.modules import CEMConfig, MLPCritic, cem_maximize, fused_scoring
+from qtopt_torchrl.modules import fused
+from qtopt_torchrl.modules.critic import fused_critic
+
+needs_kernel = pytest.mark.skipif(fused._library() is None, reason="the fused AMX kernel does not run here (no AMX-BF16 CPU)")
+BF16 = torch.bfloat16
+
+
+def _layers(widths, seed):
+    g = torch.Generator().manual_seed(seed)
+    weights = [torch.randn(n, k, generator=g) / k**0.5 for k, n in zip(widths[:-1], widths[1:])]
+    biases = [torch.randn(n, generator=g) * 0.1 for n in widths[1:]]
+    head = torch.randn(widths[-1], generator=g) / widths[-1] ** 0.5
+    return weights, biases, head, torch.tensor(0.3)
+
+
+def _reference(states, actions, weights, biases, head, head_bias, emulate_bf16):
+    """The MLP in fp32; with ``emulate_bf16``, rounding what the kernel rounds: the ``[s, a]`` input, the
+    weights and the hidden activations between layers (biases, the last layer's outputs and the head stay
+    fp32)."""
+    x = torch.cat([states.unsqueeze(1).expand(-1, actions.shape[1], -1), actions], -1)
+    round_ = (lambda t: t.to(BF16).float()) if emulate_bf16 else (lambda t: t)
+    x = round_(x)
+    for i, (w, b) in enumerate(zip(weights, biases)):
+        x = torch.relu(x @ round_(w).T + b)
+        if i + 1 < len(weights):
+            x = round_(x)
+    return x @ head + head_bias
+
+
+def test_the_kernel_builds_where_the_cpu_has_amx():
+    """A machine with AMX-BF16 and a C compiler gets the kernel: its build failing quietly would leave
+    every run on the 1.4x slower oneDNN scorer."""
+    if not fused._cpu_has_amx():
+        pytest.skip("this CPU has no AMX-BF16")
+    assert fused._library() is not None
+
+
+@needs_kernel
+@pytest.mark.parametrize(
+    "obs_dim, act_dim, hidden, batch, samples",
+    [
+        (9, 2, [256, 256], 256, 64),  # Reacher at paper settings
+        (26, 6, [256, 256], 7, 13),  # HalfCheetah; 91 rows: a partial last block
+        (60, 8, [100, 50, 70], 5, 31),  # a 96-wide input (three chunks), three hidden layers none of them aligned
+        (3, 1, [32], 3, 3),  # one hidden layer: the first is the last
+    ],
+)
+def test_kernel_scores_are_the_bf16_pass_it_implements(obs_dim, act_dim, hidden, batch, samples):
+    """Against the same pass written in torch with the same roundings, the kernel differs by accumulation
+    order only (measured: 1e-7 to 3e-4 of the scores' scale), far less than bf16's own error against fp32
+    (3e-3 to 8e-3); padding rows, inputs and units changes nothing."""
+    weights, biases, head, head_bias = _layers([obs_dim + act_dim, *hidden], seed=obs_dim)
+    g = torch.Generator().manual_seed(1)
+    states, actions = torch.randn(batch, obs_dim, generator=g), torch.rand(batch, samples, act_dim, generator=g) * 2 - 1
+    got = fused.FusedScorer(states, weights, biases, head, head_bias)(actions)
+    emulated = _reference(states, actions, weights, biases, head, head_bias, emulate_bf16=True)
+    exact = _reference(states, actions, weights, biases, head, head_bias, emulate_bf16=False)
+    assert got.shape == (batch, samples) and got.dtype == torch.float32
+    scale = exact.abs().max()
+    assert (got - emulated).abs().max() <= 1e-3 * scale
+    assert (got - exact).abs().max() <= 0.02 * scale
+    assert (got - emulated).abs().mean() < 0.1 * (got - exact).abs().mean()
+
+
+@needs_kernel
+def test_the_critics_scorer_is_the_kernel_and_the_switch_turns_it_off():
+    """``precision.fused`` decides between the kernel and oneDNN's calls: both score the critic within
+    bf16's error, and differently (they round different things)."""
+    torch.manual_seed(0)
+    critic = MLPCritic(9, 2, [256, 256])
+    obs, actions = torch.randn(16, 9), torch.rand(16, 8, 2) * 2 - 1
+    with torch.no_grad():
+        exact = critic(obs, actions).squeeze(-1)
+        assert fused_critic(critic)
+        kernel = critic.scorer(obs, BF16)(actions)
+        try:
+            fused_scoring(False)
+            assert not fused_critic(critic)
+            onednn = critic.scorer(obs, BF16)(actions)
+        finally:
+            fused_scoring(True)
+    for scores in (kernel, onednn):
+        assert (scores - exact).abs().max() < 0.02 * exact.abs().max()
+    assert not torch.equal(kernel, onednn)
+
+
+def test_a_failed_build_says_so_once_and_the_cem_scores_with_onednn(monkeypatch, tmp_path):
+    """A compiler that fails: one warning that names the fallback, no exception, the critic still scores."""
+    if not fused._cpu_has_amx():
+        pytest.skip("this CPU has no AMX-BF16: the kernel is never built")
+    monkeypatch.setenv("CC", "false")  # a "compiler" that exits 1
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))  # no cached build to fall back on
+    fused._library.cache_clear()
+    try:
+        with pytest.warns(UserWarning, match="building the fused AMX scorer failed.*oneDNN"):
+            assert fused._library() is None
+        critic = MLPCritic(9, 2, [64, 64])
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # said once: the scorer does not warn again
+            assert not fused_critic(critic)
+            with torch.no_grad():
+                scores = critic.scorer(torch.randn(4, 9), BF16)(torch.rand(4, 8, 2))
+        assert scores.shape == (4, 8) and torch.isfinite(scores).all()
+    finally:
+        fused._library.cache_clear()  # the next caller builds (or finds) the real one
+
+
+
+class _PlainScorer:
+    """A scorer without ``maximize``: ``cem_maximize`` then runs its own loop over it."""
+
+    def __init__(self, score):
+        self.score = score
+
+    def __call__(self, actions):
+        return self.score(actions)
+
+
+@needs_kernel
+@pytest.mark.parametrize("act_dim, samples", [(2, 64), (6, 50)])  # 50: a partial second block per state
+def test_the_kernel_cem_is_cem_maximize_over_the_kernel_scores(act_dim, samples):
+    """From the same draws, the kernel's CEM (one state per thread) ends on the best score that
+    ``cem_maximize``'s loop over the same scorer finds. Where two candidates round to the same bf16 input
+    they tie, and the two break the tie differently (measured: 0.4-3% of states pick another action, of
+    the same score); the returned action scores its returned score."""
+    torch.manual_seed(0)
+    critic = MLPCritic(9, act_dim, [256, 256])
+    with torch.no_grad():  # a trained critic's scale: Q of order 10, clearly action-dependent
+        critic.action_layer.weight.mul_(5)
+        critic.head.weight.mul_(20)
+    states, low, high = torch.randn(500, 9), -2 * torch.ones(act_dim), torch.ones(act_dim)  # an off-centre box
+    config = CEMConfig(samples, 6, 2)
+    noise = torch.randn(2, 500, samples, act_dim)
+    with torch.no_grad():
+        scorer = critic.scorer(states, BF16)
+        assert isinstance(scorer, fused.FusedScorer)
+        action, score = cem_maximize(scorer, low, high, 500, config, noise)
+        loop_action, loop_score = cem_maximize(_PlainScorer(scorer), low, high, 500, config, noise)
+        rescored = scorer(action.unsqueeze(1)).squeeze(1)
+    scale = loop_score.abs().max()
+    assert ((score - loop_score).abs() <= 1e-6 * scale).float().mean() >= 0.97
+    assert ((action - loop_action).abs().max(1).values < 1e-5).float().mean() >= 0.9
+    assert torch.allclose(rescored, score, rtol=0, atol=1e-6 * scale.item())
+    assert ((action >= low) & (action <= high)).all()
