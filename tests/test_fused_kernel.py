@@ -151,3 +151,32 @@ def test_the_kernel_cem_is_cem_maximize_over_the_kernel_scores(act_dim, samples)
     assert ((action - loop_action).abs().max(1).values < 1e-5).float().mean() >= 0.9
     assert torch.allclose(rescored, score, rtol=0, atol=1e-6 * scale.item())
     assert ((action >= low) & (action <= high)).all()
+
+
+@needs_kernel
+@pytest.mark.parametrize(
+    "batch, n, m, per_sample, kappa",
+    [(256, 100, 100, False, 1.0), (7, 32, 29, True, 0.002), (3, 5, 17, False, 0.5)],  # Q2R-Opt's; IQN-like, M % 16 != 0
+)
+def test_the_kernel_quantile_huber_loss_and_its_gradient_are_torchs(batch, n, m, per_sample, kappa):
+    """``quantile_huber_loss`` on the kernel (one pass over the pairs, gradient included) equals the torch
+    formula, value and gradient, within fp32 summation-order error (measured: 1e-7 to 3e-7 relative)."""
+    from qtopt_torchrl.objectives.functional import quantile_huber_loss
+
+    g = torch.Generator().manual_seed(batch)
+    pred = torch.randn(batch, n, generator=g).requires_grad_()
+    target = torch.randn(batch, m, generator=g)
+    taus = torch.rand(batch, n, generator=g) if per_sample else torch.rand(n, generator=g)
+    weights = torch.rand(batch, generator=g)  # as PER's importance weights enter
+    assert fused.fused_quantile_applies(pred, target, taus)
+    assert not fused.fused_quantile_applies(pred, target.clone().requires_grad_(), taus)  # (gradients it does not give)
+    results = {}
+    for kernel in (True, False):
+        try:
+            fused_scoring(kernel)
+            loss = quantile_huber_loss(pred, target, taus, kappa)
+            results[kernel] = (loss.detach(), *torch.autograd.grad((loss * weights).sum(), pred))
+        finally:
+            fused_scoring(True)
+    for got, want in zip(results[True], results[False]):
+        assert torch.allclose(got, want, rtol=1e-5, atol=1e-6 * want.abs().max().item())

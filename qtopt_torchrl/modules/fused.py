@@ -1,12 +1,18 @@
-"""The CEM's bf16 scoring pass as one fused AMX kernel (``fused_mlp.c``), on CPUs with AMX-BF16.
+"""The CEM's bf16 scoring pass, and the whole CEM, as fused AMX kernels (``fused_mlp.c``), on CPUs with
+AMX-BF16.
 
 oneDNN runs a ReLU MLP a layer at a time: at paper sizes (256 states x 64 candidates, 256x256 critic) each
 layer writes its ``[16384, 256]`` bf16 activations, 8 MB, to memory and the next layer reads them back, so
 a scoring pass is bound by memory traffic as much as by AMX (1.7 ms, session 4). The kernel instead takes
 32 candidates through every layer and the head before it moves on: activations never leave the core's
-L1 / L2. The head is fp32 over the last layer's fp32 outputs, so Q is not rounded to bf16 at all (the oneDNN
-scorer needs a per-state reference for that). What is rounded to bf16 is what the oneDNN scorer rounds:
-the ``[s, a]`` input, the weights and the hidden activations between layers.
+L1 / L2 (0.95 ms). The head is fp32 over the last layer's fp32 outputs, so Q is not rounded to bf16 at all
+(the oneDNN scorer needs a per-state reference for that). What is rounded to bf16 is what the oneDNN
+scorer rounds: the ``[s, a]`` input, the weights and the hidden activations between layers.
+
+``FusedScorer.maximize`` goes one step further: the CEM of ``cem.cem_maximize`` for each state on one thread
+(sampling from the given draws, clipping, scoring, top-k, refit), so the dozen small torch ops per round
+between the scoring passes (top-k alone took 180 µs a round) are gone: 2.2 ms for the targets' CEM,
+against 2.9 with the kernel's scoring inside the torch loop.
 
 The kernel is C with AMX intrinsics, compiled with the system C compiler (``$CC``, else ``cc``) at first use
 and cached under ``$XDG_CACHE_HOME/qtopt_torchrl`` (about a second, once per machine and source version).
@@ -114,6 +120,8 @@ def _library() -> ctypes.CDLL | None:
     lib.qt_score.restype = lib.qt_cem.restype = None
     lib.qt_score.argtypes = [pointer, pointer, i64, i64, i32, i32, i32] + [pointer] * 6
     lib.qt_cem.argtypes = [pointer, pointer, i64, i32, i32, i32, f32, f32, pointer, pointer, i32, i32, i32] + [pointer] * 7
+    lib.qt_quantile_huber.restype = None
+    lib.qt_quantile_huber.argtypes = [pointer, pointer, pointer, i32, i64, i32, i32, f32, pointer, pointer]
     if lib.qt_request_amx() != 0:  # the kernel refused AMX state (an old kernel, a sandbox)
         return None
     if not _probe(lib):
@@ -240,3 +248,44 @@ class FusedScorer:
         args = (self.states, noise, low, high, num_elites, init_std, std_floor, *self.kernel)
         return _traced_cem(*args) if self.traced else _run_cem(self.lib, *args)
 
+
+
+def fused_quantile_applies(pred: torch.Tensor, target: torch.Tensor, taus: torch.Tensor) -> bool:
+    """Whether ``quantile_huber_loss(pred, target, taus)`` runs on the kernel: fp32 CPU tensors, gradients
+    wanted for ``pred`` only (the loss modules' targets and fractions carry none), outside
+    ``torch.compile``, with ``precision.fused`` on and the kernel built here."""
+    return (
+        _STATE["enabled"]
+        and not torch.compiler.is_compiling()
+        and all(t.device.type == "cpu" and t.dtype == torch.float32 for t in (pred, target, taus))
+        and not target.requires_grad
+        and not taus.requires_grad
+        and _library() is not None
+    )
+
+
+class _QuantileHuber(torch.autograd.Function):
+    """The quantile Huber loss per sample ``[B]`` from ``qt_quantile_huber``: its forward pass computes the
+    gradient too, which backward scales."""
+
+    @staticmethod
+    def forward(ctx, pred, target, taus, kappa):
+        pred, target, taus = pred.detach().contiguous(), target.contiguous(), taus.contiguous()
+        batch, n = pred.shape
+        loss, grad = torch.empty(batch), torch.empty(batch, n)
+        _library().qt_quantile_huber(pred.data_ptr(), target.data_ptr(), taus.data_ptr(), int(taus.dim() == 2), batch,
+                                     n, target.shape[1], kappa, loss.data_ptr(), grad.data_ptr())
+        ctx.save_for_backward(grad)
+        return loss
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_loss):
+        (grad,) = ctx.saved_tensors
+        return grad * grad_loss.unsqueeze(-1), None, None, None
+
+
+def fused_quantile_huber(pred: torch.Tensor, target: torch.Tensor, taus: torch.Tensor, kappa: float) -> torch.Tensor:
+    """``objectives.functional.quantile_huber_loss`` on the kernel (where ``fused_quantile_applies``):
+    ``pred [B, N]``, ``target [B, M]``, ``taus [B, N]`` or ``[N]`` -> ``[B]``."""
+    return _QuantileHuber.apply(pred, target, taus, float(kappa))

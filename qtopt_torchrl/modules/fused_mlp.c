@@ -262,3 +262,38 @@ void qt_cem(const float *states, const float *noise, int64_t batch, int samples,
         free(u);
     }
 }
+
+// The quantile Huber loss of objectives.functional.quantile_huber_loss and its gradient, in one pass over the
+// B x N x M pairs u = target[b, j] - pred[b, i] (torch's version makes a dozen [B, N, M] tensors, forward and
+// backward): loss[b] = sum_i mean_j w * H(u) / kappa and grad[b, i] = d loss[b] / d pred[b, i]
+// = -sum_j w * clamp(u, -kappa, kappa) / (M kappa), with w = |tau_i - 1{u < 0}| and H the Huber loss
+// (written c (u - c / 2), c = clamp(u, -kappa, kappa)). taus: [B, N] (per_sample) or [N].
+void qt_quantile_huber(const float *pred, const float *target, const float *taus, int per_sample, int64_t batch,
+                       int n, int m, float kappa, float *loss, float *grad) {
+    const __m512 k = _mm512_set1_ps(kappa), minus_k = _mm512_set1_ps(-kappa), half = _mm512_set1_ps(0.5f);
+    const __m512 zero = _mm512_setzero_ps();
+    const float scale = 1.0f / ((float)m * kappa);
+#pragma omp parallel for schedule(static)
+    for (int64_t b = 0; b < batch; ++b) {
+        const float *t = target + b * m;
+        float total = 0.0f;
+        for (int i = 0; i < n; ++i) {
+            const float tau = per_sample ? taus[b * n + i] : taus[i];
+            const __m512 p = _mm512_set1_ps(pred[b * n + i]), above = _mm512_set1_ps(tau),
+                         below = _mm512_set1_ps(1.0f - tau);
+            __m512 value = zero, slope = zero;
+            for (int j = 0; j < m; j += 16) {
+                const __mmask16 lanes = m - j >= 16 ? (__mmask16)0xFFFF : (__mmask16)((1u << (m - j)) - 1);
+                const __m512 u = _mm512_sub_ps(_mm512_maskz_loadu_ps(lanes, t + j), p);
+                const __m512 w = _mm512_mask_blend_ps(_mm512_cmp_ps_mask(u, zero, _CMP_LT_OQ), above, below);
+                const __m512 c = _mm512_min_ps(_mm512_max_ps(u, minus_k), k);
+                const __m512 wc = _mm512_maskz_mul_ps(lanes, w, c);  // (lanes past M: 0)
+                value = _mm512_fmadd_ps(wc, _mm512_fnmadd_ps(half, c, u), value);
+                slope = _mm512_add_ps(slope, wc);
+            }
+            total += _mm512_reduce_add_ps(value);
+            grad[b * n + i] = -_mm512_reduce_add_ps(slope) * scale;
+        }
+        loss[b] = total * scale;
+    }
+}

@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import torch
 
+from qtopt_torchrl.modules.fused import fused_quantile_applies, fused_quantile_huber
+
 
 def huber_element(delta: torch.Tensor, kappa: float = 1.0) -> torch.Tensor:
     """Huber loss ``0.5 d^2`` if ``|d| <= kappa`` else ``kappa (|d| - 0.5 kappa)``, element-wise."""
@@ -47,12 +49,16 @@ def pal_loss(delta: torch.Tensor, alpha: float = 0.4, kappa: float = 1.0) -> tor
     return pal_element(delta, alpha, kappa).mean() / pal_lambda(delta, alpha, kappa)
 
 
-def _pairwise(pred: torch.Tensor, target: torch.Tensor, taus: torch.Tensor):
-    """``u = target_j - pred_i`` ``[B, N, M]`` and the asymmetric weight ``|tau_i - 1{u < 0}|``."""
+def _check_pairs(pred: torch.Tensor, target: torch.Tensor, taus: torch.Tensor) -> None:
     if pred.dim() != 2 or target.dim() != 2 or pred.shape[0] != target.shape[0]:
         raise ValueError(f"expected pred [B, N] and target [B, M], got {tuple(pred.shape)} and {tuple(target.shape)}")
     if taus.shape not in (pred.shape, pred.shape[-1:]):
         raise ValueError(f"taus must be [B, N] or [N] for pred {tuple(pred.shape)}, got {tuple(taus.shape)}")
+
+
+def _pairwise(pred: torch.Tensor, target: torch.Tensor, taus: torch.Tensor):
+    """``u = target_j - pred_i`` ``[B, N, M]`` and the asymmetric weight ``|tau_i - 1{u < 0}|``."""
+    _check_pairs(pred, target, taus)
     u = target.unsqueeze(-2) - pred.unsqueeze(-1)  # [B, N, M]
     weight = (taus.expand_as(pred).unsqueeze(-1) - (u.detach() < 0).float()).abs()
     return u, weight
@@ -70,7 +76,13 @@ def quantile_huber_loss(pred: torch.Tensor, target: torch.Tensor, taus: torch.Te
         target: target samples ``[B, M]`` (no gradient is taken through them by the callers).
         taus: fractions of ``pred``, ``[B, N]`` (sampled, IQN) or ``[N]`` (fixed, QR).
         kappa: Huber threshold (Q2-Opt: 0.002 on [0, 1] rewards).
+
+    On CPUs that run the fused kernels (``modules.fused``) this is one pass over the pairs that also
+    computes the gradient (Q2R-Opt's 256 x 100 x 100 pairs: 3.5x the cost of a QT-Opt update in torch).
     """
+    _check_pairs(pred, target, taus)
+    if fused_quantile_applies(pred, target, taus):
+        return fused_quantile_huber(pred, target, taus, kappa)
     u, weight = _pairwise(pred, target, taus)
     return (weight * huber_element(u, kappa) / kappa).mean(-1).sum(-1)
 
