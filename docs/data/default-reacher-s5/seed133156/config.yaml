@@ -1,13 +1,13 @@
 experiment_name: null
 variant_name: vanilla
 frames_scale: 1.0
-seed: 254306
+seed: 133156
 total_frames: 300000
 batch_size: 256
 gamma: 0.9
 device: auto
 resume: false
-threads: 1
+threads: null
 cem:
   num_samples: 64
   num_elites: 6
@@ -19,6 +19,7 @@ collector:
   kind: vector
 precision:
   cem: auto
+  fused: true
   compile: false
 target:
   tau: 0.005

@@ -1,7 +1,7 @@
 experiment_name: null
 variant_name: vanilla
 frames_scale: 1.0
-seed: 369070
+seed: 254306
 total_frames: 300000
 batch_size: 256
 gamma: 0.9
@@ -19,6 +19,7 @@ collector:
   kind: vector
 precision:
   cem: auto
+  fused: true
   compile: false
 target:
   tau: 0.005

@@ -1,0 +1,113 @@
+"""One Bellman target's CEM at paper settings, and one scoring pass, on each bf16 CPU path.
+
+Per call over 256 states (CEM 64/6/2, 256x256 critic), the variants taking turns in windows in one
+process, median of each variant's calls:
+- ``score``: one scoring pass over ``[256, 64]`` candidates: the fused AMX kernel (``modules/fused.py``)
+  against oneDNN's three calls (``precision.fused=false``);
+- ``cem``: the whole CEM: the kernel's (``FusedScorer.maximize``: one state per thread), ``cem_maximize``'s
+  torch loop over the kernel's scoring, and that loop over oneDNN's (the default until session 5);
+- ``quantile``: Q2R-Opt's quantile Huber loss over 256 x 100 x 100 pairs, forward and backward: the
+  kernel against the torch formula.
+
+Usage: python benchmarks/bench_cem.py [--calls N] [--env reacher|halfcheetah] [--threads T]
+The last line is ``cem_ms=<x> ratio_vs_onednn_loop=<y>``.
+"""
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from qtopt_torchrl.allocator import keep_freed_memory  # noqa: E402
+from qtopt_torchrl.modules import CEMConfig, MLPCritic, cem_maximize, fused_scoring  # noqa: E402
+from qtopt_torchrl.modules import fused  # noqa: E402
+from qtopt_torchrl.objectives.functional import quantile_huber_loss  # noqa: E402
+
+SIZES = {"reacher": (9, 2), "halfcheetah": (26, 6)}
+
+
+class TorchLoop:
+    """A scorer without ``maximize``: ``cem_maximize`` runs its torch loop over it."""
+
+    def __init__(self, score):
+        self.score = score
+
+    def __call__(self, actions):
+        return self.score(actions)
+
+
+def timed(variants: dict, calls: int, rounds: int = 10) -> dict[str, float]:
+    """Median ms per call of each variant. The variants take turns in ``rounds`` windows of ``calls /
+    rounds`` timed calls, each after two untimed ones: a variant's first calls after another's run with
+    the other's data in the caches (oneDNN's 8 MB activations evict everything), which a run never sees."""
+    times = {name: [] for name in variants}
+    for _ in range(rounds):
+        for name, (fn, kernel) in variants.items():
+            fused_scoring(kernel)
+            for i in range(2 + max(calls // rounds, 1)):
+                start = time.perf_counter()
+                fn()
+                if i >= 2:
+                    times[name].append((time.perf_counter() - start) * 1e3)
+    fused_scoring(True)
+    return {name: statistics.median(t) for name, t in times.items()}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--calls", type=int, default=200)
+    parser.add_argument("--env", default="reacher", choices=sorted(SIZES))
+    parser.add_argument("--threads", type=int, default=None)
+    args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    keep_freed_memory()
+    if fused._library() is None:
+        raise SystemExit("bench_cem: the fused AMX kernel does not run on this machine (it needs AMX-BF16 and a C compiler)")
+    torch.manual_seed(0)
+    obs_dim, act_dim = SIZES[args.env]
+    critic = MLPCritic(obs_dim, act_dim, [256, 256])
+    states, low, high, config = torch.randn(256, obs_dim), -torch.ones(act_dim), torch.ones(act_dim), CEMConfig()
+    candidates = torch.rand(256, 64, act_dim) * 2 - 1
+    bf16 = torch.bfloat16
+    print(f"# {args.env} (obs {obs_dim}, act {act_dim}), 256 states, CEM 64/6/2, critic 256x256, {torch.get_num_threads()} threads")
+    with torch.no_grad():
+        score = timed(
+            {
+                "kernel": (lambda: critic.scorer(states, bf16)(candidates), True),
+                "onednn": (lambda: critic.scorer(states, bf16)(candidates), False),
+            },
+            args.calls,
+        )
+        print(f"score (with the scorer's set-up): kernel {score['kernel']:.3f} ms, oneDNN {score['onednn']:.3f} ms "
+              f"({score['onednn'] / score['kernel']:.2f}x)")
+        cem = timed(
+            {
+                "kernel": (lambda: cem_maximize(critic.scorer(states, bf16), low, high, 256, config), True),
+                "loop+kernel": (lambda: cem_maximize(TorchLoop(critic.scorer(states, bf16)), low, high, 256, config), True),
+                "loop+onednn": (lambda: cem_maximize(critic.scorer(states, bf16), low, high, 256, config), False),
+            },
+            args.calls,
+        )
+        print(f"cem: kernel {cem['kernel']:.3f} ms; torch loop over the kernel's scoring {cem['loop+kernel']:.3f} ms; "
+              f"torch loop over oneDNN's {cem['loop+onednn']:.3f} ms")
+    pred = torch.randn(256, 100, requires_grad=True)
+    target, taus = torch.randn(256, 100), (torch.arange(100) + 0.5) / 100
+
+    def quantile():
+        quantile_huber_loss(pred, target, taus, 1.0).mean().backward()
+
+    q = timed({"kernel": (quantile, True), "torch": (quantile, False)}, max(args.calls // 4, 10), rounds=5)
+    print(f"quantile Huber loss, 256 x 100 x 100 pairs, forward + backward: kernel {q['kernel']:.3f} ms, "
+          f"torch {q['torch']:.3f} ms ({q['torch'] / q['kernel']:.1f}x)")
+    print(f"cem_ms={cem['kernel']:.3f} ratio_vs_onednn_loop={cem['loop+onednn'] / cem['kernel']:.2f}")
+
+
+if __name__ == "__main__":
+    main()
