@@ -1,7 +1,7 @@
 """One Bellman target's CEM at paper settings, and one scoring pass, on each bf16 CPU path.
 
 Per call over 256 states (CEM 64/6/2, 256x256 critic), the variants taking turns in windows in one
-process, median of each variant's calls:
+process, each variant's best window:
 - ``score``: one scoring pass over ``[256, 64]`` candidates: the fused AMX kernel (``modules/fused.py``)
   against oneDNN's three calls (``precision.fused=false``);
 - ``cem``: the whole CEM: the kernel's (``FusedScorer.maximize``: one state per thread), ``cem_maximize``'s
@@ -15,7 +15,6 @@ The last line is ``cem_ms=<x> ratio_vs_onednn_loop=<y>``.
 from __future__ import annotations
 
 import argparse
-import statistics
 import sys
 import time
 from pathlib import Path
@@ -43,20 +42,22 @@ class TorchLoop:
 
 
 def timed(variants: dict, calls: int, rounds: int = 10) -> dict[str, float]:
-    """Median ms per call of each variant. The variants take turns in ``rounds`` windows of ``calls /
-    rounds`` timed calls, each after two untimed ones: a variant's first calls after another's run with
-    the other's data in the caches (oneDNN's 8 MB activations evict everything), which a run never sees."""
-    times = {name: [] for name in variants}
+    """ms per call of each variant: the variants take turns in ``rounds`` windows of ``calls / rounds``
+    timed calls (each window after two untimed calls: a variant's first calls after another's find the
+    other's data in the caches, which a run never does); a variant's time is its best window's mean, the
+    least disturbed on a shared machine (as ``bench_update.py``)."""
+    best = dict.fromkeys(variants, float("inf"))
+    per_window = max(calls // rounds, 1)
     for _ in range(rounds):
         for name, (fn, kernel) in variants.items():
             fused_scoring(kernel)
-            for i in range(2 + max(calls // rounds, 1)):
-                start = time.perf_counter()
+            fn(), fn()
+            start = time.perf_counter()
+            for _ in range(per_window):
                 fn()
-                if i >= 2:
-                    times[name].append((time.perf_counter() - start) * 1e3)
+            best[name] = min(best[name], (time.perf_counter() - start) * 1e3 / per_window)
     fused_scoring(True)
-    return {name: statistics.median(t) for name, t in times.items()}
+    return best
 
 
 def main() -> None:
