@@ -183,11 +183,12 @@ def test_cpu_bf16_scorer_is_as_close_to_fp32_as_the_plain_bf16_pass(cpu_scorer):
 
 
 def test_compiled_scoring_equals_eager_scoring(monkeypatch):
-    """``precision.compile`` fuses the element-wise stages of the generic scorer (the oneDNN one has none,
-    so it is switched off here); the scores are the eager ones."""
+    """``precision.compile`` fuses the element-wise stages of the generic scorer (the kernel and the oneDNN
+    scorer have none, so they are switched off here); the scores are the eager ones."""
     from qtopt_torchrl.modules import critic as critic_module
 
-    monkeypatch.setattr(critic_module, "_CONCAT_MAX_WIDTH", 0)  # no input is narrow enough: generic path
+    monkeypatch.setattr(critic_module, "_CONCAT_MAX_WIDTH", 0)  # no input is narrow enough for oneDNN's path
+    monkeypatch.setitem(fused._STATE, "enabled", False)  # nor the kernel: the generic path
     critic = _critic("mlp")
     obs, actions = torch.randn(8, OBS), torch.rand(8, 16, ACT) * 2 - 1
     dtype = scoring_dtype("auto", torch.device("cpu"))

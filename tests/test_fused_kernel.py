@@ -51,6 +51,7 @@ def test_the_kernel_builds_where_the_cpu_has_amx():
         (9, 2, [256, 256], 256, 64),  # Reacher at paper settings
         (26, 6, [256, 256], 7, 13),  # HalfCheetah; 91 rows: a partial last block
         (60, 8, [100, 50, 70], 5, 31),  # a 96-wide input (three chunks), three hidden layers none of them aligned
+        (190, 10, [256, 256], 9, 40),  # 224 wide: past oneDNN's concatenated path, seven K steps
         (3, 1, [32], 3, 3),  # one hidden layer: the first is the last
     ],
 )

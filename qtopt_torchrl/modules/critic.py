@@ -485,14 +485,19 @@ def _fast_scorer(critic, observation, dtype, head_weight, head_bias):
     """The CEM scorer shared by the critics whose score is one linear head over the last hidden layer
     (see ``MLPCritic.scorer``): ``actions [B, S, A] -> [B, S]`` in fp32.
 
-    In bf16 on a CPU with oneDNN this is ``_onednn_scorer``. Otherwise (fp32, CUDA, wide observations) it
+    In bf16 on an AMX CPU this is the fused kernel (``modules.fused``); on other CPUs with oneDNN,
+    ``_onednn_scorer`` (inputs up to ``_CONCAT_MAX_WIDTH`` wide). Otherwise (fp32, CUDA, wide observations) it
     casts the weights once per call, runs the first layer as one batched ``baddbmm`` with the state half
     as its addend, the torso as fused linear + ReLU and the head in fp32. In-place bf16 ReLU is avoided:
     on CPU it is several times slower than the out-of-place one.
     """
     dtype = dtype or torch.float32
+    if dtype == torch.bfloat16 and observation.device.type == "cpu" and fused_critic(critic):
+        # (any input width the kernel takes: at 200 wide it scores in 1.9 ms where the generic path takes
+        # 4.3, at 382 in 3.4 against 3.9)
+        return _cpu_bf16_scorer(critic, observation, head_weight, head_bias, True)
     if onednn_scores(critic, observation, dtype):
-        return _cpu_bf16_scorer(critic, observation, head_weight, head_bias, fused_critic(critic))
+        return _cpu_bf16_scorer(critic, observation, head_weight, head_bias, False)
     embedding, action_weight, layers = _cast_layers(critic, observation, dtype)
     first, head = _stage("first"), _stage("head")
 
