@@ -37,7 +37,7 @@ collector:                  # acting: the CEM policy over a batch of envs steppe
 
 precision:
   cem: auto                 # dtype CEM scores candidates in: auto (bf16 on AMX/AVX512-BF16 CPUs and CUDA), fp32, bf16
-  fused: true               # bf16 on AMX CPUs: score CEM candidates with the fused AMX kernel (built with the system C compiler at first use, ~1 s, cached); false: oneDNN's calls
+  fused: true               # AMX CPUs: the CEM's bf16 scoring and the quantile Huber loss in the project's fused kernels (built with the system C compiler at first use, ~1 s, cached); false: oneDNN's calls and torch's formula
   compile: false            # torch.compile the targets' CEM (bf16 CPU path) or the generic scorer's element-wise stages (a C++ compiler, ~6 s)
 
 target:                     # QT-Opt's lagged targets: theta1 = Polyak(theta), theta2 = lagged copy of theta1

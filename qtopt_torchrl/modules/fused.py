@@ -50,8 +50,9 @@ _ALIGN = 32  # tile width in bf16 K entries and in fp32 output columns
 
 
 def fused_scoring(enabled: bool) -> None:
-    """``precision.fused``: score CEM candidates with the fused AMX kernel where it runs (the default), or
-    with the oneDNN calls (``False``). Process-wide, like ``precision.compile``."""
+    """``precision.fused``: score CEM candidates (and compute the quantile Huber loss) with the fused
+    kernels where they run (the default), or with oneDNN's calls and torch's formula (``False``).
+    Process-wide, like ``precision.compile``."""
     _STATE["enabled"] = bool(enabled)
 
 
