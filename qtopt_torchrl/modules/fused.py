@@ -115,7 +115,11 @@ def _library() -> ctypes.CDLL | None:
     try:
         lib = ctypes.CDLL(str(_build(compiler)))
     except (OSError, RuntimeError, subprocess.SubprocessError) as err:
-        warnings.warn(f"precision.fused: building the fused AMX scorer failed ({err}); the CEM uses oneDNN's calls")
+        warnings.warn(
+            f"precision.fused: building the fused AMX scorer failed ({err}); the CEM uses oneDNN's calls "
+            f"(the kernel needs a C compiler, $CC or cc, and a writable {_cache_dir()}; precision.fused=false "
+            "chooses oneDNN's calls without this warning)"
+        )
         return None
     pointer, i32, i64, f32 = ctypes.c_void_p, ctypes.c_int, ctypes.c_int64, ctypes.c_float
     lib.qt_score.restype = lib.qt_cem.restype = None
