@@ -9,7 +9,6 @@ Everything is batched over states: one call scores a ``[B, S, A]`` tensor of can
 """
 from __future__ import annotations
 
-import functools
 from dataclasses import dataclass
 from typing import Callable
 
@@ -26,6 +25,7 @@ from qtopt_torchrl.modules.critic import (
     network_of,
     onednn_scores,
 )
+from qtopt_torchrl.modules.fused import cpu_flags
 
 Scorer = Callable[[torch.Tensor], torch.Tensor]  # actions [B, S, A] -> scores [B, S]
 
@@ -135,17 +135,7 @@ def scoring_dtype(precision: str, device: torch.device) -> torch.dtype | None:
         raise ValueError(f"precision.cem must be one of auto, fp32, bf16; got {precision!r}")
     if device.type == "cuda":
         return torch.bfloat16 if torch.cuda.is_bf16_supported() else None
-    return torch.bfloat16 if _cpu_has_bf16() else None
-
-
-@functools.cache
-def _cpu_has_bf16() -> bool:
-    try:
-        with open("/proc/cpuinfo") as f:
-            flags = f.read()
-    except OSError:
-        return False
-    return "amx_bf16" in flags or "avx512_bf16" in flags
+    return torch.bfloat16 if cpu_flags() & {"amx_bf16", "avx512_bf16"} else None
 
 
 _COMPILED_CEM: dict = {}  # "fn": the compiled CEM, built at its first use

@@ -406,15 +406,15 @@ def compiling_enabled() -> bool:
 
 
 def fused_critic(critic) -> bool:
-    """Whether ``critic``'s bf16 CPU scoring (where ``onednn_scores``) runs on the fused AMX kernel
-    (``modules.fused``) rather than on oneDNN's calls."""
+    """Whether ``critic``'s bf16 CPU scoring runs on the fused AMX kernel (``modules.fused``): it is on, it
+    runs here, and the critic's padded layers fit it."""
     widths = [m.out_features for m in critic.torso if isinstance(m, nn.Linear)]
     return fused_scores(critic.observation_dim + critic.action_dim, [critic.state_layer.out_features, *widths])
 
 
 def cpu_bf16_scorer(critic: MLPCritic, observation: torch.Tensor, fused: bool) -> Callable[[torch.Tensor], torch.Tensor]:
-    """The bf16 CPU scorer of a scalar critic (where ``onednn_scores``): the fused kernel where ``fused``
-    (``fused_critic``), else oneDNN's calls. What ``compiled_target_cem`` compiles."""
+    """The bf16 CPU scorer of a scalar critic: the fused kernel where ``fused`` (``fused_critic``), else
+    oneDNN's calls (where ``onednn_scores``). What ``compiled_target_cem`` compiles."""
     return _cpu_bf16_scorer(critic, observation, critic.head.weight, critic.head.bias, fused)
 
 

@@ -74,13 +74,18 @@ def _cache_dir() -> Path:
     return Path(root) / "qtopt_torchrl"
 
 
-def _cpu_has_amx() -> bool:
+@functools.cache
+def cpu_flags() -> frozenset[str]:
+    """The CPU's feature flags as ``/proc/cpuinfo`` lists them (empty where there is none to read)."""
     try:
         with open("/proc/cpuinfo") as f:
-            flags = f.read()
+            return frozenset(word for line in f if line.startswith("flags") for word in line.split(":", 1)[1].split())
     except OSError:
-        return False
-    return all(flag in flags for flag in ("amx_tile", "amx_bf16", "avx512_bf16", "avx512bw", "avx512vl"))
+        return frozenset()
+
+
+def _cpu_has_amx() -> bool:
+    return {"amx_tile", "amx_bf16", "avx512_bf16", "avx512bw", "avx512vl"} <= cpu_flags()
 
 
 def _build(compiler: str) -> Path:

@@ -78,7 +78,8 @@ def quantile_huber_loss(pred: torch.Tensor, target: torch.Tensor, taus: torch.Te
         kappa: Huber threshold (Q2-Opt: 0.002 on [0, 1] rewards).
 
     On CPUs that run the fused kernels (``modules.fused``) this is one pass over the pairs that also
-    computes the gradient (Q2R-Opt's 256 x 100 x 100 pairs: 3.5x the cost of a QT-Opt update in torch).
+    computes the gradient (Q2R-Opt's 256 x 100 x 100 pairs: 0.3 ms against 11.6 for this formula,
+    ``benchmarks/bench_cem.py``).
     """
     _check_pairs(pred, target, taus)
     if fused_quantile_applies(pred, target, taus):
