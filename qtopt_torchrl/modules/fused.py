@@ -20,10 +20,13 @@ Where the CPU lacks AMX, no compiler is found or the build fails, ``fused_scores
 uses the oneDNN scorer; a failed build or a kernel that disagrees with the fp32 reference on a probe says
 so once. ``precision.fused=false`` (``fused_scoring(False)``) turns it off.
 
-Layouts (the AMX B operand holds pairs of consecutive K entries together, "VNNI"):
-- layer weight ``[N, K]`` -> ``[K_pad / 2, N_pad, 2]`` bf16, K and N zero-padded to multiples of 32 (a
-  padded unit has zero weights and bias, so it outputs ReLU(0) = 0 and changes nothing downstream);
-- layer bias ``[N]`` -> ``[16, N_pad]`` fp32 (the 16 rows of an accumulator tile start from it);
+Layouts (the AMX B operand holds pairs of consecutive K entries together, "VNNI"), packed per call by the
+kernel's ``qt_pack`` (one pass, where torch's pad / cast / transpose took a dozen ops and 0.1 ms):
+- layer weight ``[N, K]`` -> its B tiles, ``N_pad * K_pad`` bf16, K and N zero-padded to multiples of 32 (a
+  padded unit has zero weights and bias, so it outputs ReLU(0) = 0 and changes nothing downstream). Each
+  tile is 1 KB of consecutive memory, in the order the kernel reads them (``fused_mlp.c: qt_pack``): 7% faster
+  passes than tiles whose 16 rows lay a packed row (1 KB) apart;
+- layer bias ``[N]`` -> ``[N_pad]`` fp32 (an accumulator tile starts from it in all 16 rows);
 - head ``[H]`` -> ``[H_pad]`` fp32; the head bias a one-element fp32 tensor.
 """
 from __future__ import annotations
@@ -130,6 +133,8 @@ def _library() -> ctypes.CDLL | None:
     lib.qt_score.restype = lib.qt_cem.restype = None
     lib.qt_score.argtypes = [pointer, pointer, i64, i64, i32, i32, i32] + [pointer] * 6
     lib.qt_cem.argtypes = [pointer, pointer, i64, i32, i32, i32, f32, f32, pointer, pointer, i32, i32, i32] + [pointer] * 7
+    lib.qt_pack.restype = None
+    lib.qt_pack.argtypes = [pointer, i32, i32, i32, i32, pointer]
     lib.qt_quantile_huber.restype = None
     lib.qt_quantile_huber.argtypes = [pointer, pointer, pointer, i32, i64, i32, i32, f32, pointer, pointer]
     if lib.qt_request_amx() != 0:  # the kernel refused AMX state (an old kernel, a sandbox)
@@ -149,8 +154,7 @@ def _probe(lib) -> bool:
     biases = [torch.randn(n, generator=g) * 0.1 for n in sizes]
     head, head_bias = torch.randn(sizes[1], generator=g) / 5, torch.tensor([0.25])
     states, actions = torch.randn(batch, obs_dim, generator=g), torch.rand(batch, samples, act_dim, generator=g) * 2 - 1
-    kernel = _kernel_inputs(weights, biases, head, head_bias)
-    got = _run(lib, states, actions, *kernel)
+    got = _run(lib, states, actions, *_kernel_inputs(lib, weights, biases, head, head_bias))
     x = torch.cat([states.unsqueeze(1).expand(-1, samples, -1), actions], -1)
     for w, b in zip(weights, biases):
         x = torch.relu(F.linear(x, w, b))
@@ -158,72 +162,96 @@ def _probe(lib) -> bool:
     return bool(torch.allclose(got, want, atol=0.05, rtol=0.02))
 
 
-def _vnni(weight: torch.Tensor) -> torch.Tensor:
-    """``[N, K]`` fp32 -> ``[K_pad / 2, N_pad, 2]`` bf16, zero-padded."""
+def _packed(lib, weight: torch.Tensor) -> torch.Tensor:
+    """``[N, K]`` fp32 -> its B tiles, ``[N_pad * K_pad]`` bf16 (zero-padded), by ``qt_pack``."""
+    weight = weight.detach().float().contiguous()
     n, k = weight.shape
-    padded = F.pad(weight.to(torch.bfloat16), (0, _pad(k) - k, 0, _pad(n) - n))  # [N_pad, K_pad]
-    return padded.t().reshape(-1, 2, padded.shape[0]).transpose(1, 2).contiguous()
+    out = torch.empty(_pad(n) * _pad(k), dtype=torch.bfloat16)
+    lib.qt_pack(weight.data_ptr(), n, k, _pad(n), _pad(k), out.data_ptr())
+    return out
 
 
-def _kernel_inputs(weights, biases, head, head_bias):
-    """The layers in the kernel's layouts: ``(packed, bias rows, head, head bias)``."""
-    packed = [_vnni(w) for w in weights]
-    rows = [F.pad(b.float(), (0, _pad(b.shape[0]) - b.shape[0])).expand(16, -1).contiguous() for b in biases]
-    head = head.reshape(-1).float()
-    return packed, rows, F.pad(head, (0, _pad(head.shape[0]) - head.shape[0])), head_bias.reshape(1).float()
+def _padded(v: torch.Tensor) -> torch.Tensor:
+    """A vector as fp32 ``[pad(n)]``, zero-padded (itself where it already is)."""
+    v = v.detach().reshape(-1).float()
+    return (v if v.shape[0] == _pad(v.shape[0]) else F.pad(v, (0, _pad(v.shape[0]) - v.shape[0]))).contiguous()
 
 
-def _arrays(packed, biases):
+@torch.library.custom_op("qtopt_torchrl::fused_pack", mutates_args=())
+def _traced_pack(weight: torch.Tensor) -> torch.Tensor:
+    """``_packed`` as an opaque op for ``torch.compile``."""
+    return _packed(_library(), weight)
+
+
+@_traced_pack.register_fake
+def _(weight):
+    return weight.new_empty(_pad(weight.shape[0]) * _pad(weight.shape[1]), dtype=torch.bfloat16)
+
+
+def _kernel_inputs(lib, weights, biases, head, head_bias):
+    """The layers in the kernel's layouts: ``(packed weights, padded biases, padded head, head bias)``;
+    ``lib`` ``None`` inside ``torch.compile`` (the packing is then the opaque ``fused_pack``)."""
+    packed = [(_traced_pack(w) if lib is None else _packed(lib, w)) for w in weights]
+    widths = [_pad(weights[0].shape[1])]  # the padded input width, then each layer's padded output width
+    for w in weights:
+        widths.append(_pad(w.shape[0]))
+    return packed, [_padded(b) for b in biases], _padded(head), head_bias.detach().reshape(1).float(), widths
+
+
+def _arrays(packed, biases, widths):
     """The layers' widths and pointers as the kernel takes them (ctypes arrays)."""
-    widths = (ctypes.c_int * (len(packed) + 1))(2 * packed[0].shape[0], *(p.shape[1] for p in packed))
-    pointers = (ctypes.c_void_p * len(packed))(*(p.data_ptr() for p in packed))
-    return widths, pointers, (ctypes.c_void_p * len(biases))(*(b.data_ptr() for b in biases))
+    return (
+        (ctypes.c_int * len(widths))(*widths),
+        (ctypes.c_void_p * len(packed))(*(p.data_ptr() for p in packed)),
+        (ctypes.c_void_p * len(biases))(*(b.data_ptr() for b in biases)),
+    )
 
 
-def _run(lib, states, actions, packed, biases, head, head_bias) -> torch.Tensor:
+def _run(lib, states, actions, packed, biases, head, head_bias, widths) -> torch.Tensor:
     """``[B, obs]``, ``[B, S, A]`` fp32 -> ``[B, S]`` scores, by the kernel."""
     states, actions = states.float().contiguous(), actions.float().contiguous()
     batch, samples, act_dim = actions.shape
     scores = torch.empty(batch, samples)
     lib.qt_score(states.data_ptr(), actions.data_ptr(), batch, samples, states.shape[1], act_dim, len(packed),
-                 *_arrays(packed, biases), head.data_ptr(), head_bias.data_ptr(), scores.data_ptr())
+                 *_arrays(packed, biases, widths), head.data_ptr(), head_bias.data_ptr(), scores.data_ptr())
     return scores
 
 
-def _run_cem(lib, states, noise, low, high, elites, init_std, std_floor, packed, biases, head, head_bias):
+def _run_cem(lib, states, noise, low, high, elites, init_std, std_floor, packed, biases, head, head_bias, widths):
     """The kernel's CEM: ``(best action [B, A], its score [B])`` from the draws ``noise [I, B, S, A]``."""
     states, noise = states.float().contiguous(), noise.float().contiguous()
     low, high = low.float().contiguous(), high.float().contiguous()
     iterations, batch, samples, act_dim = noise.shape
     action, score = torch.empty(batch, act_dim), torch.empty(batch)
     lib.qt_cem(states.data_ptr(), noise.data_ptr(), batch, samples, iterations, elites, init_std, std_floor,
-               low.data_ptr(), high.data_ptr(), states.shape[1], act_dim, len(packed), *_arrays(packed, biases),
+               low.data_ptr(), high.data_ptr(), states.shape[1], act_dim, len(packed), *_arrays(packed, biases, widths),
                head.data_ptr(), head_bias.data_ptr(), action.data_ptr(), score.data_ptr())
     return action, score
 
 
 @torch.library.custom_op("qtopt_torchrl::fused_score", mutates_args=())
 def _traced_score(states: torch.Tensor, actions: torch.Tensor, packed: list[torch.Tensor], biases: list[torch.Tensor],
-                  head: torch.Tensor, head_bias: torch.Tensor) -> torch.Tensor:
+                  head: torch.Tensor, head_bias: torch.Tensor, widths: list[int]) -> torch.Tensor:
     """The kernel's scoring as an opaque op for ``torch.compile`` (``cem.compiled_target_cem``)."""
-    return _run(_library(), states, actions, packed, biases, head, head_bias)
+    return _run(_library(), states, actions, packed, biases, head, head_bias, widths)
 
 
 @_traced_score.register_fake
-def _(states, actions, packed, biases, head, head_bias):
+def _(states, actions, packed, biases, head, head_bias, widths):
     return actions.new_empty(actions.shape[:2])
 
 
 @torch.library.custom_op("qtopt_torchrl::fused_cem", mutates_args=())
 def _traced_cem(states: torch.Tensor, noise: torch.Tensor, low: torch.Tensor, high: torch.Tensor, elites: int,
                 init_std: float, std_floor: float, packed: list[torch.Tensor], biases: list[torch.Tensor],
-                head: torch.Tensor, head_bias: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+                head: torch.Tensor, head_bias: torch.Tensor, widths: list[int]) -> tuple[torch.Tensor, torch.Tensor]:
     """The kernel's CEM as an opaque op for ``torch.compile``."""
-    return _run_cem(_library(), states, noise, low, high, elites, init_std, std_floor, packed, biases, head, head_bias)
+    return _run_cem(_library(), states, noise, low, high, elites, init_std, std_floor, packed, biases, head, head_bias,
+                    widths)
 
 
 @_traced_cem.register_fake
-def _(states, noise, low, high, elites, init_std, std_floor, packed, biases, head, head_bias):
+def _(states, noise, low, high, elites, init_std, std_floor, packed, biases, head, head_bias, widths):
     return noise.new_empty(noise.shape[1], noise.shape[3]), noise.new_empty(noise.shape[1])
 
 
@@ -240,11 +268,11 @@ class FusedScorer:
 
     def __init__(self, observation, weights: Sequence[torch.Tensor], biases: Sequence[torch.Tensor],
                  head_weight: torch.Tensor, head_bias: torch.Tensor):
-        with torch.no_grad():
-            self.kernel = _kernel_inputs(weights, biases, head_weight, head_bias)
-        self.states = observation.detach().float().contiguous()
         self.traced = torch.compiler.is_compiling()  # (inside compiled_target_cem: the custom ops)
         self.lib = None if self.traced else _library()
+        with torch.no_grad():
+            self.kernel = _kernel_inputs(self.lib, weights, biases, head_weight, head_bias)
+        self.states = observation.detach().float().contiguous()
 
     def __call__(self, actions: torch.Tensor) -> torch.Tensor:
         if self.traced:

@@ -16,6 +16,7 @@
 
 #define ROWS 32         // candidate rows per block: two A tiles of 16 rows
 #define MAX_WIDTH 1024  // widest padded layer (the per-thread buffers live on the stack: 2 x 64 KB)
+#define TILE 512        // bf16 entries of one B tile: 16 rows of 16 VNNI pairs, 1 KB
 
 #define ARCH_REQ_XCOMP_PERM 0x1023
 #define XFEATURE_XTILEDATA 18
@@ -42,23 +43,47 @@ static void configure_tiles(void) {  // 8 tiles of 16 rows x 64 bytes
     _tile_loadconfig(&cfg);
 }
 
-// One layer over a block: in [ROWS, k] bf16 (k a multiple of 32); packed [k / 2, n, 2] bf16 (VNNI pairs);
-// bias [16, n] fp32 (the bias in every row: tile 0-3 start from it); c [ROWS, 32] fp32 scratch.
-// A hidden layer writes relu(...) as bf16 [ROWS, n] to out; the last one (out == NULL) adds
+// A layer's weight [n, k] fp32 (row-major) as the B tiles `layer` reads, bf16 rounded to nearest even as torch's
+// .to(torch.bfloat16): tile (column tile j, K tile t) holds columns 16j.. and K entries 32t.. as 16 rows (K pairs
+// p) of 16 columns x 2 (VNNI), and lies at ((j * k_pad / 32) + t) * TILE, so that each tile is 1 KB of
+// consecutive memory (the layer streams them in order) rather than 16 rows a whole packed row apart.
+// Padding (n up to n_pad, k up to k_pad, multiples of 32) is zero. out: n_pad * k_pad bf16.
+void qt_pack(const float *w, int n, int k, int n_pad, int k_pad, uint16_t *out) {
+    memset(out, 0, (size_t)n_pad * k_pad * 2);
+    const int k_tiles = k_pad / 32;
+    const __m512i rows = _mm512_mullo_epi32(_mm512_set_epi32(15, 14, 13, 12, 11, 10, 9, 8, 7, 6, 5, 4, 3, 2, 1, 0),
+                                            _mm512_set1_epi32(16));  // pair p's offset in a tile, in pairs
+    for (int i = 0; i < n; ++i)
+        for (int k0 = 0; k0 < k; k0 += 32) {
+            const int left = k - k0;
+            const __mmask16 lo = left >= 16 ? 0xFFFF : (__mmask16)((1u << left) - 1);
+            const __mmask16 hi = left >= 32 ? 0xFFFF : (left <= 16 ? 0 : (__mmask16)((1u << (left - 16)) - 1));
+            const __m512 a = _mm512_maskz_loadu_ps(lo, w + (int64_t)i * k + k0);
+            const __m512 b = _mm512_maskz_loadu_ps(hi, w + (int64_t)i * k + k0 + 16);
+            const __m512i pairs = (__m512i)_mm512_cvtne2ps_pbh(b, a);  // 32-bit lane p: entries k0 + 2p, k0 + 2p + 1
+            uint16_t *tile = out + ((int64_t)(i / 16) * k_tiles + k0 / 32) * TILE + (i % 16) * 2;
+            _mm512_i32scatter_epi32(tile, rows, pairs, 4);
+        }
+}
+
+// One layer over a block: in [ROWS, k] bf16 (k a multiple of 32); packed: the weight's B tiles (`qt_pack`);
+// bias [n] fp32 (every row of accumulator tiles 0-3 starts from it: a tile load of stride 0); c [ROWS, 32] fp32
+// scratch. A hidden layer writes relu(...) as bf16 [ROWS, n] to out; the last one (out == NULL) adds
 // relu(...) * head, 16 lanes per row, to acc [ROWS, 16].
 static void layer(const uint16_t *in, int k, const uint16_t *packed, const float *bias, int n, uint16_t *out,
                   const float *head, float *acc, float *c) {
+    const int64_t k_tiles = k / 32;
     for (int n0 = 0; n0 < n; n0 += 32) {
-        _tile_loadd(0, bias + n0, n * 4);
-        _tile_loadd(1, bias + n0 + 16, n * 4);
-        _tile_loadd(2, bias + n0, n * 4);
-        _tile_loadd(3, bias + n0 + 16, n * 4);
-        for (int k0 = 0; k0 < k; k0 += 32) {
-            const uint16_t *b = packed + ((int64_t)(k0 / 2) * n + n0) * 2;
+        _tile_loadd(0, bias + n0, 0);
+        _tile_loadd(1, bias + n0 + 16, 0);
+        _tile_loadd(2, bias + n0, 0);
+        _tile_loadd(3, bias + n0 + 16, 0);
+        const uint16_t *b = packed + (int64_t)(n0 / 16) * k_tiles * TILE;  // this column pair's first B tile
+        for (int k0 = 0; k0 < k; k0 += 32, b += TILE) {
             _tile_loadd(4, in + k0, k * 2);
             _tile_loadd(5, in + 16 * k + k0, k * 2);
-            _tile_loadd(6, b, n * 4);
-            _tile_loadd(7, b + 32, n * 4);
+            _tile_loadd(6, b, 64);
+            _tile_loadd(7, b + k_tiles * TILE, 64);
             _tile_dpbf16ps(0, 4, 6);
             _tile_dpbf16ps(1, 4, 7);
             _tile_dpbf16ps(2, 5, 6);
