@@ -90,7 +90,7 @@ def update_parts(obs_dim: int, act_dim: int, precision: str, agent: str = "qtopt
     else:
         loss = QuantileQTOptLoss(critic, low, high, cem=CEM, precision=precision)
     updater = PolyakLagUpdate(loss, tau=0.005, lag=100)
-    optimizer = make_optimizer(loss.parameters(), 3e-4, torch.device("cpu"))
+    optimizer = make_optimizer(loss.parameters(), 3e-4, torch.device("cpu"), max_grad_norm=10.0)  # the trainer's default
     data = make_data_buffer(50_000, BATCH)
     data.extend(random_transitions(50_000, obs_dim, act_dim))
     training = make_training_buffer(BATCH, BATCH)
@@ -107,8 +107,7 @@ def project_update(obs_dim: int, act_dim: int, precision: str, agent: str = "qto
         out = loss(latest if bellman.holds_one_batch else training.sample())
         optimizer.zero_grad(set_to_none=True)
         out["loss_value"].backward()
-        torch.nn.utils.clip_grad_norm_(loss.parameters(), 10.0)  # the trainer's default optim.max_grad_norm
-        optimizer.step()
+        optimizer.step()  # (with the clip to optim.max_grad_norm)
         updater.step()
 
     return step

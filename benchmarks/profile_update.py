@@ -2,7 +2,7 @@
 
 The phases are the trainer's, in its order: sample the data buffer, compute the Bellman targets (the CEM
 over theta1, the fp32 re-score by theta1 and theta2), write the training buffer, sample it, the loss,
-backward, gradient clipping, Adam, the Polyak / lag update (the training-buffer write and sample only
+backward, gradient clipping and Adam (one step: ``objectives.optim``), the Polyak / lag update (the training-buffer write and sample only
 with ``--through-buffer``: the trainer skips them for the paper's one-batch buffer). Unlike ``bench_update.py`` this runs one
 variant per process, as the trainer does, so allocation effects show as they would in a run:
 compare with ``--system-malloc``.
@@ -68,8 +68,7 @@ def main() -> None:
         out = timed("loss", lambda: loss(batch))
         timed("zero_grad", lambda: optimizer.zero_grad(set_to_none=True))
         timed("backward", out["loss_value"].backward)
-        timed("clip_grad_norm", lambda: torch.nn.utils.clip_grad_norm_(loss.parameters(), 10.0))
-        timed("Adam", optimizer.step)
+        timed("clip + Adam", optimizer.step)
         timed("Polyak / lag", updater.step)
 
     for _ in range(30):

@@ -131,7 +131,7 @@ class Trainer:
         # Loss, targets, optimizer.
         self.loss = make_loss(cfg, critic, self.env.action_spec, cem, cfg.precision.cem).to(self.device)
         self.target_updater = make_target_updater(cfg, self.loss)
-        self.optimizer = make_optimizer(self.loss.parameters(), cfg.optim.lr, self.device)
+        self.optimizer = make_optimizer(self.loss.parameters(), cfg.optim.lr, self.device, cfg.optim.max_grad_norm)
 
         # Replay: data buffer(s) -> Bellman updater -> training buffer (any of them prioritized).
         self.per = make_per_config(cfg.replay)
@@ -284,9 +284,7 @@ class Trainer:
                     )
                 self.optimizer.zero_grad(set_to_none=True)
                 loss.backward()
-                if self.cfg.optim.max_grad_norm:
-                    torch.nn.utils.clip_grad_norm_(self.loss.parameters(), self.cfg.optim.max_grad_norm)
-                self.optimizer.step()
+                self.optimizer.step()  # (clipping the gradient norm to optim.max_grad_norm first)
                 self.target_updater.step()
                 self.loss.reset_noise()  # noisy nets: fresh noise after every gradient step
                 if self.prioritized:

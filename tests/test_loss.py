@@ -143,6 +143,35 @@ def test_polyak_keeps_stepping_the_live_parameters_after_a_state_load():
         assert torch.allclose(value, (theta1.get(key) + theta.get(key)) / 2), key
 
 
+@pytest.mark.parametrize("noisy_sigma", [None, 0.5])
+def test_params_in_puts_each_parameter_set_in_the_network_as_to_module_does(noisy_sigma):
+    """``params_in`` (the loss's swap of theta / theta1 / theta2 into its network, a tenth of
+    ``to_module``'s cost) gives what ``to_module`` gives, noise buffers included, and puts back what was
+    there: the network's own placeholders."""
+    from qtopt_torchrl.modules.critic import network_of
+
+    torch.manual_seed(0)
+    loss = QTOptLoss(MLPCritic(3, 2, [8, 8], noisy_sigma=noisy_sigma), -torch.ones(2), torch.ones(2))
+    network = network_of(loss.value_network)
+    bias = ("head", "bias" if noisy_sigma is None else "bias_mu")
+    with torch.no_grad():
+        loss.target_value_network_params[bias].add_(1.0)
+        loss.lagged_value_network_params[bias].add_(2.0)
+    before = {name: t for name, t in network.named_parameters()}
+    obs, act = torch.randn(5, 3), torch.rand(5, 2)
+    values = []
+    for params in (loss.value_network_params, loss.target_value_network_params, loss.lagged_value_network_params):
+        with params.to_module(loss.value_network):
+            expected = network(obs, act)
+        for _ in range(2):  # (the second time from the cached slots)
+            with loss.params_in(params):
+                got = network(obs, act)
+            torch.testing.assert_close(got, expected, rtol=0, atol=0)
+        values.append(got)
+    assert not torch.equal(values[0], values[1]) and not torch.equal(values[1], values[2])
+    assert all(t is before[name] for name, t in network.named_parameters())
+
+
 def test_bad_loss_arguments():
     with pytest.raises(ValueError, match="loss.name"):
         QTOptLoss(MLPCritic(1, 1, [2]), -torch.ones(1), torch.ones(1), loss_function="l1")

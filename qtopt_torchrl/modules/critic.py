@@ -71,6 +71,7 @@ class MLPCritic(nn.Module):
             self.head = nn.Linear(hidden_sizes[-1], 1)
         else:
             self.head = NoisyLinear(hidden_sizes[-1], 1, std_init=noisy_sigma)
+        self._relu_torso = activation is nn.ReLU
 
     def embed_state(self, observation: torch.Tensor) -> torch.Tensor:
         """State half of the first layer: ``[*B, obs] -> [*B, H]``."""
@@ -87,7 +88,21 @@ class MLPCritic(nn.Module):
         return self.head(self.features(state_embedding, action))
 
     def forward(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        if self._relu_torso and type(self.head) is nn.Linear and observation.dim() == 2 and action.dim() == 2:
+            return self._plain_forward(observation, action)
         return self.value_from_embedding(self.embed_state(observation), action)
+
+    def _plain_forward(self, observation, action):
+        """``forward`` of a ReLU critic with a plain linear head over a batch ``[B, obs]``, ``[B, A]``: one
+        ``addmm`` per layer, the action half and the ReLUs in place. The module chain's dozen calls and
+        separate adds cost as much as its matmuls at the 256 states a target re-scores (0.30 against 0.17
+        ms, ``benchmarks/profile_update.py``); the arithmetic is the same but for the order of one add."""
+        x = torch.addmm(self.state_layer.bias, observation, self.state_layer.weight.t())
+        x = x.addmm_(action, self.action_layer.weight.t()).relu_()
+        for layer in self.torso:
+            if type(layer) is nn.Linear:
+                x = torch.addmm(layer.bias, x, layer.weight.t()).relu_()
+        return torch.addmm(self.head.bias, x, self.head.weight.t())
 
     def scorer(
         self, observation: torch.Tensor, dtype: torch.dtype | None = None

@@ -17,6 +17,7 @@ resamples the noise of all three parameter sets and is called after every gradie
 """
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 
 import torch
@@ -129,6 +130,38 @@ class QTOptLoss(LossModule):
             return element.mean() / pal_lambda(delta, self.pal_alpha, self.kappa)
         return (element * weight.reshape(-1)).mean() if weight is not None else element.mean()
 
+    @contextlib.contextmanager
+    def params_in(self, params: TensorDictParams):
+        """``params`` (theta, theta1 or theta2) in ``value_network`` for the ``with`` block.
+
+        What ``params.to_module(value_network)`` does, at a tenth of its cost: TensorDict's walks the
+        module tree and builds the swap back at every call, 65 µs at QT-Opt's sizes (an update makes
+        three), where this assigns the leaves into the parameter and buffer slots found once per network.
+        """
+        cached = self.__dict__.setdefault("_slots", {}).get(id(params))
+        slots = cached[1] if cached is not None and cached[0] is params else None
+        if slots is None:
+            slots = []
+            for key in params.keys(include_nested=True, leaves_only=True):
+                key = key if isinstance(key, tuple) else (key,)  # (a top-level leaf's key is its name)
+                module = self.value_network
+                for name in key[:-1]:
+                    module = module._modules[name]
+                slots.append(module._parameters if key[-1] in module._parameters else module._buffers)
+                slots.append(key[-1])
+            self._slots[id(params)] = (params, slots)
+        leaves = list(params.values(include_nested=True, leaves_only=True))
+        if 2 * len(leaves) != len(slots):
+            raise RuntimeError("the critic's parameters changed their structure after the loss was built")
+        old = [slots[2 * i][slots[2 * i + 1]] for i in range(len(leaves))]
+        for i, leaf in enumerate(leaves):
+            slots[2 * i][slots[2 * i + 1]] = leaf
+        try:
+            yield
+        finally:
+            for i, value in enumerate(old):
+                slots[2 * i][slots[2 * i + 1]] = value
+
     @torch.no_grad()
     def reset_noise(self) -> None:
         """Resample the noise of every ``NoisyLinear`` in theta, theta1 and theta2 (no-op without)."""
@@ -138,7 +171,7 @@ class QTOptLoss(LossModule):
         for params in (
             self.value_network_params, self.target_value_network_params, self.lagged_value_network_params
         ):
-            with params.to_module(self.value_network):
+            with self.params_in(params):
                 for layer in noisy:
                     layer.reset_noise()
 
@@ -150,9 +183,7 @@ class QTOptLoss(LossModule):
         reward = tensordict.get(k.reward).reshape(-1)
         terminated = tensordict.get(k.terminated).reshape(-1).float()
         network = network_of(self.value_network)
-        with set_exploration_type(ExplorationType.RANDOM), self.target_value_network_params.to_module(
-            self.value_network
-        ):
+        with set_exploration_type(ExplorationType.RANDOM), self.params_in(self.target_value_network_params):
             dtype = scoring_dtype(self.precision, next_obs.device)
             compiled = compiled_target_cem(network, next_obs, dtype, self.action_low, self.action_high, self.cem)
             if compiled is not None:
@@ -161,9 +192,7 @@ class QTOptLoss(LossModule):
                 scorer = critic_scorer(network, next_obs, dtype)
                 a_star, _ = cem_maximize(scorer, self.action_low, self.action_high, next_obs.shape[0], self.cem)
                 q1 = network(next_obs, a_star).squeeze(-1)  # fp32 re-score of the chosen action
-        with set_exploration_type(ExplorationType.RANDOM), self.lagged_value_network_params.to_module(
-            self.value_network
-        ):
+        with set_exploration_type(ExplorationType.RANDOM), self.params_in(self.lagged_value_network_params):
             q2 = network(next_obs, a_star).squeeze(-1)
         return reward + self.gamma * (1.0 - terminated) * torch.minimum(q1, q2)
 
@@ -173,7 +202,7 @@ class QTOptLoss(LossModule):
         if target is None:
             target = self.compute_target(tensordict)
         target = target.reshape(-1)
-        with self.value_network_params.to_module(self.value_network):
+        with self.params_in(self.value_network_params):
             q = network_of(self.value_network)(tensordict.get(k.observation), tensordict.get(k.action))
         q = q.squeeze(-1)
         delta = q - target

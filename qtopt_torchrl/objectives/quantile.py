@@ -46,11 +46,11 @@ class QuantileQTOptLoss(QTOptLoss):
         terminated = tensordict.get(k.terminated).reshape(-1, 1).float()
         network = network_of(self.value_network)
         with set_exploration_type(ExplorationType.RANDOM):
-            with self.target_value_network_params.to_module(self.value_network):
+            with self.params_in(self.target_value_network_params):
                 scorer = critic_scorer(network, next_obs, scoring_dtype(self.precision, next_obs.device))
                 a_star, _ = cem_maximize(scorer, self.action_low, self.action_high, next_obs.shape[0], self.cem)
                 z1, taus = network.quantiles(next_obs, a_star, num_taus=self.num_target_taus)
-            with self.lagged_value_network_params.to_module(self.value_network):
+            with self.params_in(self.lagged_value_network_params):
                 z2, _ = network.quantiles(next_obs, a_star, taus=taus)
         lower = (z1.mean(-1) <= z2.mean(-1)).unsqueeze(-1)
         return reward + self.gamma * (1.0 - terminated) * torch.where(lower, z1, z2)
@@ -60,7 +60,7 @@ class QuantileQTOptLoss(QTOptLoss):
         target = tensordict.get(k.target_value, None)
         if target is None:
             target = self.compute_target(tensordict)
-        with self.value_network_params.to_module(self.value_network):
+        with self.params_in(self.value_network_params):
             z, taus = network_of(self.value_network).quantiles(
                 tensordict.get(k.observation), tensordict.get(k.action), num_taus=self.num_taus
             )

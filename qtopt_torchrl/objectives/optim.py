@@ -1,0 +1,85 @@
+"""The critic's optimizer: Adam whose step clips the gradients' global norm first (``optim.max_grad_norm``).
+
+At QT-Opt's sizes a gradient step's bookkeeping costs more than its arithmetic. ``clip_grad_norm_`` followed by
+``Adam.step`` took 0.45 ms of a 6 ms update (``benchmarks/profile_update.py``, session 5): a separate pass that
+scales every gradient, and ``Optimizer.step``'s per-call Python (hooks, grouping the tensors by device and
+dtype, per-step checks) around a 50 µs kernel. ``ClippedAdam`` calls torch's fused Adam kernel directly and
+folds the clip into it: the kernel divides each gradient by its ``grad_scale`` argument (there for unscaling
+mixed-precision gradients), and ``scale = max(1, (norm + 1e-6) / max_norm)`` is the inverse of the factor
+``clip_grad_norm_`` multiplies by. 0.12 ms for both.
+
+The direct call needs what it replaces to be trivial: one parameter group, torch's fused kernel, no amsgrad
+and Adam's state already made (the first step goes through ``Adam.step``). Step hooks run either way: torch
+wraps every optimizer class's ``step`` in their caller. Otherwise the step
+is ``clip_grad_norm_`` then ``Adam.step``, as before. The arithmetic is Adam's either way; only the
+clip's rounding differs (a division by ``scale`` where ``clip_grad_norm_`` multiplies by its inverse).
+"""
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+import torch
+
+
+class ClippedAdam(torch.optim.Adam):
+    """``torch.optim.Adam`` whose ``step`` first clips the global gradient norm to ``max_grad_norm``.
+
+    Args:
+        params: the parameters (one group).
+        lr: learning rate.
+        max_grad_norm: the clip (``None``: no clipping).
+        fused: torch's fused kernel (CPU, CUDA); needed for the direct step.
+    """
+
+    def __init__(self, params: Iterable[torch.Tensor], lr: float, max_grad_norm: float | None = None, fused: bool = False):
+        super().__init__(params, lr=lr, fused=fused)
+        if max_grad_norm is not None and not max_grad_norm > 0:
+            raise ValueError(f"optim.max_grad_norm must be > 0 or null, got {max_grad_norm}")
+        self.max_grad_norm = max_grad_norm
+
+    def _direct(self) -> bool:
+        """Whether the step may call the fused kernel itself (see the module's docstring)."""
+        if len(self.param_groups) != 1:
+            return False
+        group = self.param_groups[0]
+        if not group["fused"] or group["amsgrad"] or group["capturable"] or group["differentiable"]:
+            return False
+        if group.get("decoupled_weight_decay", False) or isinstance(group["lr"], torch.Tensor):
+            return False
+        return all(p.grad is not None and "step" in self.state[p] for p in group["params"])
+
+    def zero_grad(self, set_to_none: bool = True) -> None:
+        """As ``Optimizer.zero_grad``, without its profiler scope and per-device grouping when the grads
+        are only dropped (``set_to_none``, the trainer's way)."""
+        if not set_to_none:
+            return super().zero_grad(set_to_none)
+        for group in self.param_groups:
+            for p in group["params"]:
+                p.grad = None
+
+    @torch.no_grad()
+    def step(self, closure=None):
+        if closure is not None or not self._direct():
+            if self.max_grad_norm is not None:
+                params = [p for group in self.param_groups for p in group["params"] if p.grad is not None]
+                torch.nn.utils.clip_grad_norm_(params, self.max_grad_norm)
+            # (Adam's step unwrapped: torch wraps every optimizer class's step to run the step hooks, and
+            # this class's wrapper has run them already)
+            return getattr(torch.optim.Adam.step, "__wrapped__", torch.optim.Adam.step)(self, closure)
+        group = self.param_groups[0]
+        params = group["params"]
+        grads = [p.grad for p in params]
+        states = [self.state[p] for p in params]
+        scale = None
+        if self.max_grad_norm is not None:
+            norm = torch.linalg.vector_norm(torch.stack(torch._foreach_norm(grads)))
+            scale = norm.add_(1e-6).div_(self.max_grad_norm).clamp_(min=1.0)
+        steps = [s["step"] for s in states]
+        torch._foreach_add_(steps, 1)
+        beta1, beta2 = group["betas"]
+        torch._fused_adam_(
+            params, grads, [s["exp_avg"] for s in states], [s["exp_avg_sq"] for s in states], [], steps,
+            amsgrad=False, lr=group["lr"], beta1=beta1, beta2=beta2, weight_decay=group["weight_decay"],
+            eps=group["eps"], maximize=group["maximize"], grad_scale=scale, found_inf=None,
+        )
+        return None

@@ -1,0 +1,81 @@
+"""``ClippedAdam`` (``objectives/optim.py``): its direct step is ``clip_grad_norm_`` then torch's Adam."""
+import copy
+
+import pytest
+import torch
+
+from qtopt_torchrl.modules import MLPCritic
+from qtopt_torchrl.objectives import ClippedAdam
+
+
+def _train(critic, optimizer, steps, clip_reference=None, seed=0):
+    """``steps`` gradient steps on a fixed regression; with ``clip_reference``, clip as the trainer did
+    before ``ClippedAdam`` (``clip_grad_norm_``, then ``step``)."""
+    g = torch.Generator().manual_seed(seed)
+    for _ in range(steps):
+        obs, act = torch.randn(64, 9, generator=g), torch.rand(64, 2, generator=g) * 2 - 1
+        target = torch.randn(64, 1, generator=g) * 30  # large errors: the clip binds
+        loss = torch.nn.functional.huber_loss(critic(obs, act), target)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        if clip_reference is not None:
+            torch.nn.utils.clip_grad_norm_(critic.parameters(), clip_reference)
+        optimizer.step()
+
+
+@pytest.mark.parametrize("max_grad_norm", [0.5, 1e6, None])  # binding, never binding, no clip
+def test_the_direct_step_is_clip_grad_norm_then_adam(max_grad_norm):
+    torch.manual_seed(0)
+    critic = MLPCritic(9, 2, [64, 64])
+    reference, start = copy.deepcopy(critic), copy.deepcopy(critic)
+    ours = ClippedAdam(critic.parameters(), lr=1e-3, max_grad_norm=max_grad_norm, fused=True)
+    theirs = torch.optim.Adam(reference.parameters(), lr=1e-3, fused=True)
+    _train(critic, ours, 20)
+    _train(reference, theirs, 20, clip_reference=max_grad_norm)
+    assert ours._direct()  # (the steps after the first took the direct path)
+    assert max((p - p0).abs().max() for p, p0 in zip(critic.parameters(), start.parameters())) > 1e-3
+    for p, q in zip(critic.parameters(), reference.parameters()):
+        torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6)
+    for p, q in zip(critic.parameters(), reference.parameters()):
+        torch.testing.assert_close(ours.state[p]["exp_avg_sq"], theirs.state[q]["exp_avg_sq"], rtol=1e-4, atol=1e-9)
+
+
+def test_step_hooks_run_once_a_step_and_a_second_group_takes_adams_own_step():
+    """Step hooks run once per step on the direct path; where the direct call does not apply (here a
+    second parameter group) the step is ``clip_grad_norm_`` and ``Adam.step``, with the same result."""
+    torch.manual_seed(0)
+    torch.optim.Adam([torch.zeros(1, requires_grad=True)])  # (torch wraps Adam.step at its first instance)
+    for groups in (1, 2):
+        critic = MLPCritic(9, 2, [32])
+        reference = copy.deepcopy(critic)
+        params = list(critic.parameters())
+        ours = ClippedAdam(params[: len(params) // groups], lr=1e-3, max_grad_norm=0.5, fused=True)
+        if groups == 2:
+            ours.add_param_group({"params": params[len(params) // 2:]})
+        calls = []
+        ours.register_step_post_hook(lambda *_: calls.append(1))
+        _train(critic, ours, 5)
+        _train(reference, torch.optim.Adam(reference.parameters(), lr=1e-3, fused=True), 5, clip_reference=0.5)
+        assert len(calls) == 5 and ours._direct() == (groups == 1)
+        for p, q in zip(critic.parameters(), reference.parameters()):
+            torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6)
+
+
+def test_its_state_round_trips_a_checkpoint():
+    """A resumed run's optimizer goes on where it stopped: the state dict is Adam's."""
+    torch.manual_seed(0)
+    critic = MLPCritic(9, 2, [32])
+    optimizer = ClippedAdam(critic.parameters(), lr=1e-3, max_grad_norm=0.5, fused=True)
+    _train(critic, optimizer, 3)
+    resumed_critic = copy.deepcopy(critic)
+    resumed = ClippedAdam(resumed_critic.parameters(), lr=1e-3, max_grad_norm=0.5, fused=True)
+    resumed.load_state_dict(copy.deepcopy(optimizer.state_dict()))
+    _train(critic, optimizer, 3, seed=1)
+    _train(resumed_critic, resumed, 3, seed=1)
+    for p, q in zip(critic.parameters(), resumed_critic.parameters()):
+        torch.testing.assert_close(p, q, rtol=0, atol=0)
+
+
+def test_a_bad_clip_is_refused():
+    with pytest.raises(ValueError, match="max_grad_norm"):
+        ClippedAdam(MLPCritic(3, 1, [8]).parameters(), lr=1e-3, max_grad_norm=0.0)
