@@ -57,9 +57,26 @@ def _critic(name: str, seed: int = 0):
 
 
 def _cem(critic, obs, dtype, seed):
+    """The CEM's choices from the draws of ``seed``, the same whichever scorer (the fused kernel would draw
+    its own: ``test_fused_kernel.py`` tests those)."""
     torch.manual_seed(seed)
-    action, _ = cem_maximize(critic.scorer(obs, dtype), LOW, HIGH, obs.shape[0], CEMConfig())
+    config = CEMConfig()
+    noise = torch.randn(config.num_iterations, obs.shape[0], config.num_samples, ACT)
+    action, _ = cem_maximize(critic.scorer(obs, dtype), LOW, HIGH, obs.shape[0], config, noise)
     return action
+
+
+def _torch_draws_in_the_kernel(monkeypatch):
+    """The fused kernel's CEM draws what the torch loop draws (``torch.randn`` of every round) instead of its
+    own normals, so that bf16 is all that parts it from the fp32 path."""
+    maximize = fused.FusedScorer.maximize
+
+    def with_torch_draws(self, low, high, elites, init_std, std_floor, noise, iterations=2, samples=64):
+        if noise is None:
+            noise = torch.randn(iterations, self.states.shape[0], samples, low.shape[-1])
+        return maximize(self, low, high, elites, init_std, std_floor, noise, iterations, samples)
+
+    monkeypatch.setattr(fused.FusedScorer, "maximize", with_torch_draws)
 
 
 @torch.no_grad()
@@ -105,13 +122,14 @@ def test_bf16_moves_the_cem_choice_less_than_its_own_sampling_noise(name):
 @pytest.mark.parametrize("compiled", [False, True], ids=["eager", "compiled"])
 def test_bf16_targets_agree_with_fp32_targets(compiled, cpu_scorer, monkeypatch):
     """The loss's targets: the chosen action is re-scored in fp32 by both target critics, so bf16
-    only enters through a*; y agrees within TOL * gamma * spread on >= 98% of transitions. With
-    ``precision.compile`` the CEM and theta1's re-score are one compiled graph (``compiled_target_cem``),
-    which draws the eager CEM's random numbers."""
+    only enters through a*; from the same draws, y agrees within TOL * gamma * spread on >= 98% of
+    transitions. With ``precision.compile`` the CEM and theta1's re-score are one compiled graph
+    (``compiled_target_cem``), which draws the eager CEM's random numbers."""
     from qtopt_torchrl.modules import cem as cem_module
     from qtopt_torchrl.modules import critic as critic_module
 
     monkeypatch.setattr(cem_module, "_COMPILED_CEM", {})  # what gets compiled below is this test's doing
+    _torch_draws_in_the_kernel(monkeypatch)
     critic = _critic("mlp")
     targets, batch, rng_after, compile_held = {}, _transitions(), {}, False
     for precision in ("fp32", "bf16"):

@@ -155,6 +155,60 @@ def test_the_kernel_cem_is_cem_maximize_over_the_kernel_scores(act_dim, samples)
 
 
 @needs_kernel
+def test_the_kernels_own_draws_are_independent_standard_normals():
+    """The normals the kernel's CEM draws for itself (``own_normals``: SplitMix64, Box-Muller, polynomial
+    ln / sin / cos): over 400,000 draws, Kolmogorov-Smirnov against N(0, 1) under its 1% critical value
+    (measured: 0.0013 against 0.0026), the moments within 4 standard errors, and no correlation between
+    streams, neighbours or the two halves of a Box-Muller pair (nor between their squares, which a bad
+    radius would correlate); each stream a function of (seed, stream) alone."""
+    draws = torch.stack([fused.own_normals(11, stream, 4000) for stream in range(100)])  # [100 streams, 4000]
+    z, n = draws.flatten(), draws.numel()
+    se = n**-0.5
+    ordered = z.sort().values
+    cdf = torch.special.ndtr(ordered.double())
+    ks = torch.maximum(torch.arange(1, n + 1) / n - cdf, cdf - torch.arange(n) / n).max().item()
+    assert ks < 1.63 * se
+    assert abs(z.mean().item()) < 4 * se and abs(z.var().item() - 1) < 4 * 2**0.5 * se
+    assert abs((z**4).mean().item() - 3) < 4 * 96**0.5 * se  # kurtosis: the tails
+    corr = lambda a, b: torch.corrcoef(torch.stack([a, b]))[0, 1].item()  # noqa: E731
+    pairs = 2 * (draws.shape[1] // 2)
+    for a, b in [
+        (draws[:-1].flatten(), draws[1:].flatten()),  # stream k against stream k + 1
+        (draws[:, :-1].flatten(), draws[:, 1:].flatten()),  # neighbours
+        (draws[:, 0:pairs:2].flatten(), draws[:, 1:pairs:2].flatten()),  # a pair's two normals
+        (draws[:, 0:pairs:2].flatten() ** 2, draws[:, 1:pairs:2].flatten() ** 2),
+    ]:
+        assert abs(corr(a, b)) < 4 * (2 / n) ** 0.5 * 2
+    assert torch.equal(fused.own_normals(11, 3, 50), draws[3, :50])  # (a prefix: n of any size)
+    assert not torch.equal(fused.own_normals(12, 3, 50), draws[3, :50])
+
+
+@needs_kernel
+def test_the_kernels_cem_on_its_own_draws_is_seeded_by_torch_and_as_good_as_the_torch_loops():
+    """Without draws given, the kernel's CEM draws its own, seeded from torch's generator: the same
+    ``torch.manual_seed`` gives the same actions, another seed other ones, and the choices are worth what
+    the torch loop's (torch's draws) are: the mean value gap within 4 standard errors of 0."""
+    torch.manual_seed(0)
+    critic = MLPCritic(9, 2, [256, 256])
+    with torch.no_grad():
+        critic.action_layer.weight.mul_(5)
+        critic.head.weight.mul_(20)
+    states, low, high = torch.randn(2000, 9), -torch.ones(2), torch.ones(2)
+    config = CEMConfig()
+    runs = {}
+    with torch.no_grad():
+        scorer = critic.scorer(states, BF16)
+        for name, seed, score in (("own", 5, scorer), ("again", 5, scorer), ("other", 6, scorer), ("loop", 5, _PlainScorer(scorer))):
+            torch.manual_seed(seed)
+            runs[name] = cem_maximize(score, low, high, 2000, config)[0]
+        value = {name: critic(states, action).squeeze(-1) for name, action in runs.items()}
+    assert torch.equal(runs["own"], runs["again"]) and not torch.equal(runs["own"], runs["other"])
+    gap = value["own"] - value["loop"]
+    assert abs(gap.mean().item()) < 4 * gap.std().item() / 2000**0.5
+    assert ((runs["own"] >= low) & (runs["own"] <= high)).all()
+
+
+@needs_kernel
 @pytest.mark.parametrize(
     "batch, n, m, per_sample, kappa",
     [(256, 100, 100, False, 1.0), (7, 32, 29, True, 0.002), (3, 5, 17, False, 0.5)],  # Q2R-Opt's; IQN-like, M % 16 != 0

@@ -83,16 +83,14 @@ def cem_maximize(
         ``(best_action [B, A], best_score [B])``: the best candidate scored in any iteration.
 
     A scorer with a ``maximize`` method (the fused AMX kernel's, ``modules.fused.FusedScorer``) runs this
-    whole loop itself, one state per thread, from the same draws (one ``randn`` of all rounds, which
-    advances the generator as the round-by-round draws do).
+    whole loop itself, one state per thread: from ``noise`` where it is given, else from draws of its own,
+    seeded from torch's generator (the kernel draws them in parallel, where ``torch.randn`` took 0.17 ms of
+    a target on one thread).
     """
     maximize = getattr(score, "maximize", None)
     if maximize is not None:
-        if noise is None:
-            noise = torch.randn(
-                config.num_iterations, batch_size, config.num_samples, low.shape[-1], device=low.device, dtype=low.dtype
-            )
-        return maximize(low, high, config.num_elites, config.init_std, config.std_floor, noise)
+        return maximize(low, high, config.num_elites, config.init_std, config.std_floor, noise,
+                        config.num_iterations, config.num_samples)
     centre, half = (high + low) / 2, (high - low) / 2
     action_dim = low.shape[-1]
     # (addcmul, the explicit std, no refit after the last round and no comparison in the first: at these

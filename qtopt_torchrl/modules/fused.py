@@ -46,7 +46,7 @@ import torch
 from torch.nn import functional as F
 
 _SOURCE = Path(__file__).with_name("fused_mlp.c")
-_FLAGS = ("-O3", "-shared", "-fPIC", "-fopenmp", "-mavx512f", "-mavx512bw", "-mavx512vl", "-mavx512bf16",
+_FLAGS = ("-O3", "-shared", "-fPIC", "-fopenmp", "-mavx512f", "-mavx512bw", "-mavx512vl", "-mavx512dq", "-mavx512bf16",
           "-mamx-tile", "-mamx-bf16")
 _STATE = {"enabled": True}  # precision.fused
 _ALIGN = 32  # tile width in bf16 K entries and in fp32 output columns
@@ -88,7 +88,7 @@ def cpu_flags() -> frozenset[str]:
 
 
 def _cpu_has_amx() -> bool:
-    return {"amx_tile", "amx_bf16", "avx512_bf16", "avx512bw", "avx512vl"} <= cpu_flags()
+    return {"amx_tile", "amx_bf16", "avx512_bf16", "avx512bw", "avx512vl", "avx512dq"} <= cpu_flags()
 
 
 def _build(compiler: str) -> Path:
@@ -132,7 +132,10 @@ def _library() -> ctypes.CDLL | None:
     pointer, i32, i64, f32 = ctypes.c_void_p, ctypes.c_int, ctypes.c_int64, ctypes.c_float
     lib.qt_score.restype = lib.qt_cem.restype = None
     lib.qt_score.argtypes = [pointer, pointer, i64, i64, i32, i32, i32] + [pointer] * 6
-    lib.qt_cem.argtypes = [pointer, pointer, i64, i32, i32, i32, f32, f32, pointer, pointer, i32, i32, i32] + [pointer] * 7
+    lib.qt_cem.argtypes = [pointer, pointer, ctypes.c_uint64, i64, i32, i32, i32, f32, f32, pointer, pointer, i32, i32, i32]
+    lib.qt_cem.argtypes += [pointer] * 7
+    lib.qt_normals.restype = None
+    lib.qt_normals.argtypes = [ctypes.c_uint64, i64, i32, pointer]
     lib.qt_pack.restype = None
     lib.qt_pack.argtypes = [pointer, i32, i32, i32, i32, pointer]
     lib.qt_quantile_huber.restype = None
@@ -217,16 +220,37 @@ def _run(lib, states, actions, packed, biases, head, head_bias, widths) -> torch
     return scores
 
 
-def _run_cem(lib, states, noise, low, high, elites, init_std, std_floor, packed, biases, head, head_bias, widths):
-    """The kernel's CEM: ``(best action [B, A], its score [B])`` from the draws ``noise [I, B, S, A]``."""
-    states, noise = states.float().contiguous(), noise.float().contiguous()
+def _run_cem(lib, states, noise, low, high, elites, init_std, std_floor, packed, biases, head, head_bias, widths,
+             shape=None):
+    """The kernel's CEM: ``(best action [B, A], its score [B])`` from the draws ``noise [I, B, S, A]``, or with
+    ``noise`` ``None`` from its own (``own_normals``) for ``shape = (I, B, S, A)``, seeded from torch's
+    generator."""
+    states = states.float().contiguous()
     low, high = low.float().contiguous(), high.float().contiguous()
-    iterations, batch, samples, act_dim = noise.shape
+    if noise is None:
+        iterations, batch, samples, act_dim = shape
+        seed, pointer = _seed(), None
+    else:
+        noise = noise.float().contiguous()
+        (iterations, batch, samples, act_dim), seed, pointer = noise.shape, 0, noise.data_ptr()
     action, score = torch.empty(batch, act_dim), torch.empty(batch)
-    lib.qt_cem(states.data_ptr(), noise.data_ptr(), batch, samples, iterations, elites, init_std, std_floor,
+    lib.qt_cem(states.data_ptr(), pointer, seed, batch, samples, iterations, elites, init_std, std_floor,
                low.data_ptr(), high.data_ptr(), states.shape[1], act_dim, len(packed), *_arrays(packed, biases, widths),
                head.data_ptr(), head_bias.data_ptr(), action.data_ptr(), score.data_ptr())
     return action, score
+
+
+def _seed() -> int:
+    """A seed for the kernel's draws, from torch's default generator (so ``torch.manual_seed`` fixes them)."""
+    return int(torch.randint(0, 2**62, (1,)).item())
+
+
+def own_normals(seed: int, stream: int, n: int) -> torch.Tensor:
+    """The first ``n`` standard normals of stream ``stream`` of ``seed``, as the kernel's CEM draws them
+    (stream ``b * iterations + it``: state b's round it), ``[n]``."""
+    out = torch.empty(n)
+    _library().qt_normals(seed, stream, n, out.data_ptr())
+    return out
 
 
 @torch.library.custom_op("qtopt_torchrl::fused_score", mutates_args=())
@@ -280,11 +304,16 @@ class FusedScorer:
         return _run(self.lib, self.states, actions, *self.kernel)
 
     def maximize(self, low: torch.Tensor, high: torch.Tensor, num_elites: int, init_std: float, std_floor: float,
-                 noise: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``cem_maximize`` over the box ``[low, high]`` with the standard-normal draws ``noise [I, B, S, A]``:
+                 noise: torch.Tensor | None, iterations: int = 2, samples: int = 64) -> tuple[torch.Tensor, torch.Tensor]:
+        """``cem_maximize`` over the box ``[low, high]`` with the standard-normal draws ``noise [I, B, S, A]``, or
+        where ``noise`` is ``None`` with the kernel's own for ``iterations`` rounds of ``samples``:
         ``(best action [B, A], its score [B])``."""
+        if noise is None and self.traced:
+            noise = torch.randn(iterations, self.states.shape[0], samples, low.shape[-1])
         args = (self.states, noise, low, high, num_elites, init_std, std_floor, *self.kernel)
-        return _traced_cem(*args) if self.traced else _run_cem(self.lib, *args)
+        if self.traced:
+            return _traced_cem(*args)
+        return _run_cem(self.lib, *args, shape=(iterations, self.states.shape[0], samples, low.shape[-1]))
 
 
 

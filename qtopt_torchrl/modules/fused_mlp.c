@@ -206,15 +206,105 @@ void qt_score(const float *states, const float *actions, int64_t batch, int64_t 
     }
 }
 
+// Standard normals for the CEM, drawn in the kernel (torch.randn of one target's 65,536 draws took 0.17 ms of a 5
+// ms update, on one thread). Counter-based: draw i of stream k (one per state and CEM round) is a function of
+// (seed, k, i) alone, so the draws do not depend on which thread takes which state. Stream k is SplitMix64
+// started from mix(seed ^ mix(k + golden)); normal pair p is one Box-Muller transform of the two 32-bit halves
+// of its p-th output (state start + (p + 1) golden, mixed): radius
+// sqrt(-2 ln u1) with u1 in (0, 1] from 24 bits, angle phi uniform in [0, pi/2) from 22 bits, and the two
+// remaining bits as the signs of cos and sin, which spreads the angle uniformly over the circle. ln, sin and cos
+// are polynomials accurate to about 1e-7, in AVX-512, 16 pairs at a time.
+#define GOLDEN 0x9E3779B97F4A7C15ull
+
+static inline uint64_t mix64(uint64_t z) {  // SplitMix64's output function
+    z = (z ^ (z >> 30)) * 0xBF58476D1CE4E5B9ull;
+    z = (z ^ (z >> 27)) * 0x94D049BB133111EBull;
+    return z ^ (z >> 31);
+}
+
+static inline __m512i mix64x8(__m512i z) {
+    z = _mm512_mullo_epi64(_mm512_xor_si512(z, _mm512_srli_epi64(z, 30)), _mm512_set1_epi64((long long)0xBF58476D1CE4E5B9ull));
+    z = _mm512_mullo_epi64(_mm512_xor_si512(z, _mm512_srli_epi64(z, 27)), _mm512_set1_epi64((long long)0x94D049BB133111EBull));
+    return _mm512_xor_si512(z, _mm512_srli_epi64(z, 31));
+}
+
+static inline __m512 log_unit(__m512 u) {  // ln u for u in (0, 1]: u = m 2^e, m in [sqrt(1/2), sqrt(2))
+    __m512 e = _mm512_getexp_ps(u), m = _mm512_getmant_ps(u, _MM_MANT_NORM_1_2, _MM_MANT_SIGN_zero);
+    const __mmask16 big = _mm512_cmp_ps_mask(m, _mm512_set1_ps(1.41421356f), _CMP_GT_OQ);
+    m = _mm512_mask_mul_ps(m, big, m, _mm512_set1_ps(0.5f));
+    e = _mm512_mask_add_ps(e, big, e, _mm512_set1_ps(1.0f));
+    const __m512 s = _mm512_div_ps(_mm512_sub_ps(m, _mm512_set1_ps(1.0f)), _mm512_add_ps(m, _mm512_set1_ps(1.0f)));
+    const __m512 s2 = _mm512_mul_ps(s, s);  // ln m = 2 atanh s = 2 (s + s^3/3 + ... + s^11/11), |s| < 0.172
+    __m512 p = _mm512_set1_ps(1.0f / 11);
+    p = _mm512_fmadd_ps(p, s2, _mm512_set1_ps(1.0f / 9));
+    p = _mm512_fmadd_ps(p, s2, _mm512_set1_ps(1.0f / 7));
+    p = _mm512_fmadd_ps(p, s2, _mm512_set1_ps(1.0f / 5));
+    p = _mm512_fmadd_ps(p, s2, _mm512_set1_ps(1.0f / 3));
+    p = _mm512_fmadd_ps(p, s2, _mm512_set1_ps(1.0f));
+    return _mm512_fmadd_ps(e, _mm512_set1_ps(0.69314718f), _mm512_mul_ps(_mm512_set1_ps(2.0f), _mm512_mul_ps(s, p)));
+}
+
+static inline void sincos_quarter(__m512 x, __m512 *sine, __m512 *cosine) {  // x in [0, pi/2): Taylor to x^12
+    const __m512 x2 = _mm512_mul_ps(x, x);
+    __m512 s = _mm512_set1_ps(-1.0f / 39916800), c = _mm512_set1_ps(1.0f / 479001600);
+    s = _mm512_fmadd_ps(s, x2, _mm512_set1_ps(1.0f / 362880));
+    c = _mm512_fmadd_ps(c, x2, _mm512_set1_ps(-1.0f / 3628800));
+    s = _mm512_fmadd_ps(s, x2, _mm512_set1_ps(-1.0f / 5040));
+    c = _mm512_fmadd_ps(c, x2, _mm512_set1_ps(1.0f / 40320));
+    s = _mm512_fmadd_ps(s, x2, _mm512_set1_ps(1.0f / 120));
+    c = _mm512_fmadd_ps(c, x2, _mm512_set1_ps(-1.0f / 720));
+    s = _mm512_fmadd_ps(s, x2, _mm512_set1_ps(-1.0f / 6));
+    c = _mm512_fmadd_ps(c, x2, _mm512_set1_ps(1.0f / 24));
+    s = _mm512_fmadd_ps(s, x2, _mm512_set1_ps(1.0f));
+    c = _mm512_fmadd_ps(c, x2, _mm512_set1_ps(-0.5f));
+    *sine = _mm512_mul_ps(s, x);
+    *cosine = _mm512_fmadd_ps(c, x2, _mm512_set1_ps(1.0f));
+}
+
+// out[0..n) = the first n normals of stream `stream` (n even or odd).
+void qt_normals(uint64_t seed, int64_t stream, int n, float *out) {
+    const uint64_t start = mix64(seed ^ mix64((uint64_t)stream + GOLDEN));
+    const __m512i golden = _mm512_set1_epi64((long long)GOLDEN);
+    const __m512i base = _mm512_add_epi64(_mm512_set1_epi64((long long)start),
+                                          _mm512_mullo_epi64(_mm512_set_epi64(8, 7, 6, 5, 4, 3, 2, 1), golden));
+    const __m512i low24 = _mm512_set1_epi32(0xFFFFFF), low22 = _mm512_set1_epi32(0x3FFFFF);
+    for (int i = 0; i < n; i += 32) {  // 16 pairs: two 8-lane batches of 64-bit outputs
+        const __m512i at = _mm512_add_epi64(base, _mm512_mullo_epi64(_mm512_set1_epi64(i / 2), golden));
+        const __m512i a = mix64x8(at), b = mix64x8(_mm512_add_epi64(at, _mm512_mullo_epi64(_mm512_set1_epi64(8), golden)));
+        // the low 32 bits of each output, then the high ones, 16 of each
+        const __m512i idx_lo = _mm512_set_epi32(30, 28, 26, 24, 22, 20, 18, 16, 14, 12, 10, 8, 6, 4, 2, 0);
+        const __m512i lo = _mm512_permutex2var_epi32(a, idx_lo, b);
+        const __m512i hi = _mm512_permutex2var_epi32(a, _mm512_add_epi32(idx_lo, _mm512_set1_epi32(1)), b);
+        const __m512 u1 = _mm512_mul_ps(_mm512_cvtepi32_ps(_mm512_add_epi32(_mm512_and_si512(lo, low24), _mm512_set1_epi32(1))),
+                                        _mm512_set1_ps(1.0f / 16777216));
+        const __m512 phi = _mm512_mul_ps(_mm512_cvtepi32_ps(_mm512_and_si512(hi, low22)), _mm512_set1_ps(1.57079633f / 4194304));
+        const __m512 r = _mm512_sqrt_ps(_mm512_mul_ps(_mm512_set1_ps(-2.0f), log_unit(u1)));
+        __m512 sine, cosine;
+        sincos_quarter(phi, &sine, &cosine);
+        const __mmask16 neg_c = _mm512_test_epi32_mask(hi, _mm512_set1_epi32(1 << 30));
+        const __mmask16 neg_s = _mm512_test_epi32_mask(hi, _mm512_set1_epi32(1u << 31));
+        const __m512 z0 = _mm512_mask_sub_ps(_mm512_mul_ps(r, cosine), neg_c, _mm512_setzero_ps(), _mm512_mul_ps(r, cosine));
+        const __m512 z1 = _mm512_mask_sub_ps(_mm512_mul_ps(r, sine), neg_s, _mm512_setzero_ps(), _mm512_mul_ps(r, sine));
+        // pair j's two normals go to out[i + 2j], out[i + 2j + 1]
+        const __m512i even = _mm512_set_epi32(23, 7, 22, 6, 21, 5, 20, 4, 19, 3, 18, 2, 17, 1, 16, 0);
+        const __m512 first = _mm512_permutex2var_ps(z0, even, z1);
+        const __m512 second = _mm512_permutex2var_ps(z0, _mm512_add_epi32(even, _mm512_set1_epi32(8)), z1);
+        const int left = n - i;
+        _mm512_mask_storeu_ps(out + i, left >= 16 ? 0xFFFF : (__mmask16)((1u << left) - 1), first);
+        if (left > 16)
+            _mm512_mask_storeu_ps(out + i + 16, left >= 32 ? 0xFFFF : (__mmask16)((1u << (left - 16)) - 1), second);
+    }
+}
+
 static inline float clampf(float v) { return v < -1.0f ? -1.0f : (v > 1.0f ? 1.0f : v); }
 
 // The whole CEM of cem.cem_maximize for every state, one state at a time on one thread: draw (from the given
 // standard normals), clip to the box, score, keep the elites (best first; of equal scores the earlier
 // candidate), refit, for `iterations` rounds; the best candidate of any round is the answer. Candidates live
 // in box units u (u = 0 the box centre, +-1 its faces), as there.
-// noise: [iterations, batch, samples, act_dim]; low, high: [act_dim]; best_action: [batch, act_dim];
-// best_score: [batch].
-void qt_cem(const float *states, const float *noise, int64_t batch, int samples, int iterations, int elites,
+// noise: [iterations, batch, samples, act_dim], or NULL: the kernel's own draws, stream b * iterations + it of
+// `seed` (qt_normals); low, high: [act_dim]; best_action: [batch, act_dim]; best_score: [batch].
+void qt_cem(const float *states, const float *noise, uint64_t seed, int64_t batch, int samples, int iterations, int elites,
             float init_std, float std_floor, const float *low, const float *high, int obs_dim, int act_dim,
             int layers, const int *widths, const uint16_t *const *packed, const float *const *biases,
             const float *head, const float *head_bias, float *best_action, float *best_score) {
@@ -225,8 +315,9 @@ void qt_cem(const float *states, const float *noise, int64_t batch, int samples,
 #pragma omp parallel
     {
         scratch t;
-        float *u = malloc(sizeof(float) * ((size_t)samples * act_dim * 2 + (size_t)blocks * ROWS + act_dim * 5));
-        float *action = u + (size_t)samples * act_dim, *scores = action + (size_t)samples * act_dim;
+        float *u = malloc(sizeof(float) * ((size_t)samples * act_dim * 3 + (size_t)blocks * ROWS + act_dim * 5));
+        float *action = u + (size_t)samples * act_dim, *own = action + (size_t)samples * act_dim;
+        float *scores = own + (size_t)samples * act_dim;
         float *centre = scores + (size_t)blocks * ROWS, *half = centre + act_dim, *mean = half + act_dim;
         float *std = mean + act_dim, *best_u = std + act_dim;
         int *top = malloc(sizeof(int) * elites);
@@ -237,7 +328,11 @@ void qt_cem(const float *states, const float *noise, int64_t batch, int samples,
             const float *state = states + b * obs_dim;
             float best = 0.0f;
             for (int it = 0; it < iterations; ++it) {
-                const float *draws = noise + ((int64_t)it * batch + b) * samples * act_dim;
+                const float *draws = own;
+                if (noise)
+                    draws = noise + ((int64_t)it * batch + b) * samples * act_dim;
+                else
+                    qt_normals(seed, b * iterations + it, samples * act_dim, own);
                 for (int s = 0; s < samples; ++s)
                     for (int j = 0; j < act_dim; ++j) {
                         const int i = s * act_dim + j;
