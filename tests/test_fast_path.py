@@ -144,7 +144,9 @@ def test_bf16_targets_agree_with_fp32_targets(compiled, cpu_scorer, monkeypatch)
         finally:
             compile_scoring(False)
         rng_after[precision] = torch.get_rng_state()
-    if compiled:
+    if compiled and cpu_scorer == "fused":  # (the kernel runs the whole CEM: nothing is compiled)
+        assert "fn" not in cem_module._COMPILED_CEM
+    elif compiled:
         if not compile_held:  # compiling failed and the targets were computed eagerly
             pytest.skip("torch.compile is unavailable here (no C++ compiler?)")
         # Built by this test's call, which then returned without failing: the targets are the graph's.

@@ -146,7 +146,8 @@ def compiled_target_cem(
     """The CEM's best actions ``[B, A]`` for the Bellman targets and their fp32 values under ``network``
     ``[B]``, from one compiled graph. ``None`` where it does not apply: it needs ``precision.compile`` on
     and a critic the oneDNN bf16 scorer serves (a scalar ReLU ``MLPCritic`` with a plain linear head, bf16
-    on an AMX / AVX512-BF16 CPU).
+    on an AMX / AVX512-BF16 CPU), and none where the fused kernel runs the whole CEM: there it would only
+    add the graph's overhead and eager draws (192.3 against 207.5 updates/s, ``bench_update.py``, session 6).
 
     ``torch.compile`` fuses the CEM's sampling, elite refits and the scorer's input and head arithmetic
     between the three oneDNN calls of each round (opaque custom ops), and theta1's fp32 re-score. At
@@ -159,19 +160,20 @@ def compiled_target_cem(
         or type(network) is not MLPCritic
         or type(network.head) is not nn.Linear
         or not onednn_scores(network, observation, dtype)
+        or fused_critic(network)
     ):
         return None
     if "fn" not in _COMPILED_CEM:
-        def target_cem(network, observation, low, high, config, noise, fused):
-            scorer = cpu_bf16_scorer(network, observation, fused)
+        def target_cem(network, observation, low, high, config, noise):
+            scorer = cpu_bf16_scorer(network, observation, False)
             action = cem_maximize(scorer, low, high, observation.shape[0], config, noise)[0]
             return action, network(observation, action).squeeze(-1)
 
         _COMPILED_CEM["fn"] = torch.compile(target_cem, fullgraph=True, dynamic=False)
     shape = (config.num_iterations, observation.shape[0], config.num_samples, low.shape[-1])
     noise = torch.randn(shape, device=low.device, dtype=low.dtype)
-    try:  # (which scorer is decided here, eagerly: the fused kernel's build is no part of a graph)
-        return _COMPILED_CEM["fn"](network, observation, low, high, config, noise, fused_critic(network))
+    try:
+        return _COMPILED_CEM["fn"](network, observation, low, high, config, noise)
     except Exception as err:  # no C++ compiler, an unsupported torch: stay correct, say it once
         compile_failed("the target CEM", err)
         return None

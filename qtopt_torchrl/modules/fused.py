@@ -180,21 +180,9 @@ def _padded(v: torch.Tensor) -> torch.Tensor:
     return (v if v.shape[0] == _pad(v.shape[0]) else F.pad(v, (0, _pad(v.shape[0]) - v.shape[0]))).contiguous()
 
 
-@torch.library.custom_op("qtopt_torchrl::fused_pack", mutates_args=())
-def _traced_pack(weight: torch.Tensor) -> torch.Tensor:
-    """``_packed`` as an opaque op for ``torch.compile``."""
-    return _packed(_library(), weight)
-
-
-@_traced_pack.register_fake
-def _(weight):
-    return weight.new_empty(_pad(weight.shape[0]) * _pad(weight.shape[1]), dtype=torch.bfloat16)
-
-
 def _kernel_inputs(lib, weights, biases, head, head_bias):
-    """The layers in the kernel's layouts: ``(packed weights, padded biases, padded head, head bias)``;
-    ``lib`` ``None`` inside ``torch.compile`` (the packing is then the opaque ``fused_pack``)."""
-    packed = [(_traced_pack(w) if lib is None else _packed(lib, w)) for w in weights]
+    """The layers in the kernel's layouts: ``(packed weights, padded biases, padded head, head bias, widths)``."""
+    packed = [_packed(lib, w) for w in weights]
     widths = [_pad(weights[0].shape[1])]  # the padded input width, then each layer's padded output width
     for w in weights:
         widths.append(_pad(w.shape[0]))
@@ -253,32 +241,6 @@ def own_normals(seed: int, stream: int, n: int) -> torch.Tensor:
     return out
 
 
-@torch.library.custom_op("qtopt_torchrl::fused_score", mutates_args=())
-def _traced_score(states: torch.Tensor, actions: torch.Tensor, packed: list[torch.Tensor], biases: list[torch.Tensor],
-                  head: torch.Tensor, head_bias: torch.Tensor, widths: list[int]) -> torch.Tensor:
-    """The kernel's scoring as an opaque op for ``torch.compile`` (``cem.compiled_target_cem``)."""
-    return _run(_library(), states, actions, packed, biases, head, head_bias, widths)
-
-
-@_traced_score.register_fake
-def _(states, actions, packed, biases, head, head_bias, widths):
-    return actions.new_empty(actions.shape[:2])
-
-
-@torch.library.custom_op("qtopt_torchrl::fused_cem", mutates_args=())
-def _traced_cem(states: torch.Tensor, noise: torch.Tensor, low: torch.Tensor, high: torch.Tensor, elites: int,
-                init_std: float, std_floor: float, packed: list[torch.Tensor], biases: list[torch.Tensor],
-                head: torch.Tensor, head_bias: torch.Tensor, widths: list[int]) -> tuple[torch.Tensor, torch.Tensor]:
-    """The kernel's CEM as an opaque op for ``torch.compile``."""
-    return _run_cem(_library(), states, noise, low, high, elites, init_std, std_floor, packed, biases, head, head_bias,
-                    widths)
-
-
-@_traced_cem.register_fake
-def _(states, noise, low, high, elites, init_std, std_floor, packed, biases, head, head_bias, widths):
-    return noise.new_empty(noise.shape[1], noise.shape[3]), noise.new_empty(noise.shape[1])
-
-
 class FusedScorer:
     """The CEM scorer ``actions [B, S, A] -> Q [B, S]`` (fp32) on the kernel, for states ``observation
     [B, obs]``; ``maximize`` runs the whole CEM in it (``cem.cem_maximize`` hands it over).
@@ -292,15 +254,12 @@ class FusedScorer:
 
     def __init__(self, observation, weights: Sequence[torch.Tensor], biases: Sequence[torch.Tensor],
                  head_weight: torch.Tensor, head_bias: torch.Tensor):
-        self.traced = torch.compiler.is_compiling()  # (inside compiled_target_cem: the custom ops)
-        self.lib = None if self.traced else _library()
+        self.lib = _library()
         with torch.no_grad():
             self.kernel = _kernel_inputs(self.lib, weights, biases, head_weight, head_bias)
         self.states = observation.detach().float().contiguous()
 
     def __call__(self, actions: torch.Tensor) -> torch.Tensor:
-        if self.traced:
-            return _traced_score(self.states, actions, *self.kernel)
         return _run(self.lib, self.states, actions, *self.kernel)
 
     def maximize(self, low: torch.Tensor, high: torch.Tensor, num_elites: int, init_std: float, std_floor: float,
@@ -308,11 +267,7 @@ class FusedScorer:
         """``cem_maximize`` over the box ``[low, high]`` with the standard-normal draws ``noise [I, B, S, A]``, or
         where ``noise`` is ``None`` with the kernel's own for ``iterations`` rounds of ``samples``:
         ``(best action [B, A], its score [B])``."""
-        if noise is None and self.traced:
-            noise = torch.randn(iterations, self.states.shape[0], samples, low.shape[-1])
         args = (self.states, noise, low, high, num_elites, init_std, std_floor, *self.kernel)
-        if self.traced:
-            return _traced_cem(*args)
         return _run_cem(self.lib, *args, shape=(iterations, self.states.shape[0], samples, low.shape[-1]))
 
 
