@@ -5,14 +5,15 @@ oneDNN runs a ReLU MLP a layer at a time: at paper sizes (256 states x 64 candid
 layer writes its ``[16384, 256]`` bf16 activations, 8 MB, to memory and the next layer reads them back, so
 a scoring pass is bound by memory traffic as much as by AMX (1.7 ms, session 4). The kernel instead takes
 32 candidates through every layer and the head before it moves on: activations never leave the core's
-L1 / L2 (1.1 ms a pass, against 2.0). The head is fp32 over the last layer's fp32 outputs, so Q is not rounded to bf16 at all
+L1 / L2 (0.9 ms a pass with its set-up, against 2.1). The head is fp32 over the last layer's fp32 outputs, so Q is not rounded to bf16 at all
 (the oneDNN scorer needs a per-state reference for that). What is rounded to bf16 is what the oneDNN
 scorer rounds: the ``[s, a]`` input, the weights and the hidden activations between layers.
 
 ``FusedScorer.maximize`` goes one step further: the CEM of ``cem.cem_maximize`` for each state on one thread
-(sampling from the given draws, clipping, scoring, top-k, refit), so the dozen small torch ops per round
-between the scoring passes (top-k alone took 180 µs a round) are gone: 2.5 ms for the targets' CEM,
-against 2.9 with the kernel's scoring inside the torch loop and 4.8 for oneDNN's (``bench_cem.py``).
+(drawing its normals, unless draws are given, sampling, clipping, scoring, top-k, refit), so the dozen small
+torch ops per round between the scoring passes (top-k alone took 180 µs a round) are gone: 2.1 ms for the
+targets' CEM, against 2.7 with the kernel's scoring inside the torch loop and 4.8 for oneDNN's
+(``bench_cem.py``, session 6).
 
 The kernel is C with AMX intrinsics, compiled with the system C compiler (``$CC``, else ``cc``) at first use
 and cached under ``$XDG_CACHE_HOME/qtopt_torchrl`` (about a second, once per machine and source version).
