@@ -1,6 +1,8 @@
 """The fused AMX scoring kernel (``modules/fused.py``, ``fused_mlp.c``): its arithmetic, its build and its
 fallback. The CEM-level guards against fp32 (98% of choices, the targets) are in ``test_fast_path.py`` and
 run on it there, since it is the default bf16 CPU scorer."""
+import os
+import shutil
 import warnings
 
 import pytest
@@ -114,6 +116,24 @@ def test_a_failed_build_says_so_once_and_the_cem_scores_with_onednn(monkeypatch,
     finally:
         fused._library.cache_clear()  # the next caller builds (or finds) the real one
 
+
+def test_a_new_build_removes_the_caches_stale_builds(monkeypatch, tmp_path):
+    """Each version of the kernel's source gets its own cached build; building one removes the others (and
+    keeps what is not a build of the kernel)."""
+    compiler = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
+    if compiler is None:
+        pytest.skip("no C compiler")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    cache = tmp_path / "qtopt_torchrl"
+    cache.mkdir()
+    (cache / "fused_mlp-0123456789abcdef.so").write_bytes(b"an old version")
+    (cache / "notes.txt").write_text("not ours")
+    try:
+        built = fused._build(compiler)
+    except RuntimeError as err:  # (a compiler without AMX intrinsics)
+        pytest.skip(f"the kernel does not compile here: {err}")
+    assert sorted(p.name for p in cache.iterdir()) == sorted([built.name, "notes.txt"])
+    assert fused._build(compiler) == built  # (found, not rebuilt: still there)
 
 
 class _PlainScorer:

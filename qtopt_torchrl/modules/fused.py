@@ -94,7 +94,9 @@ def _cpu_has_amx() -> bool:
 
 def _build(compiler: str) -> Path:
     """The kernel's shared library, compiled once per source, flags and compiler (atomically, so parallel
-    processes may race to build it)."""
+    processes may race to build it). A new build removes the cache's builds of other sources, flags or
+    compilers (30 KB each, one per version of the kernel otherwise); a process still using one keeps its
+    mapping, and a checkout of another version rebuilds its own in about a second."""
     source = _SOURCE.read_bytes()
     key = hashlib.sha256(source + " ".join((compiler, *_FLAGS)).encode()).hexdigest()[:16]
     target = _cache_dir() / f"fused_mlp-{key}.so"
@@ -112,6 +114,9 @@ def _build(compiler: str) -> Path:
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
+    for stale in target.parent.glob("fused_mlp-*.so"):
+        if stale != target:
+            stale.unlink(missing_ok=True)
     return target
 
 
