@@ -61,6 +61,31 @@ def test_step_hooks_run_once_a_step_and_a_second_group_takes_adams_own_step():
             torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6)
 
 
+def test_a_closure_is_run_before_the_clip():
+    """With a closure (the gradients are computed inside it) the step clips what the closure computed, and
+    returns its loss."""
+    torch.manual_seed(0)
+    critic = MLPCritic(9, 2, [32])
+    reference = copy.deepcopy(critic)
+    obs, act, target = torch.randn(64, 9), torch.rand(64, 2), torch.randn(64, 1) * 30
+    ours = ClippedAdam(critic.parameters(), lr=1e-3, max_grad_norm=0.5, fused=True)
+    theirs = torch.optim.Adam(reference.parameters(), lr=1e-3, fused=True)
+    for _ in range(3):
+        def closure(net=critic, optimizer=ours):
+            optimizer.zero_grad()
+            value = torch.nn.functional.huber_loss(net(obs, act), target)
+            value.backward()
+            return value
+        returned = ours.step(closure)
+        theirs.zero_grad()
+        torch.nn.functional.huber_loss(reference(obs, act), target).backward()
+        torch.nn.utils.clip_grad_norm_(reference.parameters(), 0.5)
+        theirs.step()
+        assert returned is not None and returned.ndim == 0
+    for p, q in zip(critic.parameters(), reference.parameters()):
+        torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6)
+
+
 def test_its_state_round_trips_a_checkpoint():
     """A resumed run's optimizer goes on where it stopped: the state dict is Adam's."""
     torch.manual_seed(0)

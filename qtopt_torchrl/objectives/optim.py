@@ -59,13 +59,20 @@ class ClippedAdam(torch.optim.Adam):
 
     @torch.no_grad()
     def step(self, closure=None):
-        if closure is not None or not self._direct():
+        loss = None
+        if closure is not None:  # (the gradients come from the closure: clip after it has run)
+            with torch.enable_grad():
+                loss = closure()
+        if not self._direct():
             if self.max_grad_norm is not None:
                 params = [p for group in self.param_groups for p in group["params"] if p.grad is not None]
                 torch.nn.utils.clip_grad_norm_(params, self.max_grad_norm)
-            # (Adam's step unwrapped: torch wraps every optimizer class's step to run the step hooks, and
-            # this class's wrapper has run them already)
-            return getattr(torch.optim.Adam.step, "__wrapped__", torch.optim.Adam.step)(self, closure)
+            # torch wraps each optimizer class's step, once, in a caller of the step hooks; this class's
+            # wrapper has run them, so Adam's is called without its own
+            adam_step = torch.optim.Adam.step
+            adam_step = adam_step.__wrapped__ if getattr(adam_step, "hooked", False) else adam_step
+            adam_step(self)
+            return loss
         group = self.param_groups[0]
         params = group["params"]
         grads = [p.grad for p in params]
@@ -82,4 +89,4 @@ class ClippedAdam(torch.optim.Adam):
             amsgrad=False, lr=group["lr"], beta1=beta1, beta2=beta2, weight_decay=group["weight_decay"],
             eps=group["eps"], maximize=group["maximize"], grad_scale=scale, found_inf=None,
         )
-        return None
+        return loss

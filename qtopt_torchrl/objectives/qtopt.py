@@ -140,27 +140,26 @@ class QTOptLoss(LossModule):
         """
         cached = self.__dict__.setdefault("_slots", {}).get(id(params))
         slots = cached[1] if cached is not None and cached[0] is params else None
-        if slots is None:
+        if slots is None:  # (dict, name) of each leaf: the module's _parameters or _buffers it lives in
             slots = []
             for key in params.keys(include_nested=True, leaves_only=True):
                 key = key if isinstance(key, tuple) else (key,)  # (a top-level leaf's key is its name)
                 module = self.value_network
                 for name in key[:-1]:
                     module = module._modules[name]
-                slots.append(module._parameters if key[-1] in module._parameters else module._buffers)
-                slots.append(key[-1])
+                slots.append((module._parameters if key[-1] in module._parameters else module._buffers, key[-1]))
             self._slots[id(params)] = (params, slots)
         leaves = list(params.values(include_nested=True, leaves_only=True))
-        if 2 * len(leaves) != len(slots):
+        if len(leaves) != len(slots):
             raise RuntimeError("the critic's parameters changed their structure after the loss was built")
-        old = [slots[2 * i][slots[2 * i + 1]] for i in range(len(leaves))]
-        for i, leaf in enumerate(leaves):
-            slots[2 * i][slots[2 * i + 1]] = leaf
+        old = [slots_of[name] for slots_of, name in slots]
+        for (slots_of, name), leaf in zip(slots, leaves):
+            slots_of[name] = leaf
         try:
             yield
         finally:
-            for i, value in enumerate(old):
-                slots[2 * i][slots[2 * i + 1]] = value
+            for (slots_of, name), value in zip(slots, old):
+                slots_of[name] = value
 
     @torch.no_grad()
     def reset_noise(self) -> None:
