@@ -8,10 +8,12 @@ training buffer holds exactly one batch, so the trainer trains on the batch itse
 
 Compared in the same process, on the same data:
 - ``project``: the library's update with ``precision.cem=auto`` (bf16 scoring where supported: on an
-  AMX CPU, the fused AMX kernel), and ``project+compile`` with ``precision.compile``;
-- ``onednn``: the same with ``precision.fused=false``, the scorer of three oneDNN calls per pass (the
+  AMX CPU, the fused AMX kernel), as the trainer runs it: on plain tensors (``objectives.plain.PlainUpdate``)
+  where that applies, as at these settings; ``general``: the same update through the replay buffer, the
+  loss module and autograd (what every other configuration runs);
+- ``onednn``: the general update with ``precision.fused=false``, the scorer of three oneDNN calls per pass (the
   default until session 5; where the kernel cannot run, on AVX512-BF16 CPUs without AMX, the default);
-- ``generic``: the same with the generic bf16 scorer (broadcast state half, fp32 head), and
+- ``generic``: the general update with the generic bf16 scorer (broadcast state half, fp32 head), and
   ``generic+compile`` with its element-wise stages compiled (``precision.compile``);
 - ``fp32``: the same code with ``precision.cem=fp32``;
 - ``per_state``: a naive QT-Opt update whose target CEM loops over the states of the batch,
@@ -42,6 +44,7 @@ from qtopt_torchrl.modules import CEMConfig, IQNCritic, MLPCritic, QRCritic, com
 from qtopt_torchrl.modules import critic as critic_module  # noqa: E402
 from qtopt_torchrl.modules.fused import fused_scoring  # noqa: E402
 from qtopt_torchrl.objectives import PolyakLagUpdate, QTOptLoss, QuantileQTOptLoss, make_optimizer  # noqa: E402
+from qtopt_torchrl.objectives.plain import PlainUpdate  # noqa: E402
 from tensordict import TensorDict  # noqa: E402
 
 SIZES = {"reacher": (9, 2), "halfcheetah": (26, 6)}  # (observation_dim, action_dim)
@@ -97,9 +100,12 @@ def update_parts(obs_dim: int, act_dim: int, precision: str, agent: str = "qtopt
     return loss, updater, optimizer, training, BellmanUpdater(loss, data, training, BATCH)
 
 
-def project_update(obs_dim: int, act_dim: int, precision: str, agent: str = "qtopt"):
-    """The library's own update step, built from its components."""
+def project_update(obs_dim: int, act_dim: int, precision: str, agent: str = "qtopt", plain: bool = True):
+    """The library's own update step, built from its components as the trainer builds it: ``PlainUpdate``
+    (``objectives/plain.py``) where it applies and ``plain``, else the general update."""
     loss, updater, optimizer, training, bellman = update_parts(obs_dim, act_dim, precision, agent)
+    if plain and PlainUpdate.applies(loss, optimizer, updater, bellman, gpb=1):
+        return PlainUpdate(loss, optimizer, updater, bellman)
 
     def step():
         # as the trainer: the paper's one-batch training buffer is skipped (BellmanUpdater.holds_one_batch)
@@ -237,18 +243,18 @@ def main() -> None:
         r = compare(
             {
                 "project": (project_update(obs_dim, act_dim, "auto"), "fused"),
-                "project+compile": (project_update(obs_dim, act_dim, "auto"), "fused+compile"),
-                "onednn": (project_update(obs_dim, act_dim, "auto"), "onednn"),
-                "generic": (project_update(obs_dim, act_dim, "auto"), "generic"),
-                "generic+compile": (project_update(obs_dim, act_dim, "auto"), "generic+compile"),
+                "general": (project_update(obs_dim, act_dim, "auto", plain=False), "fused"),
+                "onednn": (project_update(obs_dim, act_dim, "auto", plain=False), "onednn"),
+                "generic": (project_update(obs_dim, act_dim, "auto", plain=False), "generic"),
+                "generic+compile": (project_update(obs_dim, act_dim, "auto", plain=False), "generic+compile"),
                 "fp32": (project_update(obs_dim, act_dim, "fp32"), "fused"),
                 "per_state": (per_state_update(obs_dim, act_dim), "fused"),
             },
             args.seconds,
         )
         print(
-            f"{env} (obs {obs_dim}, act {act_dim}): project {r['project']:.1f} updates/s, with precision.compile "
-            f"{r['project+compile']:.1f}; oneDNN scorer {r['onednn']:.1f}; generic bf16 scorer {r['generic']:.1f}, "
+            f"{env} (obs {obs_dim}, act {act_dim}): project {r['project']:.1f} updates/s, its general update "
+            f"{r['general']:.1f}; oneDNN scorer {r['onednn']:.1f}; generic bf16 scorer {r['generic']:.1f}, "
             f"with precision.compile {r['generic+compile']:.1f}; fp32 {r['fp32']:.1f}; per-state loop {r['per_state']:.2f}"
         )
         if env == "reacher" or last is None:

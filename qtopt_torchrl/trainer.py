@@ -47,6 +47,7 @@ from qtopt_torchrl.errors import ConfigError
 from qtopt_torchrl.evaluation import EvalResult, evaluate, evaluate_episodes, make_eval_env, summarize
 from qtopt_torchrl.modules import CEMConfig, compile_scoring, fused_scoring, make_actor, make_critic, make_exploration_policy, resolve_device
 from qtopt_torchrl.objectives import make_loss, make_optimizer, make_target_updater
+from qtopt_torchrl.objectives.plain import PlainUpdate
 
 logging.getLogger("torchrl").setLevel(logging.WARNING)  # it logs every storage allocation at INFO
 
@@ -102,6 +103,8 @@ class Trainer:
         run_dir: where ``eval.csv``, TensorBoard scalars, the config and checkpoints go.
     """
 
+    plain_updates = True  # PlainUpdate where it applies (the distributed trainer's updates are its workers')
+
     def __init__(self, cfg: DictConfig, run_dir: str | Path):
         validate(cfg)
         self.cfg = cfg
@@ -145,6 +148,11 @@ class Trainer:
         self.prioritized = any(
             b is not None and is_prioritized(b) for b in [*self.data.buffers, self.training_buffer]
         )
+        self.plain_update = None  # the default configuration's update on plain tensors, where it applies
+        if self.plain_updates and PlainUpdate.applies(
+            self.loss, self.optimizer, self.target_updater, self.bellman, cfg.training.gpb
+        ):
+            self.plain_update = PlainUpdate(self.loss, self.optimizer, self.target_updater, self.bellman)
 
         self.eval_env = make_eval_env(cfg.env.id, cfg.eval.episodes, cfg.seed + 10_000, self.episode_cap)
         self.frames = 0
@@ -271,17 +279,18 @@ class Trainer:
         cfg = self.cfg.training
         losses, q_means, target_means = [], [], []
         for _ in range(cfg.updates_per_rollout * self.num_envs // cfg.gpb):
+            if self.plain_update is not None:  # (the same update on plain tensors: objectives.plain)
+                loss, q_mean, target_mean = self.plain_update()
+                self._check_finite(loss)
+                self.updates += 1
+                losses.append(loss), q_means.append(q_mean), target_means.append(target_mean)
+                continue
             latest = self._bellman_update()
             for _ in range(cfg.gpb):
                 batch = latest if latest is not None else self.training_buffer.sample()
                 out = self.loss(batch)
                 loss = out["loss_value"]
-                if not torch.isfinite(loss):
-                    raise TrainingDiverged(
-                        f"the loss became {loss.item()} at update {self.updates} (frame {self.frames}); "
-                        f"the last checkpoint in {self.run_dir} is intact: lower optim.lr or set "
-                        f"optim.max_grad_norm, then rerun (or resume=true)"
-                    )
+                self._check_finite(loss)
                 self.optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 self.optimizer.step()  # (clipping the gradient norm to optim.max_grad_norm first)
@@ -310,6 +319,14 @@ class Trainer:
         self._record_training_episodes(rollout)
         self.data.extend(select_transitions(rollout).to(self.device))
         return rollout.numel()
+
+    def _check_finite(self, loss: torch.Tensor) -> None:
+        if not torch.isfinite(loss):
+            raise TrainingDiverged(
+                f"the loss became {loss.item()} at update {self.updates} (frame {self.frames}); "
+                f"the last checkpoint in {self.run_dir} is intact: lower optim.lr or set "
+                f"optim.max_grad_norm, then rerun (or resume=true)"
+            )
 
     def _bellman_update(self) -> TensorDictBase | None:
         """Put one Bellman-updated batch into the training buffer; or, where that buffer would only hand

@@ -82,6 +82,8 @@ class DistributedTrainer(Trainer):
         run_dir: where ``eval.csv``, TensorBoard scalars, the config and checkpoints go (the driver's disk).
     """
 
+    plain_updates = False  # (its data buffers live in Ray actors)
+
     def __init__(self, cfg: DictConfig, run_dir):
         validate(cfg)
         self.dist = cfg.distributed

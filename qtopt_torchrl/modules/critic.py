@@ -89,20 +89,13 @@ class MLPCritic(nn.Module):
 
     def forward(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         if self._relu_torso and type(self.head) is nn.Linear and observation.dim() == 2 and action.dim() == 2:
-            return self._plain_forward(observation, action)
+            return self._plain_forward(observation, action)  # (QRCritic's and IQNCritic's heads are not)
         return self.value_from_embedding(self.embed_state(observation), action)
 
     def _plain_forward(self, observation, action):
-        """``forward`` of a ReLU critic with a plain linear head over a batch ``[B, obs]``, ``[B, A]``: one
-        ``addmm`` per layer, the action half and the ReLUs in place. The module chain's dozen calls and
-        separate adds cost as much as its matmuls at the 256 states a target re-scores (0.30 against 0.17
-        ms, ``benchmarks/profile_update.py``); the arithmetic is the same but for the order of one add."""
-        x = torch.addmm(self.state_layer.bias, observation, self.state_layer.weight.t())
-        x = x.addmm_(action, self.action_layer.weight.t()).relu_()
-        for layer in self.torso:
-            if type(layer) is nn.Linear:
-                x = torch.addmm(layer.bias, x, layer.weight.t()).relu_()
-        return torch.addmm(self.head.bias, x, self.head.weight.t())
+        """``forward`` of a ReLU critic with a plain linear head over a batch ``[B, obs]``, ``[B, A]``
+        (``plain_forward`` over the module's own tensors)."""
+        return plain_forward(plain_layers(self), observation, action)[0]
 
     def scorer(
         self, observation: torch.Tensor, dtype: torch.dtype | None = None
@@ -114,6 +107,41 @@ class MLPCritic(nn.Module):
             dtype: ``None`` for fp32, or a low-precision dtype (bf16) for the action layer and torso.
         """
         return _fast_scorer(self, observation, dtype, self.head.weight, self.head.bias)
+
+
+def plain_layers(critic: MLPCritic, params=None) -> list[torch.Tensor]:
+    """A plain ReLU ``MLPCritic``'s tensors in ``plain_forward``'s order: the state layer's weight and bias,
+    the action layer's weight, each torso layer's weight and bias, the head's weight and bias; from
+    ``params`` (a TensorDict of the critic's parameters: theta, theta1, theta2 of a loss) where given,
+    else the module's own."""
+    if params is None:
+        layers = [m for m in critic.torso if type(m) is nn.Linear]
+        return [critic.state_layer.weight, critic.state_layer.bias, critic.action_layer.weight,
+                *(t for m in layers for t in (m.weight, m.bias)), critic.head.weight, critic.head.bias]
+    names = [str(i) for i, m in enumerate(critic.torso) if type(m) is nn.Linear]
+    keys = [("state_layer", "weight"), ("state_layer", "bias"), ("action_layer", "weight"),
+            *((("torso", n, w) for n in names for w in ("weight", "bias"))), ("head", "weight"), ("head", "bias")]
+    return [params.get(key) for key in keys]
+
+
+def plain_forward(layers: Sequence[torch.Tensor], observation: torch.Tensor, action: torch.Tensor):
+    """Q ``[B, 1]`` of a plain ReLU critic (``plain_layers``) over ``[B, obs]``, ``[B, A]``, with each hidden
+    layer's output ``[B, H]`` (what a backward needs): one ``addmm`` per layer, the action half and the
+    ReLUs in place. The module chain's dozen calls and separate adds cost as much as its matmuls at the 256
+    states a target re-scores (0.208 against 0.188 ms); the arithmetic is the same but for the order of
+    one add."""
+    state_weight, state_bias, action_weight, *torso, head_weight, head_bias = layers
+    x = torch.addmm(state_bias, observation, state_weight.t()).addmm_(action, action_weight.t()).relu_()
+    hidden = [x]
+    for weight, bias in zip(torso[::2], torso[1::2]):
+        x = torch.addmm(bias, x, weight.t()).relu_()
+        hidden.append(x)
+    return torch.addmm(head_bias, x, head_weight.t()), hidden
+
+
+def is_plain(critic) -> bool:
+    """Whether ``critic`` is a scalar ``MLPCritic`` with ReLUs and a plain linear head (``plain_forward``)."""
+    return type(critic) is MLPCritic and critic._relu_torso and type(critic.head) is nn.Linear
 
 
 def critic_module(

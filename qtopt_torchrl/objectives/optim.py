@@ -74,8 +74,27 @@ class ClippedAdam(torch.optim.Adam):
             adam_step(self)
             return loss
         group = self.param_groups[0]
+        self._fused_step(group, [p.grad for p in group["params"]])
+        return loss
+
+    @torch.no_grad()
+    def step_with(self, grads: list[torch.Tensor]) -> None:
+        """``step`` with the gradients given (in the parameters' order) rather than read from ``.grad``: a
+        gradient step computed without autograd (``objectives.plain``)."""
+        if not (len(self.param_groups) == 1 and len(grads) == len(self.param_groups[0]["params"])):
+            raise ValueError("step_with takes one gradient per parameter of the optimizer's one group")
+        group = self.param_groups[0]
+        for p, grad in zip(group["params"], grads):
+            p.grad = grad
+        if not self._direct():  # (Adam's state is made at the first step)
+            self.step()
+        else:
+            self._fused_step(group, grads)
+        for p in group["params"]:
+            p.grad = None
+
+    def _fused_step(self, group: dict, grads: list[torch.Tensor]) -> None:
         params = group["params"]
-        grads = [p.grad for p in params]
         states = [self.state[p] for p in params]
         scale = None
         if self.max_grad_norm is not None:
@@ -89,4 +108,3 @@ class ClippedAdam(torch.optim.Adam):
             amsgrad=False, lr=group["lr"], beta1=beta1, beta2=beta2, weight_decay=group["weight_decay"],
             eps=group["eps"], maximize=group["maximize"], grad_scale=scale, found_inf=None,
         )
-        return loss

@@ -1,0 +1,135 @@
+"""One QT-Opt update on plain tensors, for the configurations that need nothing else (the default's).
+
+The general update goes through TorchRL's replay buffer and ``LossModule``, TensorDicts, the critic's modules
+and autograd. At paper sizes that machinery cost about 1.3 ms of a 4.9 ms update: the replay sample, the
+parameter swaps, the loss's bookkeeping, autograd's nodes (``benchmarks/plain_update.py`` measured the same
+arithmetic without it at 3.65 ms). ``PlainUpdate`` does the trainer's update, a Bellman update and one
+gradient step, with the same arithmetic and the same random draws, without it:
+
+- the batch: the data buffer's own sampler draws the indices (so the generator advances as it would), and
+  the storage's tensors are gathered with ``index_select``;
+- the targets: the fused kernel's CEM over theta1's tensors (``FusedScorer``, its own draws), the fp32
+  re-score of a* by theta1 and theta2 (``plain_forward``), clipped double Q, as ``QTOptLoss.compute_target``;
+- the gradient step: ``plain_forward`` over theta, the Huber (or MSE) loss's gradient and backward written
+  out, and ``ClippedAdam.step_with`` (the norm clip and Adam in torch's fused kernel); then the Polyak / lag
+  step.
+
+It applies (``PlainUpdate.applies``) to a scalar ReLU ``MLPCritic`` with a plain linear head (no noisy nets),
+the Huber or MSE loss, bf16 scoring on the fused kernel, online data in a uniform TorchRL buffer over a
+``LazyTensorStorage``, the paper's one-batch training buffer, one gradient step per Bellman update and
+``ClippedAdam``. Anything else takes the general path. ``tests/test_plain_update.py`` checks that both give the
+same parameters after the same updates.
+"""
+from __future__ import annotations
+
+import torch
+from torchrl.data import LazyTensorStorage, RandomSampler, TensorDictReplayBuffer
+
+from qtopt_torchrl.bellman import BellmanUpdater
+from qtopt_torchrl.data.buffers import is_prioritized
+from qtopt_torchrl.modules.cem import scoring_dtype
+from qtopt_torchrl.modules.critic import fused_critic, is_plain, network_of, plain_forward, plain_layers
+from qtopt_torchrl.modules.fused import FusedScorer
+from qtopt_torchrl.objectives.optim import ClippedAdam
+from qtopt_torchrl.objectives.qtopt import PolyakLagUpdate, QTOptLoss
+
+
+class PlainUpdate:
+    """The trainer's update (one Bellman update, one gradient step, one target step) on plain tensors.
+
+    Args:
+        loss: the ``QTOptLoss`` whose theta, theta1 and theta2 it updates.
+        optimizer: the ``ClippedAdam`` over the loss's parameters.
+        target_updater: the ``PolyakLagUpdate`` of theta1 and theta2.
+        bellman: the Bellman updater whose data buffer and batch size it uses.
+    Build it only where ``applies`` is true.
+    """
+
+    def __init__(self, loss: QTOptLoss, optimizer: ClippedAdam, target_updater: PolyakLagUpdate, bellman: BellmanUpdater):
+        self.loss, self.optimizer, self.target_updater = loss, optimizer, target_updater
+        self.network = network_of(loss.value_network)
+        self.buffer = bellman.data.online
+        self.batch_size = bellman.batch_size
+        by_identity = {id(p): i for i, p in enumerate(plain_layers(self.network, loss.value_network_params))}
+        # where each of the optimizer's parameters is among plain_layers' tensors
+        self.order = [by_identity[id(p)] for p in optimizer.param_groups[0]["params"]]
+
+    @staticmethod
+    def applies(loss, optimizer, target_updater, bellman: BellmanUpdater, gpb: int) -> bool:
+        """Whether ``PlainUpdate`` does what the general update would (see the module's docstring)."""
+        network = network_of(loss.value_network)
+        buffer = bellman.data.online
+        if not (
+            type(loss) is QTOptLoss and loss.loss_function in ("huber", "mse") and is_plain(network)
+            and isinstance(optimizer, ClippedAdam) and len(optimizer.param_groups) == 1
+            and isinstance(target_updater, PolyakLagUpdate) and gpb == 1
+            and bellman.holds_one_batch and not is_prioritized(bellman.training_buffer)
+            and bellman.data.offline is None and type(buffer) is TensorDictReplayBuffer
+            and type(buffer._sampler) is RandomSampler and type(buffer._storage) is LazyTensorStorage
+            and not len(buffer._transform) and loss.action_low.device.type == "cpu"
+            and scoring_dtype(loss.precision, loss.action_low.device) == torch.bfloat16 and fused_critic(network)
+        ):
+            return False
+        theta = {id(t) for t in plain_layers(network, loss.value_network_params)}
+        params = optimizer.param_groups[0]["params"]
+        return len(theta) == len(params) and all(id(p) in theta for p in params)
+
+    def _batch(self):
+        """``(observation, action, next observation, reward, terminated)`` of a batch the data buffer's
+        sampler draws, as ``TensorDictReplayBuffer.sample`` would."""
+        index, _ = self.buffer._sampler.sample(self.buffer._storage, self.batch_size)
+        k = self.loss.tensor_keys
+        storage = self.buffer._storage._storage
+        return [
+            storage.get(key).index_select(0, index)
+            for key in (k.observation, k.action, k.next_observation, k.reward, k.terminated)
+        ]
+
+    @torch.no_grad()
+    def __call__(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """One update; ``(loss, mean Q, mean target)`` of its batch, as the loss module reports them."""
+        loss, cem = self.loss, self.loss.cem
+        observation, action, next_observation, reward, terminated = self._batch()
+        reward, terminated = reward.reshape(-1), terminated.reshape(-1).float()
+
+        # The Bellman targets: QTOptLoss.compute_target's, on theta1's and theta2's tensors.
+        theta1 = plain_layers(self.network, loss.target_value_network_params)
+        state_weight, state_bias, action_weight, *torso, head_weight, head_bias = theta1
+        scorer = FusedScorer(next_observation, [torch.cat([state_weight, action_weight], 1), *torso[::2]],
+                             [state_bias, *torso[1::2]], head_weight, head_bias)
+        a_star, _ = scorer.maximize(loss.action_low, loss.action_high, cem.num_elites, cem.init_std, cem.std_floor,
+                                    None, cem.num_iterations, cem.num_samples)
+        q1 = plain_forward(theta1, next_observation, a_star)[0].squeeze(-1)
+        q2 = plain_forward(plain_layers(self.network, loss.lagged_value_network_params), next_observation, a_star)[0]
+        target = reward + loss.gamma * (1.0 - terminated) * torch.minimum(q1, q2.squeeze(-1))
+
+        # The gradient step: the loss's mean element loss, its gradient written out.
+        value, q, grads = self.gradients(observation, action, target)
+        self.optimizer.step_with([grads[i] for i in self.order])
+        self.target_updater.step()
+        return value, q.mean(), target.mean()
+
+    @torch.no_grad()
+    def gradients(self, observation, action, target) -> tuple[torch.Tensor, torch.Tensor, list[torch.Tensor]]:
+        """The loss's value (the mean element loss), Q ``[B]`` and the gradient of the value with respect to
+        theta's tensors (in ``plain_layers``' order), for the batch ``observation``, ``action`` and its
+        targets ``[B]``: backpropagation through the ReLU layers, written out."""
+        loss = self.loss
+        theta = plain_layers(self.network, loss.value_network_params)
+        q, hidden = plain_forward(theta, observation, action)
+        q = q.squeeze(-1)
+        delta = q - target
+        value = loss.element_loss(delta).mean()
+        grad = (delta.clamp(-loss.kappa, loss.kappa) if loss.loss_function == "huber" else delta.clone())
+        grad = grad.div_(delta.shape[0]).unsqueeze_(-1)  # d value / d q, [B, 1]
+        weights = theta[3:-2:2]  # the torso's weights, first to last
+        grads = [None] * len(theta)
+        grads[-2], grads[-1] = grad.t() @ hidden[-1], grad.sum(0)
+        upstream = grad @ theta[-2]  # d value / d (last hidden output)
+        for layer in range(len(weights), 0, -1):  # torso layer l maps hidden[l - 1] to hidden[l]
+            pre = torch.ops.aten.threshold_backward(upstream, hidden[layer], 0)
+            grads[1 + 2 * layer], grads[2 + 2 * layer] = pre.t() @ hidden[layer - 1], pre.sum(0)
+            upstream = pre @ weights[layer - 1]
+        pre = torch.ops.aten.threshold_backward(upstream, hidden[0], 0)
+        grads[0], grads[1], grads[2] = pre.t() @ observation, pre.sum(0), pre.t() @ action
+        return value, q, grads

@@ -1,0 +1,140 @@
+"""``PlainUpdate`` (``objectives/plain.py``): the default configuration's update on plain tensors is the general
+update, sample for sample and parameter for parameter."""
+import pytest
+import torch
+from tensordict import TensorDict
+
+from qtopt_torchrl.bellman import BellmanUpdater
+from qtopt_torchrl.data import make_data_buffer, make_training_buffer
+from qtopt_torchrl.data.buffers import PERConfig
+from qtopt_torchrl.modules import CEMConfig, MLPCritic, QRCritic
+from qtopt_torchrl.modules import fused
+from qtopt_torchrl.objectives import ClippedAdam, PolyakLagUpdate, QTOptLoss, QuantileQTOptLoss
+from qtopt_torchrl.objectives.plain import PlainUpdate
+
+needs_kernel = pytest.mark.skipif(fused._library() is None, reason="the plain update needs the fused AMX kernel")
+OBS, ACT, BATCH = 9, 2, 64
+
+
+def _transitions(n, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return TensorDict(
+        {
+            "observation": torch.randn(n, OBS, generator=g),
+            "action": torch.rand(n, ACT, generator=g) * 2 - 1,
+            "next": {
+                "observation": torch.randn(n, OBS, generator=g),
+                "reward": torch.randn(n, 1, generator=g) * 5,
+                "terminated": torch.rand(n, 1, generator=g) < 0.1,
+                "truncated": torch.zeros(n, 1, dtype=torch.bool),
+                "done": torch.zeros(n, 1, dtype=torch.bool),
+            },
+        },
+        [n],
+    )
+
+
+def _parts(loss_function="huber", critic=None, per=None, loss_cls=QTOptLoss):
+    """A loss, its optimizer, target updater and Bellman updater over 1,000 stored transitions, all from seed 0."""
+    torch.manual_seed(0)
+    critic = critic or MLPCritic(OBS, ACT, [64, 48])
+    loss = loss_cls(critic, -torch.ones(ACT), torch.ones(ACT), cem=CEMConfig(), loss_function=loss_function,
+                    precision="auto", kappa=0.5)
+    updater = PolyakLagUpdate(loss, tau=0.2, lag=2)
+    optimizer = ClippedAdam(loss.parameters(), lr=1e-3, max_grad_norm=1.0, fused=True)
+    data = make_data_buffer(1000, BATCH, per=per)
+    data.extend(_transitions(1000))
+    bellman = BellmanUpdater(loss, data, make_training_buffer(BATCH, BATCH), BATCH)
+    return loss, optimizer, updater, bellman
+
+
+def _general_update(loss, optimizer, updater, bellman):
+    """The trainer's general update with gpb = 1 and the one-batch training buffer."""
+    out = loss(bellman.update(push=False))
+    optimizer.zero_grad(set_to_none=True)
+    out["loss_value"].backward()
+    optimizer.step()
+    updater.step()
+    return out["loss_value"].detach(), out["q_mean"], out["target_mean"]
+
+
+def _state(loss):
+    return [t.detach().clone() for params in (loss.value_network_params, loss.target_value_network_params,
+                                               loss.lagged_value_network_params) for t in params.values(True, True)]
+
+
+@needs_kernel
+@pytest.mark.parametrize("loss_function", ["huber", "mse"])
+def test_the_plain_update_is_the_general_update(loss_function):
+    """From the same state and seed, the plain update draws the same batch and CEM samples, and leaves theta,
+    theta1 and theta2 where the general update does: after the first update to fp32 rounding (the backward's
+    matmuls are autograd's, in another order), after three within 1e-4 of the parameters' scale (a rounding
+    can move a bf16-scored CEM choice). The loss, mean Q and mean target it reports are the loss module's."""
+    general, plain = _parts(loss_function), _parts(loss_function)
+    assert PlainUpdate.applies(*plain, gpb=1)
+    step = PlainUpdate(plain[0], plain[1], plain[2], plain[3])
+    for update in range(3):
+        torch.manual_seed(100 + update)
+        want = _general_update(*general)
+        torch.manual_seed(100 + update)
+        got = step()
+        tolerance = 1e-5 if update == 0 else 1e-4
+        for g, w in zip(got, want):
+            torch.testing.assert_close(g, w, rtol=tolerance, atol=tolerance)
+        for g, w in zip(_state(plain[0]), _state(general[0])):
+            torch.testing.assert_close(g, w, rtol=tolerance, atol=tolerance * w.abs().max().item())
+    assert plain[2].counter == general[2].counter == 3
+
+
+@needs_kernel
+@pytest.mark.parametrize("loss_function", ["huber", "mse"])
+def test_its_gradients_are_autograds_through_the_loss_module(loss_function):
+    """The written-out backward against autograd through ``QTOptLoss.forward``, every tensor of theta, on a
+    critic of three hidden layers with targets large enough that the Huber loss is in both branches."""
+    from qtopt_torchrl.modules.critic import plain_layers
+
+    loss, optimizer, updater, bellman = _parts(loss_function, critic=MLPCritic(OBS, ACT, [64, 48, 32]))
+    batch = bellman.sample()
+    batch.set("target_value", torch.randn(BATCH) * 2)
+    value, q, grads = PlainUpdate(loss, optimizer, updater, bellman).gradients(
+        batch["observation"], batch["action"], batch["target_value"])
+    out = loss(batch)
+    theta = plain_layers(loss.value_network.module if hasattr(loss.value_network, "module") else loss.value_network,
+                         loss.value_network_params)
+    want = torch.autograd.grad(out["loss_value"], theta)
+    torch.testing.assert_close(value, out["loss_value"].detach(), rtol=1e-6, atol=1e-7)
+    torch.testing.assert_close(q, batch["state_action_value"].squeeze(-1), rtol=1e-6, atol=1e-6)
+    for g, w in zip(grads, want):
+        assert g.shape == w.shape
+        torch.testing.assert_close(g, w, rtol=1e-5, atol=1e-7)
+
+
+@needs_kernel
+def test_it_draws_as_many_random_numbers_as_the_general_update():
+    """The generator ends where the general update leaves it, so a run's later draws (the collector's
+    exploration, the next batches) do not depend on which path trained it."""
+    general, plain = _parts(), _parts()
+    step = PlainUpdate(*plain)
+    torch.manual_seed(5)
+    _general_update(*general)
+    after_general = torch.get_rng_state()
+    torch.manual_seed(5)
+    step()
+    assert torch.equal(torch.get_rng_state(), after_general)
+
+
+@needs_kernel
+def test_it_applies_only_where_it_is_the_general_update():
+    """Prioritized replay, distributional and noisy critics, PAL, several gradient steps per Bellman update
+    and oneDNN's scoring take the general path."""
+    assert PlainUpdate.applies(*_parts(), gpb=1)
+    assert not PlainUpdate.applies(*_parts(), gpb=2)
+    assert not PlainUpdate.applies(*_parts(per=PERConfig()), gpb=1)
+    assert not PlainUpdate.applies(*_parts("pal"), gpb=1)
+    assert not PlainUpdate.applies(*_parts(critic=MLPCritic(OBS, ACT, [64], noisy_sigma=0.05)), gpb=1)
+    assert not PlainUpdate.applies(*_parts(critic=QRCritic(OBS, ACT, [64]), loss_cls=QuantileQTOptLoss), gpb=1)
+    try:
+        fused.fused_scoring(False)
+        assert not PlainUpdate.applies(*_parts(), gpb=1)
+    finally:
+        fused.fused_scoring(True)
