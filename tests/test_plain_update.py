@@ -9,6 +9,7 @@ from qtopt_torchrl.data import make_data_buffer, make_training_buffer
 from qtopt_torchrl.data.buffers import PERConfig
 from qtopt_torchrl.modules import CEMConfig, MLPCritic, QRCritic
 from qtopt_torchrl.modules import fused
+from qtopt_torchrl.modules.critic import critic_module
 from qtopt_torchrl.objectives import ClippedAdam, PolyakLagUpdate, QTOptLoss, QuantileQTOptLoss
 from qtopt_torchrl.objectives.plain import PlainUpdate
 
@@ -35,9 +36,10 @@ def _transitions(n, seed=0):
 
 
 def _parts(loss_function="huber", critic=None, per=None, loss_cls=QTOptLoss):
-    """A loss, its optimizer, target updater and Bellman updater over 1,000 stored transitions, all from seed 0."""
+    """A loss, its optimizer, target updater and Bellman updater over 1,000 stored transitions, all from seed 0;
+    the critic a TensorDict module, as the trainer builds it (``make_critic``)."""
     torch.manual_seed(0)
-    critic = critic or MLPCritic(OBS, ACT, [64, 48])
+    critic = critic_module(critic or MLPCritic(OBS, ACT, [64, 48]))
     loss = loss_cls(critic, -torch.ones(ACT), torch.ones(ACT), cem=CEMConfig(), loss_function=loss_function,
                     precision="auto", kappa=0.5)
     updater = PolyakLagUpdate(loss, tau=0.2, lag=2)
@@ -99,8 +101,7 @@ def test_its_gradients_are_autograds_through_the_loss_module(loss_function):
     value, q, grads = PlainUpdate(loss, optimizer, updater, bellman).gradients(
         batch["observation"], batch["action"], batch["target_value"])
     out = loss(batch)
-    theta = plain_layers(loss.value_network.module if hasattr(loss.value_network, "module") else loss.value_network,
-                         loss.value_network_params)
+    theta = plain_layers(loss.value_network.module, loss.value_network_params)
     want = torch.autograd.grad(out["loss_value"], theta)
     torch.testing.assert_close(value, out["loss_value"].detach(), rtol=1e-6, atol=1e-7)
     torch.testing.assert_close(q, batch["state_action_value"].squeeze(-1), rtol=1e-6, atol=1e-6)
@@ -128,6 +129,10 @@ def test_it_applies_only_where_it_is_the_general_update():
     """Prioritized replay, distributional and noisy critics, PAL, several gradient steps per Bellman update
     and oneDNN's scoring take the general path."""
     assert PlainUpdate.applies(*_parts(), gpb=1)
+    torch.manual_seed(0)
+    bare = QTOptLoss(MLPCritic(OBS, ACT, [64]), -torch.ones(ACT), torch.ones(ACT), precision="auto")  # (not wrapped)
+    assert PlainUpdate.applies(bare, ClippedAdam(bare.parameters(), lr=1e-3, fused=True), PolyakLagUpdate(bare, tau=0.1, lag=2),
+                               _parts()[3], gpb=1)
     assert not PlainUpdate.applies(*_parts(), gpb=2)
     assert not PlainUpdate.applies(*_parts(per=PERConfig()), gpb=1)
     assert not PlainUpdate.applies(*_parts("pal"), gpb=1)

@@ -112,16 +112,18 @@ class MLPCritic(nn.Module):
 def plain_layers(critic: MLPCritic, params=None) -> list[torch.Tensor]:
     """A plain ReLU ``MLPCritic``'s tensors in ``plain_forward``'s order: the state layer's weight and bias,
     the action layer's weight, each torso layer's weight and bias, the head's weight and bias; from
-    ``params`` (a TensorDict of the critic's parameters: theta, theta1, theta2 of a loss) where given,
-    else the module's own."""
+    ``params`` (a TensorDict of the critic's parameters, or of its ``critic_module``'s: theta, theta1, theta2 of
+    a loss) where given, else the module's own."""
     if params is None:
         layers = [m for m in critic.torso if type(m) is nn.Linear]
         return [critic.state_layer.weight, critic.state_layer.bias, critic.action_layer.weight,
                 *(t for m in layers for t in (m.weight, m.bias)), critic.head.weight, critic.head.bias]
+    if "module" in params.keys() and "state_layer" not in params.keys():  # (a TensorDictModule's: critic_module)
+        params = params.get("module")
     names = [str(i) for i, m in enumerate(critic.torso) if type(m) is nn.Linear]
     keys = [("state_layer", "weight"), ("state_layer", "bias"), ("action_layer", "weight"),
             *((("torso", n, w) for n in names for w in ("weight", "bias"))), ("head", "weight"), ("head", "bias")]
-    return [params.get(key) for key in keys]
+    return [params[key] for key in keys]
 
 
 def plain_forward(layers: Sequence[torch.Tensor], observation: torch.Tensor, action: torch.Tensor):
