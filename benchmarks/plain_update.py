@@ -7,8 +7,8 @@ the critic's modules and autograd. ``plain`` below does the same arithmetic with
   and theta2 (``addmm`` chains), clipped double Q;
 - the gradient step: forward, the Huber loss's gradient and backward written out (no autograd), the norm
   clip and Adam in one call of torch's fused kernel (as ``ClippedAdam``), the Polyak step.
-It is a measurement of the floor the library's update could reach, not a path of the library: it has no
-prioritized replay, noisy nets, distributional critics, mixed data or checks.
+It is the floor of ``objectives/plain.py: PlainUpdate`` (the library's version, which the trainer runs): the
+same arithmetic without the buffer's sampler or TensorDict reads of the storage and parameters.
 
 Both run in one process, interleaved in windows (``bench_update.compare``), each keeping its best window.
 Usage: python benchmarks/plain_update.py [--seconds S]
@@ -29,15 +29,8 @@ from bench_update import BATCH, CEM, HIDDEN, compare, project_update  # noqa: E4
 
 from qtopt_torchrl.allocator import keep_freed_memory  # noqa: E402
 from qtopt_torchrl.modules import MLPCritic  # noqa: E402
+from qtopt_torchrl.modules.critic import plain_forward  # noqa: E402
 from qtopt_torchrl.modules.fused import FusedScorer, fused_scores  # noqa: E402
-
-
-def _forward(params, obs, act):
-    """Q and the two hidden layers' outputs of the 2-layer ReLU critic ``params``."""
-    ws, bs, wa, w1, b1, wh, bh = params
-    h0 = torch.addmm(bs, obs, ws.t()).addmm_(act, wa.t()).relu_()
-    h1 = torch.addmm(b1, h0, w1.t()).relu_()
-    return torch.addmm(bh, h1, wh.t()).squeeze_(-1), h0, h1
 
 
 def plain_update(obs_dim: int = 9, act_dim: int = 2, store: int = 50_000, gamma: float = 0.99, tau: float = 0.005,
@@ -59,9 +52,10 @@ def plain_update(obs_dim: int = 9, act_dim: int = 2, store: int = 50_000, gamma:
         scorer = FusedScorer(o2, [torch.cat([ws, wa], 1), w1], [bs, b1], wh, bh)
         a_star, _ = scorer.maximize(low, high, CEM.num_elites, CEM.init_std, CEM.std_floor, None,
                                     CEM.num_iterations, CEM.num_samples)
-        v = torch.minimum(_forward(theta1, o2, a_star)[0], _forward(theta2, o2, a_star)[0])
+        v = torch.minimum(plain_forward(theta1, o2, a_star)[0], plain_forward(theta2, o2, a_star)[0]).squeeze(-1)
         y = reward.index_select(0, idx) + gamma * (1 - terminated.index_select(0, idx)) * v
-        q, h0, h1 = _forward(theta, o, a)
+        q, (h0, h1) = plain_forward(theta, o, a)
+        q = q.squeeze(-1)
         dq = (q - y).clamp_(-1.0, 1.0).div_(BATCH).unsqueeze_(-1)  # d mean Huber(q - y) / dq, kappa 1
         _, _, _, w1, _, wh, _ = theta
         dh1 = torch.ops.aten.threshold_backward(dq @ wh, h1, 0)

@@ -466,12 +466,16 @@ def cpu_bf16_scorer(critic: MLPCritic, observation: torch.Tensor, fused: bool) -
 def _cpu_bf16_scorer(critic, observation, head_weight, head_bias, fused):
     if not fused:
         return _onednn_scorer(critic, observation, head_weight, head_bias)
-    layers = [m for m in critic.torso if isinstance(m, nn.Linear)]
-    first = torch.cat([critic.state_layer.weight, critic.action_layer.weight], 1)
-    return FusedScorer(
-        observation, [first, *(m.weight for m in layers)], [critic.state_layer.bias, *(m.bias for m in layers)],
-        head_weight, head_bias,
-    )
+    return fused_scorer(plain_layers(critic)[:-2], observation, head_weight, head_bias)
+
+
+def fused_scorer(layers: Sequence[torch.Tensor], observation: torch.Tensor, head_weight: torch.Tensor,
+                 head_bias: torch.Tensor) -> FusedScorer:
+    """The fused kernel's scorer of a ReLU critic's tensors (``plain_layers``' order, without the head) and a
+    linear head: its first layer is ``[s, a]``'s, the state and action weights side by side."""
+    state_weight, state_bias, action_weight, *torso = layers
+    return FusedScorer(observation, [torch.cat([state_weight, action_weight], 1), *torso[::2]],
+                       [state_bias, *torso[1::2]], head_weight, head_bias)
 
 
 def _onednn_scorer(critic, observation, head_weight, head_bias):

@@ -8,7 +8,7 @@ gradient step, with the same arithmetic and the same random draws, without it:
 
 - the batch: the data buffer's own sampler draws the indices (so the generator advances as it would), and
   the storage's tensors are gathered with ``index_select``;
-- the targets: the fused kernel's CEM over theta1's tensors (``FusedScorer``, its own draws), the fp32
+- the targets: the fused kernel's CEM over theta1's tensors (``fused_scorer``, its own draws), the fp32
   re-score of a* by theta1 and theta2 (``plain_forward``), clipped double Q, as ``QTOptLoss.compute_target``;
 - the gradient step: ``plain_forward`` over theta, the Huber (or MSE) loss's gradient and backward written
   out, and ``ClippedAdam.step_with`` (the norm clip and Adam in torch's fused kernel); then the Polyak / lag
@@ -28,8 +28,7 @@ from torchrl.data import LazyTensorStorage, RandomSampler, TensorDictReplayBuffe
 from qtopt_torchrl.bellman import BellmanUpdater
 from qtopt_torchrl.data.buffers import is_prioritized
 from qtopt_torchrl.modules.cem import scoring_dtype
-from qtopt_torchrl.modules.critic import fused_critic, is_plain, network_of, plain_forward, plain_layers
-from qtopt_torchrl.modules.fused import FusedScorer
+from qtopt_torchrl.modules.critic import fused_critic, fused_scorer, is_plain, network_of, plain_forward, plain_layers
 from qtopt_torchrl.objectives.optim import ClippedAdam
 from qtopt_torchrl.objectives.qtopt import PolyakLagUpdate, QTOptLoss
 
@@ -94,9 +93,7 @@ class PlainUpdate:
 
         # The Bellman targets: QTOptLoss.compute_target's, on theta1's and theta2's tensors.
         theta1 = plain_layers(self.network, loss.target_value_network_params)
-        state_weight, state_bias, action_weight, *torso, head_weight, head_bias = theta1
-        scorer = FusedScorer(next_observation, [torch.cat([state_weight, action_weight], 1), *torso[::2]],
-                             [state_bias, *torso[1::2]], head_weight, head_bias)
+        scorer = fused_scorer(theta1[:-2], next_observation, *theta1[-2:])
         a_star, _ = scorer.maximize(loss.action_low, loss.action_high, cem.num_elites, cem.init_std, cem.std_floor,
                                     None, cem.num_iterations, cem.num_samples)
         q1 = plain_forward(theta1, next_observation, a_star)[0].squeeze(-1)
