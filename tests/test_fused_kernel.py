@@ -24,15 +24,15 @@ def _layers(widths, seed):
     return weights, biases, head, torch.tensor(0.3)
 
 
-def _reference(states, actions, weights, biases, head, head_bias, emulate_bf16):
-    """The MLP in fp32; with ``emulate_bf16``, rounding what the kernel rounds: the ``[s, a]`` input, the
-    weights and the hidden activations between layers (biases, the last layer's outputs and the head stay
-    fp32)."""
+def _reference(states, actions, weights, biases, head, head_bias, emulate_bf16, vector_first=False):
+    """The MLP in fp32; with ``emulate_bf16``, rounding what the kernel rounds: the ``[s, a]`` input and the
+    first weight (unless ``vector_first``: the kernel's fp32 first layer), the other weights and the hidden
+    activations between layers (biases, the last layer's outputs and the head stay fp32)."""
     x = torch.cat([states.unsqueeze(1).expand(-1, actions.shape[1], -1), actions], -1)
     round_ = (lambda t: t.to(BF16).float()) if emulate_bf16 else (lambda t: t)
-    x = round_(x)
+    x = x if vector_first else round_(x)
     for i, (w, b) in enumerate(zip(weights, biases)):
-        x = torch.relu(x @ round_(w).T + b)
+        x = torch.relu(x @ (w if i == 0 and vector_first else round_(w)).T + b)
         if i + 1 < len(weights):
             x = round_(x)
     return x @ head + head_bias
@@ -48,24 +48,31 @@ def test_the_kernel_builds_where_the_cpu_has_amx():
 
 @needs_kernel
 @pytest.mark.parametrize(
-    "obs_dim, act_dim, hidden, batch, samples",
+    "obs_dim, act_dim, hidden, batch, samples, vector",
     [
-        (9, 2, [256, 256], 256, 64),  # Reacher at paper settings
-        (26, 6, [256, 256], 7, 13),  # HalfCheetah; 91 rows: a partial last block
-        (60, 8, [100, 50, 70], 5, 31),  # a 96-wide input (three chunks), three hidden layers none of them aligned
-        (190, 10, [256, 256], 9, 40),  # 224 wide: past oneDNN's concatenated path, seven K steps
-        (3, 1, [32], 3, 3),  # one hidden layer: the first is the last
+        (9, 2, [256, 256], 256, 64, True),  # Reacher at paper settings
+        (9, 2, [256, 256], 256, 64, False),  # the same on the tile products' first layer
+        (26, 6, [256, 256], 7, 13, True),  # HalfCheetah; 91 rows: a partial last block, blocks across states
+        (60, 8, [100, 50, 70], 5, 31, True),  # three hidden layers none of them aligned; the widest vector action
+        (60, 8, [100, 50, 70], 5, 31, False),  # a 96-wide input (three chunks)
+        (190, 10, [256, 256], 9, 40, False),  # 224 wide: past oneDNN's concatenated path, seven K steps
+        (3, 1, [32], 3, 3, False),  # one hidden layer: the first is the last
     ],
 )
-def test_kernel_scores_are_the_bf16_pass_it_implements(obs_dim, act_dim, hidden, batch, samples):
+def test_kernel_scores_are_the_bf16_pass_it_implements(obs_dim, act_dim, hidden, batch, samples, vector):
     """Against the same pass written in torch with the same roundings, the kernel differs by accumulation
     order only (measured: 1e-7 to 3e-4 of the scores' scale), far less than bf16's own error against fp32
-    (3e-3 to 8e-3); padding rows, inputs and units changes nothing."""
+    (3e-3 to 8e-3); padding rows, inputs and units changes nothing. Both first layers: the fp32 vector one
+    (``vector_first_layer``: the scorer's choice for actions up to 8 wide and two layers or more) and tile
+    products over the bf16 ``[s, a]`` rows."""
     weights, biases, head, head_bias = _layers([obs_dim + act_dim, *hidden], seed=obs_dim)
     g = torch.Generator().manual_seed(1)
     states, actions = torch.randn(batch, obs_dim, generator=g), torch.rand(batch, samples, act_dim, generator=g) * 2 - 1
-    got = fused.FusedScorer(states, weights, biases, head, head_bias)(actions)
-    emulated = _reference(states, actions, weights, biases, head, head_bias, emulate_bf16=True)
+    scorer = fused.FusedScorer(states, weights, biases, head, head_bias)
+    assert (scorer.kernel[2] is not None) == fused.vector_first_layer(act_dim, len(hidden))
+    scorer.kernel = fused._kernel_inputs(scorer.lib, weights, biases, head, head_bias, vector)
+    got = scorer(actions)
+    emulated = _reference(states, actions, weights, biases, head, head_bias, emulate_bf16=True, vector_first=vector)
     exact = _reference(states, actions, weights, biases, head, head_bias, emulate_bf16=False)
     assert got.shape == (batch, samples) and got.dtype == torch.float32
     scale = exact.abs().max()

@@ -6,8 +6,12 @@ layer writes its ``[16384, 256]`` bf16 activations, 8 MB, to memory and the next
 a scoring pass is bound by memory traffic as much as by AMX (1.7 ms, session 4). The kernel instead takes
 32 candidates through every layer and the head before it moves on: activations never leave the core's
 L1 / L2 (0.9 ms a pass with its set-up, against 2.1). The head is fp32 over the last layer's fp32 outputs, so Q is not rounded to bf16 at all
-(the oneDNN scorer needs a per-state reference for that). What is rounded to bf16 is what the oneDNN
-scorer rounds: the ``[s, a]`` input, the weights and the hidden activations between layers.
+(the oneDNN scorer needs a per-state reference for that). The first layer, for actions of up to 8 dimensions
+(``vector_first_layer``), is fp32 vector arithmetic with its state half computed once per state, where AMX's
+tile products over ``[s, a]`` would cost a 32-wide input's (0.85 against 0.91 ms a pass at Reacher sizes). What
+is rounded to bf16 is then the other layers' weights and the hidden activations between layers (the first
+layer's outputs included); with the tile products' first layer, also the ``[s, a]`` input and its weights,
+as the oneDNN scorer rounds them.
 
 ``FusedScorer.maximize`` goes one step further: the CEM of ``cem.cem_maximize`` for each state on one thread
 (drawing its normals, unless draws are given, sampling, clipping, scoring, top-k, refit), so the dozen small
@@ -137,9 +141,9 @@ def _library() -> ctypes.CDLL | None:
         return None
     pointer, i32, i64, f32 = ctypes.c_void_p, ctypes.c_int, ctypes.c_int64, ctypes.c_float
     lib.qt_score.restype = lib.qt_cem.restype = None
-    lib.qt_score.argtypes = [pointer, pointer, i64, i64, i32, i32, i32] + [pointer] * 6
+    lib.qt_score.argtypes = [pointer, pointer, i64, i64, i32, i32, i32] + [pointer] * 7
     lib.qt_cem.argtypes = [pointer, pointer, ctypes.c_uint64, i64, i32, i32, i32, f32, f32, pointer, pointer, i32, i32, i32]
-    lib.qt_cem.argtypes += [pointer] * 7
+    lib.qt_cem.argtypes += [pointer] * 8
     lib.qt_normals.restype = None
     lib.qt_normals.argtypes = [ctypes.c_uint64, i64, i32, pointer]
     lib.qt_pack.restype = None
@@ -163,12 +167,15 @@ def _probe(lib) -> bool:
     biases = [torch.randn(n, generator=g) * 0.1 for n in sizes]
     head, head_bias = torch.randn(sizes[1], generator=g) / 5, torch.tensor([0.25])
     states, actions = torch.randn(batch, obs_dim, generator=g), torch.rand(batch, samples, act_dim, generator=g) * 2 - 1
-    got = _run(lib, states, actions, *_kernel_inputs(lib, weights, biases, head, head_bias))
     x = torch.cat([states.unsqueeze(1).expand(-1, samples, -1), actions], -1)
     for w, b in zip(weights, biases):
         x = torch.relu(F.linear(x, w, b))
     want = x @ head + head_bias
-    return bool(torch.allclose(got, want, atol=0.05, rtol=0.02))
+    return all(  # both first layers: the vector one and the tile products over [s, a]
+        torch.allclose(_run(lib, states, actions, *_kernel_inputs(lib, weights, biases, head, head_bias, vector)), want,
+                       atol=0.05, rtol=0.02)
+        for vector in (True, False)
+    )
 
 
 def _packed(lib, weight: torch.Tensor) -> torch.Tensor:
@@ -186,36 +193,59 @@ def _padded(v: torch.Tensor) -> torch.Tensor:
     return (v if v.shape[0] == _pad(v.shape[0]) else F.pad(v, (0, _pad(v.shape[0]) - v.shape[0]))).contiguous()
 
 
-def _kernel_inputs(lib, weights, biases, head, head_bias):
-    """The layers in the kernel's layouts: ``(packed weights, padded biases, padded head, head bias, widths)``."""
-    packed = [_packed(lib, w) for w in weights]
+_VECTOR_FIRST_MAX_ACT = 8  # fused_mlp.c: FIRST_MAX_ACT
+
+
+def vector_first_layer(act_dim: int, layers: int) -> bool:
+    """Whether the kernel computes a critic's first layer in fp32 vector arithmetic, the state half once per
+    state (``fused_mlp.c: first_rows``), rather than as bf16 tile products over ``[s, a]``: for actions of up to
+    8 dimensions (each adds a multiply-add per unit and row) and critics of two layers or more (with one, the
+    first layer is the last, whose outputs the head reads)."""
+    return 1 <= act_dim <= _VECTOR_FIRST_MAX_ACT and layers >= 2
+
+
+def _kernel_inputs(lib, weights, biases, head, head_bias, vector: bool):
+    """The layers in the kernel's layouts: ``(packed weights, padded biases, first, padded head, head bias,
+    widths)``. With ``vector`` (``vector_first_layer``), the kernel computes the first layer in vector
+    arithmetic: ``first`` is its weight transposed and padded, ``[obs + act, N_pad]`` fp32, and its packed slot
+    is empty; else ``first`` is ``None``."""
+    packed = [None if vector and i == 0 else _packed(lib, w) for i, w in enumerate(weights)]
+    first = None
+    if vector:
+        w = weights[0].detach().float()
+        first = F.pad(w.t(), (0, _pad(w.shape[0]) - w.shape[0])).contiguous()
     widths = [_pad(weights[0].shape[1])]  # the padded input width, then each layer's padded output width
     for w in weights:
         widths.append(_pad(w.shape[0]))
-    return packed, [_padded(b) for b in biases], _padded(head), head_bias.detach().reshape(1).float(), widths
+    return packed, [_padded(b) for b in biases], first, _padded(head), head_bias.detach().reshape(1).float(), widths
 
 
-def _arrays(packed, biases, widths):
-    """The layers' widths and pointers as the kernel takes them (ctypes arrays)."""
+def _pointer(t: torch.Tensor | None) -> int | None:
+    return None if t is None else t.data_ptr()
+
+
+def _arrays(packed, biases, first, widths):
+    """The layers' widths and pointers as the kernel takes them (ctypes arrays; ``first``'s pointer or NULL)."""
     return (
         (ctypes.c_int * len(widths))(*widths),
-        (ctypes.c_void_p * len(packed))(*(p.data_ptr() for p in packed)),
+        (ctypes.c_void_p * len(packed))(*map(_pointer, packed)),
         (ctypes.c_void_p * len(biases))(*(b.data_ptr() for b in biases)),
+        _pointer(first),
     )
 
 
-def _run(lib, states, actions, packed, biases, head, head_bias, widths) -> torch.Tensor:
+def _run(lib, states, actions, packed, biases, first, head, head_bias, widths) -> torch.Tensor:
     """``[B, obs]``, ``[B, S, A]`` fp32 -> ``[B, S]`` scores, by the kernel."""
     states, actions = states.float().contiguous(), actions.float().contiguous()
     batch, samples, act_dim = actions.shape
     scores = torch.empty(batch, samples)
     lib.qt_score(states.data_ptr(), actions.data_ptr(), batch, samples, states.shape[1], act_dim, len(packed),
-                 *_arrays(packed, biases, widths), head.data_ptr(), head_bias.data_ptr(), scores.data_ptr())
+                 *_arrays(packed, biases, first, widths), head.data_ptr(), head_bias.data_ptr(), scores.data_ptr())
     return scores
 
 
-def _run_cem(lib, states, noise, low, high, elites, init_std, std_floor, packed, biases, head, head_bias, widths,
-             shape=None):
+def _run_cem(lib, states, noise, low, high, elites, init_std, std_floor, packed, biases, first, head, head_bias,
+             widths, shape=None):
     """The kernel's CEM: ``(best action [B, A], its score [B])`` from the draws ``noise [I, B, S, A]``, or with
     ``noise`` ``None`` from its own (``own_normals``) for ``shape = (I, B, S, A)``, seeded from torch's
     generator."""
@@ -229,7 +259,8 @@ def _run_cem(lib, states, noise, low, high, elites, init_std, std_floor, packed,
         (iterations, batch, samples, act_dim), seed, pointer = noise.shape, 0, noise.data_ptr()
     action, score = torch.empty(batch, act_dim), torch.empty(batch)
     lib.qt_cem(states.data_ptr(), pointer, seed, batch, samples, iterations, elites, init_std, std_floor,
-               low.data_ptr(), high.data_ptr(), states.shape[1], act_dim, len(packed), *_arrays(packed, biases, widths),
+               low.data_ptr(), high.data_ptr(), states.shape[1], act_dim, len(packed),
+               *_arrays(packed, biases, first, widths),
                head.data_ptr(), head_bias.data_ptr(), action.data_ptr(), score.data_ptr())
     return action, score
 
@@ -261,9 +292,10 @@ class FusedScorer:
     def __init__(self, observation, weights: Sequence[torch.Tensor], biases: Sequence[torch.Tensor],
                  head_weight: torch.Tensor, head_bias: torch.Tensor):
         self.lib = _library()
-        with torch.no_grad():
-            self.kernel = _kernel_inputs(self.lib, weights, biases, head_weight, head_bias)
         self.states = observation.detach().float().contiguous()
+        vector = vector_first_layer(weights[0].shape[1] - self.states.shape[1], len(weights))
+        with torch.no_grad():
+            self.kernel = _kernel_inputs(self.lib, weights, biases, head_weight, head_bias, vector)
 
     def __call__(self, actions: torch.Tensor) -> torch.Tensor:
         return _run(self.lib, self.states, actions, *self.kernel)

@@ -66,19 +66,46 @@ void qt_pack(const float *w, int n, int k, int n_pad, int k_pad, uint16_t *out) 
         }
 }
 
+// Rows [r0, r1) of column pair n0's epilogue, from the pair's accumulators stored in c [ROWS, 32] fp32: a hidden
+// layer writes relu(c) as bf16 into columns n0.. of out [ROWS, n]; the last one (out == NULL) adds
+// relu(c) * head[n0..], 16 lanes per row, to acc [ROWS, 16].
+static inline void epilogue(const float *c, int n0, int n, uint16_t *out, const float *head, float *acc, int r0, int r1) {
+    if (out) {
+        const __m512i zero = _mm512_setzero_si512();
+        for (int r = r0; r < r1; ++r) {
+            __m512i v = (__m512i)_mm512_cvtne2ps_pbh(_mm512_loadu_ps(c + r * 32 + 16), _mm512_loadu_ps(c + r * 32));
+            _mm512_storeu_si512((void *)(out + r * n + n0), _mm512_max_epi16(v, zero));  // ReLU on the bf16 bits
+        }
+    } else {
+        const __m512 zero = _mm512_setzero_ps();
+        const __m512 h0 = _mm512_loadu_ps(head + n0), h1 = _mm512_loadu_ps(head + n0 + 16);
+        for (int r = r0; r < r1; ++r) {
+            __m512 a = _mm512_loadu_ps(acc + r * 16);
+            a = _mm512_fmadd_ps(_mm512_max_ps(_mm512_loadu_ps(c + r * 32), zero), h0, a);
+            a = _mm512_fmadd_ps(_mm512_max_ps(_mm512_loadu_ps(c + r * 32 + 16), zero), h1, a);
+            _mm512_storeu_ps(acc + r * 16, a);
+        }
+    }
+}
+
 // One layer over a block: in [ROWS, k] bf16 (k a multiple of 32); packed: the weight's B tiles (`qt_pack`);
-// bias [n] fp32 (every row of accumulator tiles 0-3 starts from it: a tile load of stride 0); c [ROWS, 32] fp32
-// scratch. A hidden layer writes relu(...) as bf16 [ROWS, n] to out; the last one (out == NULL) adds
-// relu(...) * head, 16 lanes per row, to acc [ROWS, 16].
+// bias [n] fp32 (every row of accumulator tiles 0-3 starts from it: a tile load of stride 0); c: two [ROWS, 32]
+// fp32 buffers the accumulators are stored to in turn. The epilogue of column pair n0 is spread over pair
+// n0 + 32's K steps, a few rows after each step's tile products: vector work between them runs while the tile
+// unit computes, where the whole epilogue after the stores left the tile unit idle (a 256 x 256 layer with the
+// head: 1.78 against 2.05 us per block).
 static void layer(const uint16_t *in, int k, const uint16_t *packed, const float *bias, int n, uint16_t *out,
                   const float *head, float *acc, float *c) {
     const int64_t k_tiles = k / 32;
+    const int per_step = (int)((ROWS + k_tiles - 1) / k_tiles);  // epilogue rows after each K step
     for (int n0 = 0; n0 < n; n0 += 32) {
+        float *now = c + (n0 / 32 & 1) * ROWS * 32, *before = c + ((n0 / 32 + 1) & 1) * ROWS * 32;
         _tile_loadd(0, bias + n0, 0);
         _tile_loadd(1, bias + n0 + 16, 0);
         _tile_loadd(2, bias + n0, 0);
         _tile_loadd(3, bias + n0 + 16, 0);
         const uint16_t *b = packed + (int64_t)(n0 / 16) * k_tiles * TILE;  // this column pair's first B tile
+        int r = 0;  // the previous pair's epilogue rows done
         for (int k0 = 0; k0 < k; k0 += 32, b += TILE) {
             _tile_loadd(4, in + k0, k * 2);
             _tile_loadd(5, in + 16 * k + k0, k * 2);
@@ -88,28 +115,18 @@ static void layer(const uint16_t *in, int k, const uint16_t *packed, const float
             _tile_dpbf16ps(1, 4, 7);
             _tile_dpbf16ps(2, 5, 6);
             _tile_dpbf16ps(3, 5, 7);
-        }
-        _tile_stored(0, c, 128);
-        _tile_stored(1, c + 16, 128);
-        _tile_stored(2, c + 16 * 32, 128);
-        _tile_stored(3, c + 16 * 32 + 16, 128);
-        if (out) {
-            const __m512i zero = _mm512_setzero_si512();
-            for (int r = 0; r < ROWS; ++r) {
-                __m512i v = (__m512i)_mm512_cvtne2ps_pbh(_mm512_loadu_ps(c + r * 32 + 16), _mm512_loadu_ps(c + r * 32));
-                _mm512_storeu_si512((void *)(out + r * n + n0), _mm512_max_epi16(v, zero));  // ReLU on the bf16 bits
-            }
-        } else {
-            const __m512 zero = _mm512_setzero_ps();
-            const __m512 h0 = _mm512_loadu_ps(head + n0), h1 = _mm512_loadu_ps(head + n0 + 16);
-            for (int r = 0; r < ROWS; ++r) {
-                __m512 a = _mm512_loadu_ps(acc + r * 16);
-                a = _mm512_fmadd_ps(_mm512_max_ps(_mm512_loadu_ps(c + r * 32), zero), h0, a);
-                a = _mm512_fmadd_ps(_mm512_max_ps(_mm512_loadu_ps(c + r * 32 + 16), zero), h1, a);
-                _mm512_storeu_ps(acc + r * 16, a);
+            if (n0) {
+                const int to = r + per_step < ROWS ? r + per_step : ROWS;
+                epilogue(before, n0 - 32, n, out, head, acc, r, to);
+                r = to;
             }
         }
+        _tile_stored(0, now, 128);
+        _tile_stored(1, now + 16, 128);
+        _tile_stored(2, now + 16 * 32, 128);
+        _tile_stored(3, now + 16 * 32 + 16, 128);
     }
+    epilogue(c + ((n / 32 - 1) & 1) * ROWS * 32, n - 32, n, out, head, acc, 0, ROWS);
 }
 
 // The input layout of a block: which of the 16 lanes of input chunk j hold state values, which action values,
@@ -151,56 +168,129 @@ static inline void input_row(const input_layout *in, const float *state, const f
 
 // The critic, in the layouts of `layer`: widths[0] the padded input width (a multiple of 32, >= obs_dim +
 // act_dim), widths[1..layers] the padded hidden widths (multiples of 32, <= MAX_WIDTH); head [widths[layers]].
+// The first layer is either packed[0], AMX tile products over the bf16 [s, a] rows, or (first != NULL) fp32
+// vector arithmetic: first is its weight transposed, [obs_dim + act_dim, widths[1]], the state rows then the
+// action rows (see `first_rows`; packed[0] is then unused).
 typedef struct {
-    int layers;
+    int layers, obs_dim, act_dim;
     const int *widths;
     const uint16_t *const *packed;
     const float *const *biases;
-    const float *head, *head_bias;
+    const float *first, *head, *head_bias;
+    input_layout in;
 } mlp;
 
 typedef struct {  // one thread's buffers
     __attribute__((aligned(64))) uint16_t x[2][ROWS * MAX_WIDTH];
-    __attribute__((aligned(64))) float c[ROWS * 32], acc[ROWS * 16];
+    __attribute__((aligned(64))) float c[2 * ROWS * 32], acc[ROWS * 16], state_half[MAX_WIDTH];
 } scratch;
 
-// The scores of the block whose input rows are in t->x[0]: scores[0..valid).
+// The state half of the first layer, once per state: t->state_half = bias + W_s s, fp32 [widths[1]].
+static void state_half(const mlp *net, const float *state, scratch *t) {
+    const int n = net->widths[1];
+    for (int c = 0; c < n; c += 16) {
+        __m512 v = _mm512_loadu_ps(net->biases[0] + c);
+        for (int k = 0; k < net->obs_dim; ++k)
+            v = _mm512_fmadd_ps(_mm512_set1_ps(state[k]), _mm512_loadu_ps(net->first + (int64_t)k * n + c), v);
+        _mm512_storeu_ps(t->state_half + c, v);
+    }
+}
+
+// The first layer's bf16 outputs relu(state_half + W_a a) for `rows` rows of one state with actions [rows, A]
+// into x [rows, n], fp32 until the rounding: the action's A multiply-adds per output. (On AMX, the [s, a] rows'
+// tile products cost as much as 32 inputs' and their epilogue alone took 0.8 us a 32-row block; this takes 0.44
+// at A = 2, 0.97 at A = 8.) A is a constant in each case of `first_rows`, so that the compiler keeps the action
+// weights of a column pair in registers over the rows.
+static inline __attribute__((always_inline)) void first_rows_of(const float *half, const float *wa, const float *actions,
+                                                                const int act_dim, int n, int rows, uint16_t *x) {
+    const __m512 zero = _mm512_setzero_ps();
+    for (int c = 0; c < n; c += 32) {
+        __m512 w_lo[8], w_hi[8];
+        for (int j = 0; j < act_dim; ++j)
+            w_lo[j] = _mm512_loadu_ps(wa + (int64_t)j * n + c), w_hi[j] = _mm512_loadu_ps(wa + (int64_t)j * n + c + 16);
+        const __m512 s_lo = _mm512_loadu_ps(half + c), s_hi = _mm512_loadu_ps(half + c + 16);
+        for (int r = 0; r < rows; ++r) {
+            __m512 lo = s_lo, hi = s_hi;
+            for (int j = 0; j < act_dim; ++j) {
+                const __m512 a = _mm512_set1_ps(actions[r * act_dim + j]);
+                lo = _mm512_fmadd_ps(a, w_lo[j], lo);
+                hi = _mm512_fmadd_ps(a, w_hi[j], hi);
+            }
+            __m512i v = (__m512i)_mm512_cvtne2ps_pbh(_mm512_max_ps(hi, zero), _mm512_max_ps(lo, zero));
+            _mm512_storeu_si512((void *)(x + (int64_t)r * n + c), v);
+        }
+    }
+}
+
+#define FIRST_MAX_ACT 8  // the widest action the vector first layer takes (fused.py: _VECTOR_FIRST_MAX_ACT)
+
+static void first_rows(const mlp *net, const scratch *t, const float *actions, int rows, uint16_t *x) {
+    const int n = net->widths[1];
+    const float *wa = net->first + (int64_t)net->obs_dim * n;
+    switch (net->act_dim) {
+    case 1: first_rows_of(t->state_half, wa, actions, 1, n, rows, x); break;
+    case 2: first_rows_of(t->state_half, wa, actions, 2, n, rows, x); break;
+    case 3: first_rows_of(t->state_half, wa, actions, 3, n, rows, x); break;
+    case 4: first_rows_of(t->state_half, wa, actions, 4, n, rows, x); break;
+    case 5: first_rows_of(t->state_half, wa, actions, 5, n, rows, x); break;
+    case 6: first_rows_of(t->state_half, wa, actions, 6, n, rows, x); break;
+    case 7: first_rows_of(t->state_half, wa, actions, 7, n, rows, x); break;
+    default: first_rows_of(t->state_half, wa, actions, FIRST_MAX_ACT, n, rows, x); break;
+    }
+}
+
+// Rows [r0, r1) of a block, all of one state (its half in t->state_half on the vector path) with actions
+// [r1 - r0, act_dim], as the block's first input: the first layer's outputs (vector path) or the [s, a] rows.
+static void block_rows(const mlp *net, scratch *t, const float *state, const float *actions, int r0, int r1) {
+    if (net->first) {
+        first_rows(net, t, actions, r1 - r0, t->x[0] + (int64_t)r0 * net->widths[1]);
+        return;
+    }
+    for (int r = r0; r < r1; ++r) input_row(&net->in, state, actions + (r - r0) * net->act_dim, t->x[0] + r * net->in.width);
+}
+
+// The scores of the block whose first input (`block_rows`) is in t->x[0]: scores[0..valid); rows past valid
+// are zeroed first.
 static void score_block(const mlp *net, scratch *t, int valid, float *scores) {
+    const int from = net->first ? 1 : 0, width = net->widths[from];
+    if (valid < ROWS) memset(t->x[0] + (int64_t)valid * width, 0, (size_t)(ROWS - valid) * width * 2);
     memset(t->acc, 0, sizeof t->acc);
-    for (int l = 0; l < net->layers; ++l)
-        layer(t->x[l & 1], net->widths[l], net->packed[l], net->biases[l], net->widths[l + 1],
-              l + 1 < net->layers ? t->x[(l + 1) & 1] : NULL, net->head, t->acc, t->c);
+    for (int l = from; l < net->layers; ++l)
+        layer(t->x[(l - from) & 1], net->widths[l], net->packed[l], net->biases[l], net->widths[l + 1],
+              l + 1 < net->layers ? t->x[(l - from + 1) & 1] : NULL, net->head, t->acc, t->c);
     for (int r = 0; r < valid; ++r) scores[r] = _mm512_reduce_add_ps(_mm512_loadu_ps(t->acc + r * 16)) + net->head_bias[0];
+}
+
+static mlp make_mlp(int obs_dim, int act_dim, int layers, const int *widths, const uint16_t *const *packed,
+                    const float *const *biases, const float *first, const float *head, const float *head_bias) {
+    mlp net = {layers, obs_dim, act_dim, widths, packed, biases, first, head, head_bias};
+    make_layout(&net.in, widths[0], obs_dim, act_dim);
+    return net;
 }
 
 // scores[b * samples + s] = Q(states[b], actions[b, s]) for all B x S candidates. Threads: OpenMP's (the
 // process's, torch's: libgomp is loaded once).
 void qt_score(const float *states, const float *actions, int64_t batch, int64_t samples, int obs_dim, int act_dim,
               int layers, const int *widths, const uint16_t *const *packed, const float *const *biases,
-              const float *head, const float *head_bias, float *scores) {
-    const mlp net = {layers, widths, packed, biases, head, head_bias};
+              const float *first, const float *head, const float *head_bias, float *scores) {
+    const mlp net = make_mlp(obs_dim, act_dim, layers, widths, packed, biases, first, head, head_bias);
     const int64_t rows = batch * samples, blocks = (rows + ROWS - 1) / ROWS;
-    input_layout in;
-    make_layout(&in, widths[0], obs_dim, act_dim);
 #pragma omp parallel
     {
         scratch t;
         configure_tiles();
 #pragma omp for schedule(static)
         for (int64_t block = 0; block < blocks; ++block) {
-            const int64_t first = block * ROWS;
-            const int valid = rows - first < ROWS ? (int)(rows - first) : ROWS;
-            int64_t b = first / samples, s = first % samples;
-            for (int r = 0; r < ROWS; ++r) {
-                uint16_t *x = t.x[0] + r * in.width;
-                if (r >= valid) {
-                    memset(x, 0, (size_t)in.width * 2);
-                    continue;
-                }
-                input_row(&in, states + b * obs_dim, actions + (first + r) * act_dim, x);
-                if (++s == samples) s = 0, ++b;
+            const int64_t start = block * ROWS;
+            const int valid = rows - start < ROWS ? (int)(rows - start) : ROWS;
+            for (int r = 0; r < valid;) {  // the block's rows, a state at a time
+                const int64_t b = (start + r) / samples;
+                const int to = (b + 1) * samples - start < valid ? (int)((b + 1) * samples - start) : valid;
+                if (first) state_half(&net, states + b * obs_dim, &t);
+                block_rows(&net, &t, states + b * obs_dim, actions + (start + r) * act_dim, r, to);
+                r = to;
             }
-            score_block(&net, &t, valid, scores + first);
+            score_block(&net, &t, valid, scores + start);
         }
         _tile_release();
     }
@@ -307,11 +397,9 @@ static inline float clampf(float v) { return v < -1.0f ? -1.0f : (v > 1.0f ? 1.0
 void qt_cem(const float *states, const float *noise, uint64_t seed, int64_t batch, int samples, int iterations, int elites,
             float init_std, float std_floor, const float *low, const float *high, int obs_dim, int act_dim,
             int layers, const int *widths, const uint16_t *const *packed, const float *const *biases,
-            const float *head, const float *head_bias, float *best_action, float *best_score) {
-    const mlp net = {layers, widths, packed, biases, head, head_bias};
+            const float *first, const float *head, const float *head_bias, float *best_action, float *best_score) {
+    const mlp net = make_mlp(obs_dim, act_dim, layers, widths, packed, biases, first, head, head_bias);
     const int blocks = (samples + ROWS - 1) / ROWS;
-    input_layout in;
-    make_layout(&in, widths[0], obs_dim, act_dim);
 #pragma omp parallel
     {
         scratch t;
@@ -327,6 +415,7 @@ void qt_cem(const float *states, const float *noise, uint64_t seed, int64_t batc
         for (int64_t b = 0; b < batch; ++b) {
             const float *state = states + b * obs_dim;
             float best = 0.0f;
+            if (first) state_half(&net, state, &t);
             for (int it = 0; it < iterations; ++it) {
                 const float *draws = own;
                 if (noise)
@@ -340,15 +429,9 @@ void qt_cem(const float *states, const float *noise, uint64_t seed, int64_t batc
                         action[i] = centre[j] + half[j] * u[i];
                     }
                 for (int blk = 0; blk < blocks; ++blk) {
-                    const int first = blk * ROWS, valid = samples - first < ROWS ? samples - first : ROWS;
-                    for (int r = 0; r < ROWS; ++r) {
-                        uint16_t *x = t.x[0] + r * in.width;
-                        if (r < valid)
-                            input_row(&in, state, action + (first + r) * act_dim, x);
-                        else
-                            memset(x, 0, (size_t)in.width * 2);
-                    }
-                    score_block(&net, &t, valid, scores + first);
+                    const int start = blk * ROWS, valid = samples - start < ROWS ? samples - start : ROWS;
+                    block_rows(&net, &t, state, action + start * act_dim, 0, valid);
+                    score_block(&net, &t, valid, scores + start);
                 }
                 int kept = 0;  // top[0..kept): the best candidates so far, best first
                 for (int s = 0; s < samples; ++s) {
