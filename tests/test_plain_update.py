@@ -1,5 +1,7 @@
 """``PlainUpdate`` (``objectives/plain.py``): the default configuration's update on plain tensors is the general
 update, sample for sample and parameter for parameter."""
+import copy
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -108,6 +110,34 @@ def test_its_gradients_are_autograds_through_the_loss_module(loss_function):
     for g, w in zip(grads, want):
         assert g.shape == w.shape
         torch.testing.assert_close(g, w, rtol=1e-5, atol=1e-7)
+
+
+@needs_kernel
+def test_a_checkpoints_load_reaches_the_tensors_it_holds(tmp_path):
+    """``PlainUpdate`` looks up theta's, theta1's and theta2's tensors and the storage's columns once. After a
+    resume's loads (the loss's, optimizer's and target updater's state dicts, the data buffer's folder), made
+    after it was built and after it had updated, it updates the loaded state as the general update does."""
+    source = _parts()
+    for _ in range(2):
+        _general_update(*source)
+    source[3].data.online.extend(_transitions(300, seed=7))  # the loaded buffer holds other transitions
+    source[3].data.online.dumps(tmp_path / "data")
+    general, plain = _parts(), _parts()
+    step = PlainUpdate(*plain)
+    step()  # (its batch columns and tensors in use before the load)
+    for loss, optimizer, updater, bellman in (general, plain):  # (copies, as a checkpoint's file gives)
+        loss.load_state_dict(copy.deepcopy(source[0].state_dict()))
+        optimizer.load_state_dict(copy.deepcopy(source[1].state_dict()))
+        updater.load_state_dict(copy.deepcopy(source[2].state_dict()))
+        bellman.data.online.loads(tmp_path / "data")
+    torch.manual_seed(3)
+    want = _general_update(*general)
+    torch.manual_seed(3)
+    got = step()
+    for g, w in zip(got, want):
+        torch.testing.assert_close(g, w, rtol=1e-5, atol=1e-5)
+    for g, w in zip(_state(plain[0]), _state(general[0])):
+        torch.testing.assert_close(g, w, rtol=1e-5, atol=1e-5 * w.abs().max().item())
 
 
 @needs_kernel

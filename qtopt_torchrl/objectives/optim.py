@@ -37,8 +37,9 @@ class ClippedAdam(torch.optim.Adam):
             raise ValueError(f"optim.max_grad_norm must be > 0 or null, got {max_grad_norm}")
         self.max_grad_norm = max_grad_norm
 
-    def _direct(self) -> bool:
-        """Whether the step may call the fused kernel itself (see the module's docstring)."""
+    def _direct(self, grads_given: bool = False) -> bool:
+        """Whether the step may call the fused kernel itself (see the module's docstring); ``grads_given``:
+        for gradients passed in (``step_with``) rather than in ``.grad``."""
         if len(self.param_groups) != 1:
             return False
         group = self.param_groups[0]
@@ -46,7 +47,7 @@ class ClippedAdam(torch.optim.Adam):
             return False
         if group.get("decoupled_weight_decay", False) or isinstance(group["lr"], torch.Tensor):
             return False
-        return all(p.grad is not None and "step" in self.state[p] for p in group["params"])
+        return all((grads_given or p.grad is not None) and "step" in self.state[p] for p in group["params"])
 
     def zero_grad(self, set_to_none: bool = True) -> None:
         """As ``Optimizer.zero_grad``, without its profiler scope and per-device grouping when the grads
@@ -84,12 +85,12 @@ class ClippedAdam(torch.optim.Adam):
         if not (len(self.param_groups) == 1 and len(grads) == len(self.param_groups[0]["params"])):
             raise ValueError("step_with takes one gradient per parameter of the optimizer's one group")
         group = self.param_groups[0]
-        for p, grad in zip(group["params"], grads):
-            p.grad = grad
-        if not self._direct():  # (Adam's state is made at the first step)
-            self.step()
-        else:
+        if self._direct(grads_given=True):
             self._fused_step(group, grads)
+            return
+        for p, grad in zip(group["params"], grads):  # (Adam's state is made at the first step, from .grad)
+            p.grad = grad
+        self.step()
         for p in group["params"]:
             p.grad = None
 

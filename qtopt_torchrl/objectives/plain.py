@@ -49,9 +49,16 @@ class PlainUpdate:
         self.network = network_of(loss.value_network)
         self.buffer = bellman.data.online
         self.batch_size = bellman.batch_size
-        by_identity = {id(p): i for i, p in enumerate(plain_layers(self.network, loss.value_network_params))}
+        # theta's, theta1's and theta2's tensors (plain_layers), looked up once: the optimizer, the target
+        # updater and a checkpoint's load all write them in place (the optimizer and the target updater hold
+        # them as well). 7 TensorDict reads each took 0.05 ms an update.
+        self.theta = plain_layers(self.network, loss.value_network_params)
+        self.theta1 = plain_layers(self.network, loss.target_value_network_params)
+        self.theta2 = plain_layers(self.network, loss.lagged_value_network_params)
+        by_identity = {id(p): i for i, p in enumerate(self.theta)}
         # where each of the optimizer's parameters is among plain_layers' tensors
         self.order = [by_identity[id(p)] for p in optimizer.param_groups[0]["params"]]
+        self._columns = None  # (the storage's TensorDict, its columns of the batch's keys)
 
     @staticmethod
     def applies(loss, optimizer, target_updater, bellman: BellmanUpdater, gpb: int) -> bool:
@@ -77,12 +84,12 @@ class PlainUpdate:
         """``(observation, action, next observation, reward, terminated)`` of a batch the data buffer's
         sampler draws, as ``TensorDictReplayBuffer.sample`` would."""
         index, _ = self.buffer._sampler.sample(self.buffer._storage, self.batch_size)
-        k = self.loss.tensor_keys
-        storage = self.buffer._storage._storage
-        return [
-            storage.get(key).index_select(0, index)
-            for key in (k.observation, k.action, k.next_observation, k.reward, k.terminated)
-        ]
+        storage = self.buffer._storage._storage  # (made at the first write, replaced by a checkpoint's load)
+        if self._columns is None or self._columns[0] is not storage:
+            k = self.loss.tensor_keys
+            keys = (k.observation, k.action, k.next_observation, k.reward, k.terminated)
+            self._columns = (storage, [storage.get(key) for key in keys])
+        return [column.index_select(0, index) for column in self._columns[1]]
 
     @torch.no_grad()
     def __call__(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -92,12 +99,12 @@ class PlainUpdate:
         reward, terminated = reward.reshape(-1), terminated.reshape(-1).float()
 
         # The Bellman targets: QTOptLoss.compute_target's, on theta1's and theta2's tensors.
-        theta1 = plain_layers(self.network, loss.target_value_network_params)
+        theta1 = self.theta1
         scorer = fused_scorer(theta1[:-2], next_observation, *theta1[-2:])
         a_star, _ = scorer.maximize(loss.action_low, loss.action_high, cem.num_elites, cem.init_std, cem.std_floor,
                                     None, cem.num_iterations, cem.num_samples)
         q1 = plain_forward(theta1, next_observation, a_star)[0].squeeze(-1)
-        q2 = plain_forward(plain_layers(self.network, loss.lagged_value_network_params), next_observation, a_star)[0]
+        q2 = plain_forward(self.theta2, next_observation, a_star)[0]
         target = reward + loss.gamma * (1.0 - terminated) * torch.minimum(q1, q2.squeeze(-1))
 
         # The gradient step: the loss's mean element loss, its gradient written out.
@@ -111,8 +118,7 @@ class PlainUpdate:
         """The loss's value (the mean element loss), Q ``[B]`` and the gradient of the value with respect to
         theta's tensors (in ``plain_layers``' order), for the batch ``observation``, ``action`` and its
         targets ``[B]``: backpropagation through the ReLU layers, written out."""
-        loss = self.loss
-        theta = plain_layers(self.network, loss.value_network_params)
+        loss, theta = self.loss, self.theta
         q, hidden = plain_forward(theta, observation, action)
         q = q.squeeze(-1)
         delta = q - target
