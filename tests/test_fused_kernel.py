@@ -154,25 +154,29 @@ class _PlainScorer:
 
 
 @needs_kernel
-@pytest.mark.parametrize("act_dim, samples", [(2, 64), (6, 50)])  # 50: a partial second block per state
-def test_the_kernel_cem_is_cem_maximize_over_the_kernel_scores(act_dim, samples):
-    """From the same draws, the kernel's CEM (one state per thread) ends on the best score that
-    ``cem_maximize``'s loop over the same scorer finds. Where two candidates round to the same bf16 input
-    they tie, and the two break the tie differently (measured: 0.4-3% of states pick another action, of
-    the same score); the returned action scores its returned score."""
+@pytest.mark.parametrize(
+    "act_dim, samples, batch",
+    # 50: a partial second block per state; 20: one block a round; 1 state: a thread with none
+    [(2, 64, 500), (6, 50, 500), (3, 20, 7), (2, 64, 1)],
+)
+def test_the_kernel_cem_is_cem_maximize_over_the_kernel_scores(act_dim, samples, batch):
+    """From the same draws, the kernel's CEM (each state's rounds on one thread) ends on
+    the best score that ``cem_maximize``'s loop over the same scorer finds. Where two candidates round to the
+    same bf16 input they tie, and the two break the tie differently (measured: 0.4-3% of states pick another
+    action, of the same score); the returned action scores its returned score."""
     torch.manual_seed(0)
     critic = MLPCritic(9, act_dim, [256, 256])
     with torch.no_grad():  # a trained critic's scale: Q of order 10, clearly action-dependent
         critic.action_layer.weight.mul_(5)
         critic.head.weight.mul_(20)
-    states, low, high = torch.randn(500, 9), -2 * torch.ones(act_dim), torch.ones(act_dim)  # an off-centre box
+    states, low, high = torch.randn(batch, 9), -2 * torch.ones(act_dim), torch.ones(act_dim)  # an off-centre box
     config = CEMConfig(samples, 6, 2)
-    noise = torch.randn(2, 500, samples, act_dim)
+    noise = torch.randn(2, batch, samples, act_dim)
     with torch.no_grad():
         scorer = critic.scorer(states, BF16)
         assert isinstance(scorer, fused.FusedScorer)
-        action, score = cem_maximize(scorer, low, high, 500, config, noise)
-        loop_action, loop_score = cem_maximize(_PlainScorer(scorer), low, high, 500, config, noise)
+        action, score = cem_maximize(scorer, low, high, batch, config, noise)
+        loop_action, loop_score = cem_maximize(_PlainScorer(scorer), low, high, batch, config, noise)
         rescored = scorer(action.unsqueeze(1)).squeeze(1)
     scale = loop_score.abs().max()
     assert ((score - loop_score).abs() <= 1e-6 * scale).float().mean() >= 0.97
@@ -230,6 +234,14 @@ def test_the_kernels_cem_on_its_own_draws_is_seeded_by_torch_and_as_good_as_the_
             runs[name] = cem_maximize(score, low, high, 2000, config)[0]
         value = {name: critic(states, action).squeeze(-1) for name, action in runs.items()}
     assert torch.equal(runs["own"], runs["again"]) and not torch.equal(runs["own"], runs["other"])
+    threads = torch.get_num_threads()
+    try:  # the same answers on one thread: which thread takes which state, and in which order, changes nothing
+        torch.set_num_threads(1)
+        torch.manual_seed(5)
+        with torch.no_grad():
+            assert torch.equal(cem_maximize(scorer, low, high, 2000, config)[0], runs["own"])
+    finally:
+        torch.set_num_threads(threads)
     gap = value["own"] - value["loop"]
     assert abs(gap.mean().item()) < 4 * gap.std().item() / 2000**0.5
     assert ((runs["own"] >= low) & (runs["own"] <= high)).all()
