@@ -52,8 +52,9 @@ def test_the_kernel_builds_where_the_cpu_has_amx():
     [
         (9, 2, [256, 256], 256, 64, True),  # Reacher at paper settings
         (9, 2, [256, 256], 256, 64, False),  # the same on the tile products' first layer
-        (26, 6, [256, 256], 7, 13, True),  # HalfCheetah; 91 rows: a partial last block, blocks across states
-        (60, 8, [100, 50, 70], 5, 31, True),  # three hidden layers none of them aligned; the widest vector action
+        (26, 6, [256, 256], 7, 13, False),  # HalfCheetah; 91 rows: a partial last block, blocks across states
+        (26, 4, [256, 256], 7, 13, True),  # the widest vector action, blocks across states
+        (60, 3, [100, 50, 70], 5, 31, True),  # three hidden layers none of them aligned
         (60, 8, [100, 50, 70], 5, 31, False),  # a 96-wide input (three chunks)
         (190, 10, [256, 256], 9, 40, False),  # 224 wide: past oneDNN's concatenated path, seven K steps
         (3, 1, [32], 3, 3, False),  # one hidden layer: the first is the last
@@ -63,8 +64,10 @@ def test_kernel_scores_are_the_bf16_pass_it_implements(obs_dim, act_dim, hidden,
     """Against the same pass written in torch with the same roundings, the kernel differs by accumulation
     order only (measured: 1e-7 to 3e-4 of the scores' scale), far less than bf16's own error against fp32
     (3e-3 to 8e-3); padding rows, inputs and units changes nothing. Both first layers: the fp32 vector one
-    (``vector_first_layer``: the scorer's choice for actions up to 8 wide and two layers or more) and tile
-    products over the bf16 ``[s, a]`` rows."""
+    (``vector_first_layer``: the scorer's choice for actions up to 4 wide and two layers or more) and tile
+    products over the bf16 ``[s, a]`` rows. On the vector path the first layer's fp32 sums run in another
+    order than torch's, so an output on a bf16 rounding boundary can round the other way: 2.0e-3 of the
+    scale at most (60 state dimensions), in one score of 155; the mean stays at accumulation order's."""
     weights, biases, head, head_bias = _layers([obs_dim + act_dim, *hidden], seed=obs_dim)
     g = torch.Generator().manual_seed(1)
     states, actions = torch.randn(batch, obs_dim, generator=g), torch.rand(batch, samples, act_dim, generator=g) * 2 - 1
@@ -76,7 +79,7 @@ def test_kernel_scores_are_the_bf16_pass_it_implements(obs_dim, act_dim, hidden,
     exact = _reference(states, actions, weights, biases, head, head_bias, emulate_bf16=False)
     assert got.shape == (batch, samples) and got.dtype == torch.float32
     scale = exact.abs().max()
-    assert (got - emulated).abs().max() <= 1e-3 * scale
+    assert (got - emulated).abs().max() <= (3e-3 if vector else 1e-3) * scale
     assert (got - exact).abs().max() <= 0.02 * scale
     assert (got - emulated).abs().mean() < 0.1 * (got - exact).abs().mean()
 

@@ -6,7 +6,7 @@ layer writes its ``[16384, 256]`` bf16 activations, 8 MB, to memory and the next
 a scoring pass is bound by memory traffic as much as by AMX (1.7 ms, session 4). The kernel instead takes
 32 candidates through every layer and the head before it moves on: activations never leave the core's
 L1 / L2 (0.9 ms a pass with its set-up, against 2.1). The head is fp32 over the last layer's fp32 outputs, so Q is not rounded to bf16 at all
-(the oneDNN scorer needs a per-state reference for that). The first layer, for actions of up to 8 dimensions
+(the oneDNN scorer needs a per-state reference for that). The first layer, for actions of up to 4 dimensions
 (``vector_first_layer``), is fp32 vector arithmetic with its state half computed once per state, where AMX's
 tile products over ``[s, a]`` would cost a 32-wide input's (0.85 against 0.91 ms a pass at Reacher sizes). What
 is rounded to bf16 is then the other layers' weights and the hidden activations between layers (the first
@@ -193,14 +193,15 @@ def _padded(v: torch.Tensor) -> torch.Tensor:
     return (v if v.shape[0] == _pad(v.shape[0]) else F.pad(v, (0, _pad(v.shape[0]) - v.shape[0]))).contiguous()
 
 
-_VECTOR_FIRST_MAX_ACT = 8  # fused_mlp.c: FIRST_MAX_ACT
+_VECTOR_FIRST_MAX_ACT = 4  # fused_mlp.c: FIRST_MAX_ACT
 
 
 def vector_first_layer(act_dim: int, layers: int) -> bool:
     """Whether the kernel computes a critic's first layer in fp32 vector arithmetic, the state half once per
     state (``fused_mlp.c: first_rows``), rather than as bf16 tile products over ``[s, a]``: for actions of up to
-    8 dimensions (each adds a multiply-add per unit and row) and critics of two layers or more (with one, the
-    first layer is the last, whose outputs the head reads)."""
+    4 dimensions (each adds a multiply-add per unit and row: the targets' CEM 12% faster at 2, even at 4, 7%
+    slower at 6) and critics of two layers or more (with one, the first layer is the last, whose outputs the
+    head reads)."""
     return 1 <= act_dim <= _VECTOR_FIRST_MAX_ACT and layers >= 2
 
 

@@ -180,6 +180,8 @@ typedef struct {
     input_layout in;
 } mlp;
 
+#define FIRST_MAX_ACT 4  // the widest action the vector first layer takes (fused.py: _VECTOR_FIRST_MAX_ACT)
+
 typedef struct {  // one thread's buffers
     __attribute__((aligned(64))) uint16_t x[2][ROWS * MAX_WIDTH];
     __attribute__((aligned(64))) float c[2 * ROWS * 32], acc[ROWS * 16], state_half[MAX_WIDTH];
@@ -199,13 +201,14 @@ static void state_half(const mlp *net, const float *state, scratch *t) {
 // The first layer's bf16 outputs relu(state_half + W_a a) for `rows` rows of one state with actions [rows, A]
 // into x [rows, n], fp32 until the rounding: the action's A multiply-adds per output. (On AMX, the [s, a] rows'
 // tile products cost as much as 32 inputs' and their epilogue alone took 0.8 us a 32-row block; this takes 0.44
-// at A = 2, 0.97 at A = 8.) A is a constant in each case of `first_rows`, so that the compiler keeps the action
-// weights of a column pair in registers over the rows.
+// at A = 2 and 0.62 at A = 4. The targets' CEM: 2.06 against 2.34 ms at A = 2, even at A = 4, 2.46-2.51
+// against 2.32 at A = 6, so wider actions keep the tile products.) A is a constant in each case of
+// `first_rows`, so that the compiler keeps the action weights of a column pair in registers over the rows.
 static inline __attribute__((always_inline)) void first_rows_of(const float *half, const float *wa, const float *actions,
                                                                 const int act_dim, int n, int rows, uint16_t *x) {
     const __m512 zero = _mm512_setzero_ps();
     for (int c = 0; c < n; c += 32) {
-        __m512 w_lo[8], w_hi[8];
+        __m512 w_lo[FIRST_MAX_ACT], w_hi[FIRST_MAX_ACT];
         for (int j = 0; j < act_dim; ++j)
             w_lo[j] = _mm512_loadu_ps(wa + (int64_t)j * n + c), w_hi[j] = _mm512_loadu_ps(wa + (int64_t)j * n + c + 16);
         const __m512 s_lo = _mm512_loadu_ps(half + c), s_hi = _mm512_loadu_ps(half + c + 16);
@@ -222,8 +225,7 @@ static inline __attribute__((always_inline)) void first_rows_of(const float *hal
     }
 }
 
-#define FIRST_MAX_ACT 8  // the widest action the vector first layer takes (fused.py: _VECTOR_FIRST_MAX_ACT)
-
+// (the caller takes this path for 1 <= A <= FIRST_MAX_ACT only)
 static void first_rows(const mlp *net, const scratch *t, const float *actions, int rows, uint16_t *x) {
     const int n = net->widths[1];
     const float *wa = net->first + (int64_t)net->obs_dim * n;
@@ -231,10 +233,6 @@ static void first_rows(const mlp *net, const scratch *t, const float *actions, i
     case 1: first_rows_of(t->state_half, wa, actions, 1, n, rows, x); break;
     case 2: first_rows_of(t->state_half, wa, actions, 2, n, rows, x); break;
     case 3: first_rows_of(t->state_half, wa, actions, 3, n, rows, x); break;
-    case 4: first_rows_of(t->state_half, wa, actions, 4, n, rows, x); break;
-    case 5: first_rows_of(t->state_half, wa, actions, 5, n, rows, x); break;
-    case 6: first_rows_of(t->state_half, wa, actions, 6, n, rows, x); break;
-    case 7: first_rows_of(t->state_half, wa, actions, 7, n, rows, x); break;
     default: first_rows_of(t->state_half, wa, actions, FIRST_MAX_ACT, n, rows, x); break;
     }
 }

@@ -84,7 +84,7 @@ class PlainUpdate:
         """``(observation, action, next observation, reward, terminated)`` of a batch the data buffer's
         sampler draws, as ``TensorDictReplayBuffer.sample`` would."""
         index, _ = self.buffer._sampler.sample(self.buffer._storage, self.batch_size)
-        storage = self.buffer._storage._storage  # (made at the first write, replaced by a checkpoint's load)
+        storage = self.buffer._storage._storage  # (made at the first write; a checkpoint's load writes into it)
         if self._columns is None or self._columns[0] is not storage:
             k = self.loss.tensor_keys
             keys = (k.observation, k.action, k.next_observation, k.reward, k.terminated)
