@@ -218,7 +218,12 @@ def compare(variants: dict, seconds: float, rounds: int = 5) -> dict[str, float]
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seconds", type=float, default=10.0, help="timed seconds per variant (in 5 interleaved windows)")
+    parser.add_argument("--seconds", type=float, default=10.0, help="timed seconds per variant (over --rounds windows)")
+    parser.add_argument(
+        "--rounds", type=int, default=10,
+        help="interleaved windows per variant, each keeping its best: more give each variant more chances of an "
+             "undisturbed window on a shared machine (default 10)",
+    )
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     parser.add_argument("--envs", default="halfcheetah,reacher", help="comma-separated: reacher, halfcheetah")
     parser.add_argument(
@@ -251,6 +256,7 @@ def main() -> None:
                 "per_state": (per_state_update(obs_dim, act_dim), "fused"),
             },
             args.seconds,
+            args.rounds,
         )
         print(
             f"{env} (obs {obs_dim}, act {act_dim}): project {r['project']:.1f} updates/s, its general update "
@@ -261,7 +267,7 @@ def main() -> None:
             last = (r["project"], r["fp32"], r["per_state"])
     if args.agents:
         agents = ["qtopt", *args.agents.split(",")]
-        r = compare({agent: (project_update(9, 2, "auto", agent), "fused") for agent in agents}, args.seconds)
+        r = compare({agent: (project_update(9, 2, "auto", agent), "fused") for agent in agents}, args.seconds, args.rounds)
         for agent in agents[1:]:
             print(f"{agent}: {r[agent]:.1f} updates/s, {r['qtopt'] / r[agent]:.2f}x the cost of qtopt ({r['qtopt']:.1f} updates/s)")
     project, fp32, per_state = last
