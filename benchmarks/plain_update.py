@@ -8,7 +8,7 @@ the critic's modules and autograd. ``plain`` below does the same arithmetic with
 - the gradient step: forward, the Huber loss's gradient and backward written out (no autograd), the norm
   clip and Adam in one call of torch's fused kernel (as ``ClippedAdam``), the Polyak step.
 It is the floor of ``objectives/plain.py: PlainUpdate`` (the library's version, which the trainer runs): the
-same arithmetic without the buffer's sampler or TensorDict reads of the storage and parameters.
+same arithmetic without the buffer's own sampler, the loss module's element loss and the reported means.
 
 Both run in one process, interleaved in windows (``bench_update.compare``), each keeping its best window.
 Usage: python benchmarks/plain_update.py [--seconds S]
@@ -29,8 +29,8 @@ from bench_update import BATCH, CEM, HIDDEN, compare, project_update  # noqa: E4
 
 from qtopt_torchrl.allocator import keep_freed_memory  # noqa: E402
 from qtopt_torchrl.modules import MLPCritic  # noqa: E402
-from qtopt_torchrl.modules.critic import plain_forward  # noqa: E402
-from qtopt_torchrl.modules.fused import FusedScorer, fused_scores  # noqa: E402
+from qtopt_torchrl.modules.critic import fused_scorer, plain_forward  # noqa: E402
+from qtopt_torchrl.modules.fused import fused_scores  # noqa: E402
 
 
 def plain_update(obs_dim: int = 9, act_dim: int = 2, store: int = 50_000, gamma: float = 0.99, tau: float = 0.005,
@@ -48,8 +48,7 @@ def plain_update(obs_dim: int = 9, act_dim: int = 2, store: int = 50_000, gamma:
     def step():
         idx = torch.randint(0, store, (BATCH,))
         o, a, o2 = obs.index_select(0, idx), act.index_select(0, idx), next_obs.index_select(0, idx)
-        ws, bs, wa, w1, b1, wh, bh = theta1
-        scorer = FusedScorer(o2, [torch.cat([ws, wa], 1), w1], [bs, b1], wh, bh)
+        scorer = fused_scorer(theta1[:-2], o2, *theta1[-2:])
         a_star, _ = scorer.maximize(low, high, CEM.num_elites, CEM.init_std, CEM.std_floor, None,
                                     CEM.num_iterations, CEM.num_samples)
         v = torch.minimum(plain_forward(theta1, o2, a_star)[0], plain_forward(theta2, o2, a_star)[0]).squeeze(-1)

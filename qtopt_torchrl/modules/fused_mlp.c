@@ -201,8 +201,8 @@ static void state_half(const mlp *net, const float *state, scratch *t) {
 // The first layer's bf16 outputs relu(state_half + W_a a) for `rows` rows of one state with actions [rows, A]
 // into x [rows, n], fp32 until the rounding: the action's A multiply-adds per output. (On AMX, the [s, a] rows'
 // tile products cost as much as 32 inputs' and their epilogue alone took 0.8 us a 32-row block; this takes 0.44
-// at A = 2 and 0.62 at A = 4. The targets' CEM: 2.06 against 2.34 ms at A = 2, even at A = 4, 2.46-2.51
-// against 2.32 at A = 6, so wider actions keep the tile products.) A is a constant in each case of
+// at A = 2 and 0.62 at A = 4. The targets' CEM: 1.97-2.06 against 2.30-2.34 ms at A = 2, even at A = 4,
+// 2.46-2.51 against 2.32 at A = 6, so wider actions keep the tile products.) A is a constant in each case of
 // `first_rows`, so that the compiler keeps the action weights of a column pair in registers over the rows.
 static inline __attribute__((always_inline)) void first_rows_of(const float *half, const float *wa, const float *actions,
                                                                 const int act_dim, int n, int rows, uint16_t *x) {
@@ -276,6 +276,7 @@ void qt_score(const float *states, const float *actions, int64_t batch, int64_t 
 #pragma omp parallel
     {
         scratch t;
+        int64_t half_of = -1;  // the state whose half is in t.state_half (a thread's blocks are consecutive)
         configure_tiles();
 #pragma omp for schedule(static)
         for (int64_t block = 0; block < blocks; ++block) {
@@ -284,7 +285,7 @@ void qt_score(const float *states, const float *actions, int64_t batch, int64_t 
             for (int r = 0; r < valid;) {  // the block's rows, a state at a time
                 const int64_t b = (start + r) / samples;
                 const int to = (b + 1) * samples - start < valid ? (int)((b + 1) * samples - start) : valid;
-                if (first) state_half(&net, states + b * obs_dim, &t);
+                if (first && b != half_of) state_half(&net, states + b * obs_dim, &t), half_of = b;
                 block_rows(&net, &t, states + b * obs_dim, actions + (start + r) * act_dim, r, to);
                 r = to;
             }
