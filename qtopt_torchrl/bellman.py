@@ -5,9 +5,11 @@ lagged target critics (no gradient), and writes transition + ``target_value`` + 
 from (``data_source``, ``data_index``) into the training buffer. It owns no parameters: the target
 critics live in the loss module, so a Ray actor (distributed mode) only needs the loss's weights.
 
-Importance weights (the paper, section 3.1): with only the data buffer prioritized, the weights of
-the data-buffer sampling travel with the transition (``priority_weight``) to the loss; when the
-training buffer is prioritized, its own sampling supplies them and the data-buffer ones are dropped.
+Importance weights: with only the data buffer prioritized, the weights of the data-buffer sampling
+travel with the transition (``priority_weight``) to the loss (the paper, section 3.1). When the training
+buffer is prioritized too, the paper drops the data weights ("only sampling non-uniformly"); here they
+travel as ``data_priority_weight`` and the loss applies their product with the training buffer's own
+(``data.buffers.combine_weights``), so the gradient carries the correction of both samplings.
 
 The paper's training buffer is one Bellman batch large and sampled uniformly without replacement, so
 each of its samples is the latest Bellman batch in a new order. ``holds_one_batch`` says when that is
@@ -22,9 +24,17 @@ from tensordict import TensorDictBase
 from torchrl.data import ReplayBuffer
 from torchrl.data.replay_buffers import SamplerWithoutReplacement
 
-from qtopt_torchrl.data.buffers import is_prioritized
+from qtopt_torchrl.data.buffers import DATA_WEIGHT_KEY, WEIGHT_KEY, is_prioritized
 from qtopt_torchrl.data.mixing import MixedReplay
 from qtopt_torchrl.objectives.qtopt import QTOptLoss
+
+
+def keep_data_weights(batch: TensorDictBase, training_prioritized: bool) -> TensorDictBase:
+    """Where the training buffer is prioritized its sampling writes ``priority_weight``: keep the data
+    buffer's weights under ``data_priority_weight`` for the product (``combine_weights``)."""
+    if training_prioritized and WEIGHT_KEY in batch.keys():
+        batch.set(DATA_WEIGHT_KEY, batch.pop(WEIGHT_KEY))
+    return batch
 
 
 class BellmanUpdater:
@@ -57,9 +67,7 @@ class BellmanUpdater:
     def sample(self) -> TensorDictBase:
         """A Bellman batch from the data buffer(s), tagged with its source and index."""
         batch = self.data.sample(self.batch_size)
-        if is_prioritized(self.training_buffer):
-            batch.pop("priority_weight", None)
-        return batch
+        return keep_data_weights(batch, is_prioritized(self.training_buffer))
 
     @property
     def holds_one_batch(self) -> bool:

@@ -160,6 +160,20 @@ def _validate_extensions(cfg: DictConfig) -> None:
                 raise ConfigError(f"replay.{key}={cfg.replay[key]} must be in [0, 1]")
         if not float(cfg.replay.eps) > 0:
             raise ConfigError(f"replay.eps={cfg.replay.eps} must be > 0 (no priority may be zero)")
+        if cfg.replay.prioritize in ("training", "both"):
+            batches = cfg.replay.get("training_buffer_batches", 1)
+            if not (isinstance(batches, int) and not isinstance(batches, bool) and batches >= 2):
+                raise ConfigError(
+                    f"replay.training_buffer_batches={batches!r} must be an integer >= 2: a prioritized training "
+                    f"buffer of one Bellman batch is overwritten before its priorities are read"
+                )
+            size = cfg.training.buffer_size
+            if size is not None and size <= cfg.batch_size:
+                raise ConfigError(
+                    f"training.buffer_size={size} with replay.prioritize={cfg.replay.prioritize}: a prioritized "
+                    f"training buffer of one batch samples uniformly; set it above batch_size ({cfg.batch_size}) "
+                    f"or null (replay.training_buffer_batches x batch_size)"
+                )
         if cfg.loss.name == "pal":
             raise ConfigError(
                 "loss=pal with replay=per corrects for prioritization twice: use loss=pal with "

@@ -103,29 +103,150 @@ def test_routing_sends_each_priority_to_its_own_source_buffer():
     assert all(leaf(online, i) == pytest.approx(1.0, rel=1e-4) for i in untouched)
 
 
-@pytest.mark.parametrize("prioritize", ["data", "training", "both"])
-def test_weights_come_from_the_prioritized_buffer(prioritize):
-    from qtopt_torchrl.modules import MLPCritic
-    from qtopt_torchrl.objectives import PolyakLagUpdate, QTOptLoss
+def _trainer(tmp_path, *overrides):
+    from hydra import compose, initialize_config_dir
 
-    per = PERConfig()
-    data = make_data_buffer(500, 16, per=per if prioritize in ("data", "both") else None)
-    data.extend(_transitions(100))
-    if prioritize in ("data", "both"):
-        data.update_priority(torch.arange(100), torch.rand(100) * 10)
-    training = make_training_buffer(16, 16, per=per if prioritize in ("training", "both") else None)
-    loss = QTOptLoss(MLPCritic(3, 1, [8]), -torch.ones(1), torch.ones(1))
-    PolyakLagUpdate(loss, tau=0.1, lag=5)
-    pushed = BellmanUpdater(loss, data, training, 16).update()
-    batch = training.sample()
-    if prioritize == "data":
-        # The data-buffer weights travelled through the Bellman updater with their transitions.
-        order = torch.argsort(batch["data_index"])
-        ref = torch.argsort(pushed["data_index"])
-        assert torch.allclose(batch["priority_weight"][order], pushed["priority_weight"][ref])
-        assert batch["priority_weight"].min() < 1.0
-    else:
-        # The training buffer's own (fresh, equal) priorities give unit weights; data weights are dropped.
-        assert torch.allclose(batch["priority_weight"], torch.ones(16))
-    loss(batch)
-    route_priorities(batch, [data], training)
+    from qtopt_torchrl.trainer import Trainer
+    from test_end_to_end import ROOT, TINY
+
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        cfg = compose(config_name="config", overrides=[*TINY, "logging.tensorboard=false", "replay=per", *overrides])
+    trainer = Trainer(cfg, tmp_path)
+    n = 400
+    obs = torch.randn(n, 9)
+    trainer.data.extend(TensorDict({
+        "observation": obs, "action": torch.rand(n, 2) * 2 - 1,
+        "next": {"observation": obs + 0.1 * torch.randn(n, 9), "reward": torch.randn(n, 1) * 3,
+                 "terminated": torch.zeros(n, 1, dtype=torch.bool), "truncated": torch.zeros(n, 1, dtype=torch.bool),
+                 "done": torch.zeros(n, 1, dtype=torch.bool)},
+    }, [n]))
+    return trainer
+
+
+def _gradient_round(trainer):
+    """One Bellman update and one gradient step's priority round trip, as the trainer's loop does them."""
+    from qtopt_torchrl.data import combine_weights
+
+    trainer._bellman_update()
+    batch = combine_weights(trainer.training_buffer.sample())
+    trainer.loss(batch)
+    route_priorities(batch, trainer.data.buffers, trainer.training_buffer)
+    return batch
+
+
+def test_prioritized_training_buffer_samples_by_the_priorities_written_back(tmp_path):
+    """The training buffer keeps several Bellman batches; after refills, what it samples follows the
+    priorities the loss wrote back (entries not trained on since their push hold the max priority)."""
+    trainer = _trainer(tmp_path, "replay.prioritize=training")
+    buffer, b = trainer.training_buffer, trainer.cfg.batch_size
+    size = buffer.storage.max_size
+    assert size == 4 * b  # replay.training_buffer_batches x batch_size
+    # What each slot should hold: a new entry enters at the running max of the priorities written so far
+    # (1 before any), FIFO; the loss's element losses go back to the slots the gradient batch came from.
+    expected, running = {}, 1.0
+    for k in range(7):  # more refills than the FIFO holds batches: the oldest are overwritten
+        pushed_at = (k * b) % size
+        expected.update({slot: running for slot in range(pushed_at, pushed_at + b)})
+        batch = _gradient_round(trainer)
+        td = batch["td_error"].reshape(-1)
+        expected.update(zip(batch["index"].tolist(), td.tolist()))
+        running = max(running, float(td.max()))
+    assert len(buffer) == size and sorted(expected) == list(range(size))
+    counts = np.zeros(size)
+    for _ in range(300):
+        counts += np.bincount(buffer.sample()["index"].numpy(), minlength=size)
+    probs = (np.array([expected[i] for i in range(size)]) + 1e-6) ** 0.5  # P(i) ~ (p_i + eps)^alpha
+    assert chisquare(counts, probs / probs.sum() * counts.sum()).pvalue > 1e-3
+    assert chisquare(counts, np.full(size, counts.sum() / size)).pvalue < 1e-6  # not uniform: it has power
+
+
+def test_both_applies_the_product_of_the_two_samplings_weights(tmp_path):
+    from qtopt_torchrl.data import combine_weights
+    from qtopt_torchrl.data.buffers import DATA_WEIGHT_KEY
+
+    trainer = _trainer(tmp_path, "replay.prioritize=both")
+    trainer.data.online.update_priority(torch.arange(400), torch.rand(400) * 10 + 0.01)
+    for _ in range(3):
+        _gradient_round(trainer)  # training-buffer priorities written back: its weights differ from 1
+    raw = trainer.training_buffer.sample()
+    training_weight, data_weight = raw["priority_weight"].clone(), raw[DATA_WEIGHT_KEY].clone()
+    assert training_weight.min() < 0.99 and data_weight.min() < 0.99
+    batch = combine_weights(raw)
+    assert torch.allclose(batch["priority_weight"], training_weight * data_weight.reshape(training_weight.shape))
+    # ... and the loss applies it: importance-weighted mean of the element losses
+    out = trainer.loss(batch)
+    q = trainer.loss.value_network(batch.clone())["state_action_value"].reshape(-1)
+    from qtopt_torchrl.objectives.functional import huber_element
+
+    element = huber_element(q - batch["target_value"].reshape(-1), 1.0)
+    expected = (element * training_weight * data_weight.reshape(-1)).mean()
+    assert torch.allclose(out["loss_value"], expected, rtol=1e-4)
+
+
+def test_data_prioritized_weights_travel_and_uniform_has_none(tmp_path):
+    trainer = _trainer(tmp_path, "replay.prioritize=data")
+    trainer.data.online.update_priority(torch.arange(400), torch.rand(400) * 10 + 0.01)
+    pushed = trainer.bellman.update(push=False)  # (one-batch uniform training buffer: trained as sampled)
+    assert trainer.training_buffer.storage.max_size == trainer.cfg.batch_size  # the paper's, unchanged
+    assert pushed["priority_weight"].min() < 1.0 and "data_priority_weight" not in pushed.keys()
+    # the weights are the data buffer's (N P(i))^-beta / max, for the indices sampled
+    tree = trainer.data.online.sampler._sum_tree
+    p = torch.tensor([float(tree[i]) for i in range(400)])
+    w = (400 * p / p.sum()) ** -0.4
+    assert torch.allclose(pushed["priority_weight"].reshape(-1), (w / w.max())[pushed["data_index"]], rtol=1e-4)
+
+
+def test_uniform_replay_carries_no_weights(tmp_path):
+    from hydra import compose, initialize_config_dir
+
+    from qtopt_torchrl.trainer import Trainer
+    from test_end_to_end import ROOT, TINY
+
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        cfg = compose(config_name="config", overrides=[*TINY, "logging.tensorboard=false"])
+    trainer = Trainer(cfg, tmp_path)
+    trainer.data.extend(_nine(100))
+    batch = trainer.bellman.update(push=False)
+    assert "priority_weight" not in batch.keys() and trainer.training_buffer.storage.max_size == 32
+
+
+def _nine(n):
+    obs = torch.randn(n, 9)
+    return TensorDict({
+        "observation": obs, "action": torch.rand(n, 2) * 2 - 1,
+        "next": {"observation": obs, "reward": torch.randn(n, 1), "terminated": torch.zeros(n, 1, dtype=torch.bool),
+                 "truncated": torch.zeros(n, 1, dtype=torch.bool), "done": torch.zeros(n, 1, dtype=torch.bool)},
+    }, [n])
+
+
+def _share_of_online_weight(online_priorities, offline_priorities, beta, draws=400):
+    from qtopt_torchrl.data.mixing import MixedReplay
+
+    per = PERConfig(alpha=0.5, beta_start=beta)
+    buffers = []
+    for priorities in (online_priorities, offline_priorities):
+        buffer = make_data_buffer(len(priorities), 64, per=per)
+        buffer.extend(TensorDict({"x": torch.arange(len(priorities))}, [len(priorities)]))
+        buffer.update_priority(torch.arange(len(priorities)), priorities)
+        buffers.append(buffer)
+    mixed = MixedReplay(*buffers, online_fraction=0.5)
+    online = total = 0.0
+    for _ in range(draws):
+        batch = mixed.sample(64)
+        w = batch["priority_weight"].reshape(-1)
+        online += float(w[batch["data_source"] == 0].sum())
+        total += float(w.sum())
+        assert "max_weight" not in batch.keys()
+    return online / total
+
+
+def test_mixed_per_weights_keep_the_scheduled_online_share():
+    """Equal TD errors in both buffers plus one stale offline transition at priority 1e-3: the online
+    share of the weight stays at the scheduled 0.5 (each buffer's own normalisation gave 0.775)."""
+    equal = torch.ones(200)
+    stale = torch.cat([torch.ones(199), torch.tensor([1e-3])])
+    assert _share_of_online_weight(equal, stale, beta=0.4) == pytest.approx(0.5, abs=0.01)
+    # With beta = 1 each half's weighted sum is unbiased for its buffer's uniform mean, whatever the
+    # priorities: the online share of the weight is the online fraction in expectation.
+    online, offline = torch.rand(200) * 5 + 0.1, torch.rand(300) ** 3 * 20 + 1e-3
+    assert _share_of_online_weight(online, offline, beta=1.0, draws=1500) == pytest.approx(0.5, abs=0.02)

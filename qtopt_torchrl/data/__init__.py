@@ -3,22 +3,26 @@ from qtopt_torchrl.data.buffers import (
     PERConfig,
     PRIORITY_KEY,
     TRANSITION_KEYS,
+    combine_weights,
     is_prioritized,
     make_data_buffer,
     make_training_buffer,
     route_priorities,
     select_transitions,
     set_beta,
+    training_buffer_size,
 )
 
 __all__ = [
     "PERConfig",
     "PRIORITY_KEY",
     "TRANSITION_KEYS",
+    "combine_weights",
     "is_prioritized",
     "make_data_buffer",
     "make_training_buffer",
     "route_priorities",
     "select_transitions",
     "set_beta",
+    "training_buffer_size",
 ]

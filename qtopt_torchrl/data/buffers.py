@@ -7,7 +7,15 @@
   ``data_source`` / ``data_index`` each came from, so priorities can be routed back). Its size equals
   the Bellman batch by default (the paper's choice) and it is sampled without replacement, so with
   one gradient step per Bellman update (gpb = 1) every Bellman-updated transition is trained on once.
-  Prioritized (``replay.prioritize=training|both``), it is TorchRL's prioritized buffer too.
+  Prioritized (``replay.prioritize=training|both``), it is TorchRL's prioritized buffer too, and a FIFO
+  of several Bellman batches (``training_buffer_size``): a buffer of one batch, overwritten by every
+  Bellman update at the max priority, would sample uniformly whatever priorities came back.
+
+Importance weights. A prioritized buffer's sample carries TorchRL's ``priority_weight``,
+``(N P(i))^-beta`` divided by the buffer's largest possible weight, and ``max_weight``, that largest
+weight, so that samples of two buffers can be put on one scale (``data.mixing.MixedReplay``). Where
+both the data and the training buffer are prioritized, the data sampling's weight travels with the
+transition as ``data_priority_weight`` and the loss applies the product of both (``combine_weights``).
 
 Priorities (``td_error``, written by the loss) go back to the buffer(s) that were prioritized:
 ``route_priorities`` sends each sample's priority to the data buffer named by its ``data_source``,
@@ -17,6 +25,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import torch
 from tensordict import TensorDictBase
 from torchrl.data import (
     LazyTensorStorage,
@@ -28,6 +37,9 @@ from torchrl.data import (
 )
 
 PRIORITY_KEY = "td_error"
+WEIGHT_KEY = "priority_weight"  # TorchRL's importance-weight key (the loss's ``priority_weight``)
+DATA_WEIGHT_KEY = "data_priority_weight"  # the data sampling's weight, kept in a prioritized training buffer
+MAX_WEIGHT_KEY = "max_weight"  # the largest importance weight of the buffer a sample came from
 
 
 @dataclass(frozen=True)
@@ -66,13 +78,46 @@ def select_transitions(batch: TensorDictBase) -> TensorDictBase:
     return batch.select(*TRANSITION_KEYS).reshape(-1)
 
 
+class PrioritizedReplay(TensorDictPrioritizedReplayBuffer):
+    """TorchRL's sum-tree buffer whose samples also carry ``max_weight``, the normaliser of their weights.
+
+    TorchRL divides ``w_i = (N P(i))^-beta`` by the buffer's largest weight, ``(N p_min / p_sum)^-beta``,
+    so the weights of two buffers are on unrelated scales; ``max_weight`` undoes that where needed.
+    """
+
+    def sample(self, *args, **kwargs):
+        batch = super().sample(*args, **kwargs)
+        n = len(self.storage)
+        sampler = self.sampler
+        # (the sampler's trees hold p ** alpha; TorchRL exposes no public query of their sum and min)
+        p_sum, p_min = float(sampler._sum_tree.query(0, n)), float(sampler._min_tree.query(0, n))
+        max_weight = (n * p_min / p_sum) ** (-sampler.beta)
+        batch.set(MAX_WEIGHT_KEY, torch.full(batch.shape, max_weight, dtype=torch.float32, device=batch.device))
+        return batch
+
+
+def combine_weights(batch: TensorDictBase) -> TensorDictBase:
+    """The loss's importance weight of a training batch: the training buffer's times the data buffer's.
+
+    With both buffers prioritized (``replay.prioritize=both``) each sample went through two non-uniform
+    samplings, so its gradient carries both corrections, ``w = w_training * w_data``; with one of them
+    prioritized, its weight alone.
+    """
+    batch.pop(MAX_WEIGHT_KEY, None)
+    data_weight = batch.pop(DATA_WEIGHT_KEY, None)
+    if data_weight is not None:
+        weight = batch.get(WEIGHT_KEY, None)
+        batch.set(WEIGHT_KEY, data_weight if weight is None else weight * data_weight.reshape(weight.shape))
+    return batch
+
+
 def _make_buffer(size: int, batch_size: int, device, per: PERConfig | None, sampler) -> TensorDictReplayBuffer:
     """A TorchRL buffer over a ``LazyTensorStorage``: prioritized with ``per``, else with ``sampler``."""
     storage = LazyTensorStorage(size, device=device)
     if per is None:
         return TensorDictReplayBuffer(storage=storage, sampler=sampler, batch_size=batch_size)
     # New transitions enter at the running max priority (TorchRL's default), as in Schaul et al.
-    return TensorDictPrioritizedReplayBuffer(
+    return PrioritizedReplay(
         alpha=per.alpha, beta=per.beta_start, eps=per.eps, storage=storage, batch_size=batch_size,
         priority_key=PRIORITY_KEY,
     )
@@ -101,11 +146,13 @@ def make_data_buffer(
 def make_training_buffer(
     size: int, batch_size: int, device: str = "cpu", per: PERConfig | None = None
 ) -> TensorDictReplayBuffer:
-    """Training buffer of ``size`` Bellman-updated transitions: sampled without replacement, or
-    prioritized with ``per`` (then its own importance weights are the ones the loss applies).
+    """Training buffer of ``size`` Bellman-updated transitions (FIFO): sampled without replacement, or
+    prioritized with ``per`` (its weights, times the data buffer's where that is prioritized too, are the
+    ones the loss applies).
 
     Args:
-        size: transitions it holds (paper: equal to the Bellman batch).
+        size: transitions it holds (paper: equal to the Bellman batch; larger when prioritized, see
+            ``training_buffer_size``).
         batch_size: gradient batch.
         device: where the storage lives.
         per: prioritized-replay settings; ``None`` for sampling without replacement.
@@ -113,6 +160,16 @@ def make_training_buffer(
     if size < batch_size:
         raise ValueError(f"training_buffer.size ({size}) must be >= batch_size ({batch_size})")
     return _make_buffer(size, batch_size, device, per, SamplerWithoutReplacement())
+
+
+def training_buffer_size(batch_size: int, size: int | None, prioritized: bool, batches: int) -> int:
+    """Transitions the training buffer keeps: ``size`` if given; else one Bellman batch (the paper's
+    uniform training buffer) or, prioritized, a FIFO of ``batches`` Bellman batches, so that a
+    transition stays ``batches`` gradient steps and its priority decides how often it is trained on
+    (``batches`` x ``batch_size`` draws over its stay: once on average at gpb = 1)."""
+    if size is not None:
+        return size
+    return batch_size * (batches if prioritized else 1)
 
 
 def set_beta(buffers: list[ReplayBuffer], per: PERConfig | None, progress: float) -> None:

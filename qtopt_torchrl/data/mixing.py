@@ -4,6 +4,13 @@
 the online buffer, ``sample`` draws an exact split per batch) but keeps two ordinary TorchRL buffers,
 either of which may be prioritized, and tags every sample with its source and index so that
 priorities can be routed back; TorchRL's class has neither prioritized sampling nor the routing.
+
+Importance weights of a mixed batch. Each prioritized buffer normalises its weights ``(N_s P_s(i))^-beta``
+by its own largest one, so the two halves of a batch would be on unrelated scales: one stale offline
+transition at a tiny priority shrinks every offline weight. ``sample`` puts both halves on one scale,
+dividing every weight by the largest of the two buffers' largest weights. Then (at beta = 1, and for
+any beta with equal priorities) each half's weighted sum estimates its buffer's uniform mean, and the
+online share of the gradient follows ``online_fraction`` in expectation.
 """
 from __future__ import annotations
 
@@ -13,6 +20,8 @@ from dataclasses import dataclass
 import torch
 from tensordict import TensorDictBase
 from torchrl.data import ReplayBuffer
+
+from qtopt_torchrl.data.buffers import MAX_WEIGHT_KEY, WEIGHT_KEY
 
 ONLINE, OFFLINE = 0, 1  # data_source ids
 
@@ -83,4 +92,9 @@ class MixedReplay:
             part.set("data_index", part.pop("index"))
             part.set("data_source", torch.full(part.shape, source, dtype=torch.long, device=part.device))
             parts.append(part)
+        scales = [part.pop(MAX_WEIGHT_KEY, None) for part in parts]
+        if len(parts) > 1 and all(s is not None for s in scales):  # one scale for both halves' weights
+            largest = max(float(s[0]) for s in scales)
+            for part, scale in zip(parts, scales):
+                part.set(WEIGHT_KEY, part.get(WEIGHT_KEY) * (scale.reshape(part.get(WEIGHT_KEY).shape) / largest))
         return parts[0] if len(parts) == 1 else torch.cat(parts, dim=0)

@@ -25,16 +25,15 @@ from torchrl.data import (
     LazyTensorStorage,
     RandomSampler,
     SamplerWithoutReplacement,
-    TensorDictPrioritizedReplayBuffer,
     TensorDictReplayBuffer,
 )
 from torchrl.data.replay_buffers.ray_buffer import RayReplayBuffer
 
-from qtopt_torchrl.data.buffers import PRIORITY_KEY, PERConfig
+from qtopt_torchrl.data.buffers import PRIORITY_KEY, PERConfig, PrioritizedReplay
 
 
-class RayPrioritizedBuffer(TensorDictPrioritizedReplayBuffer):
-    """TorchRL's prioritized buffer, constructible by ``RayReplayBuffer`` inside a Ray actor.
+class RayPrioritizedBuffer(PrioritizedReplay):
+    """The prioritized buffer of the single-process path, constructible by ``RayReplayBuffer`` in a Ray actor.
 
     Args:
         storage: a storage or a zero-argument storage constructor (called inside the actor).
