@@ -1,13 +1,17 @@
 """The QT-Opt training loop, read top to bottom like the paper's Fig. 1.
 
-    collect one rollout with the CEM policy -> data buffer
-    repeat updates_per_rollout / gpb times:
+    step the envs with the CEM policy (all of them at once) -> data buffer
+    for every training rollout that just ended, updates_per_rollout gradient steps:
         Bellman updater: sample data buffer, CEM over lagged targets -> training buffer
         gpb times: sample training buffer -> loss -> gradient step -> target update
     every eval.interval_frames: evaluate; every checkpoint.interval_frames: checkpoint
 
-The x-axis is environment frames. Everything is built from small ``make_*`` builders so that a
-variant is a config, never a copied loop.
+The x-axis is environment frames. A training rollout is one episode of one env (a time limit ends
+one too), or ``data.rollout_frames`` frames of it where that is set: the paper's "one rollout per 32
+training steps", whatever ``collector.num_envs`` is and however long episodes are. The envs are
+stepped one batched step at a time, so evaluations and the end of the budget fall within
+``num_envs`` frames of where they are due. Everything is built from small ``make_*`` builders so
+that a variant is a config, never a copied loop.
 """
 from __future__ import annotations
 
@@ -33,12 +37,14 @@ from qtopt_torchrl.checkpoint import find_checkpoint, load_checkpoint, rng_state
 from qtopt_torchrl.config import validate
 from qtopt_torchrl.data import (
     PERConfig,
+    combine_weights,
     is_prioritized,
     make_data_buffer,
     make_training_buffer,
     route_priorities,
     select_transitions,
     set_beta,
+    training_buffer_size,
 )
 from qtopt_torchrl.data.datasets import load_dataset, save_dataset
 from qtopt_torchrl.data.mixing import MixedReplay, OnlineFraction
@@ -53,7 +59,7 @@ logging.getLogger("torchrl").setLevel(logging.WARNING)  # it logs every storage 
 
 EVAL_COLUMNS = (
     "frames", "updates", "wall_time_s", "return_mean", "return_std", "reward_per_step",
-    "episode_length", "train_return",
+    "episode_length", "train_return", "train_episodes",
 )
 
 
@@ -72,12 +78,21 @@ def solved_threshold(env_id: str) -> float | None:
 
 
 def collector_envs(cfg: DictConfig) -> int:
-    """Envs the collector steps together (``collector.num_envs``; 1 in configs that predate it).
-
-    With N > 1, a rollout holds one episode (or ``data.rollout_frames``) per env and is followed by
-    N x ``training.updates_per_rollout`` gradient steps: the paper's updates per frame, N episodes staler.
-    """
+    """Envs the collector steps together (``collector.num_envs``; 1 in configs that predate it)."""
     return int(OmegaConf.select(cfg, "collector.num_envs", default=1))
+
+
+def rollouts_ended(step: TensorDictBase, rollout_frames: int | None) -> int:
+    """Training rollouts that end in ``step`` (a batched env step, ``[num_envs, T]`` or ``[T]``).
+
+    A rollout ends with its episode (terminated or truncated: a time limit ends one, as in the paper)
+    or, with ``rollout_frames``, every ``rollout_frames`` steps of an episode.
+    """
+    ended = step["next", "done"].reshape(-1)
+    if rollout_frames:
+        count = step["next", "step_count"].reshape(-1)
+        ended = ended | (count % rollout_frames == 0)
+    return int(ended.sum())
 
 
 def make_per_config(replay_cfg) -> PERConfig | None:
@@ -142,7 +157,10 @@ class Trainer:
         data_per = self.per if where in ("data", "both") else None
         training_per = self.per if where in ("training", "both") else None
         self.data = self._make_data(data_per, observation_dim, action_dim)
-        training_size = cfg.training.buffer_size or cfg.batch_size
+        training_size = training_buffer_size(
+            cfg.batch_size, cfg.training.buffer_size, training_per is not None,
+            int(cfg.replay.get("training_buffer_batches", 1)),
+        )
         self.training_buffer = make_training_buffer(training_size, cfg.batch_size, self.device, training_per)
         self.bellman = BellmanUpdater(self.loss, self.data, self.training_buffer, cfg.batch_size)
         self.prioritized = any(
@@ -157,6 +175,7 @@ class Trainer:
         self.eval_env = make_eval_env(cfg.env.id, cfg.eval.episodes, cfg.seed + 10_000, self.episode_cap)
         self.frames = 0
         self.updates = 0
+        self.train_episodes = 0  # training rollouts ended so far (episodes, unless data.rollout_frames)
         self.wall_time = 0.0
         self.next_eval = 0
         self.next_checkpoint = cfg.checkpoint.interval_frames
@@ -215,8 +234,8 @@ class Trainer:
             (self.run_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
         self.logger = self._make_logger()
         rollouts = self._rollouts()
-        # Offline mode collects nothing: each round of updates counts one rollout's worth of frames,
-        # so that its curves share the x-axis (and updates per frame) of online and mixed runs.
+        # Offline mode collects nothing: each round of updates_per_rollout updates counts one rollout's
+        # worth of frames, so that its curves share both axes (frames, updates) with online and mixed runs.
         offline_frames = cfg.data.rollout_frames or self.episode_cap
         progress = tqdm(
             total=cfg.total_frames, initial=self.frames, unit="frame", dynamic_ncols=True,
@@ -227,17 +246,16 @@ class Trainer:
             if self.frames >= self.next_eval:
                 self._evaluate(start)
             for rollout in rollouts:
-                # 1. Collect: one rollout into the online data buffer.
-                frames = self._ingest(rollout, offline_frames)
-                self.frames += frames
+                # 1. Collect: one batched env step (or a remote rollout) into the online data buffer.
+                frames, ended = self._ingest(rollout, offline_frames)
                 progress.update(frames)
-                # 2-3. Bellman updates and gradient steps, on schedules that follow the frames.
+                # 2-3. For each training rollout that ended: Bellman updates and gradient steps.
                 fraction_done = self.frames / cfg.total_frames
                 self._set_beta(fraction_done)
                 if self.online_fraction is not None:
                     self.data.online_fraction = self.online_fraction(fraction_done)
-                if self._ready_to_train():
-                    self._train_on_rollout()
+                if ended and self._ready_to_train():
+                    self._train_on_rollouts(ended)
                 # 4. Evaluate, log, checkpoint.
                 if self.frames >= self.next_eval:
                     self._evaluate(start)
@@ -274,11 +292,11 @@ class Trainer:
             return False
         return len(self.data) >= cfg.batch_size
 
-    def _train_on_rollout(self) -> None:
-        """``updates_per_rollout`` gradient steps: ``gpb`` per Bellman update (paper: 32 and 1)."""
+    def _train_on_rollouts(self, rollouts: int) -> None:
+        """``updates_per_rollout`` gradient steps per ended rollout, ``gpb`` per Bellman update (paper: 32, 1)."""
         cfg = self.cfg.training
         losses, q_means, target_means = [], [], []
-        for _ in range(cfg.updates_per_rollout * self.num_envs // cfg.gpb):
+        for _ in range(rollouts * cfg.updates_per_rollout // cfg.gpb):
             if self.plain_update is not None:  # (the same update on plain tensors: objectives.plain)
                 loss, q_mean, target_mean = self.plain_update()
                 self._check_finite(loss)
@@ -287,7 +305,7 @@ class Trainer:
                 continue
             latest = self._bellman_update()
             for _ in range(cfg.gpb):
-                batch = latest if latest is not None else self.training_buffer.sample()
+                batch = latest if latest is not None else combine_weights(self.training_buffer.sample())
                 out = self.loss(batch)
                 loss = out["loss_value"]
                 self._check_finite(loss)
@@ -311,14 +329,19 @@ class Trainer:
         )
 
     # ------------------------------------------------------- hooks (distributed mode overrides them)
-    def _ingest(self, rollout, offline_frames: int) -> int:
-        """Take one rollout into the online data buffer; returns the frames it counts."""
-        if rollout is None:
-            return offline_frames
-        rollout = rollout.reshape(-1)  # [num_envs, T] from a batched env
-        self._record_training_episodes(rollout)
-        self.data.extend(select_transitions(rollout).to(self.device))
-        return rollout.numel()
+    def _ingest(self, rollout, offline_frames: int) -> tuple[int, int]:
+        """Take collected frames into the online data buffer and count them (``self.frames``) and the
+        training rollouts that ended among them (``self.train_episodes``); returns both counts."""
+        if rollout is None:  # offline: a round of updates counts one rollout of offline_frames
+            frames, ended = offline_frames, 1
+        else:
+            frames, ended = rollout.numel(), rollouts_ended(rollout, self.cfg.data.rollout_frames)
+            self.data.extend(select_transitions(rollout).to(self.device))
+        self.frames += frames
+        self.train_episodes += ended
+        if rollout is not None:
+            self._record_training_episodes(rollout.reshape(-1))
+        return frames, ended
 
     def _check_finite(self, loss: torch.Tensor) -> None:
         if not torch.isfinite(loss):
@@ -341,7 +364,9 @@ class Trainer:
         set_beta([*self.data.buffers, self.training_buffer], self.per, fraction_done)
 
     # ----------------------------------------------------------------------------- pieces
-    def _make_collector(self):
+    def _make_collector(self, per_step: bool = True):
+        """TorchRL's collector over ``self.env``: one batched step per batch (``per_step``, the trainer's),
+        or one rollout per batch (a Ray collector worker's: an episode, or ``data.rollout_frames``)."""
         from torchrl.collectors import Collector
 
         cfg = self.cfg
@@ -351,9 +376,8 @@ class Trainer:
             total_frames=-1, init_random_frames=warmup_left or None, device=self.device,
             storing_device="cpu", env_device="cpu", auto_register_policy_transforms=False,
         )
-        num_envs = collector_envs(cfg)
-        if num_envs > 1:  # a rollout per env: num_envs episodes (fixed-length envs) or rollouts of rollout_frames
-            frames = num_envs * (rollout_frames or self.episode_cap)
+        if per_step:  # every env steps once per batch; the loop counts the rollouts that end
+            frames = collector_envs(cfg)
             # TorchRL collects random frames in whole batches: say so rather than have it warn
             common["init_random_frames"] = math.ceil(warmup_left / frames) * frames or None
             return Collector(self.env, self.policy, frames_per_batch=frames, **common)
@@ -391,6 +415,7 @@ class Trainer:
             "reward_per_step": result.reward_per_step,
             "episode_length": result.episode_length,
             "train_return": float(np.mean(recent)) if recent else math.nan,
+            "train_episodes": self.train_episodes,
         }
         path = self.run_dir / "eval.csv"
         new = not path.exists()
@@ -450,6 +475,7 @@ class Trainer:
             "counters": {
                 "frames": self.frames,
                 "updates": self.updates,
+                "train_episodes": self.train_episodes,
                 "wall_time_s": self.wall_time + time.perf_counter() - start,
                 "next_eval": self.next_eval,
                 "next_checkpoint": self.next_checkpoint,
@@ -479,6 +505,7 @@ class Trainer:
         self.target_updater.load_state_dict(state["target_updater"])
         c = state["counters"]
         self.frames, self.updates, self.wall_time = c["frames"], c["updates"], c["wall_time_s"]
+        self.train_episodes = c.get("train_episodes", 0)
         self.next_eval, self.next_checkpoint, self._eval_frames = c["next_eval"], c["next_checkpoint"], c["eval_frames"]
         self.train_returns = list(state["train_returns"])
         set_rng_state(state["rng"])

@@ -35,9 +35,10 @@ def test_smoke_run_writes_outputs_and_resumes(tmp_path):
     rows = _rows(run_dir)
     assert list(rows[0]) == [
         "frames", "updates", "wall_time_s", "return_mean", "return_std", "reward_per_step",
-        "episode_length", "train_return",
+        "episode_length", "train_return", "train_episodes",
     ]
     assert [int(r["frames"]) for r in rows] == [0, 300, 600]
+    assert [int(r["train_episodes"]) for r in rows] == [0, 2, 4]
     # Training starts once the 300 warm-up frames are in: rollouts 2, 3 and 4, 8 updates each.
     assert int(rows[-1]["updates"]) == 3 * 8
     assert all(float(r["episode_length"]) == 150 for r in rows)
@@ -106,8 +107,8 @@ def test_nan_in_training_stops_with_one_line_and_keeps_the_checkpoint(tmp_path):
 
 
 def test_batched_collection_steps_envs_together_at_the_papers_updates_per_frame(tmp_path):
-    """``collector.num_envs=2``: a rollout is one episode per env (2 x 150 frames) and is followed by
-    2 x ``updates_per_rollout`` updates; both envs' episodes reach the buffer and the training returns."""
+    """``collector.num_envs=2``: the two envs' episodes (150 frames each) end together, and each is
+    followed by ``updates_per_rollout`` updates; both reach the buffer and the training returns."""
     run_dir = tmp_path / "run"
     proc = _run(run_dir, "total_frames=600", "collector.num_envs=2")
     assert proc.returncode == 0, proc.stderr[-2000:]

@@ -25,7 +25,7 @@ import torch
 from omegaconf import OmegaConf
 from tensordict import TensorDictBase
 
-from qtopt_torchrl.bellman import BellmanUpdater
+from qtopt_torchrl.bellman import BellmanUpdater, keep_data_weights
 from qtopt_torchrl.data import select_transitions
 from qtopt_torchrl.data.mixing import MixedReplay
 from qtopt_torchrl.envs import check_env_id, make_env
@@ -109,7 +109,7 @@ class CollectorWorker:
             cfg=self.cfg, frames=max(0, int(self.cfg.data.warmup_frames) - warmup_left), device=torch.device("cpu"),
             env=self.env, policy=self.policy, episode_cap=self.episode_cap,
         )
-        self.collector = Trainer._make_collector(view)
+        self.collector = Trainer._make_collector(view, per_step=False)  # one rollout per task
         return iter(self.collector)
 
     def collect(self, warmup_left: int) -> dict:
@@ -143,7 +143,8 @@ def _dims(env) -> tuple[int, int]:
 
 class RemoteBellmanUpdater(BellmanUpdater):
     """``BellmanUpdater`` over buffer-actor clients, which ``is_prioritized`` cannot inspect: whether the
-    training buffer is prioritized is passed in (then the data-buffer importance weights are dropped)."""
+    training buffer is prioritized is passed in (then the data-buffer importance weights travel as
+    ``data_priority_weight``)."""
 
     def __init__(self, loss, data, training_buffer, batch_size: int, training_prioritized: bool, device):
         super().__init__(loss, data, training_buffer, batch_size)
@@ -151,10 +152,7 @@ class RemoteBellmanUpdater(BellmanUpdater):
         self.device = device
 
     def sample(self) -> TensorDictBase:
-        batch = self.data.sample(self.batch_size).to(self.device)
-        if self.training_prioritized:
-            batch.pop("priority_weight", None)
-        return batch
+        return keep_data_weights(self.data.sample(self.batch_size).to(self.device), self.training_prioritized)
 
 
 class BellmanWorker:

@@ -6,12 +6,13 @@
 
 The driver runs ``Trainer.train`` unchanged: its loop, evaluation, logging, ``eval.csv`` and
 checkpoints. This subclass replaces what the loop's hooks do: ``_rollouts`` yields the summaries of
-rollouts that collectors already wrote into the data buffer, ``_ingest`` counts their frames,
+rollouts that collectors already wrote into the data buffer, ``_ingest`` counts their frames and
+one training rollout each (a collector's task is one episode, or ``data.rollout_frames``),
 ``_bellman_update`` waits for one Bellman batch from the updaters' pipeline, ``_set_beta`` anneals
 beta inside the buffer actors. Priorities go back through the single-process ``route_priorities``:
 the buffers it is handed are TorchRL ``RayReplayBuffer`` owners, whose ``update_priority`` is a call
-to the buffer actor each sample came from. The schedule in frames is the single-process one
-(``training.updates_per_rollout`` gradient steps per collected rollout), so curves compare.
+to the buffer actor each sample came from. The schedule is the single-process one
+(``training.updates_per_rollout`` gradient steps per ended rollout), so curves compare.
 
 Weights flow one way, through the ``WeightStore`` actor: the trainer publishes the policy every
 ``distributed.policy_sync_interval`` gradient steps and the loss (online, Polyak and lagged critics)
@@ -30,7 +31,7 @@ from omegaconf import DictConfig, OmegaConf
 from ray.exceptions import ActorUnavailableError, RayActorError
 
 from qtopt_torchrl.config import validate
-from qtopt_torchrl.data import is_prioritized
+from qtopt_torchrl.data import is_prioritized, training_buffer_size
 from qtopt_torchrl.data.datasets import load_dataset
 from qtopt_torchrl.data.mixing import MixedReplay, OnlineFraction
 from qtopt_torchrl.distributed.actors import BellmanWorker, CollectorWorker, WeightStore
@@ -103,7 +104,10 @@ class DistributedTrainer(Trainer):
             super().__init__(cfg, run_dir)  # builds the data buffer actors through _make_data
             where = cfg.replay.get("prioritize", "none")
             training_per = self.per if where in ("training", "both") else None
-            size = cfg.training.buffer_size or cfg.batch_size
+            size = training_buffer_size(
+                cfg.batch_size, cfg.training.buffer_size, training_per is not None,
+                int(cfg.replay.get("training_buffer_batches", 1)),
+            )
             self.training_buffer = make_ray_buffer(size, cfg.batch_size, training_per, True, self._buffer_resources())
             self.bellman = None  # the updaters are actors
             # TorchRL's Ray owner objects pass isinstance checks for the class their actor holds, so
@@ -255,13 +259,16 @@ class DistributedTrainer(Trainer):
         warmup_left = math.ceil(max(0, self.cfg.data.warmup_frames - self.frames) / n)
         return self._workers["collectors"][slot].collect.remote(warmup_left)
 
-    def _ingest(self, rollout, offline_frames: int) -> int:
-        if rollout is None:
-            return offline_frames
-        self.train_returns.extend(rollout["returns"])
-        for value in rollout["returns"]:
-            self._log({"train/episode_return": value})
-        return rollout["frames"]
+    def _ingest(self, rollout, offline_frames: int) -> tuple[int, int]:
+        """Count a collector's rollout (already in the data buffer actor): its frames and one rollout."""
+        frames = offline_frames if rollout is None else rollout["frames"]
+        self.frames += frames
+        self.train_episodes += 1
+        if rollout is not None:
+            self.train_returns.extend(rollout["returns"])
+            for value in rollout["returns"]:
+                self._log({"train/episode_return": value})
+        return frames, 1
 
     def _set_beta(self, fraction_done: float) -> None:
         if self.per is None:

@@ -1,0 +1,72 @@
+"""The paper's schedule: updates_per_rollout gradient steps per ended training episode, whatever
+collector.num_envs is and however long episodes are; evaluations every eval.interval_frames; offline,
+online and mixed runs making the same updates at the same frames."""
+import csv
+import math
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from tensordict import TensorDict
+
+from qtopt_torchrl.trainer import Trainer, rollouts_ended
+
+from test_end_to_end import ROOT, TINY
+
+
+def _compose(*overrides):
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        return compose(config_name="config", overrides=[*TINY, "logging.tensorboard=false", *overrides])
+
+
+def _rows(run_dir):
+    with open(run_dir / "eval.csv") as f:
+        return list(csv.DictReader(f))
+
+
+def test_rollouts_end_with_episodes_or_every_rollout_frames():
+    done = torch.tensor([[True], [False], [False], [True]])
+    step_count = torch.tensor([[17], [40], [20], [60]])
+    step = TensorDict({"next": {"done": done, "step_count": step_count}}, [4, 1])
+    assert rollouts_ended(step, None) == 2
+    # every 20 steps of an episode ends a rollout too; an episode ending on such a step counts once
+    assert rollouts_ended(step, 20) == 4
+
+
+def test_early_terminating_env_gets_updates_per_episode_and_evaluations_on_time(tmp_path):
+    """InvertedPendulum's early episodes end after ~10-30 frames: each gets its 8 updates, with 4 envs
+    stepped together, and an evaluation follows every multiple of 50 frames within 4 frames."""
+    cfg = _compose(
+        "env=inverted_pendulum", "collector.num_envs=4", "batch_size=4", "data.warmup_frames=0",
+        "total_frames=398", "eval.interval_frames=50", "eval.final_episodes=0", "checkpoint.interval_frames=100000",
+    )
+    Trainer(cfg, tmp_path).train()
+    rows = _rows(tmp_path)
+    frames = [int(r["frames"]) for r in rows]
+    episodes = [int(r["train_episodes"]) for r in rows]
+    updates = [int(r["updates"]) for r in rows]
+    # (batch 4 = one batched step: training is ready before any episode can end)
+    assert updates == [8 * e for e in episodes]
+    assert episodes[-1] >= 398 // 40  # many short episodes, not one per 1000-frame cap
+    # the budget is what runs, within num_envs frames
+    assert 398 <= frames[-1] < 398 + 4
+    for multiple in range(50, 398, 50):
+        assert any(multiple <= f < multiple + 4 for f in frames), (multiple, frames)
+    # evaluations at 0, every multiple of 50 and at the end: none skipped, none in between
+    assert len(rows) == 1 + 398 // 50 + 1
+
+
+@pytest.mark.parametrize("num_envs", [1, 2])
+def test_offline_online_and_mixed_make_the_same_updates_at_the_same_frames(tmp_path, num_envs):
+    source = tmp_path / "source"
+    Trainer(_compose("total_frames=300", "data.save_dataset=true", "eval.final_episodes=0"), source).train()
+    dataset = f"data.offline_path={source / 'dataset'}"
+    common = [f"collector.num_envs={num_envs}", "total_frames=600", "eval.final_episodes=0", "data.warmup_frames=0"]
+    counts = {}
+    for mode in ("online", "mixed", "offline"):
+        extra = [] if mode == "online" else [f"data={mode}", dataset]
+        Trainer(_compose(*common, *extra), tmp_path / mode).train()
+        counts[mode] = [(int(r["frames"]), int(r["updates"])) for r in _rows(tmp_path / mode)]
+    # Reacher's episodes are 150 frames: four rollouts in 600 frames, 8 updates each, in every mode
+    assert counts["online"][-1] == (600, 32)
+    assert counts["mixed"] == counts["online"] and counts["offline"] == counts["online"]
