@@ -63,3 +63,17 @@ def test_reset_noise_resamples_online_target_and_lagged_noise():
     assert all(not torch.equal(b, a) for b, a in zip(before, after))
     assert torch.equal(after[0], critic.head.weight_epsilon)  # the acting critic sees the new noise
     assert not torch.equal(after[1], after[2])  # each parameter set draws its own noise
+
+
+def test_factorised_initialisation_of_fortunato_et_al():
+    """mu ~ U[-1/sqrt(p), 1/sqrt(p)] and sigma = sigma_0 / sqrt(p) for weights and bias (p = input width):
+    TorchRL's own layer gives the one-output head's bias sigma_0, sqrt(p) times too much."""
+    from qtopt_torchrl.modules import QRCritic
+
+    for head in (MLPCritic(3, 2, [64], noisy_sigma=0.05).head, QRCritic(3, 2, [64], 10, noisy_sigma=0.05).head):
+        p = head.in_features
+        assert torch.allclose(head.weight_sigma, torch.full_like(head.weight_sigma, 0.05 / p**0.5))
+        assert torch.allclose(head.bias_sigma, torch.full_like(head.bias_sigma, 0.05 / p**0.5))
+        bound = 1 / p**0.5
+        assert head.weight_mu.abs().max() <= bound and head.bias_mu.abs().max() <= bound
+        assert head.weight_mu.std() > 0.5 * bound / 3**0.5  # uniform over the range, not zeros

@@ -30,6 +30,7 @@ from torch.nn import functional as F
 from torchrl.modules import NoisyLinear
 
 from qtopt_torchrl.modules.fused import FusedScorer, fused_scores
+from qtopt_torchrl.modules.noisy import FactorisedNoisyLinear
 
 
 class MLPCritic(nn.Module):
@@ -40,8 +41,9 @@ class MLPCritic(nn.Module):
         action_dim: size of the flat action vector.
         hidden_sizes: widths of the hidden layers (QT-Opt-sized default: 256, 256).
         activation: activation class between layers.
-        noisy_sigma: if set, the last layer is TorchRL's factorised-Gaussian ``NoisyLinear`` with this
-            initial std (the paper's noisy nets: 0.01 on-policy, 0.05 mixed). Its noise is on under
+        noisy_sigma: if set, the last layer is a factorised-Gaussian ``NoisyLinear`` (TorchRL's, with
+            Fortunato et al.'s initialisation: ``modules.noisy``) of this ``sigma_0``, weights' and bias's
+            std ``sigma_0 / sqrt(in_features)`` (the paper's noisy nets: 0.01 on-policy, 0.05 mixed). Its noise is on under
             ``ExplorationType.RANDOM`` (acting, loss) and off under ``DETERMINISTIC`` (evaluation).
     """
 
@@ -70,7 +72,7 @@ class MLPCritic(nn.Module):
         if noisy_sigma is None:
             self.head = nn.Linear(hidden_sizes[-1], 1)
         else:
-            self.head = NoisyLinear(hidden_sizes[-1], 1, std_init=noisy_sigma)
+            self.head = FactorisedNoisyLinear(hidden_sizes[-1], 1, std_init=noisy_sigma)
         self._relu_torso = activation is nn.ReLU
 
     def embed_state(self, observation: torch.Tensor) -> torch.Tensor:
@@ -189,7 +191,7 @@ class QRCritic(MLPCritic):
         check_risk(risk, risk_eta)
         super().__init__(observation_dim, action_dim, hidden_sizes, noisy_sigma=noisy_sigma)
         width = self.head.in_features
-        self.head = nn.Linear(width, num_quantiles) if noisy_sigma is None else NoisyLinear(
+        self.head = nn.Linear(width, num_quantiles) if noisy_sigma is None else FactorisedNoisyLinear(
             width, num_quantiles, std_init=noisy_sigma
         )
         self.num_quantiles = num_quantiles
