@@ -83,6 +83,20 @@ def check_env_id(env_id: str) -> gym.envs.registration.EnvSpec:
         ) from None
 
 
+@functools.lru_cache(maxsize=None)
+def check_spaces(env_id: str) -> None:
+    """One-line ``ConfigError`` unless ``env_id`` has Box actions with finite bounds and a flat Box
+    observation; checked once per id, before any env of it is built (single, batched or eval)."""
+    check_env_id(env_id)
+    with warnings.catch_warnings(), quiet_stdout():
+        warnings.simplefilter("ignore")
+        env = gym.make(env_id)
+    try:
+        _check_spaces(env_id, env)
+    finally:
+        env.close()
+
+
 def _check_spaces(env_id: str, env: gym.Env) -> None:
     obs, act = env.observation_space, env.action_space
     if not isinstance(act, gym.spaces.Box):
@@ -114,11 +128,11 @@ def make_env(
         device: device of the env's tensors.
     """
     spec = check_env_id(env_id)
+    check_spaces(env_id)
     cap = max_episode_steps or spec.max_episode_steps or 1000
     with warnings.catch_warnings(), quiet_stdout():
         warnings.simplefilter("ignore")  # gymnasium's and pybullet's deprecation chatter
         base = GymEnv(env_id, device=device, max_episode_steps=cap)
-    _check_spaces(env_id, base._env)
     env = TransformedEnv(
         base,
         Compose(DoubleToFloat(), StepCounter(max_steps=cap), RewardSum()),
@@ -153,6 +167,7 @@ def make_batched_env(
     if kind not in BATCHED_KINDS:
         raise ConfigError(f"batched env kind {kind!r} is not one of {', '.join(BATCHED_KINDS)}")
     spec = check_env_id(env_id)
+    check_spaces(env_id)
     if kind == "vector":
         cap = max_episode_steps or spec.max_episode_steps or 1000
         with warnings.catch_warnings(), quiet_stdout():

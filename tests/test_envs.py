@@ -30,9 +30,19 @@ def test_gymnasium_ids_beyond_pybullet_work():
     "env_id, needle",
     [("NoSuchEnv-v0", "unknown env id 'NoSuchEnv-v0'"), ("CartPole-v1", "Discrete action space")],
 )
-def test_bad_env_ids_give_one_line(env_id, needle):
+@pytest.mark.parametrize("build", ["single", "vector", "serial", "eval"])
+def test_bad_env_ids_give_one_line(env_id, needle, build):
+    from qtopt_torchrl.envs import make_batched_env
+    from qtopt_torchrl.evaluation import make_eval_env
+
+    builders = {
+        "single": lambda: make_env(env_id),
+        "vector": lambda: make_batched_env(env_id, 2, 0, kind="vector"),  # the default collector's
+        "serial": lambda: make_batched_env(env_id, 2, 0, kind="serial"),
+        "eval": lambda: make_eval_env(env_id, 2, 0, None),
+    }
     with pytest.raises(ConfigError) as err:
-        make_env(env_id)
+        builders[build]()
     assert needle in str(err.value) and "\n" not in str(err.value)
 
 
