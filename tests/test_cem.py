@@ -40,13 +40,22 @@ def test_cem_default_qtopt_settings_improve_on_random_search():
 
 
 def test_cem_one_elite_does_not_collapse_or_nan():
+    """One elite refits a zero std; the floor keeps later rounds sampling around it (in box units: the
+    box [-2, 2] has half-width 2, so a floor of 0.05 is a std of 0.1 in action units)."""
     critic = QuadraticCritic(action_dim=2)
-    config = CEMConfig(num_samples=8, num_elites=1, num_iterations=6, std_floor=1e-3)
-    action, score = cem_maximize(
-        lambda a: critic.value_from_embedding(torch.zeros(4, 2), a).squeeze(-1),
-        -torch.ones(2), torch.ones(2), 4, config,
-    )
-    assert torch.isfinite(action).all() and torch.isfinite(score).all()
+    rounds = []
+
+    def score(a):  # [4, S, 2] candidates of each round
+        rounds.append(a.clone())
+        return critic.value_from_embedding(torch.full((4, 2), 0.3), a).squeeze(-1)
+
+    config = CEMConfig(num_samples=256, num_elites=1, num_iterations=6, std_floor=0.05)
+    action, best = cem_maximize(score, -2 * torch.ones(2), 2 * torch.ones(2), 4, config)
+    assert torch.isfinite(action).all() and torch.isfinite(best).all()
+    last = rounds[-1]
+    assert torch.isfinite(last).all()
+    spread = last.std(dim=1)  # [4, 2]: per state and action dimension, over the candidates
+    assert (spread > 0.08).all() and (spread < 0.12).all(), spread
 
 
 def test_cem_returns_best_scored_action_over_iterations():
@@ -72,8 +81,14 @@ def test_cem_config_rejects_inconsistent_values():
         CEMConfig(num_iterations=0)
 
 
-def test_scoring_dtype_choices():
+def test_scoring_dtype_choices(monkeypatch):
+    import qtopt_torchrl.modules.cem as cem
+
     cpu = torch.device("cpu")
     assert scoring_dtype("fp32", cpu) is None
     assert scoring_dtype("bf16", cpu) is torch.bfloat16
-    assert scoring_dtype("auto", cpu) in (None, torch.bfloat16)
+    # auto: bf16 exactly where the CPU computes it natively (AMX or AVX-512 BF16), fp32 elsewhere
+    for flags, expected in (({"amx_bf16", "avx512f"}, torch.bfloat16), ({"avx512_bf16"}, torch.bfloat16),
+                            ({"avx2", "avx512f"}, None), (set(), None)):
+        monkeypatch.setattr(cem, "cpu_flags", lambda flags=flags: frozenset(flags))
+        assert scoring_dtype("auto", cpu) is expected, flags

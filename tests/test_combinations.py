@@ -6,7 +6,14 @@ import math
 import pytest
 from hydra import compose, initialize_config_dir
 
+import torch
+from torchrl.modules import NoisyLinear
+
+from qtopt_torchrl.data import is_prioritized
 from qtopt_torchrl.errors import ConfigError
+from qtopt_torchrl.modules.critic import network_of
+from qtopt_torchrl.modules.noisy import FactorisedNoisyLinear
+from qtopt_torchrl.objectives.functional import huber_element, mse_element, pal_element
 from qtopt_torchrl.trainer import Trainer
 
 from test_end_to_end import ROOT, TINY
@@ -26,13 +33,53 @@ def _compose(*overrides):
     "replay, loss, exploration",
     [c for c in itertools.product(REPLAYS, LOSSES, EXPLORATIONS) if not ("per" in c[0] and c[1] == "loss=pal")],
 )
-def test_combination_runs(tmp_path, replay, loss, exploration):
+def test_combination_runs_and_does_what_it_names(tmp_path, replay, loss, exploration):
     overrides = [*TINY, "total_frames=450", "logging.tensorboard=false", *replay.split(), loss, exploration]
-    Trainer(_compose(*overrides), tmp_path).train()
+    trainer = Trainer(_compose(*overrides), tmp_path)
+    trainer.train()
     with open(tmp_path / "eval.csv") as f:
         rows = list(csv.DictReader(f))
     assert int(rows[-1]["frames"]) == 450 and int(rows[-1]["updates"]) == 2 * 8
     assert all(math.isfinite(float(r["return_mean"])) for r in rows)
+    _check_replay(trainer, replay)
+    _check_loss(trainer, loss.split("=")[1])
+    _check_exploration(trainer, exploration.split("=")[1])
+
+
+def _weights_vary(buffer) -> bool:
+    """Whether the buffer's priorities were written back: its importance weights are not all equal."""
+    return float(buffer.sample(256)["priority_weight"].std()) > 1e-4
+
+
+def _check_replay(trainer, replay):
+    where = "none" if replay == "replay=uniform" else replay.split("prioritize=")[1]
+    data, training, batch = trainer.data.online, trainer.training_buffer, trainer.cfg.batch_size
+    assert is_prioritized(data) == (where in ("data", "both"))
+    assert is_prioritized(training) == (where in ("training", "both"))
+    if where in ("data", "both"):
+        assert _weights_vary(data)  # the loss's priorities reached the data buffer: sampling changed
+    if where in ("training", "both"):
+        assert training.storage.max_size == 4 * batch and _weights_vary(training)
+    else:
+        assert training.storage.max_size == batch  # the paper's one-batch training buffer
+
+
+def _check_loss(trainer, name):
+    delta = torch.tensor([-3.0, -0.5, 0.2, 2.5])  # both sides of kappa = 1, where the three differ
+    expected = {"huber": huber_element(delta, 1.0), "mse": mse_element(delta),
+                "pal": pal_element(delta, float(trainer.cfg.loss.get("alpha", 0.4)), 1.0)}[name]
+    assert torch.allclose(trainer.loss.element_loss(delta), expected)
+
+
+def _check_exploration(trainer, name):
+    head = network_of(trainer.loss.value_network).head
+    if name == "noisy":
+        assert isinstance(head, FactorisedNoisyLinear)
+        init = trainer.cfg.exploration.sigma_init / head.in_features**0.5
+        sigma = trainer.loss.value_network_params["module", "head", "weight_sigma"]
+        assert not torch.allclose(sigma, torch.full_like(sigma, init))  # trained through the noise
+    else:
+        assert not isinstance(head, NoisyLinear)
 
 
 def test_pal_with_per_is_refused_with_one_line():

@@ -75,6 +75,17 @@ def test_distortions_closed_forms():
     assert torch.allclose(distort(tau, "wang", 0.0), tau, atol=1e-5)
     assert torch.allclose(distort(tau, "cpw", 1.0), tau, atol=1e-6)
     assert torch.allclose(distort(tau, "pow", 0.0), tau)
+    # Where wrong formulas differ: Tversky-Kahneman's CPW at their eta = 0.71, and Pow both ways, by hand.
+    for t in (0.1, 0.3, 0.5, 0.9):
+        cpw = t**0.71 / (t**0.71 + (1 - t) ** 0.71) ** (1 / 0.71)
+        assert distort(torch.tensor([t]), "cpw", 0.71).item() == pytest.approx(cpw, rel=1e-5)
+        assert distort(torch.tensor([t]), "pow", 0.5).item() == pytest.approx(t ** (1 / 1.5), rel=1e-5)
+        assert distort(torch.tensor([t]), "pow", -2.0).item() == pytest.approx(1 - (1 - t) ** (1 / 3), rel=1e-5)
+    # CPW overweights the tails (inverse-S): above tau near 0, below it near 1 (at 0.5: 0.4606)
+    assert distort(torch.tensor([0.05]), "cpw", 0.71).item() > 0.05
+    assert distort(torch.tensor([0.5]), "cpw", 0.71).item() == pytest.approx(0.4606, abs=1e-3)
+    # Pow: eta > 0 moves fractions up (seeking), eta < 0 down (averse)
+    assert (distort(tau[1:-1], "pow", 0.5) > tau[1:-1]).all() and (distort(tau[1:-1], "pow", -0.5) < tau[1:-1]).all()
     normal = torch.distributions.Normal(0.0, 1.0)
     mid = torch.tensor([0.3])
     assert torch.allclose(distort(mid, "wang", -0.5), normal.cdf(normal.icdf(mid) - 0.5))
@@ -171,6 +182,15 @@ def test_quantile_loss_trains_and_writes_priorities(cls):
     out["loss_value"].backward()
     assert math.isfinite(out["loss_value"].item()) and batch["td_error"].shape == (6, 1)
     assert critic.head.weight.grad.abs().sum() > 0
-    batch = _batch()
-    batch["priority_weight"] = torch.linspace(0.1, 1.0, 6)
-    assert math.isfinite(loss(batch)["loss_value"].item())
+    # Importance-weighted: the mean of each sample's quantile Huber loss times its weight, by hand
+    # (QR's fractions are fixed, so the prediction is known; the target is the batch's own).
+    if cls is QRCritic:
+        batch = _batch()
+        batch["target_value"] = torch.randn(6, 5)
+        weight = torch.linspace(0.1, 1.0, 6)
+        batch["priority_weight"] = weight
+        with torch.no_grad():
+            z, taus = critic.quantiles(batch["observation"], batch["action"])
+        per_sample = _by_hand(z, batch["target_value"], taus, loss.kappa)
+        assert loss(batch)["loss_value"].item() == pytest.approx(float((per_sample * weight).mean()), rel=1e-4)
+        assert batch["td_error"].reshape(-1).tolist() == pytest.approx(per_sample.tolist(), rel=1e-4)
