@@ -6,8 +6,11 @@ collector calls the policy once per step for all N states, so the CEM
 (64 samples / 6 elites / 2 iterations on a 256x256 critic, bf16 where supported) runs once for N.
 Each variant is timed in interleaved windows (the machine is shared) and its best window is kept.
 
+``--steps-per-batch 1,150`` times each batched variant yielding one batched step per batch (the trainer's:
+it counts ended episodes after every step) beside yielding 150 steps per batch (one Reacher episode).
+
 Usage: python benchmarks/bench_collect.py [--env ReacherBulletEnv-v0] [--num-envs 1,4,8,16]
-       [--kinds vector,serial,parallel] [--seconds S] [--threads T]
+       [--kinds vector,serial,parallel] [--steps-per-batch 1,50] [--seconds S] [--threads T]
 The last line is ``frames_per_s=<x> ratio_vs_single_env=<y>`` for the fastest variant.
 """
 from __future__ import annotations
@@ -50,6 +53,7 @@ def main() -> None:
     parser.add_argument("--env", default="ReacherBulletEnv-v0")
     parser.add_argument("--num-envs", default="1,4,8,16", help="comma-separated env counts (1 is the baseline)")
     parser.add_argument("--kinds", default="vector,serial", help="batched envs to time: vector, serial, parallel")
+    parser.add_argument("--steps-per-batch", default="1", help="comma-separated steps per collector batch (1: the trainer's)")
     parser.add_argument("--seconds", type=float, default=12.0, help="timed seconds per variant (4 windows)")
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     args = parser.parse_args()
@@ -64,10 +68,12 @@ def main() -> None:
     counts = [int(n) for n in args.num_envs.split(",")]
     if 1 not in counts:
         counts.insert(0, 1)
-    variants = {"single": (1, None)}
+    steps = [int(t) for t in args.steps_per_batch.split(",")]
+    variants = {"single": (1, None, steps[0])}
     for kind in args.kinds.split(","):
-        variants.update({f"{kind} x{n}": (n, kind) for n in counts if n > 1})
-    iterators = {name: collector_for(args.env, n, kind) for name, (n, kind) in variants.items()}
+        for t in steps:
+            variants.update({f"{kind} x{n}, {t} steps/batch": (n, kind, t) for n in counts if n > 1})
+    iterators = {name: collector_for(args.env, n, kind, t) for name, (n, kind, t) in variants.items()}
     best = dict.fromkeys(variants, 0.0)
     for name, (_, it) in iterators.items():
         next(it)  # warm-up: resets, first CEM calls

@@ -32,7 +32,7 @@ cem:                        # the CEM maximiser of Q over actions (QT-Opt: 64 / 
   std_floor: 0.01           # lower bound of the refit std in box units (no collapse, no NaN with one elite)
 
 collector:                  # acting: the CEM policy over a batch of envs stepped together (or over one env)
-  num_envs: 8               # envs stepped together, one CEM call per step for all; a rollout is num_envs x the episode cap
+  num_envs: 8               # envs stepped together, one CEM call per step for all (updates follow each ended episode)
   kind: vector              # batch for num_envs > 1: vector (Gymnasium SyncVectorEnv; fastest), serial, parallel
 
 precision:

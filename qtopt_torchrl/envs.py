@@ -1,4 +1,4 @@
-"""Environments: TorchRL ``GymEnv`` over any Gymnasium id with Box observations and actions.
+"""Environments: TorchRL's ``GymWrapper`` over any Gymnasium id with Box observations and actions.
 
 Importing ``pybullet_envs_gymnasium`` registers the paper's PyBullet tasks (ReacherBulletEnv-v0,
 HalfCheetahBulletEnv-v0, ...). The transforms are the ones the loop needs: float32 observations,
@@ -7,6 +7,7 @@ the episode return (``episode_reward``) and a step counter that caps episodes.
 from __future__ import annotations
 
 import contextlib
+import copy
 import ctypes
 import functools
 import os
@@ -20,7 +21,6 @@ from torchrl.envs import (
     Compose,
     DoubleToFloat,
     EnvBase,
-    GymEnv,
     GymWrapper,
     ParallelEnv,
     RewardSum,
@@ -113,6 +113,60 @@ def _check_spaces(env_id: str, env: gym.Env) -> None:
         raise ConfigError(f"env {env_id!r} has an unbounded action space {act}; CEM needs finite bounds")
 
 
+class EpisodeRecorder(gym.Wrapper):
+    """Records what makes an env's current episode reproducible: its RNG state before the episode's reset,
+    the reset's arguments and the actions since; ``restore`` replays them into a fresh env.
+
+    A resumed run continues its episodes where the checkpoint left them (an env rebuilt on resume would
+    start new ones, and repeat the run's first start states). Replaying at most one episode of actions costs
+    env steps only, no policy; PyBullet's physics is deterministic, so the replayed state is the recorded one.
+    """
+
+    def __init__(self, env: gym.Env):
+        super().__init__(env)
+        self._episode = {"rng": None, "reset": {}, "actions": []}
+
+    def rng_state(self) -> dict:
+        return copy.deepcopy(self.unwrapped.np_random.bit_generator.state)
+
+    def set_rng_state(self, state: dict) -> None:
+        self.unwrapped.np_random.bit_generator.state = copy.deepcopy(state)
+
+    def reset(self, **kwargs):
+        self._episode = {"rng": self.rng_state(), "reset": copy.deepcopy(kwargs), "actions": []}
+        return self.env.reset(**kwargs)
+
+    def step(self, action):
+        self._episode["actions"].append(np.array(action, copy=True))
+        return self.env.step(action)
+
+    def episode_state(self) -> dict:
+        """The current episode, as ``restore`` takes it (plain Python and NumPy: ``torch.save``-able)."""
+        return {**self._episode, "actions": list(self._episode["actions"])}
+
+    def restore(self, state: dict) -> None:
+        """Replay ``state``'s episode: the RNG as before its reset, the reset, its actions."""
+        with quiet_stdout():
+            self.set_rng_state(state["rng"])
+            self.reset(**state["reset"])
+            for action in state["actions"]:
+                self.step(action)
+
+
+def episode_recorders(env: EnvBase) -> list[EpisodeRecorder] | None:
+    """The ``EpisodeRecorder`` of each copy of an env built here (single or ``vector``); ``None`` for the
+    ``serial`` and ``parallel`` kinds, whose copies are TorchRL envs (and processes) of their own."""
+    gym_env = getattr(getattr(env, "base_env", env), "_env", None)
+    copies = getattr(gym_env, "envs", [gym_env])
+    return list(copies) if all(isinstance(c, EpisodeRecorder) for c in copies) else None
+
+
+def _make_gym(env_id: str, cap: int) -> EpisodeRecorder:
+    with warnings.catch_warnings(), quiet_stdout():
+        warnings.simplefilter("ignore")  # gymnasium's and pybullet's deprecation chatter
+        return EpisodeRecorder(gym.make(env_id, max_episode_steps=cap))
+
+
 def make_env(
     env_id: str,
     seed: int | None = None,
@@ -131,8 +185,8 @@ def make_env(
     check_spaces(env_id)
     cap = max_episode_steps or spec.max_episode_steps or 1000
     with warnings.catch_warnings(), quiet_stdout():
-        warnings.simplefilter("ignore")  # gymnasium's and pybullet's deprecation chatter
-        base = GymEnv(env_id, device=device, max_episode_steps=cap)
+        warnings.simplefilter("ignore")
+        base = GymWrapper(_make_gym(env_id, cap), device=device)
     env = TransformedEnv(
         base,
         Compose(DoubleToFloat(), StepCounter(max_steps=cap), RewardSum()),
@@ -173,7 +227,7 @@ def make_batched_env(
         with warnings.catch_warnings(), quiet_stdout():
             warnings.simplefilter("ignore")
             vector = gym.vector.SyncVectorEnv(
-                [functools.partial(gym.make, env_id, max_episode_steps=cap)] * num_envs,
+                [functools.partial(_make_gym, env_id, cap)] * num_envs,
                 autoreset_mode=gym.vector.AutoresetMode.DISABLED,  # TorchRL resets the done copies itself
             )
         env = TransformedEnv(GymWrapper(vector), Compose(DoubleToFloat(), StepCounter(max_steps=cap), RewardSum()))

@@ -28,6 +28,7 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 from tqdm import tqdm
 
 from qtopt_torchrl import __version__
@@ -48,7 +49,7 @@ from qtopt_torchrl.data import (
 )
 from qtopt_torchrl.data.datasets import load_dataset, save_dataset
 from qtopt_torchrl.data.mixing import MixedReplay, OnlineFraction
-from qtopt_torchrl.envs import check_env_id, env_dims, make_batched_env, make_env
+from qtopt_torchrl.envs import check_env_id, env_dims, episode_recorders, make_batched_env, make_env
 from qtopt_torchrl.errors import ConfigError
 from qtopt_torchrl.evaluation import EvalResult, evaluate, evaluate_episodes, make_eval_env, summarize
 from qtopt_torchrl.modules import CEMConfig, compile_scoring, fused_scoring, make_actor, make_critic, make_exploration_policy, resolve_device
@@ -176,6 +177,7 @@ class Trainer:
         self.frames = 0
         self.updates = 0
         self.train_episodes = 0  # training rollouts ended so far (episodes, unless data.rollout_frames)
+        self._carry = None  # the training envs' next-step tensordict (observations, step counts, returns)
         self.wall_time = 0.0
         self.next_eval = 0
         self.next_checkpoint = cfg.checkpoint.interval_frames
@@ -209,15 +211,27 @@ class Trainer:
         return {name: buffer for name, buffer in names.items() if buffer is not None}
 
     def _rollouts(self):
-        """Collected rollouts; in offline mode, ``None`` forever (nothing is collected)."""
+        """Batched env steps (``[num_envs]`` transitions) from the exploring CEM policy, random actions
+        while the warm-up frames last; in offline mode, ``None`` forever (nothing is collected).
+
+        TorchRL's ``Collector`` steps the same way, but keeps the carried tensordict (the next step's
+        observations, step counts, returns) to itself: a checkpoint needs it to continue mid-episode.
+        """
         if self.cfg.data.mode == "offline":
             while True:
                 yield None
-        collector = self._make_collector()
-        try:
-            yield from collector
-        finally:
-            collector.shutdown()
+        env, on_cpu = self.env, self.device.type == "cpu"
+        if self._carry is None:
+            self._carry = env.reset()
+        while True:
+            td = self._carry
+            with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
+                if self.frames < self.cfg.data.warmup_frames:
+                    td = env.rand_action(td)
+                else:
+                    td = self.policy(td) if on_cpu else self.policy(td.to(self.device)).to("cpu")
+            step, self._carry = env.step_and_maybe_reset(td)
+            yield step
 
     # ----------------------------------------------------------------------------- the loop
     def train(self) -> EvalResult | None:
@@ -364,9 +378,9 @@ class Trainer:
         set_beta([*self.data.buffers, self.training_buffer], self.per, fraction_done)
 
     # ----------------------------------------------------------------------------- pieces
-    def _make_collector(self, per_step: bool = True):
-        """TorchRL's collector over ``self.env``: one batched step per batch (``per_step``, the trainer's),
-        or one rollout per batch (a Ray collector worker's: an episode, or ``data.rollout_frames``)."""
+    def _make_collector(self):
+        """TorchRL's collector over ``self.env`` yielding one rollout per batch: a Ray collector worker's
+        task (an episode, or ``data.rollout_frames``); the single-process loop steps envs itself."""
         from torchrl.collectors import Collector
 
         cfg = self.cfg
@@ -376,11 +390,6 @@ class Trainer:
             total_frames=-1, init_random_frames=warmup_left or None, device=self.device,
             storing_device="cpu", env_device="cpu", auto_register_policy_transforms=False,
         )
-        if per_step:  # every env steps once per batch; the loop counts the rollouts that end
-            frames = collector_envs(cfg)
-            # TorchRL collects random frames in whole batches: say so rather than have it warn
-            common["init_random_frames"] = math.ceil(warmup_left / frames) * frames or None
-            return Collector(self.env, self.policy, frames_per_batch=frames, **common)
         if rollout_frames:  # fixed-size rollouts
             return Collector(self.env, self.policy, frames_per_batch=rollout_frames, **common)
         # One complete episode per rollout; the env is polled in small steps so short episodes
@@ -483,6 +492,7 @@ class Trainer:
             },
             "train_returns": self.train_returns[-100:],
             "rng": rng_state(),
+            "envs": self._env_states(),
             "env_id": self.cfg.env.id,
             "library_version": __version__,
             "config": OmegaConf.to_container(self.cfg, resolve=True),
@@ -508,9 +518,34 @@ class Trainer:
         self.train_episodes = c.get("train_episodes", 0)
         self.next_eval, self.next_checkpoint, self._eval_frames = c["next_eval"], c["next_checkpoint"], c["eval_frames"]
         self.train_returns = list(state["train_returns"])
+        self._restore_env_states(state.get("envs"))
         set_rng_state(state["rng"])
         self._truncate_eval_csv(self._eval_frames)
         logging.getLogger(__name__).info("resumed from %s at frame %d", path, self.frames)
+
+    def _env_states(self) -> dict:
+        """What continues the envs exactly: each training copy's episode so far and the carried
+        tensordict, each evaluation copy's RNG (evaluations start by resetting every copy)."""
+        train, evaluation = episode_recorders(self.env), episode_recorders(self.eval_env)
+        return {
+            "train": [r.episode_state() for r in train] if train is not None else None,
+            "carry": self._carry,
+            "eval_rng": [r.rng_state() for r in evaluation] if evaluation is not None else None,
+        }
+
+    def _restore_env_states(self, states: dict | None) -> None:
+        train, evaluation = episode_recorders(self.env), episode_recorders(self.eval_env)
+        if states is None or states["train"] is None or train is None or len(train) != len(states["train"]):
+            logging.getLogger(__name__).warning(
+                "the checkpoint holds no episode states for these envs: the training envs start new episodes"
+            )
+            return
+        for recorder, episode in zip(train, states["train"]):
+            recorder.restore(episode)
+        self._carry = states["carry"]
+        if evaluation is not None and states["eval_rng"] is not None and len(evaluation) == len(states["eval_rng"]):
+            for recorder, rng in zip(evaluation, states["eval_rng"]):
+                recorder.set_rng_state(rng)
 
     def _truncate_eval_csv(self, last_frames: int) -> None:
         """Drop evaluation rows written after the checkpoint (they will be written again)."""

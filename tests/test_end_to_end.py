@@ -55,6 +55,34 @@ def test_smoke_run_writes_outputs_and_resumes(tmp_path):
     assert float(rows[-1]["wall_time_s"]) > float(rows[2]["wall_time_s"])
 
 
+@pytest.mark.parametrize("num_envs, kill_after", [(2, 0.0), (1, 1.5)])
+def test_a_run_killed_at_any_moment_and_resumed_is_the_uninterrupted_run(tmp_path, num_envs, kill_after):
+    """SIGKILL once the first checkpoint exists (mid-episode: episodes are 150 frames, checkpoints every 230),
+    at once or a little later, then ``resume=true``: the same ``eval.csv`` (but wall time) and ``final_eval.json``."""
+    import signal
+    import time
+
+    common = [f"collector.num_envs={num_envs}", "total_frames=900", "eval.interval_frames=100",
+              "checkpoint.interval_frames=230", "data.warmup_frames=100", "logging.tensorboard=false"]
+    assert _run(tmp_path / "full", *common).returncode == 0
+    cmd = [sys.executable, str(ROOT / "run.py"), f"hydra.run.dir={tmp_path / 'killed'}", *TINY, *common]
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "OMP_WAIT_POLICY": "PASSIVE"}
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd="/", env=env)
+    deadline = time.monotonic() + 300
+    while not (tmp_path / "killed" / "checkpoint" / "state.pt").exists() and proc.poll() is None:
+        assert time.monotonic() < deadline
+        time.sleep(0.05)
+    time.sleep(kill_after)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert not (tmp_path / "killed" / "final_eval.json").exists()  # it died part-way
+    resumed = _run(tmp_path / "killed", *common, "resume=true")
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    strip = lambda rows: [{k: v for k, v in r.items() if k != "wall_time_s"} for r in rows]
+    assert strip(_rows(tmp_path / "killed")) == strip(_rows(tmp_path / "full"))
+    assert (tmp_path / "killed" / "final_eval.json").read_text() == (tmp_path / "full" / "final_eval.json").read_text()
+
+
 def test_bad_input_stops_with_one_line(tmp_path):
     proc = _run(tmp_path / "bad", "cem.num_elites=99")
     assert proc.returncode == 2

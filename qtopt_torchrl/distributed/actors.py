@@ -109,7 +109,7 @@ class CollectorWorker:
             cfg=self.cfg, frames=max(0, int(self.cfg.data.warmup_frames) - warmup_left), device=torch.device("cpu"),
             env=self.env, policy=self.policy, episode_cap=self.episode_cap,
         )
-        self.collector = Trainer._make_collector(view, per_step=False)  # one rollout per task
+        self.collector = Trainer._make_collector(view)  # one rollout per task
         return iter(self.collector)
 
     def collect(self, warmup_left: int) -> dict:
