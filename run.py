@@ -16,11 +16,14 @@ from qtopt_torchrl.cli import main_guard, silence_c_stdout  # noqa: E402
 @hydra.main(version_base="1.3", config_path="conf", config_name="config")
 def main(cfg: DictConfig) -> float | None:
     from qtopt_torchrl import train
-    from qtopt_torchrl.sweeps import in_multirun, record_failure
+    from qtopt_torchrl.sweeps import in_multirun, prepare_job, record_failure
 
     if in_multirun():  # one failed job must not stop the sweep: record it and go on
         try:
-            result = train(cfg)
+            plan = prepare_job(cfg)  # a rerun of the sweep: skip a finished job, resume a stopped one
+            if plan.cfg is None:
+                return plan.final_return
+            result = train(plan.cfg)
         except Exception as err:  # noqa: BLE001
             record_failure(err)
             return None

@@ -71,8 +71,12 @@ hydra:
       _target_: qtopt_torchrl.sweeps.SweepReport
   run:
     dir: outputs/${env.name}-${agent.name}/seed${seed}-${now:%Y%m%d-%H%M%S}
-  sweep:
-    dir: multirun/${now:%Y%m%d-%H%M%S}
-    subdir: ${hydra.job.num}
+  sweep:                    # stable: a figure's jobs in multirun/<experiment_name>/<the job's overrides>, so the same
+                            # command run again skips finished jobs and resumes stopped ones (qtopt_torchrl/sweeps.py)
+    dir: multirun/${sweep_name:${experiment_name},${now:%Y%m%d-%H%M%S}}
+    subdir: ${job_dir:${hydra.job.override_dirname},${hydra.sweeper.params}}
   job:
     chdir: false
+    config:
+      override_dirname:     # what names a job's directory: its overrides but these (they do not change its result)
+        exclude_keys: [experiment, threads, resume, logging.progress, logging.tensorboard]

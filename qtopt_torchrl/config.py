@@ -13,6 +13,11 @@ def scale_frames(frames, scale) -> int:
 
 if not OmegaConf.has_resolver("scale_frames"):
     OmegaConf.register_new_resolver("scale_frames", scale_frames)
+if not OmegaConf.has_resolver("job_dir"):  # (conf/config.yaml: hydra.sweep, the stable job directories)
+    from qtopt_torchrl.sweeps import job_dirname, sweep_name
+
+    OmegaConf.register_new_resolver("job_dir", job_dirname)
+    OmegaConf.register_new_resolver("sweep_name", sweep_name)
 
 CHOICES = {
     "agent.critic": ("mlp", "qr", "iqn"),

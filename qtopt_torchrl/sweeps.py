@@ -1,4 +1,5 @@
-"""Multirun plumbing: a failed job is recorded and the sweep goes on; the failures are listed at the end.
+"""Multirun plumbing: a failed job is recorded and the sweep goes on; the failures are listed at the end; a
+sweep run again skips its finished jobs, resumes its partial ones and starts the rest (``prepare_job``).
 
 Each job that raises writes ``FAILED.txt`` (the one-line error, then the traceback) into its own run
 directory. ``SweepReport`` (a Hydra callback, registered in ``conf/config.yaml``) prints, when the
@@ -8,11 +9,14 @@ from __future__ import annotations
 
 import sys
 import traceback
+from dataclasses import dataclass
 from pathlib import Path
 
+import yaml
 from hydra.core.hydra_config import HydraConfig
 from hydra.experimental.callback import Callback
 from hydra.types import RunMode
+from omegaconf import DictConfig, OmegaConf, open_dict
 
 FAILED = "FAILED.txt"
 
@@ -40,3 +44,177 @@ class SweepReport(Callback):
         print(f"sweep {sweep_dir}: {len(jobs)} jobs, {len(failed)} failed", file=sys.stderr)
         for path in failed:
             print(f"  FAILED {path.parent}: {path.read_text().splitlines()[0]}", file=sys.stderr)
+
+
+# ---------------------------------------------------------------- rerunnable sweeps (stable job directories)
+# A sweep's jobs live in multirun/<experiment_name>/<job dir>, the job dir derived from the job's overrides
+# (conf/config.yaml: hydra.sweep), so the same command run again finds them: a finished job is skipped, one
+# stopped after a checkpoint resumes from it (the trainer's resume=true), the rest start.
+
+JOB_DIR_MAX = 120  # longer override lists (a test's dozen tiny-budget overrides) get a hash in the name
+IGNORED_KEYS = ("resume", "threads", "logging")  # config keys that do not change what a job computes
+PROGRESS_FILES = ("eval.csv", "config.yaml", "tensorboard", FAILED)  # what a job writes before its first checkpoint
+
+
+def sweep_name(experiment_name, stamp: str) -> str:
+    """The sweep directory's name (resolver ``sweep_name``): the figure's ``experiment_name``, stable across
+    reruns; the launch time for sweeps of no figure."""
+    return str(experiment_name) if experiment_name not in (None, "", "None") else stamp
+
+
+def job_dirname(override_dirname: str, swept=None) -> str:
+    """A job's directory name (resolver ``job_dir``) from Hydra's ``override_dirname`` (its overrides, sorted):
+    as is where short and path-safe; else the overrides of the keys in ``swept`` (the sweeper's params: what
+    tells the sweep's jobs apart) and a hash of the whole, so it stays readable, unique and stable."""
+    if len(override_dirname) <= JOB_DIR_MAX and "/" not in override_dirname:
+        return override_dirname or "defaults"
+    import hashlib
+
+    keys = set(swept or ())
+    named = ",".join(item for item in override_dirname.split(",") if item.split("=", 1)[0] in keys)
+    return f"{named.replace('/', '_')[:JOB_DIR_MAX]}-{hashlib.sha256(override_dirname.encode()).hexdigest()[:12]}"
+
+
+def job_status(run_dir: Path) -> str:
+    """``done`` (``final_eval.json`` written), ``partial`` (evaluations or a checkpoint, no final evaluation) or
+    ``missing`` (nothing of the job's own yet)."""
+    from qtopt_torchrl.checkpoint import find_checkpoint
+
+    run_dir = Path(run_dir)
+    if (run_dir / "final_eval.json").is_file():
+        return "done"
+    if (run_dir / "eval.csv").is_file() or find_checkpoint(run_dir) is not None:
+        return "partial"
+    return "missing"
+
+
+def config_differences(saved: dict, current: dict, prefix: str = "") -> list[str]:
+    """The dotted keys whose values differ between two resolved configs, ``IGNORED_KEYS`` left out."""
+    keys = []
+    for key in sorted(set(saved) | set(current), key=str):
+        dotted = f"{prefix}{key}"
+        if not prefix and key in IGNORED_KEYS:
+            continue
+        a, b = saved.get(key, "<absent>"), current.get(key, "<absent>")
+        if isinstance(a, dict) and isinstance(b, dict):
+            keys += config_differences(a, b, dotted + ".")
+        elif a != b:
+            keys.append(dotted)
+    return keys
+
+
+@dataclass
+class JobPlan:
+    """What a sweep job does: ``status`` as found (``job_status``), the config to train with (``resume=true``
+    for a partial one) or ``None`` when it is done, and then its final return."""
+
+    status: str
+    cfg: DictConfig | None
+    final_return: float | None = None
+
+
+def prepare_job(cfg: DictConfig, run_dir: Path | None = None) -> JobPlan:
+    """Plan a sweep job in its (stable) run directory: skip it if it finished with this config, resume it from
+    its checkpoint if it stopped after one, else start it (moving what an attempt without a checkpoint left,
+    ``PROGRESS_FILES``, into ``interrupted/``). A finished or resumable run of another config is refused (a
+    ``ConfigError``: the job is recorded as failed and the sweep goes on)."""
+    import json
+    import shutil
+
+    from qtopt_torchrl.checkpoint import find_checkpoint
+    from qtopt_torchrl.errors import ConfigError
+
+    run_dir = Path(run_dir if run_dir is not None else HydraConfig.get().runtime.output_dir)
+    status = job_status(run_dir)
+    checkpoint = find_checkpoint(run_dir)
+    if status == "done" or checkpoint is not None:
+        saved_path = run_dir / "config.yaml"
+        saved = yaml.safe_load(saved_path.read_text()) if saved_path.is_file() else None
+        differ = ["<config.yaml missing>"] if saved is None else config_differences(
+            saved, OmegaConf.to_container(cfg, resolve=True))
+        if differ:
+            shown = ", ".join(differ[:6]) + (f" and {len(differ) - 6} more" if len(differ) > 6 else "")
+            raise ConfigError(
+                f"{run_dir} holds a {'finished' if status == 'done' else 'partial'} run of another config (differs in "
+                f"{shown}): move that directory away to run this job again"
+            )
+    if status == "done":
+        final = json.loads((run_dir / "final_eval.json").read_text())
+        print(f"job {run_dir.name}: done (final_eval.json), skipped", file=sys.stderr)
+        return JobPlan("done", None, final.get("mean"))
+    if checkpoint is not None:
+        if (run_dir / FAILED).exists():  # (an earlier attempt's error, kept beside the run)
+            (run_dir / FAILED).replace(run_dir / "FAILED.previous.txt")
+        print(f"job {run_dir.name}: partial, resuming from {checkpoint.name}", file=sys.stderr)
+        resumed = cfg.copy()
+        with open_dict(resumed):
+            resumed.resume = True
+        return JobPlan("partial", resumed)
+    left = [run_dir / name for name in PROGRESS_FILES if (run_dir / name).exists()]
+    if left:
+        aside = run_dir / "interrupted"
+        shutil.rmtree(aside, ignore_errors=True)
+        aside.mkdir()
+        for path in left:
+            path.replace(aside / path.name)
+        print(f"job {run_dir.name}: stopped before its first checkpoint, restarting (its files: {aside})", file=sys.stderr)
+    return JobPlan(status, cfg)
+
+
+def expected_jobs(sweep_dir: Path) -> list[Path] | None:
+    """The job directories a sweep launched from ``sweep_dir/multirun.yaml`` has (Hydra's basic sweep: the
+    product of its swept values), or ``None`` where there is no ``multirun.yaml`` or its jobs do not live in
+    ``job_dir`` directories."""
+    from hydra._internal.config_loader_impl import get_overrides_dirname
+    from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    path = Path(sweep_dir) / "multirun.yaml"
+    if not path.is_file():
+        return None
+    hydra = yaml.safe_load(path.read_text()).get("hydra", {})
+    if "job_dir:" not in str(hydra.get("sweep", {}).get("subdir", "")):
+        return None
+    naming = hydra["job"]["config"]["override_dirname"]
+    params = [f"{key}={value}" for key, value in (hydra.get("sweeper", {}).get("params") or {}).items()]
+    parser = OverridesParser.create()
+    jobs = []
+    for batch in BasicSweeper.split_arguments(parser.parse_overrides(params + list(hydra["overrides"]["task"])), None):
+        for job in batch:
+            name = get_overrides_dirname(parser.parse_overrides(job), list(naming["exclude_keys"]),
+                                         naming["item_sep"], naming["kv_sep"])
+            jobs.append(Path(sweep_dir) / job_dirname(name, hydra.get("sweeper", {}).get("params") or {}))
+    return jobs
+
+
+def sweep_status(root: Path) -> dict[str, list[Path]]:
+    """The jobs under ``root`` by ``job_status``: those ``multirun.yaml`` lists (``expected_jobs``) and those
+    with a directory of their own (``.hydra/config.yaml`` or ``eval.csv``)."""
+    root = Path(root)
+    jobs = set(expected_jobs(root) or [])
+    jobs |= {p.parent.parent for p in root.rglob(".hydra/config.yaml")} | {p.parent for p in root.rglob("eval.csv")}
+    jobs = {j for j in jobs if j.name != "interrupted"}
+    found: dict[str, list[Path]] = {"done": [], "partial": [], "missing": []}
+    for job in sorted(jobs):
+        found[job_status(job)].append(job)
+    return found
+
+
+def format_status(found: dict[str, list[Path]], root: Path) -> str:
+    """``sweep_status`` as lines: the counts, then each job not done, with its last evaluated frame."""
+    total = sum(map(len, found.values()))
+    lines = [f"jobs under {root}: {total} ({len(found['done'])} done, {len(found['partial'])} partial, "
+             f"{len(found['missing'])} missing)"]
+    for job in found["partial"]:
+        lines.append(f"  partial: {job}{_last_frame(job)}")
+    for job in found["missing"]:
+        lines.append(f"  missing: {job}")
+    return "\n".join(lines)
+
+
+def _last_frame(job: Path) -> str:
+    try:
+        rows = (job / "eval.csv").read_text().strip().splitlines()
+        return f" (last evaluation at frame {rows[-1].split(',')[0]})" if len(rows) > 1 else ""
+    except OSError:
+        return ""

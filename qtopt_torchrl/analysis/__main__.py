@@ -1,7 +1,8 @@
 """Figures and tables of a sweep (or of any directory of runs).
 
     python -m qtopt_torchrl.analysis plot SWEEP_DIR [--out DIR]     one PNG per figure (experiment)
-    python -m qtopt_torchrl.analysis table SWEEP_DIR [--threshold R] a markdown table per figure
+    python -m qtopt_torchrl.analysis table SWEEP_DIR [--threshold R] the jobs done / partial / missing, then a
+                                                                    markdown table per figure
 
 Runs are grouped by their resolved configs (``experiment_name``, then every varying value but the
 seed); failed or unfinished jobs are listed, and what is there is still plotted.
@@ -14,6 +15,7 @@ from pathlib import Path
 
 from qtopt_torchrl.analysis.curves import default_threshold, group_runs, plot_figure, scan, table
 from qtopt_torchrl.cli import main_guard
+from qtopt_torchrl.sweeps import format_status, sweep_status
 
 
 def _report(found) -> None:
@@ -35,6 +37,8 @@ def main(argv=None) -> None:
     tab.add_argument("--threshold", type=float, default=None, help="return for 'frames to threshold' (default: the env's solved threshold)")
     args = parser.parse_args(argv)
     with main_guard():
+        if args.command == "table":  # which of the sweep's jobs are done, partial or missing
+            print(format_status(sweep_status(args.dir), args.dir) + "\n")
         found = scan(args.dir)
         _report(found)
         for figure, curves in sorted(group_runs(found.runs).items()):
