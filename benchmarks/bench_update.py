@@ -20,7 +20,8 @@ Compared in the same process, on the same data:
   each scored by a full concat(s, a) MLP pass (the shape of public per-state implementations).
 
 Usage: python benchmarks/bench_update.py [--seconds S] [--threads T] [--envs reacher,halfcheetah]
-       [--agents q2r_opt,q2f_opt,q2f_opt_first]   (the distributional agents' cost relative to qtopt)
+       [--agents q2r_opt,q2f_opt,q2f_opt_first]   (the distributional agents' cost relative to qtopt's update
+       and to its general update)
 The last line is ``updates_per_s=<x> ratio_vs_fp32=<y> ratio_vs_per_state=<z>`` for Reacher sizes.
 """
 from __future__ import annotations
@@ -266,10 +267,15 @@ def main() -> None:
         if env == "reacher" or last is None:
             last = (r["project"], r["fp32"], r["per_state"])
     if args.agents:
+        # qtopt as the trainer runs it (PlainUpdate) and its general update: the distributional agents run the
+        # general path, and so do every PER, noisy-net or mixed-data configuration of any agent
         agents = ["qtopt", *args.agents.split(",")]
-        r = compare({agent: (project_update(9, 2, "auto", agent), "fused") for agent in agents}, args.seconds, args.rounds)
+        variants = {agent: (project_update(9, 2, "auto", agent), "fused") for agent in agents}
+        variants["qtopt_general"] = (project_update(9, 2, "auto", plain=False), "fused")
+        r = compare(variants, args.seconds, args.rounds)
         for agent in agents[1:]:
-            print(f"{agent}: {r[agent]:.1f} updates/s, {r['qtopt'] / r[agent]:.2f}x the cost of qtopt ({r['qtopt']:.1f} updates/s)")
+            print(f"{agent}: {r[agent]:.1f} updates/s, {r['qtopt'] / r[agent]:.2f}x the cost of qtopt ({r['qtopt']:.1f} "
+                  f"updates/s), {r['qtopt_general'] / r[agent]:.2f}x its general update ({r['qtopt_general']:.1f})")
     project, fp32, per_state = last
     print(f"updates_per_s={project:.1f} ratio_vs_fp32={project / fp32:.2f} ratio_vs_per_state={project / per_state:.1f}")
 

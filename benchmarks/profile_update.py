@@ -13,6 +13,7 @@ compare with ``--system-malloc``.
 
 Usage: python benchmarks/profile_update.py [--updates N] [--env reacher|halfcheetah] [--system-malloc]
        [--precision auto|fp32|bf16] [--threads T] [--through-buffer] [--compile]
+       [--agent qtopt|q2r_opt|q2f_opt|q2f_opt_first]
 """
 from __future__ import annotations
 
@@ -37,6 +38,8 @@ def main() -> None:
     parser.add_argument("--updates", type=int, default=300, help="timed updates (after 30 warm-up ones)")
     parser.add_argument("--env", default="reacher", choices=sorted(SIZES))
     parser.add_argument("--precision", default="auto", choices=["auto", "fp32", "bf16"])
+    parser.add_argument("--agent", default="qtopt", choices=["qtopt", "q2r_opt", "q2f_opt", "q2f_opt_first"],
+                        help="the critic and loss (bench_update.make_critic's paper-sized ones)")
     parser.add_argument("--system-malloc", action="store_true", help="leave glibc's allocator thresholds alone")
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--compile", action="store_true", help="precision.compile (compiled_target_cem)")
@@ -51,7 +54,7 @@ def main() -> None:
     kept = False if args.system_malloc else keep_freed_memory()
     compile_scoring(args.compile)
     torch.manual_seed(0)
-    loss, updater, optimizer, training, bellman = update_parts(*SIZES[args.env], args.precision)
+    loss, updater, optimizer, training, bellman = update_parts(*SIZES[args.env], args.precision, args.agent)
 
     phases: dict[str, float] = {}
 
@@ -82,7 +85,7 @@ def main() -> None:
         update()
     total = sum(phases.values())
     print(
-        f"# {args.env}, precision {args.precision}, compile {args.compile}, {torch.get_num_threads()} threads, "
+        f"# {args.env}, {args.agent}, precision {args.precision}, compile {args.compile}, {torch.get_num_threads()} threads, "
         f"freed memory kept: {kept}, training buffer {'written and sampled' if through else 'skipped (one batch)'}"
     )
     for name, seconds in phases.items():

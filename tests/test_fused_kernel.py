@@ -277,3 +277,80 @@ def test_the_kernel_quantile_huber_loss_and_its_gradient_are_torchs(batch, n, m,
             fused_scoring(True)
     for got, want in zip(results[True], results[False]):
         assert torch.allclose(got, want, rtol=1e-5, atol=1e-6 * want.abs().max().item())
+
+
+def _iqn_formula(features, taus, weight, bias):
+    """IQN's last-layer quantiles without the head bias, as torch writes them (``IQNCritic.tau_embedding``):
+    ``sum_j features[b, j] relu(cos(pi i tau) . weight[j] + bias[j])``."""
+    i = torch.arange(weight.shape[1], dtype=taus.dtype)
+    phi = torch.relu(torch.cos(torch.pi * taus.unsqueeze(-1) * i) @ weight.T + bias)  # [B, T, H]
+    return (phi * features.unsqueeze(1)).sum(-1)
+
+
+@needs_kernel
+@pytest.mark.parametrize(
+    "batch, taus, cosines, hidden",
+    [(256, 32, 64, 256), (7, 5, 10, 40), (3, 33, 64, 48), (2, 70, 33, 96)],  # paper sizes; padding of T, n, H, blocks
+)
+def test_the_iqn_head_kernel_is_the_fp32_formula_values_and_gradients(batch, taus, cosines, hidden):
+    """``fused_iqn_head`` (three-part bf16 splits, six tile products, fp32 accumulation) against the torch formula in
+    fp64: its error is fp32's, as the formula's own in fp32 (the cosines round their argument pi i tau to fp32 as
+    torch does, so both carry the same 1e-5-level error of cos at i = 63; measured: the kernel and the fp32 formula
+    agree to 3e-7 of the values' scale, and their gradients to the fp32 formula's own distance from fp64)."""
+    g = torch.Generator().manual_seed(batch + taus)
+    features = torch.randn(batch, hidden, generator=g).requires_grad_()
+    fractions = torch.rand(batch, taus, generator=g)
+    weight = (torch.randn(hidden, cosines, generator=g) / cosines**0.5).requires_grad_()
+    bias = (torch.randn(hidden, generator=g) * 0.1).requires_grad_()
+    upstream = torch.randn(batch, taus, generator=g)
+    assert fused.fused_iqn_applies(features, fractions, weight)
+    assert not fused.fused_iqn_applies(features, fractions.clone().requires_grad_(), weight)
+    inputs = (features, weight, bias)
+    z = fused.fused_iqn_head(features, fractions, weight, bias)
+    got = (z.detach(), *torch.autograd.grad((z * upstream).sum(), inputs))
+    as64 = [t.detach().double().requires_grad_() for t in inputs]
+    z64 = _iqn_formula(as64[0], fractions.double(), *as64[1:])
+    want = (z64.detach(), *torch.autograd.grad((z64 * upstream.double()).sum(), as64))
+    z32 = _iqn_formula(features, fractions, weight, bias)
+    fp32 = (z32.detach(), *torch.autograd.grad((z32 * upstream).sum(), inputs))
+    for name, kernel, reference, formula in zip(["z", "features", "weight", "bias"], got, want, fp32):
+        scale = reference.abs().max().item()
+        err, own = (kernel.double() - reference).abs().max().item(), (formula.double() - reference).abs().max().item()
+        assert err <= max(3 * own, 1e-6 * scale), f"{name}: kernel error {err:.3g}, the fp32 formula's {own:.3g}"
+        assert torch.allclose(kernel, formula, rtol=0, atol=2e-6 * scale), name
+
+
+@needs_kernel
+@pytest.mark.parametrize("noisy", [None, 0.5], ids=["plain", "noisy"])
+def test_the_iqn_critic_runs_its_quantiles_on_the_kernel_with_torchs_values_and_gradients(noisy):
+    """``IQNCritic.quantiles`` (embedding at the last layer) takes the kernel on fp32 CPU tensors, in the CEM's
+    sample layout too, and gives the values and the gradients of every parameter that torch's modules give with
+    ``precision.fused`` off; the embedding at the first layer keeps torch's path."""
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from qtopt_torchrl.modules import IQNCritic
+
+    torch.manual_seed(3)
+    critic = IQNCritic(9, 2, [64, 48], noisy_sigma=noisy)
+    obs, act = torch.randn(16, 9), torch.rand(16, 2) * 2 - 1
+    taus = torch.rand(16, 32)
+    results = {}
+    for kernel in (True, False):
+        try:
+            fused_scoring(kernel)
+            critic.zero_grad()
+            with set_exploration_type(ExplorationType.RANDOM):  # (a noisy head's noise on, as in the loss)
+                z, _ = critic.quantiles(obs, act, taus=taus)
+            assert (type(z.grad_fn).__name__ == "ViewBackward0"
+                    and "IQNHead" in type(z.grad_fn.next_functions[0][0].next_functions[0][0]).__name__) == kernel
+            (z * torch.linspace(-1, 1, 32)).sum().backward()
+            with torch.no_grad():  # the CEM's layout, [B, S, A] actions and shared fractions
+                sampled = critic.quantiles_at(critic.hidden(obs, act.unsqueeze(1).expand(-1, 3, -1)), taus[0])
+            results[kernel] = [z.detach(), sampled, *(p.grad.clone() for p in critic.parameters())]
+        finally:
+            fused_scoring(True)
+    for got, want in zip(results[True], results[False]):
+        assert torch.allclose(got, want, rtol=1e-5, atol=1e-5 * want.abs().max().item())
+    first = IQNCritic(9, 2, [16, 16], embedding_layer="first")
+    z, _ = first.quantiles(obs, act, taus=taus)
+    assert "IQNHead" not in type(z.grad_fn.next_functions[0][0]).__name__

@@ -29,7 +29,7 @@ from tensordict.nn import TensorDictModule
 from torch.nn import functional as F
 from torchrl.modules import NoisyLinear
 
-from qtopt_torchrl.modules.fused import FusedScorer, fused_scores
+from qtopt_torchrl.modules.fused import FusedScorer, fused_iqn_applies, fused_iqn_head, fused_scores
 from qtopt_torchrl.modules.noisy import FactorisedNoisyLinear
 
 
@@ -268,7 +268,19 @@ class IQNCritic(MLPCritic):
         return self.torso[: self.split](embedding + self.action_layer(action))
 
     def quantiles_at(self, hidden: torch.Tensor, taus: torch.Tensor) -> torch.Tensor:
-        """Quantiles from ``hidden [*B, H]`` at ``taus`` (``[T]`` or ``[*B, T]``): ``[*B, T]``."""
+        """Quantiles from ``hidden [*B, H]`` at ``taus`` (``[T]`` or ``[*B, T]``): ``[*B, T]``.
+
+        With the embedding at the last layer, on CPUs that run the fused kernels (``modules.fused``), this is
+        ``fused_iqn_head``: ``Z = (w * h) . relu(W cos + b) + b_head`` with the cosines and the ``[*B, T, H]``
+        embedding made in the kernel, a block of rows at a time (torch's version writes and re-reads the cosines
+        and four ``[256, 32, 256]`` tensors, 8 MB each, forward and backward). The same quantity and gradients,
+        to fp32 precision (``tests/test_fused_kernel.py``)."""
+        if self.embedding_layer == "last" and fused_iqn_applies(hidden, taus, self.cosine.weight):
+            lead, count = hidden.shape[:-1], taus.shape[-1]
+            features = (hidden * self.head.weight[0]).reshape(-1, hidden.shape[-1])  # [B, H]: w * h
+            taus = taus.expand(*lead, count).reshape(features.shape[0], count)
+            z = fused_iqn_head(features, taus, self.cosine.weight, self.cosine.bias)
+            return (z + self.head.bias).view(*lead, count)
         x = hidden.unsqueeze(-2) * self.tau_embedding(taus)  # [*B, T, H]
         return self.head(self.torso[self.split:](x)).squeeze(-1)
 

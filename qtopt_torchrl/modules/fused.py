@@ -148,6 +148,9 @@ def _library() -> ctypes.CDLL | None:
     lib.qt_normals.argtypes = [ctypes.c_uint64, i64, i32, pointer]
     lib.qt_pack.restype = None
     lib.qt_pack.argtypes = [pointer, i32, i32, i32, i32, pointer]
+    lib.qt_iqn_forward.restype = lib.qt_iqn_backward.restype = None
+    lib.qt_iqn_forward.argtypes = [pointer, i64, i32, i32, i32, i32, i32] + [pointer] * 5
+    lib.qt_iqn_backward.argtypes = [pointer, i64, i32, i32, i32, i32, i32] + [pointer] * 6
     lib.qt_quantile_huber.restype = None
     lib.qt_quantile_huber.argtypes = [pointer, pointer, pointer, i32, i64, i32, i32, f32, pointer, pointer]
     if lib.qt_request_amx() != 0:  # the kernel refused AMX state (an old kernel, a sandbox)
@@ -350,3 +353,77 @@ def fused_quantile_huber(pred: torch.Tensor, target: torch.Tensor, taus: torch.T
     """``objectives.functional.quantile_huber_loss`` on the kernel (where ``fused_quantile_applies``):
     ``pred [B, N]``, ``target [B, M]``, ``taus [B, N]`` or ``[N]`` -> ``[B]``."""
     return _QuantileHuber.apply(pred, target, taus, float(kappa))
+
+
+def fused_iqn_applies(features: torch.Tensor, taus: torch.Tensor, weight: torch.Tensor) -> bool:
+    """Whether ``fused_iqn_head(features, taus, weight, bias)`` runs on the kernel: fp32 CPU tensors, no
+    gradient wanted for the fractions (they are sampled, not learned), at most ``MAX_WIDTH`` cosines, outside
+    ``torch.compile``, with ``precision.fused`` on and the kernel built here."""
+    return (
+        _STATE["enabled"]
+        and not torch.compiler.is_compiling()
+        and all(t.device.type == "cpu" and t.dtype == torch.float32 for t in (features, taus, weight))
+        and not taus.requires_grad
+        and _library() is not None
+        and _pad(weight.shape[1]) <= _library().qt_max_width()
+    )
+
+
+def _split3(x: torch.Tensor) -> list[torch.Tensor]:
+    """Three bf16 parts whose sum is fp32 ``x`` to fp32 precision (8 significand bits each)."""
+    parts = []
+    for _ in range(3):
+        parts.append(x.to(torch.bfloat16))
+        x = x - parts[-1].float()
+    return parts
+
+
+def _iqn_packed(lib, weight: torch.Tensor, np_: int, hp: int) -> torch.Tensor:
+    """The embedding's weight ``[H, n]`` as the kernel's B tiles over K' = 3 n: its three bf16 parts side by side
+    (``fused_mlp.c: qt_iqn_forward``), zero-padded to ``[hp, np]`` each (each part is exact in bf16, so the
+    packing's rounding keeps it)."""
+    w = F.pad(weight.detach().float(), (0, np_ - weight.shape[1], 0, hp - weight.shape[0]))
+    return _packed(lib, torch.cat([p.float() for p in _split3(w)], 1))
+
+
+class _IQNHead(torch.autograd.Function):
+    """``z [B, T] = sum_j u[b, j] relu(cos(pi i taus[b, t]) . weight[j] + bias[j])`` on the kernel (see
+    ``fused_iqn_head``). With a backward to come the forward keeps ``relu(pre)`` ``[B, T, H]`` (one write, where
+    recomputing it cost more); the cosines are recomputed in the kernel, transposed as its products want them."""
+
+    @staticmethod
+    def forward(ctx, u, taus, weight, bias):
+        lib = _library()
+        batch, t_rows = taus.shape
+        h, n = weight.shape
+        np_, hp, t_pad = _pad(n), _pad(h), _pad(t_rows)
+        taus = taus.detach().float().contiguous()
+        u_p = F.pad(u.detach().float(), (0, hp - h)).contiguous()
+        z = torch.empty(batch, t_rows)
+        phi = torch.empty(batch, t_pad, hp) if any(ctx.needs_input_grad) else None
+        packed, bias_p = _iqn_packed(lib, weight, np_, hp), _padded(bias)  # (held: the kernel reads them)
+        lib.qt_iqn_forward(taus.data_ptr(), batch, t_rows, t_pad, n, np_, hp, packed.data_ptr(), bias_p.data_ptr(),
+                           u_p.data_ptr(), z.data_ptr(), _pointer(phi))
+        if phi is not None:
+            ctx.kernel = (taus, u_p, phi, (batch, t_rows, t_pad, n, np_, h, hp))
+        return z
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_z):
+        taus, u_p, phi, (batch, t_rows, t_pad, n, np_, h, hp) = ctx.kernel
+        g = F.pad(grad_z.float(), (0, t_pad - t_rows)).contiguous()
+        grad_u, grad_wt, grad_bias = torch.empty(batch, hp), torch.empty(np_, hp), torch.empty(hp)
+        _library().qt_iqn_backward(taus.data_ptr(), batch, t_rows, t_pad, n, np_, hp, u_p.data_ptr(), phi.data_ptr(),
+                                   g.data_ptr(), grad_u.data_ptr(), grad_wt.data_ptr(), grad_bias.data_ptr())
+        return grad_u[:, :h], None, grad_wt[:n, :h].t(), grad_bias[:h]
+
+
+def fused_iqn_head(features: torch.Tensor, taus: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+    """IQN's quantiles at the last hidden layer without the head's bias, on the kernel (where
+    ``fused_iqn_applies``): ``features [B, H]`` (the hidden features times the head's weight), fractions ``taus
+    [B, T]``, the cosine embedding's ``weight [H, n]`` and ``bias [H]`` -> ``sum_j features[b, j]
+    relu(cos(pi i taus[b, t]) . weight[j] + bias[j])``, ``[B, T]``, differentiable in features, weight and bias.
+    The cosines are computed in the kernel (the argument rounded as torch's ``cos(pi * tau * i)`` rounds it);
+    fp32 accuracy: the tile products run on three-part bf16 splits (``fused_mlp.c``)."""
+    return _IQNHead.apply(features, taus, weight, bias)

@@ -8,6 +8,7 @@
 // layer-at-a-time calls write and re-read 8 MB per layer at paper sizes.
 #include <immintrin.h>
 #include <math.h>
+#include <omp.h>
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
@@ -498,4 +499,249 @@ void qt_quantile_huber(const float *pred, const float *target, const float *taus
         }
         loss[b] = total * scale;
     }
+}
+
+// IQN's quantile head at the last hidden layer (critic.IQNCritic, embedding_layer=last), forward and backward:
+// z[b, t] = sum_j u[b, j] relu(pre[b, t, j]), pre = bias + W c[b, t], c_i = cos(pi i tau[b, t]) (u = h(s, a) * the
+// head weight; the caller adds the head bias). torch builds the cosines, the [B, T, H] embedding, its product with
+// h and the head's input as separate tensors (8 MB each at paper sizes, [256, 32, 256]), forward and backward;
+// here a 32-row block's cosines and pre stay in L1 (the forward writes relu(pre) once where a backward follows).
+//
+// fp32 accuracy from bf16 tile products: the cosines and the weight are each split into three bf16 parts,
+// x = x0 + x1 + x2 (8 significand bits each: fp32's 24), and c . W is the six part products with p + q <= 2
+// (c0 W0, c0 W1, c1 W0, c0 W2, c1 W1, c2 W0) accumulated in fp32 by the tile unit; the dropped ones are below
+// 2^-24 of the product, fp32's own rounding. The packed weight holds the parts side by side, K' = 3 np (W0 W1 W2,
+// fused.py: _iqn_packed), and product m reads cosine part IQN_C[m]'s A tiles and weight part IQN_W[m]'s B tiles.
+// Layouts: taus [B, t_rows]; t_pad, np, hp: t_rows, n, H padded to multiples of 32 (zeros: a padded row's
+// cosines are 0 and its gradient 0, a padded unit's u, bias and weights 0); packed [hp, 6 np] as qt_pack's B tiles;
+// bias [hp]; u [B, hp] fp32. Each sample's rows are processed in blocks of 32 of its own (so u is one row per block).
+#define IQN_TERMS 6
+static const int IQN_C[IQN_TERMS] = {0, 0, 1, 0, 1, 2};  // the cosine part of each product
+static const int IQN_W[IQN_TERMS] = {0, 1, 0, 2, 1, 0};  // the weight part it meets (forward)
+static const int IQN_D[IQN_TERMS] = {0, 1, 0, 2, 1, 0};  // the part of d z / d pre it meets (backward)
+
+static inline __m512 bf16_to_ps(__m256i x) { return _mm512_castsi512_ps(_mm512_slli_epi32(_mm512_cvtepu16_epi32(x), 16)); }
+
+// Three bf16 parts of x (x = p[0] + p[1] + p[2] to fp32 precision), 16 bf16 each.
+static inline void split3(__m512 x, __m256i p[3]) {
+    for (int q = 0; q < 3; ++q) {
+        p[q] = (__m256i)_mm512_cvtneps_pbh(x);
+        x = _mm512_sub_ps(x, bf16_to_ps(p[q]));
+    }
+}
+
+// cos(a) for a >= 0 of up to a few hundred (pi i tau: i < 1024, tau in [0, 1]): a = k pi / 2 + r, |r| <= pi / 4, by
+// a three-part pi / 2 (Cody-Waite, each step an fma: r's error is far below a's own rounding), then cos r, -sin r,
+// -cos r or sin r by the quadrant k mod 4 (sincos_quarter's polynomials, accurate to about 1e-7 there).
+static inline __m512 cos_ps(__m512 a) {
+    const __m512 k = _mm512_roundscale_ps(_mm512_mul_ps(a, _mm512_set1_ps(0.63661977236758134f)), _MM_FROUND_TO_NEAREST_INT);
+    __m512 r = _mm512_fnmadd_ps(k, _mm512_set1_ps(1.5707963705062866f), a);
+    r = _mm512_fnmadd_ps(k, _mm512_set1_ps(-4.3711388286737929e-08f), r);
+    r = _mm512_fnmadd_ps(k, _mm512_set1_ps(-1.7151245100059206e-15f), r);
+    __m512 sine, cosine;
+    sincos_quarter(r, &sine, &cosine);
+    const __m512i q = _mm512_and_si512(_mm512_cvtps_epi32(k), _mm512_set1_epi32(3));
+    const __mmask16 odd = _mm512_test_epi32_mask(q, _mm512_set1_epi32(1));
+    const __mmask16 negative = _mm512_test_epi32_mask(_mm512_add_epi32(q, _mm512_set1_epi32(1)), _mm512_set1_epi32(2));
+    const __m512 v = _mm512_mask_blend_ps(odd, cosine, sine);  // q = 0: cos, 1: -sin, 2: -cos, 3: sin
+    return _mm512_mask_sub_ps(v, negative, _mm512_setzero_ps(), v);
+}
+
+// The cosine parts of block rows [row0, row0 + 32) of sample b (rows t of the sample from t0), as the forward's
+// A tiles: parts[p] [32, np] bf16. The argument is rounded as torch's cos(pi * tau * i) rounds it.
+static void iqn_cosine_rows(const float *tau, int t0, int t_rows, int n, int np, uint16_t *parts) {
+    const __m512 lanes = _mm512_set_ps(15, 14, 13, 12, 11, 10, 9, 8, 7, 6, 5, 4, 3, 2, 1, 0);
+    for (int r = 0; r < ROWS; ++r) {
+        const int valid = t0 + r < t_rows;
+        const __m512 pi_tau = _mm512_set1_ps(valid ? (float)M_PI * tau[t0 + r] : 0.0f);
+        for (int i = 0; i < np; i += 16) {
+            const __mmask16 live = valid ? (n - i >= 16 ? 0xFFFF : (n - i <= 0 ? 0 : (__mmask16)((1u << (n - i)) - 1))) : 0;
+            const __m512 c = _mm512_maskz_mov_ps(live, cos_ps(_mm512_mul_ps(pi_tau, _mm512_add_ps(lanes, _mm512_set1_ps((float)i)))));
+            __m256i p[3];
+            split3(c, p);
+            for (int q = 0; q < 3; ++q) _mm256_store_si256((__m256i *)(parts + q * ROWS * np + r * np + i), p[q]);
+        }
+    }
+}
+
+// The same cosine parts transposed, as the backward's A tiles (rows: the cosine index i, K: the block's rows):
+// parts[p] [np, 32] bf16.
+static void iqn_cosine_columns(const float *tau, int t0, int t_rows, int n, int np, uint16_t *parts) {
+    __attribute__((aligned(64))) float pi_tau[ROWS];
+    for (int r = 0; r < ROWS; ++r) pi_tau[r] = t0 + r < t_rows ? (float)M_PI * tau[t0 + r] : 0.0f;
+    for (int i = 0; i < np; ++i)
+        for (int r = 0; r < ROWS; r += 16) {
+            const __mmask16 live = i < n ? (__mmask16)0xFFFF : 0;  // (padded rows: tau 0, masked below)
+            const int left = t_rows - t0 - r;
+            const __mmask16 rows = left >= 16 ? 0xFFFF : (left <= 0 ? 0 : (__mmask16)((1u << left) - 1));
+            const __m512 c = _mm512_maskz_mov_ps(live & rows, cos_ps(_mm512_mul_ps(_mm512_load_ps(pi_tau + r), _mm512_set1_ps((float)i))));
+            __m256i p[3];
+            split3(c, p);
+            for (int q = 0; q < 3; ++q) _mm256_store_si256((__m256i *)(parts + q * np * ROWS + i * ROWS + r), p[q]);
+        }
+}
+
+// Epilogue rows [r0, r1) of column pair n0 of a forward block, from its pre in c [ROWS, 32]: acc[r] += relu(pre) u
+// (16 lanes a row), and relu(pre) into save [ROWS, hp] where given.
+static inline void iqn_epilogue(const float *c, const float *u, int n0, float *acc, float *save, int hp, int r0, int r1) {
+    const __m512 zero = _mm512_setzero_ps(), u0 = _mm512_loadu_ps(u + n0), u1 = _mm512_loadu_ps(u + n0 + 16);
+    for (int r = r0; r < r1; ++r) {
+        const __m512 lo = _mm512_max_ps(_mm512_load_ps(c + r * 32), zero), hi = _mm512_max_ps(_mm512_load_ps(c + r * 32 + 16), zero);
+        _mm512_store_ps(acc + r * 16, _mm512_fmadd_ps(hi, u1, _mm512_fmadd_ps(lo, u0, _mm512_load_ps(acc + r * 16))));
+        if (save) _mm512_storeu_ps(save + (int64_t)r * hp + n0, lo), _mm512_storeu_ps(save + (int64_t)r * hp + n0 + 16, hi);
+    }
+}
+
+// z [B, t_rows]; save (or NULL): relu(pre) [B, t_pad, hp] fp32, what qt_iqn_backward reads. As `layer`, the
+// epilogue of column pair n0 is spread over pair n0 + 32's tile products.
+void qt_iqn_forward(const float *taus, int64_t batch, int t_rows, int t_pad, int n, int np, int hp,
+                    const uint16_t *packed, const float *bias, const float *u, float *z, float *save) {
+    const int64_t k_tiles = 3 * np / 32, steps = IQN_TERMS * np / 32;  // (the packed weight's K tiles; K steps)
+    const int per_step = (int)((ROWS + steps - 1) / steps);
+#pragma omp parallel
+    {
+        uint16_t *parts = aligned_alloc(64, sizeof(uint16_t) * 3 * ROWS * np);
+        __attribute__((aligned(64))) float c[2 * ROWS * 32], acc[ROWS * 16];
+        configure_tiles();
+#pragma omp for schedule(static)
+        for (int64_t b = 0; b < batch; ++b) {
+            const float *ub = u + b * hp;
+            for (int blk = 0; blk < t_pad; blk += ROWS) {
+                float *saved = save ? save + (b * t_pad + blk) * hp : NULL;
+                iqn_cosine_rows(taus + b * t_rows, blk, t_rows, n, np, parts);
+                memset(acc, 0, sizeof acc);
+                for (int n0 = 0; n0 < hp; n0 += 32) {
+                    float *now = c + (n0 / 32 & 1) * ROWS * 32, *before = c + ((n0 / 32 + 1) & 1) * ROWS * 32;
+                    _tile_loadd(0, bias + n0, 0);
+                    _tile_loadd(1, bias + n0 + 16, 0);
+                    _tile_loadd(2, bias + n0, 0);
+                    _tile_loadd(3, bias + n0 + 16, 0);
+                    int r = 0;
+                    for (int m = 0; m < IQN_TERMS; ++m) {
+                        const uint16_t *a = parts + IQN_C[m] * ROWS * np;
+                        const uint16_t *w = packed + ((int64_t)(n0 / 16) * k_tiles + IQN_W[m] * np / 32) * TILE;
+                        for (int k0 = 0; k0 < np; k0 += 32, w += TILE) {
+                            _tile_loadd(4, a + k0, np * 2);
+                            _tile_loadd(5, a + 16 * np + k0, np * 2);
+                            _tile_loadd(6, w, 64);
+                            _tile_loadd(7, w + k_tiles * TILE, 64);
+                            _tile_dpbf16ps(0, 4, 6);
+                            _tile_dpbf16ps(1, 4, 7);
+                            _tile_dpbf16ps(2, 5, 6);
+                            _tile_dpbf16ps(3, 5, 7);
+                            if (n0) {
+                                const int to = r + per_step < ROWS ? r + per_step : ROWS;
+                                iqn_epilogue(before, ub, n0 - 32, acc, saved, hp, r, to);
+                                r = to;
+                            }
+                        }
+                    }
+                    _tile_stored(0, now, 128);
+                    _tile_stored(1, now + 16, 128);
+                    _tile_stored(2, now + 16 * 32, 128);
+                    _tile_stored(3, now + 16 * 32 + 16, 128);
+                }
+                iqn_epilogue(c + ((hp / 32 - 1) & 1) * ROWS * 32, ub, hp - 32, acc, saved, hp, 0, ROWS);
+                const int valid = t_rows - blk < ROWS ? t_rows - blk : ROWS;
+                for (int r = 0; r < valid; ++r) z[b * t_rows + blk + r] = _mm512_reduce_add_ps(_mm512_load_ps(acc + r * 16));
+            }
+        }
+        _tile_release();
+        free(parts);
+    }
+}
+
+// The gradients of sum_{b,t} g[b, t] z[b, t] from the forward's saved relu(pre) (phi): grad_u [B, hp] = sum_t g phi,
+// grad_wt [np, hp] (d / d W, transposed) = sum_rows c^T d and grad_bias [hp] = sum_rows d, with d = g u 1{pre > 0},
+// all written. g: [B, t_pad] fp32, zero past each sample's rows. d is split into three bf16 parts laid out as B
+// tiles (consecutive rows' values paired), the cosines' parts transposed (iqn_cosine_columns) are the A tiles, and
+// grad_wt is accumulated by the six part products. Each thread sums into its own grad_wt and grad_bias, added in
+// thread order at the end (the same numbers every run).
+void qt_iqn_backward(const float *taus, int64_t batch, int t_rows, int t_pad, int n, int np, int hp, const float *u,
+                     const float *phi, const float *g, float *grad_u, float *grad_wt, float *grad_bias) {
+    const __m512 zero = _mm512_setzero_ps();
+    const __m512i pairs = _mm512_set_epi16(31, 15, 30, 14, 29, 13, 28, 12, 27, 11, 26, 10, 25, 9, 24, 8, 23, 7, 22, 6,
+                                           21, 5, 20, 4, 19, 3, 18, 2, 17, 1, 16, 0);  // a0 b0 a1 b1 ...
+    const int threads = omp_get_max_threads();
+    const size_t part = (size_t)np * hp + hp;
+    float *partial = aligned_alloc(64, sizeof(float) * part * threads);
+    memset(partial, 0, sizeof(float) * part * threads);
+#pragma omp parallel num_threads(threads)
+    {
+        float *gw = partial + part * omp_get_thread_num(), *gb = gw + (size_t)np * hp;
+        uint16_t *cols = aligned_alloc(64, sizeof(uint16_t) * 3 * np * ROWS);
+        __attribute__((aligned(64))) uint16_t d[3][2 * TILE];  // d's parts for a column pair: 2 B tiles each
+        configure_tiles();
+#pragma omp for schedule(static)
+        for (int64_t b = 0; b < batch; ++b) {
+            const float *ub = u + b * hp;
+            float *gu = grad_u + b * hp;
+            memset(gu, 0, sizeof(float) * (size_t)hp);
+            for (int blk = 0; blk < t_pad; blk += ROWS) {
+                const float *gr = g + b * t_pad + blk, *ph = phi + (b * t_pad + blk) * hp;
+                iqn_cosine_columns(taus + b * t_rows, blk, t_rows, n, np, cols);
+                for (int n0 = 0; n0 < hp; n0 += 32) {
+                    const __m512 u0 = _mm512_loadu_ps(ub + n0), u1 = _mm512_loadu_ps(ub + n0 + 16);
+                    __m512 gu0 = _mm512_loadu_ps(gu + n0), gu1 = _mm512_loadu_ps(gu + n0 + 16);
+                    __m512 gb0 = zero, gb1 = zero;  // (the block's sum, then added: a two-level sum over the rows)
+                    for (int r = 0; r < ROWS; r += 2) {
+                        __m256i parts[2][2][3];  // [row of the pair][column half][part]
+                        for (int e = 0; e < 2; ++e) {
+                            const __m512 lo = _mm512_loadu_ps(ph + (int64_t)(r + e) * hp + n0);
+                            const __m512 hi = _mm512_loadu_ps(ph + (int64_t)(r + e) * hp + n0 + 16);
+                            const __m512 gs = _mm512_set1_ps(gr[r + e]);
+                            gu0 = _mm512_fmadd_ps(gs, lo, gu0);
+                            gu1 = _mm512_fmadd_ps(gs, hi, gu1);
+                            const __m512 d_lo = _mm512_maskz_mul_ps(_mm512_cmp_ps_mask(lo, zero, _CMP_GT_OQ), gs, u0);
+                            const __m512 d_hi = _mm512_maskz_mul_ps(_mm512_cmp_ps_mask(hi, zero, _CMP_GT_OQ), gs, u1);
+                            gb0 = _mm512_add_ps(gb0, d_lo);
+                            gb1 = _mm512_add_ps(gb1, d_hi);
+                            split3(d_lo, parts[e][0]);
+                            split3(d_hi, parts[e][1]);
+                        }
+                        for (int q = 0; q < 3; ++q)
+                            for (int h = 0; h < 2; ++h) {  // B tile h, row r / 2: (row r, row r + 1) per column
+                                const __m512i both = _mm512_inserti64x4(_mm512_castsi256_si512(parts[0][h][q]), parts[1][h][q], 1);
+                                _mm512_store_si512((void *)(d[q] + h * TILE + (r / 2) * 32), _mm512_permutexvar_epi16(pairs, both));
+                            }
+                    }
+                    _mm512_storeu_ps(gu + n0, gu0), _mm512_storeu_ps(gu + n0 + 16, gu1);
+                    _mm512_storeu_ps(gb + n0, _mm512_add_ps(_mm512_loadu_ps(gb + n0), gb0));
+                    _mm512_storeu_ps(gb + n0 + 16, _mm512_add_ps(_mm512_loadu_ps(gb + n0 + 16), gb1));
+                    for (int i0 = 0; i0 < np; i0 += 32) {  // grad_wt[i0.., n0..] += c^T d, 2 x 2 tiles
+                        float *acc = gw + (int64_t)i0 * hp + n0;
+                        _tile_loadd(0, acc, hp * 4);
+                        _tile_loadd(1, acc + 16, hp * 4);
+                        _tile_loadd(2, acc + 16 * hp, hp * 4);
+                        _tile_loadd(3, acc + 16 * hp + 16, hp * 4);
+                        for (int m = 0; m < IQN_TERMS; ++m) {
+                            const uint16_t *a = cols + IQN_C[m] * np * ROWS + i0 * ROWS;
+                            _tile_loadd(4, a, 64);
+                            _tile_loadd(5, a + 16 * ROWS, 64);
+                            _tile_loadd(6, d[IQN_D[m]], 64);
+                            _tile_loadd(7, d[IQN_D[m]] + TILE, 64);
+                            _tile_dpbf16ps(0, 4, 6);
+                            _tile_dpbf16ps(1, 4, 7);
+                            _tile_dpbf16ps(2, 5, 6);
+                            _tile_dpbf16ps(3, 5, 7);
+                        }
+                        _tile_stored(0, acc, hp * 4);
+                        _tile_stored(1, acc + 16, hp * 4);
+                        _tile_stored(2, acc + 16 * hp, hp * 4);
+                        _tile_stored(3, acc + 16 * hp + 16, hp * 4);
+                    }
+                }
+            }
+        }
+        _tile_release();
+        free(cols);
+    }
+    memcpy(grad_wt, partial, sizeof(float) * (size_t)np * hp);
+    memcpy(grad_bias, partial + (size_t)np * hp, sizeof(float) * hp);
+    for (int t = 1; t < threads; ++t) {
+        const float *from = partial + part * t;
+        for (size_t i = 0; i < (size_t)np * hp; ++i) grad_wt[i] += from[i];
+        for (int j = 0; j < hp; ++j) grad_bias[j] += from[(size_t)np * hp + j];
+    }
+    free(partial);
 }
