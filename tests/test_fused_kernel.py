@@ -354,3 +354,38 @@ def test_the_iqn_critic_runs_its_quantiles_on_the_kernel_with_torchs_values_and_
     first = IQNCritic(9, 2, [16, 16], embedding_layer="first")
     z, _ = first.quantiles(obs, act, taus=taus)
     assert "IQNHead" not in type(z.grad_fn.next_functions[0][0]).__name__
+
+
+@needs_kernel
+def test_the_iqn_targets_theta1_and_theta2_in_one_kernel_pass_are_the_two_torch_passes():
+    """``QuantileQTOptLoss.compute_target`` of an IQN critic evaluates theta1 and theta2 in one kernel pass at the
+    same fractions (``fused_iqn_heads``: their cosines computed once); the same targets, from the same random
+    draws, as torch's two passes with ``precision.fused`` off (the CEM's fp32 scorer in both, so a* is the same)."""
+    from tensordict import TensorDict
+
+    from qtopt_torchrl.modules import IQNCritic
+    from qtopt_torchrl.objectives import QuantileQTOptLoss
+
+    torch.manual_seed(5)
+    loss = QuantileQTOptLoss(IQNCritic(9, 2, [64, 48]), -torch.ones(2), torch.ones(2), cem=CEMConfig(16, 4, 2),
+                             precision="fp32", num_target_taus=24)
+    with torch.no_grad():  # theta2 apart from theta1, so that the lower-mean choice has two to choose from
+        for p in loss.lagged_value_network_params.values(include_nested=True, leaves_only=True):
+            p.add_(torch.randn_like(p) * 0.05)
+    batch = TensorDict({"next": {"observation": torch.randn(32, 9), "reward": torch.randn(32, 1),
+                                 "terminated": torch.rand(32, 1) < 0.2}}, [32])
+    targets, calls = {}, []
+    original = fused.fused_iqn_heads
+    import qtopt_torchrl.objectives.quantile as quantile
+
+    quantile.fused_iqn_heads = lambda taus, heads: calls.append(len(heads)) or original(taus, heads)
+    try:
+        for kernel in (True, False):
+            fused_scoring(kernel)
+            torch.manual_seed(11)
+            targets[kernel] = loss.compute_target(batch)
+    finally:
+        quantile.fused_iqn_heads = original
+        fused_scoring(True)
+    assert calls == [2]
+    assert torch.allclose(targets[True], targets[False], rtol=1e-5, atol=1e-5 * targets[False].abs().max().item())

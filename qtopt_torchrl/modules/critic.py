@@ -284,6 +284,16 @@ class IQNCritic(MLPCritic):
         x = hidden.unsqueeze(-2) * self.tau_embedding(taus)  # [*B, T, H]
         return self.head(self.torso[self.split:](x)).squeeze(-1)
 
+    def head_inputs(self, observation: torch.Tensor, action: torch.Tensor) -> tuple:
+        """What ``fused_iqn_heads`` takes of the critic's current parameters at ``(s, a)`` ``[B, obs], [B, A]``:
+        ``((w * h [B, H], embedding weight, embedding bias), head bias)``, or ``None`` where the kernel does
+        not serve this critic there (``quantiles_at``'s conditions)."""
+        hidden = self.hidden(observation, action)
+        # (the fractions are drawn after this: fp32 on hidden's device without gradient, what hidden stands for)
+        if self.embedding_layer != "last" or hidden.dim() != 2 or not fused_iqn_applies(hidden, hidden.detach(), self.cosine.weight):
+            return None
+        return (hidden * self.head.weight[0], self.cosine.weight, self.cosine.bias), self.head.bias
+
     def quantiles(self, observation, action, taus=None, num_taus: int = 32):
         """``(z [*B, T], taus)``; ``taus`` default to ``num_taus`` fresh draws of U[0, 1] per sample."""
         hidden = self.hidden(observation, action)

@@ -149,7 +149,7 @@ def _library() -> ctypes.CDLL | None:
     lib.qt_pack.restype = None
     lib.qt_pack.argtypes = [pointer, i32, i32, i32, i32, pointer]
     lib.qt_iqn_forward.restype = lib.qt_iqn_backward.restype = None
-    lib.qt_iqn_forward.argtypes = [pointer, i64, i32, i32, i32, i32, i32] + [pointer] * 5
+    lib.qt_iqn_forward.argtypes = [pointer, i64, i32, i32, i32, i32, i32, i32] + [pointer] * 5
     lib.qt_iqn_backward.argtypes = [pointer, i64, i32, i32, i32, i32, i32] + [pointer] * 6
     lib.qt_quantile_huber.restype = None
     lib.qt_quantile_huber.argtypes = [pointer, pointer, pointer, i32, i64, i32, i32, f32, pointer, pointer]
@@ -386,6 +386,27 @@ def _iqn_packed(lib, weight: torch.Tensor, np_: int, hp: int) -> torch.Tensor:
     return _packed(lib, torch.cat([p.float() for p in _split3(w)], 1))
 
 
+def _iqn_forward(taus: torch.Tensor, heads, save: bool):
+    """The kernel's forward of ``heads`` ``[(features [B, H], weight [H, n], bias [H])]`` at the same fractions
+    ``taus [B, T]`` (the cosines computed once for all): ``([z [B, T] per head], head 0's relu(pre) or None,
+    the padded sizes)``."""
+    lib = _library()
+    batch, t_rows = taus.shape
+    h, n = heads[0][1].shape
+    np_, hp, t_pad = _pad(n), _pad(h), _pad(t_rows)
+    taus = taus.detach().float().contiguous()
+    # (held in lists until the call returns: the kernel reads them)
+    packed = [_iqn_packed(lib, weight, np_, hp) for _, weight, _ in heads]
+    biases = [_padded(bias) for _, _, bias in heads]
+    features = [F.pad(u.detach().float(), (0, hp - h)).contiguous() for u, _, _ in heads]
+    zs = [torch.empty(batch, t_rows) for _ in heads]
+    phi = torch.empty(batch, t_pad, hp) if save else None
+    array = lambda ts, kind=ctypes.c_void_p: (kind * len(ts))(*(t.data_ptr() for t in ts))  # noqa: E731
+    lib.qt_iqn_forward(taus.data_ptr(), batch, t_rows, t_pad, n, np_, hp, len(heads), array(packed), array(biases),
+                       array(features), array(zs), _pointer(phi))
+    return zs, phi, (taus, features[0], (batch, t_rows, t_pad, n, np_, h, hp))
+
+
 class _IQNHead(torch.autograd.Function):
     """``z [B, T] = sum_j u[b, j] relu(cos(pi i taus[b, t]) . weight[j] + bias[j])`` on the kernel (see
     ``fused_iqn_head``). With a backward to come the forward keeps ``relu(pre)`` ``[B, T, H]`` (one write, where
@@ -393,19 +414,10 @@ class _IQNHead(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, u, taus, weight, bias):
-        lib = _library()
-        batch, t_rows = taus.shape
-        h, n = weight.shape
-        np_, hp, t_pad = _pad(n), _pad(h), _pad(t_rows)
-        taus = taus.detach().float().contiguous()
-        u_p = F.pad(u.detach().float(), (0, hp - h)).contiguous()
-        z = torch.empty(batch, t_rows)
-        phi = torch.empty(batch, t_pad, hp) if any(ctx.needs_input_grad) else None
-        packed, bias_p = _iqn_packed(lib, weight, np_, hp), _padded(bias)  # (held: the kernel reads them)
-        lib.qt_iqn_forward(taus.data_ptr(), batch, t_rows, t_pad, n, np_, hp, packed.data_ptr(), bias_p.data_ptr(),
-                           u_p.data_ptr(), z.data_ptr(), _pointer(phi))
-        if phi is not None:
-            ctx.kernel = (taus, u_p, phi, (batch, t_rows, t_pad, n, np_, h, hp))
+        save = any(ctx.needs_input_grad)
+        (z,), phi, (taus, u_p, sizes) = _iqn_forward(taus, [(u, weight, bias)], save)
+        if save:
+            ctx.kernel = (taus, u_p, phi, sizes)
         return z
 
     @staticmethod
@@ -427,3 +439,10 @@ def fused_iqn_head(features: torch.Tensor, taus: torch.Tensor, weight: torch.Ten
     The cosines are computed in the kernel (the argument rounded as torch's ``cos(pi * tau * i)`` rounds it);
     fp32 accuracy: the tile products run on three-part bf16 splits (``fused_mlp.c``)."""
     return _IQNHead.apply(features, taus, weight, bias)
+
+
+@torch.no_grad()
+def fused_iqn_heads(taus: torch.Tensor, heads) -> list[torch.Tensor]:
+    """``fused_iqn_head`` of several heads ``[(features, weight, bias)]`` at the same fractions ``taus [B, T]``
+    (no gradient), the cosines computed once for all: the Bellman target's theta1 and theta2."""
+    return _iqn_forward(taus, heads, save=False)[0]

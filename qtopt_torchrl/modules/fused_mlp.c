@@ -592,10 +592,13 @@ static inline void iqn_epilogue(const float *c, const float *u, int n0, float *a
     }
 }
 
-// z [B, t_rows]; save (or NULL): relu(pre) [B, t_pad, hp] fp32, what qt_iqn_backward reads. As `layer`, the
-// epilogue of column pair n0 is spread over pair n0 + 32's tile products.
-void qt_iqn_forward(const float *taus, int64_t batch, int t_rows, int t_pad, int n, int np, int hp,
-                    const uint16_t *packed, const float *bias, const float *u, float *z, float *save) {
+// z[h] [B, t_rows] of heads h < heads (each its packed[h], bias[h], u[h]) at the same fractions: a block's
+// cosines are computed once for all (the Bellman target's theta1 and theta2); save (or NULL, and then any number
+// of heads): head 0's relu(pre) [B, t_pad, hp] fp32, what qt_iqn_backward reads. As `layer`, the epilogue of
+// column pair n0 is spread over pair n0 + 32's tile products.
+void qt_iqn_forward(const float *taus, int64_t batch, int t_rows, int t_pad, int n, int np, int hp, int heads,
+                    const uint16_t *const *packed_h, const float *const *bias_h, const float *const *u_h,
+                    float *const *z_h, float *save) {
     const int64_t k_tiles = 3 * np / 32, steps = IQN_TERMS * np / 32;  // (the packed weight's K tiles; K steps)
     const int per_step = (int)((ROWS + steps - 1) / steps);
 #pragma omp parallel
@@ -604,11 +607,13 @@ void qt_iqn_forward(const float *taus, int64_t batch, int t_rows, int t_pad, int
         __attribute__((aligned(64))) float c[2 * ROWS * 32], acc[ROWS * 16];
         configure_tiles();
 #pragma omp for schedule(static)
-        for (int64_t b = 0; b < batch; ++b) {
-            const float *ub = u + b * hp;
+        for (int64_t b = 0; b < batch; ++b)
             for (int blk = 0; blk < t_pad; blk += ROWS) {
-                float *saved = save ? save + (b * t_pad + blk) * hp : NULL;
-                iqn_cosine_rows(taus + b * t_rows, blk, t_rows, n, np, parts);
+              iqn_cosine_rows(taus + b * t_rows, blk, t_rows, n, np, parts);
+              for (int head = 0; head < heads; ++head) {
+                const uint16_t *packed = packed_h[head];
+                const float *bias = bias_h[head], *ub = u_h[head] + b * hp;
+                float *z = z_h[head], *saved = save && head == 0 ? save + (b * t_pad + blk) * hp : NULL;
                 memset(acc, 0, sizeof acc);
                 for (int n0 = 0; n0 < hp; n0 += 32) {
                     float *now = c + (n0 / 32 & 1) * ROWS * 32, *before = c + ((n0 / 32 + 1) & 1) * ROWS * 32;
@@ -644,8 +649,8 @@ void qt_iqn_forward(const float *taus, int64_t batch, int t_rows, int t_pad, int
                 iqn_epilogue(c + ((hp / 32 - 1) & 1) * ROWS * 32, ub, hp - 32, acc, saved, hp, 0, ROWS);
                 const int valid = t_rows - blk < ROWS ? t_rows - blk : ROWS;
                 for (int r = 0; r < valid; ++r) z[b * t_rows + blk + r] = _mm512_reduce_add_ps(_mm512_load_ps(acc + r * 16));
+              }
             }
-        }
         _tile_release();
         free(parts);
     }

@@ -15,6 +15,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from qtopt_torchrl.modules.cem import cem_maximize, critic_scorer, scoring_dtype
 from qtopt_torchrl.modules.critic import network_of
+from qtopt_torchrl.modules.fused import fused_iqn_heads
 from qtopt_torchrl.objectives.functional import quantile_huber_loss, quantile_pal_loss
 from qtopt_torchrl.objectives.qtopt import QTOptLoss
 
@@ -49,9 +50,18 @@ class QuantileQTOptLoss(QTOptLoss):
             with self.params_in(self.target_value_network_params):
                 scorer = critic_scorer(network, next_obs, scoring_dtype(self.precision, next_obs.device))
                 a_star, _ = cem_maximize(scorer, self.action_low, self.action_high, next_obs.shape[0], self.cem)
-                z1, taus = network.quantiles(next_obs, a_star, num_taus=self.num_target_taus)
-            with self.params_in(self.lagged_value_network_params):
-                z2, _ = network.quantiles(next_obs, a_star, taus=taus)
+                fused = network.head_inputs(next_obs, a_star) if hasattr(network, "head_inputs") else None
+                if fused is None:
+                    z1, taus = network.quantiles(next_obs, a_star, num_taus=self.num_target_taus)
+            if fused is None:
+                with self.params_in(self.lagged_value_network_params):
+                    z2, _ = network.quantiles(next_obs, a_star, taus=taus)
+            else:  # the IQN kernel: theta1's and theta2's heads in one pass, the fractions' cosines computed once
+                with self.params_in(self.lagged_value_network_params):
+                    lagged = network.head_inputs(next_obs, a_star)
+                taus = torch.rand(next_obs.shape[0], self.num_target_taus, device=next_obs.device)  # (as quantiles draws them)
+                z1, z2 = fused_iqn_heads(taus, [fused[0], lagged[0]])
+                z1, z2 = z1 + fused[1], z2 + lagged[1]
         lower = (z1.mean(-1) <= z2.mean(-1)).unsqueeze(-1)
         return reward + self.gamma * (1.0 - terminated) * torch.where(lower, z1, z2)
 
