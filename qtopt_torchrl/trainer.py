@@ -259,7 +259,8 @@ class Trainer:
         try:
             if self.frames >= self.next_eval:
                 self._evaluate(start)
-            for rollout in rollouts:
+            # (a run resumed from its final checkpoint, killed in the final evaluation, collects nothing more)
+            for rollout in rollouts if self.frames < cfg.total_frames else ():
                 # 1. Collect: one batched env step (or a remote rollout) into the online data buffer.
                 frames, ended = self._ingest(rollout, offline_frames)
                 progress.update(frames)
@@ -285,7 +286,7 @@ class Trainer:
                     self.next_checkpoint += cfg.checkpoint.interval_frames
                 if self.frames >= cfg.total_frames:
                     break
-            if self.last_eval is None or self._last_eval_frames != self.frames:
+            if self._last_eval_frames != self.frames:
                 self._evaluate(start)
             self._checkpoint(start)
             if cfg.data.save_dataset:

@@ -1,5 +1,6 @@
 """The real entry point with tiny budgets: outputs, checkpoint, resume, reproducibility, bad input."""
 import csv
+import json
 import os
 import subprocess
 import sys
@@ -46,6 +47,15 @@ def test_smoke_run_writes_outputs_and_resumes(tmp_path):
     assert (run_dir / "config.yaml").is_file() and any((run_dir / "tensorboard").rglob("events.*"))
     state = torch.load(run_dir / "checkpoint" / "state.pt", weights_only=False)
     assert state["counters"]["frames"] == 600 and state["counters"]["updates"] == 24
+
+    # Killed in the final evaluation (after the last checkpoint): resuming collects nothing more, evaluates.
+    before = _rows(run_dir)
+    (run_dir / "final_eval.json").unlink()
+    proc = _run(run_dir, "total_frames=600", "resume=true")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert _rows(run_dir) == before  # (its last evaluation, at 600, is not repeated)
+    final = json.loads((run_dir / "final_eval.json").read_text())
+    assert (final["frames"], final["updates"]) == (600, 24)
 
     proc = _run(run_dir, "total_frames=900", "resume=true")
     assert proc.returncode == 0, proc.stderr[-2000:]
