@@ -7,8 +7,8 @@
     every eval.interval_frames: evaluate; every checkpoint.interval_frames: checkpoint
 
 The x-axis is environment frames. A training rollout is one episode of one env (a time limit ends
-one too), or ``data.rollout_frames`` frames of it where that is set: the paper's "one rollout per 32
-training steps", whatever ``collector.num_envs`` is and however long episodes are. The envs are
+one too): the paper's "one rollout per 32 training steps", whatever ``collector.num_envs`` is and
+however long episodes are; with ``data.rollout_frames`` set, it is every that many steps of an env. The envs are
 stepped one batched step at a time, so evaluations and the end of the budget fall within
 ``num_envs`` frames of where they are due. Everything is built from small ``make_*`` builders so
 that a variant is a config, never a copied loop.
@@ -83,17 +83,16 @@ def collector_envs(cfg: DictConfig) -> int:
     return int(OmegaConf.select(cfg, "collector.num_envs", default=1))
 
 
-def rollouts_ended(step: TensorDictBase, rollout_frames: int | None) -> int:
-    """Training rollouts that end in ``step`` (a batched env step, ``[num_envs, T]`` or ``[T]``).
+def rollouts_ended(step: TensorDictBase, rollout_frames: int | None = None, steps: int = 0) -> int:
+    """Training rollouts that end in ``step`` (one batched env step, ``[num_envs]``, or one env's ``[]``).
 
-    A rollout ends with its episode (terminated or truncated: a time limit ends one, as in the paper)
-    or, with ``rollout_frames``, every ``rollout_frames`` steps of an episode.
+    A rollout is an episode (terminated or truncated: a time limit ends one, as in the paper); with
+    ``rollout_frames``, it is instead every ``rollout_frames`` steps of each env across episode ends
+    (fixed-size rollouts), ``steps`` being the batched steps taken so far, this one included.
     """
-    ended = step["next", "done"].reshape(-1)
     if rollout_frames:
-        count = step["next", "step_count"].reshape(-1)
-        ended = ended | (count % rollout_frames == 0)
-    return int(ended.sum())
+        return step.numel() if steps % rollout_frames == 0 else 0
+    return int(step["next", "done"].sum())
 
 
 def make_per_config(replay_cfg) -> PERConfig | None:
@@ -350,7 +349,8 @@ class Trainer:
         if rollout is None:  # offline: a round of updates counts one rollout of offline_frames
             frames, ended = offline_frames, 1
         else:
-            frames, ended = rollout.numel(), rollouts_ended(rollout, self.cfg.data.rollout_frames)
+            frames = rollout.numel()
+            ended = rollouts_ended(rollout, self.cfg.data.rollout_frames, (self.frames + frames) // frames)
             self.data.extend(select_transitions(rollout).to(self.device))
         self.frames += frames
         self.train_episodes += ended

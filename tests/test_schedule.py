@@ -26,11 +26,10 @@ def _rows(run_dir):
 
 def test_rollouts_end_with_episodes_or_every_rollout_frames():
     done = torch.tensor([[True], [False], [False], [True]])
-    step_count = torch.tensor([[17], [40], [20], [60]])
-    step = TensorDict({"next": {"done": done, "step_count": step_count}}, [4, 1])
-    assert rollouts_ended(step, None) == 2
-    # every 20 steps of an episode ends a rollout too; an episode ending on such a step counts once
-    assert rollouts_ended(step, 20) == 4
+    step = TensorDict({"next": {"done": done}}, [4])
+    assert rollouts_ended(step, None) == 2  # the two episodes that ended
+    # fixed-size rollouts: every 20 steps of each env, whatever its episodes do
+    assert rollouts_ended(step, 20, steps=40) == 4 and rollouts_ended(step, 20, steps=41) == 0
 
 
 def test_early_terminating_env_gets_updates_per_episode_and_evaluations_on_time(tmp_path):
