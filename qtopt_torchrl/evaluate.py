@@ -62,49 +62,25 @@ def check_env(cfg, env_id: str | None) -> None:
 
 
 def record_video(trainer, path: Path, episodes: int, seed: int, explore: bool, size=(320, 240)) -> int:
-    """Play ``episodes`` episodes in a rendering copy of the env and write them to ``path`` (MP4).
+    """Play ``episodes`` episodes with the trainer's policy and write them to ``path`` (MP4), the camera
+    framed on the robot (``qtopt_torchrl.video``).
 
     Returns the number of frames written.
     """
-    import gymnasium as gym
-
-    try:
-        import imageio.v2 as imageio
-        import imageio_ffmpeg  # noqa: F401  (the MP4 writer imageio uses)
-    except ImportError:
-        raise ConfigError("--video needs imageio and imageio-ffmpeg: pip install -e '.[video]'") from None
     from tensordict import TensorDict
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-    from qtopt_torchrl.envs import check_env_id, quiet_stdout
+    from qtopt_torchrl.video import record_episodes
 
-    check_env_id(trainer.cfg.env.id)
-    with quiet_stdout():
-        env = gym.make(trainer.cfg.env.id, render_mode="rgb_array", max_episode_steps=trainer.episode_cap)
-    base = env.unwrapped
-    if hasattr(base, "_render_width"):  # PyBullet envs: camera image size
-        base._render_width, base._render_height = size
     policy = trainer.policy if explore else trainer.actor
     mode = ExplorationType.RANDOM if explore else ExplorationType.DETERMINISTIC
-    path.parent.mkdir(parents=True, exist_ok=True)
-    frames = 0
-    fps = env.metadata.get("render_fps", 30)
-    with imageio.get_writer(path, fps=fps, codec="libx264", macro_block_size=1) as writer:
-        for episode in range(episodes):
-            obs, _ = env.reset(seed=seed + episode)
-            done = False
-            while not done:
-                writer.append_data(env.render())
-                frames += 1
-                observation = torch.as_tensor(obs, dtype=torch.float32, device=trainer.device).unsqueeze(0)
-                with set_exploration_type(mode), torch.no_grad():
-                    td = policy(TensorDict({"observation": observation}, [1]))
-                obs, _, terminated, truncated, _ = env.step(td["action"][0].cpu().numpy())
-                done = terminated or truncated
-            writer.append_data(env.render())
-            frames += 1
-    env.close()
-    return frames
+
+    def act(obs):
+        observation = torch.as_tensor(obs, dtype=torch.float32, device=trainer.device).unsqueeze(0)
+        with set_exploration_type(mode), torch.no_grad():
+            return policy(TensorDict({"observation": observation}, [1]))["action"][0].cpu().numpy()
+
+    return record_episodes(trainer.cfg.env.id, act, path, episodes, seed, size, trainer.episode_cap)
 
 
 def main(argv=None) -> None:
