@@ -18,11 +18,12 @@ from test_end_to_end import ROOT
 FRAMES = np.arange(0, 2048 * 20, 2048)
 
 
-def _fake_run(path: Path, variant: str, seed: int, returns, scale=1.0):
+def _fake_run(path: Path, variant: str, seed: int, returns, scale=1.0, frames=FRAMES, env=("ReacherBulletEnv-v0", "reacher"),
+              experiment="figX", budget=None, **extra):
     path.mkdir(parents=True)
-    config = {"experiment_name": "figX", "variant_name": variant, "seed": seed, "frames_scale": scale,
-              "total_frames": int(FRAMES[-1]), "env": {"id": "ReacherBulletEnv-v0", "name": "reacher"},
-              "loss": {"name": "pal" if variant == "pal" else "huber"}}
+    config = {"experiment_name": experiment, "variant_name": variant, "seed": seed, "frames_scale": scale,
+              "total_frames": int(FRAMES[-1] if budget is None else budget), "env": {"id": env[0], "name": env[1]},
+              "loss": {"name": "pal" if variant == "pal" else "huber"}, **extra}
     (path / "config.yaml").write_text(yaml.safe_dump(config))
     (path / ".hydra").mkdir()
     (path / ".hydra" / "config.yaml").write_text(yaml.safe_dump(config))
@@ -30,8 +31,8 @@ def _fake_run(path: Path, variant: str, seed: int, returns, scale=1.0):
         writer = csv.writer(f)
         writer.writerow(["frames", "updates", "wall_time_s", "return_mean", "return_std", "reward_per_step",
                          "episode_length", "train_return"])
-        for frame, value in zip(FRAMES, returns):
-            writer.writerow([frame, frame // 5, frame / 100, value, 0, 0, 150, 0])
+        for frame, value in zip(frames, returns):
+            writer.writerow([frame, frame // 5, frame / 100, value, 0, value / 150, 150, 0])
 
 
 @pytest.fixture
@@ -98,10 +99,10 @@ def test_partial_and_empty_sweeps(tmp_path, sweep):
     proc = subprocess.run([sys.executable, "-m", "qtopt_torchrl.analysis", "plot", str(root), "--out", str(tmp_path / "o")],
                           capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert proc.returncode == 0 and "unfinished run" in proc.stderr and "failed run" in proc.stderr
-    assert (tmp_path / "o" / "figX.png").is_file()
+    assert (tmp_path / "o" / "figX_reacher_38.912k.png").is_file()  # the figure, its env and its budget
     empty = tmp_path / "empty"
     empty.mkdir()
-    with pytest.raises(ConfigError, match="no finished run"):
+    with pytest.raises(ConfigError, match="no run"):
         scan(empty)
 
 
@@ -145,3 +146,135 @@ def test_tiny_multirun_through_the_joblib_launcher(tmp_path):
     assert len(found.runs) == 2 and len(found.failed) == 2
     assert all("does not exist" in error for _, error in found.failed)
     assert set(group_runs(found.runs)["fig5_pal"]) == {"pal", "vanilla"}
+
+
+def _drawn(monkeypatch):
+    """Capture the matplotlib figures plot_figure saves, to read their titles, labels and legends."""
+    from matplotlib.figure import Figure
+
+    figures = []
+    original = Figure.savefig
+
+    def savefig(self, *args, **kwargs):
+        figures.append(self)
+        return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(Figure, "savefig", savefig)
+    return figures
+
+
+def test_seeds_are_aggregated_by_frame_not_by_evaluation_index(tmp_path):
+    """Seed 2 evaluated 8 frames later each time and skipped one evaluation: the mean is still taken at
+    the same frames (linear curves: the interpolated values are exact)."""
+    late = np.delete(FRAMES + 8, 5)
+    _fake_run(tmp_path / "a", "vanilla", 1, FRAMES / 1000.0)
+    _fake_run(tmp_path / "b", "vanilla", 2, late / 1000.0 + 10, frames=late)
+    (runs,) = group_runs(scan(tmp_path).runs)["figX"].values()
+    frames, mean, low, high = aggregate(runs)
+    assert np.array_equal(frames, FRAMES[1:])  # the frames both runs span, at the fuller run's evaluations
+    assert np.allclose(mean, frames / 1000.0 + 5) and np.allclose(high - low, 10)
+
+
+def test_reward_per_step_metric_names_its_axis(tmp_path, sweep, monkeypatch):
+    root, curves = sweep
+    grouped = group_runs(scan(root).runs)["figX"]
+    figures = _drawn(monkeypatch)
+    plot_figure(grouped, tmp_path / "r.png", "figX", metric="reward_per_step")
+    plot_figure(grouped, tmp_path / "ret.png", "figX")
+    assert figures[0].axes[0].get_ylabel() == "reward per step (evaluation)"
+    assert figures[1].axes[0].get_ylabel() == "evaluation return"
+    _, mean, _, _ = aggregate(grouped["pal"], "reward_per_step")
+    assert np.allclose(mean, np.stack([curves[("pal", s)] for s in (1, 2, 3)]).mean(0) / 150)
+    assert "final reward per step" in table(grouped, None, metric="reward_per_step")
+    proc = subprocess.run([sys.executable, "-m", "qtopt_torchrl.analysis", "plot", str(root), "--metric",
+                           "reward_per_step", "--out", str(tmp_path / "o")], capture_output=True, text=True, cwd=ROOT,
+                          timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert (tmp_path / "o" / "figX_reacher_38.912k_reward_per_step.png").is_file()
+
+
+def test_one_file_per_env_and_budget_titled_and_captioned(tmp_path, monkeypatch):
+    """fig5_pal on two envs at two scales: four figures, four files; the title is the paper's figure,
+    the caption says what is averaged and how it is smoothed; the legend names only the variant."""
+    for env in (("ReacherBulletEnv-v0", "reacher"), ("HopperBulletEnv-v0", "hopper")):
+        for scale, budget in ((0.1, 30_000), (0.2, 60_000)):
+            for variant in ("pal", "vanilla"):
+                for seed in (1, 2):
+                    _fake_run(tmp_path / "runs" / f"{env[1]}-{scale}-{variant}-{seed}", variant, seed,
+                              np.zeros(len(FRAMES)) + seed, scale=scale, env=env, experiment="fig5_pal", budget=budget,
+                              frames=np.linspace(0, budget, len(FRAMES)).astype(int))
+    grouped = group_runs(scan(tmp_path / "runs").runs)
+    assert sorted(grouped) == ["fig5_pal [hopper, 30k]", "fig5_pal [hopper, 60k]", "fig5_pal [reacher, 30k]",
+                               "fig5_pal [reacher, 60k]"]
+    assert all(set(curves) == {"pal", "vanilla"} for curves in grouped.values())  # loss.name follows the variant
+    with pytest.raises(ConfigError, match="one plot per env"):
+        plot_figure({k: v for c in grouped.values() for k, v in c.items()} | {"other": grouped["fig5_pal [hopper, 30k]"]["pal"]},
+                    tmp_path / "x.png", "fig5_pal")
+    figures = _drawn(monkeypatch)
+    proc_out = tmp_path / "out"
+    from qtopt_torchrl.analysis.__main__ import main
+
+    main(["plot", str(tmp_path / "runs"), "--out", str(proc_out)])
+    assert sorted(p.name for p in proc_out.iterdir()) == [
+        "fig5_pal_hopper_s0.1_30k.png", "fig5_pal_hopper_s0.2_60k.png",
+        "fig5_pal_reacher_s0.1_30k.png", "fig5_pal_reacher_s0.2_60k.png",
+    ]
+    fig = figures[0]
+    ax = fig.axes[0]
+    assert ax.get_title().startswith("Fig. 5: PAL, PER and vanilla QT-Opt\nHopperBulletEnv-v0, frames_scale=0.1: 30k")
+    captions = " ".join(t.get_text() for t in fig.texts)
+    assert "Mean over 2 seeds, min-max band, Savitzky-Golay (15, 4)" in captions and "Reduced budget" in captions
+    legend = ax.get_legend()
+    assert [t.get_text() for t in legend.get_texts()] == ["pal (2 seeds)", "vanilla (2 seeds)"]
+    # each band is in the legend, in its curve's colour at a lower alpha
+    from matplotlib.collections import PolyCollection
+
+    bands = [c for c in ax.collections if isinstance(c, PolyCollection)]
+    lines = [line for line in ax.get_lines() if line.get_alpha() is None]
+    assert len(bands) == 2 and all(b.get_alpha() < 0.5 for b in bands)
+    assert [tuple(b.get_facecolor()[0][:3]) for b in bands] == [matplotlib_rgb(line.get_color()) for line in lines]
+    # the legend shows each band: a patch of the band's colour and alpha under the curve's line
+    patches = legend.legend_handles
+    assert [tuple(p.get_facecolor()[:3]) for p in patches] == [matplotlib_rgb(line.get_color()) for line in lines]
+    assert all(p.get_alpha() == b.get_alpha() for p, b in zip(patches, bands))
+
+
+def matplotlib_rgb(colour):
+    from matplotlib.colors import to_rgb
+
+    return tuple(to_rgb(colour))
+
+
+def test_legend_names_only_what_differs(tmp_path):
+    """Curves that differ in target.tau alone are labelled by it, short; the shared variant is left out."""
+    for tau in (0.005, 0.01):
+        for seed in (1, 2):
+            _fake_run(tmp_path / f"{tau}-{seed}", "vanilla", seed, np.zeros(len(FRAMES)), target={"tau": tau, "lag": 100})
+    assert set(group_runs(scan(tmp_path).runs)["figX"]) == {"tau=0.005", "tau=0.01"}
+
+
+def test_table_carries_the_reduced_budget_caveat(tmp_path):
+    _fake_run(tmp_path / "a", "vanilla", 1, np.zeros(len(FRAMES)), scale=0.1)
+    md = table(group_runs(scan(tmp_path).runs)["figX"], None)
+    assert "Reduced budget (frames_scale=0.1" in md and "not the paper's" in md
+    _fake_run(tmp_path / "full" / "b", "vanilla", 1, np.zeros(len(FRAMES)))
+    assert "Reduced budget" not in table(group_runs(scan(tmp_path / "full").runs)["figX"], None)
+
+
+def test_unfinished_runs_stand_apart_and_a_seed_counts_once(tmp_path, sweep):
+    root, _ = sweep
+    # a run still going: evaluated to half its budget, no final_eval.json
+    _fake_run(root / "10", "pal", 4, np.zeros(10), frames=FRAMES[:10])
+    # the same seed as run 3 (pal, seed 1) again, finished: a rerun, not a fourth seed
+    _fake_run(root / "11", "pal", 1, np.full(len(FRAMES), 100.0))
+    found = scan(root)
+    assert [r.path for r in found.unfinished] == [root / "10"] and root / "10" not in {r.path for r in found.runs}
+    duplicates = []
+    grouped = group_runs(found.runs + found.unfinished, duplicates)["figX"]
+    assert {k: len(v) for k, v in grouped.items()} == {"vanilla": 3, "pal": 3, "pal (unfinished)": 1}
+    assert [(kept.path.name, dropped.path.name) for kept, dropped in duplicates] == [("11", "3")]
+    proc = subprocess.run([sys.executable, "-m", "qtopt_torchrl.analysis", "table", str(root)], capture_output=True,
+                          text=True, cwd=ROOT, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert "unfinished run (evaluated to 18432 of 38912 frames" in proc.stderr and "duplicate seed 1" in proc.stderr
+    assert "| pal | 3 |" in proc.stdout and "unfinished" not in proc.stdout

@@ -1,11 +1,13 @@
 """Figures and tables of a sweep (or of any directory of runs).
 
-    python -m qtopt_torchrl.analysis plot SWEEP_DIR [--out DIR]     one PNG per figure (experiment)
-    python -m qtopt_torchrl.analysis table SWEEP_DIR [--threshold R] the jobs done / partial / missing, then a
-                                                                    markdown table per figure
+    python -m qtopt_torchrl.analysis plot DIR [--out DIR] [--metric return|reward_per_step]
+        one PNG per figure and env: <experiment>_<env>[_s<scale>]_<budget>.png
+    python -m qtopt_torchrl.analysis table DIR [--threshold R] [--metric ...]
+        the sweep's jobs done / partial / missing, then a markdown table per figure and env
 
-Runs are grouped by their resolved configs (``experiment_name``, then every varying value but the
-seed); failed or unfinished jobs are listed, and what is there is still plotted.
+Runs are grouped by their resolved configs (``experiment_name``, env and budget into figures, then
+every varying value but the seed into curves); seeds are averaged by frame. Failed, unfinished and
+duplicate-seed runs are listed on stderr and never averaged in; what is there is still plotted.
 """
 from __future__ import annotations
 
@@ -13,43 +15,70 @@ import argparse
 import sys
 from pathlib import Path
 
-from qtopt_torchrl.analysis.curves import default_threshold, group_runs, plot_figure, scan, table
+from qtopt_torchrl.analysis.curves import (
+    METRICS,
+    default_threshold,
+    figure_filename,
+    group_runs,
+    plot_figure,
+    scan,
+    table,
+)
 from qtopt_torchrl.cli import main_guard
+from qtopt_torchrl.errors import ConfigError
 from qtopt_torchrl.sweeps import format_status, sweep_status
 
 
-def _report(found) -> None:
+def _report(found, include_unfinished: bool) -> None:
     for path, error in found.failed:
         print(f"failed run (not plotted): {path}: {error}", file=sys.stderr)
     for path in found.missing:
         print(f"unfinished run (no eval.csv, not plotted): {path}", file=sys.stderr)
+    for run in found.unfinished:
+        what = "plotted as its own dashed curve" if include_unfinished else "not plotted; --unfinished draws it apart"
+        print(f"unfinished run (evaluated to {run.frames[-1]} of {run.budget} frames, no final_eval.json; {what}): "
+              f"{run.path}", file=sys.stderr)
 
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(prog="python -m qtopt_torchrl.analysis", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
-    plot = sub.add_parser("plot", help="one PNG per figure of the runs under DIR")
+    plot = sub.add_parser("plot", help="one PNG per figure and env of the runs under DIR")
     plot.add_argument("dir", type=Path, help="a sweep directory, a run directory, or any directory of runs")
     plot.add_argument("--out", type=Path, default=None, help="directory for the PNGs (default: DIR)")
     plot.add_argument("--title", default=None, help="title (and file name) for runs without an experiment_name")
-    tab = sub.add_parser("table", help="a markdown table per figure of the runs under DIR")
+    tab = sub.add_parser("table", help="a markdown table per figure and env of the runs under DIR")
     tab.add_argument("dir", type=Path)
     tab.add_argument("--threshold", type=float, default=None, help="return for 'frames to threshold' (default: the env's solved threshold)")
+    for p in (plot, tab):
+        p.add_argument("--metric", choices=tuple(METRICS), default="return",
+                       help="the evaluation's episode return (default) or its reward per step (the paper's y-axis)")
+        p.add_argument("--unfinished", action="store_true",
+                       help="also show unfinished runs, as curves of their own (never averaged with finished ones)")
     args = parser.parse_args(argv)
     with main_guard():
         if args.command == "table":  # which of the sweep's jobs are done, partial or missing
             print(format_status(sweep_status(args.dir), args.dir) + "\n")
         found = scan(args.dir)
-        _report(found)
-        for figure, curves in sorted(group_runs(found.runs).items()):
+        _report(found, args.unfinished)
+        runs = found.runs + (found.unfinished if args.unfinished else [])
+        if not runs:
+            raise ConfigError(f"no finished run under {args.dir} ({len(found.unfinished)} unfinished: pass --unfinished)")
+        duplicates = []
+        grouped = group_runs(runs, duplicates)
+        for kept, dropped in duplicates:
+            print(f"duplicate seed {kept.config.get('seed')} in one curve (counted once, from {kept.path}): "
+                  f"{dropped.path}", file=sys.stderr)
+        for figure, curves in sorted(grouped.items()):
+            members = [r for rs in curves.values() for r in rs]
             if args.command == "plot":
                 name = args.title if figure == "runs" and args.title else figure
-                out = plot_figure(curves, (args.out or args.dir) / f"{name}.png", name)
-                print(f"wrote {out} ({sum(len(r) for r in curves.values())} runs, {len(curves)} curves)")
+                out = plot_figure(curves, (args.out or args.dir) / figure_filename(name, members, args.metric), name,
+                                  args.metric, root=str(args.dir))
+                print(f"wrote {out} ({len(members)} runs, {len(curves)} curves)")
             else:
-                runs = [r for rs in curves.values() for r in rs]
-                threshold = args.threshold if args.threshold is not None else default_threshold(runs)
-                print(f"### {figure}\n\n{table(curves, threshold)}\n")
+                threshold = args.threshold if args.threshold is not None else default_threshold(members)
+                print(f"### {figure}\n\n{table(curves, threshold, args.metric)}\n")
 
 
 if __name__ == "__main__":
