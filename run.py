@@ -33,6 +33,21 @@ def main(cfg: DictConfig) -> float | None:
     return None if result is None else result.return_mean
 
 
+def _cfg_without_multirun(argv: list[str]) -> list[str]:
+    """``run.py -m ... --cfg job`` (Hydra refuses -m with --cfg): show the config without the sweep."""
+    inspect = any(a in ("--cfg", "-c", "--info", "-i") or a.startswith(("--cfg=", "--info=")) for a in argv)
+    if inspect and any(a in ("-m", "--multirun") for a in argv):
+        print("(--cfg and --info show one job's config: the sweep's parameters are under hydra.sweeper.params)",
+              file=sys.stderr)
+        return [a for a in argv if a not in ("-m", "--multirun")]
+    return argv
+
+
 if __name__ == "__main__":
+    sys.argv = _cfg_without_multirun(sys.argv)
     silence_c_stdout()  # pybullet's C-level prints would interleave with the progress bar
     main()
+    from qtopt_torchrl import sweeps
+
+    if sweeps.SWEEP_FAILED:  # the sweep went on past its failed jobs; its exit status still says they failed
+        sys.exit(1)

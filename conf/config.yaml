@@ -15,7 +15,7 @@ defaults:
 
 experiment_name: null       # the paper figure a run belongs to (set by conf/experiment/*.yaml)
 variant_name: vanilla       # the curve a run draws in its figure (set by conf/variant/*.yaml)
-frames_scale: 1.0           # experiments train for frames_scale x the paper's budget (outputs say so when < 1)
+frames_scale: 1.0           # experiments (-m experiment=...) train for frames_scale x the paper's budget, plots say so when < 1; one run: set total_frames
 seed: 133156                # seeds Python, NumPy, torch and the envs (paper: 133156, 254306, 369070)
 total_frames: 300000        # environment frames to train for, the x-axis everywhere (paper: 300k Reacher, 1M others)
 batch_size: 256             # Bellman-update batch = gradient batch (paper: both equal the training-buffer size)
@@ -66,11 +66,25 @@ logging:
   progress: true            # progress bar (frames, eval return, updates/s, ETA) on stderr
 
 hydra:
+  help:                     # `python run.py --help`: the groups, then this file with its comments
+    app_name: run.py
+    template: |-
+      python run.py [group=option ...] [key=value ...]   one training run (outputs/<env>-<agent>[-<choices>]/seed<seed>-<time>)
+      python run.py -m experiment=<figure> [frames_scale=0.1] hydra/launcher=joblib threads=1   a paper figure's sweep (multirun/)
+
+      == Config groups (group=option; each option's keys are commented in conf/<group>/<option>.yaml) ==
+      $APP_CONFIG_GROUPS
+
+      == conf/config.yaml (override any key: key=value; `--cfg job` prints the composed config) ==
+      ${config_help:}
+
+      Use --hydra-help for Hydra's own options.
   callbacks:
     sweep_report:           # lists the failed jobs of a multirun at its end (a failed job does not stop it)
       _target_: qtopt_torchrl.sweeps.SweepReport
   run:
-    dir: outputs/${env.name}-${agent.name}/seed${seed}-${now:%Y%m%d-%H%M%S}
+    # outputs/<env>-<agent>[-<variant and non-default choices>]/seed<seed>-<time>, e.g. reacher-qtopt-per-mixed
+    dir: outputs/${run_name:${env.name},${agent.name},${variant_name},${replay.name},${oc.select:replay.prioritize,null},${exploration.name},${loss.name},${data.mode},${oc.select:distributed.name,none}}/seed${seed}-${now:%Y%m%d-%H%M%S}
   sweep:                    # stable: a figure's jobs in multirun/<experiment_name>/<the job's overrides>, so the same
                             # command run again skips finished jobs and resumes stopped ones (qtopt_torchrl/sweeps.py)
     dir: multirun/${sweep_name:${experiment_name},${now:%Y%m%d-%H%M%S}}
@@ -80,3 +94,7 @@ hydra:
     config:
       override_dirname:     # what names a job's directory: its overrides but these (they do not change its result)
         exclude_keys: [experiment, threads, resume, logging.progress, logging.tensorboard]
+  job_logging:
+    handlers:
+      console:
+        level: WARNING      # the terminal shows the progress bar, warnings and the end-of-run summary; <run dir>/run.log gets every line

@@ -19,6 +19,42 @@ if not OmegaConf.has_resolver("job_dir"):  # (conf/config.yaml: hydra.sweep, the
     OmegaConf.register_new_resolver("job_dir", job_dirname)
     OmegaConf.register_new_resolver("sweep_name", sweep_name)
 
+
+def run_name(env, agent, variant, replay, prioritize, exploration, loss, data, distributed) -> str:
+    """``${run_name:...}`` (``hydra.run.dir``): a run folder that says what it holds, e.g.
+    ``reacher-qtopt-per-noisy-mixed-ray``: the env, the agent, then the variant and every choice that
+    differs from vanilla QT-Opt that the variant's name does not already say."""
+    words = [str(env), str(agent)]
+    if variant and variant != "vanilla":
+        words.append(str(variant))
+    said = set(str(variant or "").split("_"))
+    extras = [
+        ("per" if prioritize in (None, "data") else f"per_{prioritize}") if replay == "per" else None,
+        "noisy" if exploration == "noisy" else None,
+        str(loss) if loss not in ("huber", None) else None,
+        str(data) if data not in ("online", None) else None,
+        str(distributed) if distributed not in ("none", None) else None,
+    ]
+    words += [w for w in extras if w and not set(w.split("_")) <= said]
+    return "-".join(words)
+
+
+if not OmegaConf.has_resolver("run_name"):
+    OmegaConf.register_new_resolver("run_name", run_name)
+
+
+def config_help() -> str:
+    """``${config_help:}`` (``run.py --help``): ``conf/config.yaml`` as written, with its comments, up to
+    its ``hydra:`` block; Hydra's own ``$CONFIG`` would print the values without them."""
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[1] / "conf" / "config.yaml").read_text()
+    return text.split("\nhydra:", 1)[0].rstrip()
+
+
+if not OmegaConf.has_resolver("config_help"):
+    OmegaConf.register_new_resolver("config_help", config_help)
+
 CHOICES = {
     "agent.critic": ("mlp", "qr", "iqn"),
     "loss.name": ("huber", "mse", "pal"),
@@ -58,6 +94,13 @@ def validate(cfg: DictConfig) -> None:
     positive("data.warmup_frames", allow_zero=True)
     if not 0 < float(cfg.frames_scale) <= 1:
         raise ConfigError(f"frames_scale={cfg.frames_scale} must be in (0, 1]")
+    if float(cfg.frames_scale) != 1 and not cfg.get("experiment_name"):
+        # only an experiment's budget is frames_scale x the paper's: elsewhere it would be silently ignored
+        raise ConfigError(
+            f"frames_scale={cfg.frames_scale} scales an experiment's budget (python run.py -m experiment=fig5_pal "
+            f"frames_scale={cfg.frames_scale}); for one run set total_frames instead (total_frames="
+            f"{scale_frames(cfg.total_frames, cfg.frames_scale)})"
+        )
     positive("eval.final_episodes", allow_zero=True)
     if "collector" in cfg:
         positive("collector.num_envs")

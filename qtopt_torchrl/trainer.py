@@ -245,13 +245,19 @@ class Trainer:
                     f"hydra.run.dir (nothing there was changed)"
                 )
             (self.run_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
+        logging.getLogger(__name__).info(
+            "%s %s on %s, seed %d: %d frames into %s", cfg.get("variant_name"), cfg.agent.name, cfg.env.id,
+            cfg.seed, cfg.total_frames, self.run_dir,
+        )
         self.logger = self._make_logger()
         rollouts = self._rollouts()
         # Offline mode collects nothing: each round of updates_per_rollout updates counts one rollout's
         # worth of frames, so that its curves share both axes (frames, updates) with online and mixed runs.
         offline_frames = cfg.data.rollout_frames or self.episode_cap
+        from qtopt_torchrl.sweeps import job_label
+
         progress = tqdm(
-            total=cfg.total_frames, initial=self.frames, unit="frame", dynamic_ncols=True,
+            total=cfg.total_frames, initial=self.frames, unit="frame", dynamic_ncols=True, desc=job_label(cfg),
             disable=not cfg.logging.progress, mininterval=1.0 if sys.stderr.isatty() else 30.0,
         )
         start, update_clock, updates_at_clock = time.perf_counter(), time.perf_counter(), self.updates
@@ -290,7 +296,11 @@ class Trainer:
             self._checkpoint(start)
             if cfg.data.save_dataset:
                 self.save_dataset()
-            self.final_evaluation()
+            final = self.final_evaluation()
+            # the bar's last values are the last evaluation's, and the run says where its results are
+            progress.set_postfix(eval_return=f"{self.last_eval.return_mean:.1f}", updates=self.updates)
+            progress.close()
+            self._say_done(final, self.wall_time + time.perf_counter() - start)
         finally:
             progress.close()
             rollouts.close()
@@ -298,6 +308,14 @@ class Trainer:
             if self.logger is not None and hasattr(self.logger, "experiment"):
                 self.logger.experiment.flush()
         return self.last_eval
+
+    def _say_done(self, final, wall_time_s: float) -> None:
+        """Print the end-of-run summary (``qtopt_torchrl.summary``) and write it to ``run.log``."""
+        from qtopt_torchrl.summary import run_summary
+
+        text = run_summary(self.cfg, self.run_dir, self.frames, self.updates, wall_time_s, self.last_eval, final)
+        logging.getLogger(__name__).info("run finished\n%s", text)
+        print(text, flush=True)
 
     def _ready_to_train(self) -> bool:
         cfg = self.cfg
@@ -436,6 +454,10 @@ class Trainer:
             writer.writerow(row)
         self._log({f"eval/{k}": row[k] for k in ("return_mean", "return_std", "reward_per_step", "episode_length")})
         self._log({"time/wall_time_s": row["wall_time_s"], "time/updates": self.updates})
+        logging.getLogger(__name__).info(
+            "evaluation at frame %d: return %.2f +- %.2f (std), %d updates, %.0f s",
+            self.frames, result.return_mean, result.return_std, self.updates, row["wall_time_s"],
+        )
 
     def save_dataset(self, path: str | Path | None = None) -> Path:
         """Save the online data buffer as an offline dataset (default: ``data.dataset_path`` or

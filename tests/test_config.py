@@ -87,3 +87,45 @@ def test_every_field_has_a_comment():
             assert "#" in line, f"{path.relative_to(CONF)}: {line!r} has no comment"
             # YAML reads a '#' glued to a value as part of the value.
             assert " #" in line, f"{path.relative_to(CONF)}: {line!r}: the comment is glued to the value"
+
+
+@pytest.mark.parametrize("overrides, name", [
+    ([], "reacher-qtopt"),
+    (["replay=per"], "reacher-qtopt-per"),
+    (["replay=per", "replay.prioritize=both"], "reacher-qtopt-per_both"),
+    (["variant=per_noisy", "data=mixed"], "reacher-qtopt-per_noisy-mixed"),
+    (["exploration=noisy", "loss=pal", "data=offline"], "reacher-qtopt-noisy-pal-offline"),
+    (["distributed=ray"], "reacher-qtopt-ray"),
+    (["variant=fig6_q2r_per_noisy_mixed"], "reacher-q2r_opt-q2r_per_noisy_mixed"),
+    (["env=hopper", "variant=pal"], "hopper-qtopt-pal"),
+])
+def test_run_folders_say_what_they_hold(overrides, name):
+    from hydra.core.hydra_config import HydraConfig
+
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        cfg = compose(config_name="config", overrides=overrides, return_hydra_config=True)
+        HydraConfig.instance().set_config(cfg)
+        folder, run = cfg.hydra.run.dir.split("/")[1:]
+    assert folder == name and run.startswith("seed133156-")
+
+
+def test_frames_scale_without_an_experiment_is_refused():
+    with pytest.raises(ConfigError, match=r"frames_scale=0.1 scales an experiment's budget .*total_frames=30000"):
+        validate(_compose("frames_scale=0.1"))
+    validate(_compose("experiment=fig5_pal", "frames_scale=0.1"))
+
+
+def test_help_shows_the_configs_comments():
+    import subprocess
+    import sys
+
+    proc = subprocess.run([sys.executable, str(CONF.parent / "run.py"), "--help"], capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert "variant: fig6_q2f_per_noisy_mixed" in proc.stdout  # the groups and their options
+    assert "seed: 133156                # seeds Python, NumPy, torch and the envs" in proc.stdout  # with its comment
+    assert "hydra:" not in proc.stdout
+    proc = subprocess.run([sys.executable, str(CONF.parent / "run.py"), "-m", "experiment=fig5_pal", "--cfg", "job"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0 and "Traceback" not in proc.stderr, proc.stderr
+    assert "experiment_name: fig5_pal" in proc.stdout and "hydra.sweeper.params" in proc.stderr

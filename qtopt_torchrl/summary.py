@@ -1,0 +1,69 @@
+"""What a finished run says at its end: where its results are and what it reached.
+
+``run_summary`` is printed at the end of ``Trainer.train`` and written to the run's ``run.log``, so a
+new user need not guess where the outputs went or which number to read.
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+
+def _duration(seconds: float) -> str:
+    minutes, secs = divmod(int(round(seconds)), 60)
+    hours, minutes = divmod(minutes, 60)
+    if hours:
+        return f"{hours} h {minutes} min {secs} s"
+    return f"{minutes} min {secs} s" if minutes else f"{secs} s"
+
+
+def _shown(path: Path) -> str:
+    """``path`` relative to the working directory where it is below it (``outputs/...``, as the README
+    writes it), else absolute."""
+    cwd = Path.cwd()
+    inside = cwd != Path(cwd.anchor) and Path(path).resolve().is_relative_to(cwd)
+    return os.path.relpath(path) if inside else str(path)
+
+
+def run_summary(cfg, run_dir: Path, frames: int, updates: int, wall_time_s: float, last_eval, final) -> str:
+    """The end-of-run summary, one item a line.
+
+    Args:
+        cfg: the run's config.
+        run_dir: its directory.
+        frames, updates, wall_time_s: the counters at the end.
+        last_eval: the last curve evaluation (``EvalResult``) or None.
+        final: the final evaluation (``FinalEval`` of ``final_eval.json``) or None (``eval.final_episodes=0``).
+    """
+    run_dir = Path(run_dir)
+    shown = _shown(run_dir)
+    variant = cfg.get("variant_name") or "run"
+    lines = [
+        f"Done: {variant} {cfg.agent.name} on {cfg.env.id}, seed {cfg.seed}"
+        + (f", {cfg.experiment_name}" if cfg.get("experiment_name") else ""),
+        f"  {frames:,} frames, {updates:,} updates in {_duration(wall_time_s)}",
+    ]
+    if final is not None:
+        solved = (f", {final.solved_share:.0%} of episodes at or above the solved threshold {final.solved_threshold:g}"
+                  if final.solved_threshold is not None else "")
+        lines.append(
+            f"  final evaluation ({final.episodes} deterministic episodes, seed {final.seed}): "
+            f"{final.mean:.2f} +- {final.stderr:.2f} (s.e.), median {final.median:.2f}{solved}"
+        )
+    if last_eval is not None:
+        lines.append(f"  last curve evaluation ({cfg.eval.episodes} episodes): {last_eval.return_mean:.2f}")
+    lines.append(f"  results in {shown}/:")
+    items = [
+        ("eval.csv", "one row per evaluation (frames, updates, return, reward per step)"),
+        ("final_eval.json", "the final evaluation: judge the agent on this"),
+        ("config.yaml", "the resolved config"),
+        ("checkpoint", "weights and buffers: resume=true hydra.run.dir=" + shown),
+        ("tensorboard", f"tensorboard --logdir {shown}/tensorboard"),
+        ("run.log", "this run's log"),
+    ]
+    for name, what in items:
+        if (run_dir / name).exists():
+            lines.append(f"    {name + ('/' if (run_dir / name).is_dir() else ''):<17}{what}")
+    lines.append(f"  watch it:  python -m qtopt_torchrl.evaluate {shown} --video {shown}/agent.mp4")
+    lines.append(f"  its curve: python -m qtopt_torchrl.analysis plot {shown}")
+    return "\n".join(lines)
