@@ -3,7 +3,9 @@ sweep run again skips its finished jobs, resumes its partial ones and starts the
 
 Each job that raises writes ``FAILED.txt`` (the one-line error, then the traceback) into its own run
 directory. ``SweepReport`` (a Hydra callback, registered in ``conf/config.yaml``) prints, when the
-multirun ends, how many jobs ran and which failed, with their first line.
+multirun ends, how many jobs ran and which failed, with their first line, and the analysis commands
+for the sweep's directory; ``run.py`` then exits 1 if any job failed. Each job's progress bar is
+labelled with ``job_label``.
 """
 from __future__ import annotations
 
@@ -44,6 +46,28 @@ class SweepReport(Callback):
         print(f"sweep {sweep_dir}: {len(jobs)} jobs, {len(failed)} failed", file=sys.stderr)
         for path in failed:
             print(f"  FAILED {path.parent}: {path.read_text().splitlines()[0]}", file=sys.stderr)
+        global SWEEP_FAILED
+        SWEEP_FAILED = len(failed)
+        print(f"its figures and tables:\n  python -m qtopt_torchrl.analysis plot {sweep_dir}\n"
+              f"  python -m qtopt_torchrl.analysis table {sweep_dir}", file=sys.stderr)
+
+
+SWEEP_FAILED = 0  # failed jobs of the multirun that just ended: run.py exits 1 when there were any
+
+
+def job_label(cfg) -> str | None:
+    """``job 3: reacher-qtopt-pal-mixed seed 1``: which job a progress bar belongs to (None outside a sweep)."""
+    if not in_multirun():
+        return None
+    from qtopt_torchrl.config import run_name
+
+    def get(key, default=None):
+        return OmegaConf.select(cfg, key, default=default)
+
+    name = run_name(get("env.name"), get("agent.name"), get("variant_name"), get("replay.name"),
+                    get("replay.prioritize"), get("exploration.name"), get("loss.name"), get("data.mode"),
+                    get("distributed.name", "none"))
+    return f"job {HydraConfig.get().job.num}: {name} seed {get('seed')}"
 
 
 # ---------------------------------------------------------------- rerunnable sweeps (stable job directories)

@@ -106,7 +106,10 @@ def read_manifest(path: str | Path) -> dict[str, Any]:
     """The manifest of the dataset at ``path``; a one-line ``ConfigError`` if it is not a dataset."""
     path = Path(path)
     if not path.is_dir():
-        raise ConfigError(f"dataset {path} does not exist (or is not a directory)")
+        raise ConfigError(
+            f"dataset {path} does not exist (or is not a directory): make it with the README's recipe "
+            f"(\"Offline data\"): python run.py env=<env> data.save_dataset=true data.dataset_path={path}"
+        )
     try:
         manifest = json.loads((path / MANIFEST).read_text())
     except FileNotFoundError:
