@@ -1,5 +1,6 @@
 """Analysis on synthetic runs with known curves; experiments compose; a tiny multirun through the launcher."""
 import csv
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -136,15 +137,21 @@ def test_tiny_multirun_through_the_joblib_launcher(tmp_path):
         "frames_scale=0.001", "batch_size=32", "agent.hidden_sizes=[32,32]", "cem.num_samples=16", "cem.num_elites=4",
         "data.warmup_frames=150", "eval.interval_frames=150", "eval.episodes=2", "eval.final_episodes=2",
         "checkpoint.interval_frames=1000", "replay.capacity=5000", "training.updates_per_rollout=8",
-        "logging.progress=false", "threads=1", f"hydra.sweep.dir={sweep_dir}",
+        "threads=1", f"hydra.sweep.dir={sweep_dir}",
     ]
     proc = subprocess.run(cmd, capture_output=True, text=True, cwd="/", timeout=600)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    # The two mixed jobs fail (no dataset) without stopping the two online ones; the report lists them.
+    # The two mixed jobs fail (no dataset) without stopping the two online ones; the report lists them,
+    # and the sweep's exit status says that some failed.
+    assert proc.returncode == 1, proc.stderr[-3000:]
     assert "4 jobs, 2 failed" in proc.stderr and proc.stderr.count("FAILED") == 2
+    assert f"python -m qtopt_torchrl.analysis plot {sweep_dir}" in proc.stderr
+    assert f"python -m qtopt_torchrl.analysis table {sweep_dir}" in proc.stderr
+    # each job's progress bar says which job it is
+    labels = set(re.findall(r"job \d: [\w-]+ seed 1", proc.stderr))
+    assert {label.split(": ")[1] for label in labels} == {"reacher-qtopt-pal seed 1", "reacher-qtopt seed 1"}, labels
     found = scan(sweep_dir)
     assert len(found.runs) == 2 and len(found.failed) == 2
-    assert all("does not exist" in error for _, error in found.failed)
+    assert all("does not exist" in error and "README's recipe" in error for _, error in found.failed)
     assert set(group_runs(found.runs)["fig5_pal"]) == {"pal", "vanilla"}
 
 
