@@ -267,8 +267,11 @@ def _validate_distributed(cfg: DictConfig) -> None:
         raise ConfigError(f"distributed.address={dist.address!r} must be empty, auto or host:port")
     for group in ("collector_resources", "bellman_resources", "buffer_resources"):
         for key, value in dist[group].items():
+            if key == "num_cpus" and value == "auto" and group != "buffer_resources":
+                continue
             if isinstance(value, bool) or not isinstance(value, (int, float)) or value < 0:
-                raise ConfigError(f"distributed.{group}.{key}={value!r} must be a number >= 0")
+                raise ConfigError(f"distributed.{group}.{key}={value!r} must be a number >= 0"
+                                  + (" or auto" if key == "num_cpus" and group != "buffer_resources" else ""))
     if cfg.data.save_dataset:
         raise ConfigError(
             "data.save_dataset=true is not supported with distributed=ray: make the dataset from the run's "

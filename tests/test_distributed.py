@@ -153,3 +153,20 @@ def test_bad_distributed_values_name_the_key(override, key):
     with pytest.raises(ConfigError) as err:
         validate(_compose("distributed=ray", override))
     assert key in str(err.value) and "\n" not in str(err.value)
+
+
+@pytest.mark.parametrize("cpus, share", [(2.0, 0.5), (3.0, 0.75), (16.0, 1.0)])
+def test_default_resources_fit_the_machine(monkeypatch, cpus, share):
+    """The README's command (2 collectors, 2 Bellman updaters) on a 2-core machine: each reserves half a
+    CPU, so all four are placed (with 1 CPU each they would need 4 and stay pending)."""
+    from qtopt_torchrl.distributed import trainer as dtrainer
+
+    monkeypatch.setattr(dtrainer.ray, "cluster_resources", lambda: {"CPU": cpus})
+    cfg = _compose("distributed=ray", "distributed.collectors=2", "distributed.bellman_updaters=2")
+    validate(cfg)
+    dtrainer.check_resources(cfg)  # raises if they do not fit
+    assert cfg.distributed.collector_resources.num_cpus == share == cfg.distributed.bellman_resources.num_cpus
+    # a fixed reservation leaves the rest to the "auto" ones
+    cfg = _compose("distributed=ray", "distributed.bellman_resources.num_cpus=0.5", "distributed.collectors=2")
+    dtrainer.fit_worker_cpus(cfg)
+    assert cfg.distributed.collector_resources.num_cpus == min(1.0, (cpus - 1) / 2)

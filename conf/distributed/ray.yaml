@@ -15,10 +15,10 @@ distributed:
   threads: 1                  # torch threads in each collector and Bellman updater actor
   worker_logs: false          # forward the actors' stdout and stderr to the driver's terminal
   collector_resources:        # Ray resources of each collector actor
-    num_cpus: 1               # CPUs reserved (fractions share a core)
+    num_cpus: auto            # CPUs reserved (fractions share a core); auto: the cluster's CPUs shared among the collectors and updaters, at most 1 each (0.5 with 2 + 2 on 2 cores)
     num_gpus: 0               # GPUs reserved (for other work on the node: collectors act on CPU)
   bellman_resources:          # Ray resources of each Bellman updater actor
-    num_cpus: 1               # CPUs reserved (fractions share a core)
+    num_cpus: auto            # CPUs reserved (fractions share a core); auto: as collector_resources.num_cpus
     num_gpus: 0               # GPUs reserved (> 0: the updater computes its targets on CUDA)
   buffer_resources:           # Ray resources of each buffer actor (pinned to the driver's node for checkpoints)
     num_cpus: 0               # CPUs reserved (buffers mostly wait on requests)

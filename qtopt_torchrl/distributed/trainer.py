@@ -27,7 +27,7 @@ import time
 
 import ray
 import torch
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, OmegaConf, open_dict
 from ray.exceptions import ActorUnavailableError, RayActorError
 
 from qtopt_torchrl.config import validate
@@ -58,9 +58,30 @@ def start_ray(dist: DictConfig) -> bool:
     return True
 
 
+def fit_worker_cpus(cfg: DictConfig) -> None:
+    """Resolve ``num_cpus: auto`` of the collectors and Bellman updaters: the Ray cluster's CPUs (less the
+    buffers') shared evenly among them, at most 1 each; 2 collectors and 2 updaters on a 2-core machine
+    reserve 0.5 CPU each. The reservation only places the actors: each runs ``distributed.threads``
+    torch threads whatever it reserves. The resolved numbers go into the run's ``config.yaml``."""
+    dist = cfg.distributed
+    auto = [g for g in ("collector_resources", "bellman_resources") if dist[g].num_cpus == "auto"]
+    if not auto:
+        return
+    collectors = 0 if cfg.data.mode == "offline" else dist.collectors
+    have = ray.cluster_resources().get("CPU", 0.0) - 3 * float(dist.buffer_resources.num_cpus)
+    fixed = sum(n * float(dist[g].num_cpus) for g, n in (("collector_resources", collectors),
+                                                          ("bellman_resources", dist.bellman_updaters)) if g not in auto)
+    sharing = (collectors if "collector_resources" in auto else 0) + (dist.bellman_updaters if "bellman_resources" in auto else 0)
+    share = min(1.0, math.floor(max(have - fixed, 0.0) / max(sharing, 1) * 100) / 100)
+    with open_dict(cfg):
+        for group in auto:
+            dist[group].num_cpus = share if share > 0 else 0.01  # (too little: check_resources says so)
+
+
 def check_resources(cfg: DictConfig) -> None:
     """The actors' CPUs must fit the cluster, or Ray would leave them pending forever."""
     dist = cfg.distributed
+    fit_worker_cpus(cfg)
     collectors = 0 if cfg.data.mode == "offline" else dist.collectors
     need = collectors * float(dist.collector_resources.num_cpus) + dist.bellman_updaters * float(
         dist.bellman_resources.num_cpus
