@@ -1,7 +1,8 @@
 """Offline datasets from the command line.
 
     python -m qtopt_torchrl.datasets info DATASET
-        the manifest and simple statistics (return per episode, reward range, terminal share)
+        the manifest (with the config that made it and each file's size and SHA-256) and simple
+        statistics (return per episode, reward range, terminal share), as JSON
     python -m qtopt_torchrl.datasets from-checkpoint RUN_DIR DATASET
         the data buffer of a run's last checkpoint, saved as a dataset
 """
@@ -55,10 +56,10 @@ def main(argv=None) -> None:
         if args.command == "from-checkpoint":
             dataset_from_checkpoint(args.run_dir, args.out)
             args.path = args.out
-        transitions, manifest = load_dataset(args.path)
-        summary = {k: v for k, v in manifest.items() if k not in ("config", "files")}
-        summary["files"] = len(manifest["files"])
-        summary["bytes"] = sum(f["bytes"] for f in manifest["files"].values())
+        transitions, manifest = load_dataset(args.path)  # (checks every file's size and SHA-256)
+        # the whole manifest, as the README says: format, env, shapes, size, frames, the config that made
+        # it, library versions and each file's size and SHA-256; then the totals and the statistics
+        summary = dict(manifest, bytes=sum(f["bytes"] for f in manifest["files"].values()))
         print(json.dumps({"manifest": summary, "statistics": episode_statistics(transitions)}, indent=2))
 
 

@@ -143,6 +143,11 @@ def test_recipe_online_then_mixed_then_offline(tmp_path):
     summary = json.loads(info.stdout)
     assert summary["manifest"]["num_transitions"] == 450 and summary["manifest"]["env_id"] == "ReacherBulletEnv-v0"
     assert summary["statistics"]["episodes"] == 3
+    # what the README says info prints: the config that made it and each file's size and SHA-256
+    assert summary["manifest"]["config"]["seed"] == 133156 and summary["manifest"]["config"]["total_frames"] == 450
+    files = summary["manifest"]["files"]
+    assert files and all(len(f["sha256"]) == 64 and f["bytes"] > 0 for f in files.values())
+    assert summary["manifest"]["bytes"] == sum(f["bytes"] for f in files.values())
 
     for mode in ("mixed", "offline"):
         run = tmp_path / mode
