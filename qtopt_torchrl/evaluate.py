@@ -7,7 +7,8 @@ Loads the checkpoint (the run's config comes from its ``config.yaml``, or the on
 checkpoint), evaluates ``N`` episodes with the deterministic policy (mean weights of a noisy
 critic; ``--exploration`` turns epsilon or the noise on), prints the statistics of
 ``final_eval.json`` and can record ``K`` episodes to an MP4 with the env's RGB rendering (PyBullet's
-CPU renderer). With the run's seed, it reproduces the run's own final evaluation.
+CPU renderer), the camera framed on the robot (``qtopt_torchrl.video``). Without ``--seed`` it plays
+the final evaluation's episodes (seed = the run's seed + 20000) and so reproduces ``final_eval.json``.
 """
 from __future__ import annotations
 
