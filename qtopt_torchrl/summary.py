@@ -25,7 +25,8 @@ def _shown(path: Path) -> str:
     return os.path.relpath(path) if inside else str(path)
 
 
-def run_summary(cfg, run_dir: Path, frames: int, updates: int, wall_time_s: float, last_eval, final) -> str:
+def run_summary(cfg, run_dir: Path, frames: int, updates: int, wall_time_s: float, last_eval, final,
+                train_episodes: int | None = None) -> str:
     """The end-of-run summary, one item a line.
 
     Args:
@@ -34,6 +35,7 @@ def run_summary(cfg, run_dir: Path, frames: int, updates: int, wall_time_s: floa
         frames, updates, wall_time_s: the counters at the end.
         last_eval: the last curve evaluation (``EvalResult``) or None.
         final: the final evaluation (``FinalEval`` of ``final_eval.json``) or None (``eval.final_episodes=0``).
+        train_episodes: training episodes (rollouts) that ended, if counted.
     """
     run_dir = Path(run_dir)
     shown = _shown(run_dir)
@@ -41,7 +43,9 @@ def run_summary(cfg, run_dir: Path, frames: int, updates: int, wall_time_s: floa
     lines = [
         f"Done: {variant} {cfg.agent.name} on {cfg.env.id}, seed {cfg.seed}"
         + (f", {cfg.experiment_name}" if cfg.get("experiment_name") else ""),
-        f"  {frames:,} frames, {updates:,} updates in {_duration(wall_time_s)}",
+        f"  {frames:,} frames, "
+        + (f"{train_episodes:,} training episodes, " if train_episodes is not None else "")
+        + f"{updates:,} updates in {_duration(wall_time_s)}",
     ]
     if final is not None:
         solved = (f", {final.solved_share:.0%} of episodes at or above the solved threshold {final.solved_threshold:g}"

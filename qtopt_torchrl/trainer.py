@@ -313,7 +313,8 @@ class Trainer:
         """Print the end-of-run summary (``qtopt_torchrl.summary``) and write it to ``run.log``."""
         from qtopt_torchrl.summary import run_summary
 
-        text = run_summary(self.cfg, self.run_dir, self.frames, self.updates, wall_time_s, self.last_eval, final)
+        text = run_summary(self.cfg, self.run_dir, self.frames, self.updates, wall_time_s, self.last_eval, final,
+                           self.train_episodes)
         logging.getLogger(__name__).info("run finished\n%s", text)
         print(text, flush=True)
 

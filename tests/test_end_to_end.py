@@ -50,7 +50,7 @@ def test_smoke_run_writes_outputs_and_resumes(tmp_path):
     # It ends by saying what it did and where its results are; run.log holds the run's log.
     final = json.loads((run_dir / "final_eval.json").read_text())
     summary = proc.stdout[proc.stdout.index("Done: vanilla qtopt on ReacherBulletEnv-v0, seed 133156"):]
-    assert "600 frames, 24 updates in " in summary
+    assert "600 frames, 4 training episodes, 24 updates in " in summary
     assert f"final evaluation (3 deterministic episodes, seed 153156): {final['mean']:.2f} +- {final['stderr']:.2f}" in summary
     for name in ("eval.csv", "final_eval.json", "config.yaml", "checkpoint/", "tensorboard/", "run.log"):
         assert f"    {name}" in summary, name
