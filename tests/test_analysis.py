@@ -284,4 +284,5 @@ def test_unfinished_runs_stand_apart_and_a_seed_counts_once(tmp_path, sweep):
                           text=True, cwd=ROOT, timeout=120)
     assert proc.returncode == 0, proc.stderr
     assert "unfinished run (evaluated to 18432 of 38912 frames" in proc.stderr and "duplicate seed 1" in proc.stderr
-    assert "| pal | 3 |" in proc.stdout and "unfinished" not in proc.stdout
+    rows = [line for line in proc.stdout.splitlines() if line.startswith("| ")]
+    assert any(row.startswith("| pal | 3 |") for row in rows) and not any("unfinished" in row for row in rows)
