@@ -298,7 +298,8 @@ class Trainer:
                 self.save_dataset()
             final = self.final_evaluation()
             # the bar's last values are the last evaluation's, and the run says where its results are
-            progress.set_postfix(eval_return=f"{self.last_eval.return_mean:.1f}", updates=self.updates)
+            if self.last_eval is not None:  # (None when resumed from the final checkpoint: nothing was evaluated)
+                progress.set_postfix(eval_return=f"{self.last_eval.return_mean:.1f}", updates=self.updates)
             progress.close()
             self._say_done(final, self.wall_time + time.perf_counter() - start)
         finally:
