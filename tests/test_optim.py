@@ -104,3 +104,64 @@ def test_its_state_round_trips_a_checkpoint():
 def test_a_bad_clip_is_refused():
     with pytest.raises(ValueError, match="max_grad_norm"):
         ClippedAdam(MLPCritic(3, 1, [8]).parameters(), lr=1e-3, max_grad_norm=0.0)
+
+
+_OTHER_AGENTS_STATE = r"""
+import copy, sys
+import torch
+from qtopt_torchrl.modules import MLPCritic
+from qtopt_torchrl.objectives import ClippedAdam
+
+def trained(hidden, steps=2):
+    torch.manual_seed(0)
+    critic = MLPCritic(9, 2, hidden)
+    optimizer = ClippedAdam(critic.parameters(), lr=1e-3, max_grad_norm=0.5, fused=True)
+    for _ in range(steps):
+        optimizer.zero_grad()
+        critic(torch.randn(8, 9), torch.rand(8, 2)).sum().backward()
+        optimizer.step()
+    return critic, optimizer
+
+def report(case, run):
+    try:
+        run()
+    except ValueError as error:
+        print(case, "|", error, flush=True)
+    else:
+        print(case, "| no error", flush=True)
+
+_, other = trained([64, 64])
+critic, optimizer = trained([128, 128])
+report("load", lambda: optimizer.load_state_dict(copy.deepcopy(other.state_dict())))
+p0 = optimizer.param_groups[0]["params"][0]
+print("kept |", tuple(optimizer.state[p0]["exp_avg"].shape), flush=True)
+def tampered():  # (a state written past load_state_dict: the step itself checks)
+    optimizer.state[p0]["exp_avg_sq"] = torch.zeros(3, 9)
+    critic(torch.randn(8, 9), torch.rand(8, 2)).sum().backward()
+    optimizer.step()
+report("step", tampered)
+critic, optimizer = trained([128, 128])
+grads = [torch.zeros_like(p) for p in optimizer.param_groups[0]["params"]]
+grads[2] = torch.zeros(5)
+report("step_with", lambda: optimizer.step_with(grads))
+"""
+
+
+def test_a_state_of_another_critic_is_refused_with_one_line_naming_the_parameter():
+    """The resume crash (``free(): invalid size``): Adam's state of a [64, 64] critic loaded into the optimizer
+    of a [128, 128] one. torch's fused kernel (``Adam(fused=True)``'s own step too) writes past the state's
+    tensors; ``ClippedAdam`` refuses it at the load, at a step and for ``step_with``'s gradients, naming the
+    parameter. In a child process: without the check the kernel crashes the interpreter."""
+    import os
+    import subprocess
+    import sys
+
+    result = subprocess.run([sys.executable, "-c", _OTHER_AGENTS_STATE], capture_output=True, text=True, timeout=300,
+                            env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert result.returncode == 0, f"the child died ({result.returncode}): {result.stderr[-2000:]}"
+    lines = dict(line.split(" | ", 1) for line in result.stdout.splitlines())
+    assert lines["load"].startswith("optimizer parameter 0 of group 0 of shape (128, 9): its optimizer state exp_avg has shape (64, 9)")
+    assert lines["kept"] == "(128, 9)"  # (the refused load left the optimizer's own state)
+    assert lines["step"].startswith("optimizer parameter 0 of group 0 of shape (128, 9): its optimizer state exp_avg_sq has shape (3, 9)")
+    assert lines["step_with"].startswith("optimizer parameter 2 of group 0 of shape (128, 2): its gradient has shape (5,)")
+    assert all("config it was written with" in lines[case] for case in ("load", "step", "step_with"))

@@ -13,6 +13,13 @@ and Adam's state already made (the first step goes through ``Adam.step``). Step 
 wraps every optimizer class's ``step`` in their caller. Otherwise the step
 is ``clip_grad_norm_`` then ``Adam.step``, as before. The arithmetic is Adam's either way; only the
 clip's rounding differs (a division by ``scale`` where ``clip_grad_norm_`` multiplies by its inverse).
+
+Torch's fused kernel checks no shapes: a state dict of another critic (a checkpoint of another agent) loads
+without complaint and the kernel then writes past its tensors (``free(): invalid size``, or a segfault). That
+holds for ``torch.optim.Adam(fused=True)``'s own step as well, so going through it would not help: every step
+here (direct or Adam's), and ``load_state_dict``, first checks each parameter's gradient, ``exp_avg``,
+``exp_avg_sq`` and ``step`` against the parameter (``check_state``: four lists of shapes compared, about
+10 µs of a 0.6 ms step at 9 tensors on the loaded 2-core host).
 """
 from __future__ import annotations
 
@@ -49,6 +56,49 @@ class ClippedAdam(torch.optim.Adam):
             return False
         return all((grads_given or p.grad is not None) and "step" in self.state[p] for p in group["params"])
 
+    def load_state_dict(self, state_dict: dict) -> None:
+        """As ``Optimizer.load_state_dict``, then ``check_state``: a state of another critic's shapes is
+        refused here, the optimizer keeping the state it had, rather than written past by the fused kernel
+        at the next step."""
+        # (torch's load replaces both containers, so the old ones are the state before it)
+        state, param_groups = self.state, self.param_groups
+        super().load_state_dict(state_dict)
+        try:
+            self.check_state()
+        except ValueError:
+            self.state, self.param_groups = state, param_groups
+            raise
+
+    def check_state(self, grads: list[torch.Tensor] | None = None) -> None:
+        """Raise ``ValueError`` naming the first parameter whose gradient or Adam state does not match it.
+
+        Args:
+            grads: the gradients of the one group's parameters, in order (``step_with``); ``None``: each
+                parameter's ``.grad``.
+        """
+        for g, group in enumerate(self.param_groups):
+            names = group.get("param_names")
+            given = grads if grads is not None and g == 0 else [p.grad for p in group["params"]]
+            for i, (p, grad) in enumerate(zip(group["params"], given)):
+                state = self.state.get(p)
+                bad = None
+                if grad is not None and grad.shape != p.shape:
+                    bad = f"its gradient has shape {tuple(grad.shape)}"
+                elif state:
+                    for key in ("exp_avg", "exp_avg_sq"):
+                        if key in state and state[key].shape != p.shape:
+                            bad = f"its optimizer state {key} has shape {tuple(state[key].shape)}"
+                            break
+                    else:
+                        if "step" in state and torch.is_tensor(state["step"]) and state["step"].dim() != 0:
+                            bad = f"its optimizer state step has shape {tuple(state['step'].shape)}, not a scalar"
+                if bad is not None:
+                    name = names[i] if names else f"{i} of group {g}"
+                    raise ValueError(
+                        f"optimizer parameter {name} of shape {tuple(p.shape)}: {bad}; the optimizer state "
+                        "is of another critic (resume a checkpoint with the config it was written with)"
+                    )
+
     def zero_grad(self, set_to_none: bool = True) -> None:
         """As ``Optimizer.zero_grad``, without its profiler scope and per-device grouping when the grads
         are only dropped (``set_to_none``, the trainer's way)."""
@@ -65,6 +115,7 @@ class ClippedAdam(torch.optim.Adam):
             with torch.enable_grad():
                 loss = closure()
         if not self._direct():
+            self.check_state()
             if self.max_grad_norm is not None:
                 params = [p for group in self.param_groups for p in group["params"] if p.grad is not None]
                 torch.nn.utils.clip_grad_norm_(params, self.max_grad_norm)
@@ -101,11 +152,19 @@ class ClippedAdam(torch.optim.Adam):
         if self.max_grad_norm is not None:
             norm = torch.linalg.vector_norm(torch.stack(torch._foreach_norm(grads)))
             scale = norm.add_(1e-6).div_(self.max_grad_norm).clamp_(min=1.0)
-        steps = [s["step"] for s in states]
+        steps, exp_avgs, exp_avg_sqs = [s["step"] for s in states], [s["exp_avg"] for s in states], [s["exp_avg_sq"] for s in states]
+        # the kernel checks no shapes (see the module's docstring): compare them all, list against list
+        shapes = [p.shape for p in params]
+        if not (
+            [g.shape for g in grads] == shapes and [t.shape for t in exp_avgs] == shapes
+            and [t.shape for t in exp_avg_sqs] == shapes and all(not t.shape for t in steps)
+        ):
+            self.check_state(grads)  # (names the parameter)
+            raise ValueError("optimizer step: the gradients, Adam's state and the parameters differ in shape")
         torch._foreach_add_(steps, 1)
         beta1, beta2 = group["betas"]
         torch._fused_adam_(
-            params, grads, [s["exp_avg"] for s in states], [s["exp_avg_sq"] for s in states], [], steps,
+            params, grads, exp_avgs, exp_avg_sqs, [], steps,
             amsgrad=False, lr=group["lr"], beta1=beta1, beta2=beta2, weight_decay=group["weight_decay"],
             eps=group["eps"], maximize=group["maximize"], grad_scale=scale, found_inf=None,
         )
