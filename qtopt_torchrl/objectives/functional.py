@@ -1,4 +1,8 @@
-"""Element-wise losses of TD errors ``delta = Q(s, a) - y``, as plain functions.
+"""The Bellman targets and the element-wise losses of TD errors ``delta = Q(s, a) - y``, as plain functions.
+
+The targets are written here once, for every path that computes one (``QTOptLoss.compute_target``,
+``QuantileQTOptLoss.compute_target``, ``PlainUpdate``): ``clipped_double_q_target`` for scalar critics,
+``lower_mean_target`` for distributional ones.
 
 The ``*_element`` functions return a tensor of the shape of ``delta``; the loss modules average it
 (with importance weights when replay is prioritized) and use it as the priority.
@@ -8,6 +12,42 @@ from __future__ import annotations
 import torch
 
 from qtopt_torchrl.modules.fused import fused_quantile_applies, fused_quantile_huber
+
+
+def clipped_double_q_target(
+    reward: torch.Tensor, terminated: torch.Tensor, gamma: float, q1: torch.Tensor, q2: torch.Tensor
+) -> torch.Tensor:
+    """QT-Opt's clipped double-Q target (Kalashnikov et al. 2018, section 4.2; Fujimoto et al. 2018's clip):
+    ``y = r + gamma (1 - terminated) min(Q_theta1, Q_theta2)(s', a*)``, ``a*`` the CEM argmax over theta1.
+
+    Args:
+        reward: ``r`` ``[B]``.
+        terminated: ``[B]`` as float, 1 where ``s'`` is terminal (truncation still bootstraps).
+        gamma: the discount.
+        q1, q2: ``Q_theta1(s', a*)`` and ``Q_theta2(s', a*)`` ``[B]`` (theta1 Polyak, theta2 lagged).
+    Returns ``y`` ``[B]``.
+    """
+    return reward + gamma * (1.0 - terminated) * torch.minimum(q1, q2)
+
+
+def lower_mean_target(
+    reward: torch.Tensor, terminated: torch.Tensor, gamma: float, z1: torch.Tensor, z2: torch.Tensor
+) -> torch.Tensor:
+    """The distributional reading of the clipped double Q (Q2-Opt, Bodnar et al. 2020): per sample, of the two
+    lagged target distributions at ``a*`` the one with the lower mean, ``z = z1 if mean(z1) <= mean(z2)
+    else z2``, and ``y_j = r + gamma (1 - terminated) z_j``. Whole distributions are kept (an element-wise
+    min of two sets of samples need not be a quantile function).
+
+    Args:
+        reward: ``r`` ``[B]``.
+        terminated: ``[B]`` as float, 1 where ``s'`` is terminal.
+        gamma: the discount.
+        z1, z2: samples (quantiles) of theta1's and theta2's return distributions at ``(s', a*)`` ``[B, N']``,
+            at the same fractions.
+    Returns the target samples ``y`` ``[B, N']``.
+    """
+    lower = (z1.mean(-1) <= z2.mean(-1)).unsqueeze(-1)  # [B, 1]
+    return reward.unsqueeze(-1) + gamma * (1.0 - terminated.unsqueeze(-1)) * torch.where(lower, z1, z2)
 
 
 def huber_element(delta: torch.Tensor, kappa: float = 1.0) -> torch.Tensor:

@@ -9,7 +9,8 @@ gradient step, with the same arithmetic and the same random draws, without it:
 - the batch: the data buffer's own sampler draws the indices (so the generator advances as it would), and
   the storage's tensors are gathered with ``index_select``;
 - the targets: the fused kernel's CEM over theta1's tensors (``fused_scorer``, its own draws), the fp32
-  re-score of a* by theta1 and theta2 (``plain_forward``), clipped double Q, as ``QTOptLoss.compute_target``;
+  re-score of a* by theta1 and theta2 (``plain_forward``), clipped double Q (``functional.clipped_double_q_target``,
+  as ``QTOptLoss.compute_target``);
 - the gradient step: ``plain_forward`` over theta, the Huber (or MSE) loss's gradient and backward written
   out, and ``ClippedAdam.step_with`` (the norm clip and Adam in torch's fused kernel); then the Polyak / lag
   step.
@@ -29,6 +30,7 @@ from qtopt_torchrl.bellman import BellmanUpdater
 from qtopt_torchrl.data.buffers import is_prioritized
 from qtopt_torchrl.modules.cem import scoring_dtype
 from qtopt_torchrl.modules.critic import fused_critic, fused_scorer, is_plain, network_of, plain_forward, plain_layers
+from qtopt_torchrl.objectives.functional import clipped_double_q_target
 from qtopt_torchrl.objectives.optim import ClippedAdam
 from qtopt_torchrl.objectives.qtopt import PolyakLagUpdate, QTOptLoss
 
@@ -105,7 +107,7 @@ class PlainUpdate:
                                     None, cem.num_iterations, cem.num_samples)
         q1 = plain_forward(theta1, next_observation, a_star)[0].squeeze(-1)
         q2 = plain_forward(self.theta2, next_observation, a_star)[0]
-        target = reward + loss.gamma * (1.0 - terminated) * torch.minimum(q1, q2.squeeze(-1))
+        target = clipped_double_q_target(reward, terminated, loss.gamma, q1, q2.squeeze(-1))
 
         # The gradient step: the loss's mean element loss, its gradient written out.
         value, q, grads = self.gradients(observation, action, target)

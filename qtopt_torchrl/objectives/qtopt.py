@@ -6,8 +6,8 @@ Three parameter sets of one critic (Kalashnikov et al. 2018, section 4.2):
 - theta2, a lagged copy of theta1, refreshed every ``lag`` updates (``lagged_value_network_params``).
 
 The target is ``y = r + gamma * (1 - terminated) * min(Q_theta1, Q_theta2)(s', a*)`` with
-``a* = CEM argmax_a Q_theta1(s', a)``. Truncation is not termination: a truncated transition
-still bootstraps. The Bellman updater calls ``compute_target``; ``forward`` reuses a target already
+``a* = CEM argmax_a Q_theta1(s', a)`` (``functional.clipped_double_q_target``). Truncation is not
+termination: a truncated transition still bootstraps. The Bellman updater calls ``compute_target``; ``forward`` reuses a target already
 in the batch and computes one otherwise.
 
 Noise: TorchRL losses run their forward under ``ExplorationType.DETERMINISTIC``, which would switch a
@@ -31,7 +31,7 @@ from torchrl.objectives import LossModule, SoftUpdate
 
 from qtopt_torchrl.modules.critic import network_of
 from qtopt_torchrl.modules.cem import CEMConfig, cem_maximize, compiled_target_cem, critic_scorer, scoring_dtype
-from qtopt_torchrl.objectives.functional import huber_element, mse_element, pal_element, pal_lambda
+from qtopt_torchrl.objectives.functional import clipped_double_q_target, huber_element, mse_element, pal_element, pal_lambda
 
 LOSS_FUNCTIONS = ("huber", "mse", "pal")
 
@@ -193,7 +193,7 @@ class QTOptLoss(LossModule):
                 q1 = network(next_obs, a_star).squeeze(-1)  # fp32 re-score of the chosen action
         with set_exploration_type(ExplorationType.RANDOM), self.params_in(self.lagged_value_network_params):
             q2 = network(next_obs, a_star).squeeze(-1)
-        return reward + self.gamma * (1.0 - terminated) * torch.minimum(q1, q2)
+        return clipped_double_q_target(reward, terminated, self.gamma, q1, q2)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         k = self.tensor_keys

@@ -4,8 +4,9 @@ With ``a* = CEM argmax_a score_theta1(s', a)`` (the critic's risk score), both l
 return distribution at ``a*`` (at the same fractions); per sample the one with the lower mean is
 kept, the distributional reading of ``min(Q_theta1, Q_theta2)`` (taking whole distributions keeps a
 valid quantile function, which an element-wise min of two sets of samples need not be). Then
-``y_j = r + gamma * (1 - terminated) * z_j(s', a*)`` and the loss is the quantile Huber loss (or the
-quantile PAL of the paper's Eq. 3) between the online critic's quantiles and ``y``.
+``y_j = r + gamma * (1 - terminated) * z_j(s', a*)`` (``functional.lower_mean_target``) and the loss is
+the quantile Huber loss (or the quantile PAL of the paper's Eq. 3) between the online critic's quantiles
+and ``y``.
 """
 from __future__ import annotations
 
@@ -16,7 +17,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from qtopt_torchrl.modules.cem import cem_maximize, critic_scorer, scoring_dtype
 from qtopt_torchrl.modules.critic import network_of
 from qtopt_torchrl.modules.fused import fused_iqn_heads
-from qtopt_torchrl.objectives.functional import quantile_huber_loss, quantile_pal_loss
+from qtopt_torchrl.objectives.functional import lower_mean_target, quantile_huber_loss, quantile_pal_loss
 from qtopt_torchrl.objectives.qtopt import QTOptLoss
 
 
@@ -43,8 +44,8 @@ class QuantileQTOptLoss(QTOptLoss):
         """Target samples ``y [B, N']`` of the lower-mean lagged target distribution (no gradient)."""
         k = self.tensor_keys
         next_obs = tensordict.get(k.next_observation)
-        reward = tensordict.get(k.reward).reshape(-1, 1)
-        terminated = tensordict.get(k.terminated).reshape(-1, 1).float()
+        reward = tensordict.get(k.reward).reshape(-1)
+        terminated = tensordict.get(k.terminated).reshape(-1).float()
         network = network_of(self.value_network)
         with set_exploration_type(ExplorationType.RANDOM):
             with self.params_in(self.target_value_network_params):
@@ -62,8 +63,7 @@ class QuantileQTOptLoss(QTOptLoss):
                 taus = torch.rand(next_obs.shape[0], self.num_target_taus, device=next_obs.device)  # (as quantiles draws them)
                 z1, z2 = fused_iqn_heads(taus, [fused[0], lagged[0]])
                 z1, z2 = z1 + fused[1], z2 + lagged[1]
-        lower = (z1.mean(-1) <= z2.mean(-1)).unsqueeze(-1)
-        return reward + self.gamma * (1.0 - terminated) * torch.where(lower, z1, z2)
+        return lower_mean_target(reward, terminated, self.gamma, z1, z2)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         k = self.tensor_keys
