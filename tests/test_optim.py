@@ -125,8 +125,8 @@ def trained(hidden, steps=2):
 def report(case, run):
     try:
         run()
-    except ValueError as error:
-        print(case, "|", error, flush=True)
+    except ValueError as error:  # (ConfigError for a state: the command line prints it as one line)
+        print(case, "|", type(error).__name__, "|", error, flush=True)
     else:
         print(case, "| no error", flush=True)
 
@@ -159,9 +159,13 @@ def test_a_state_of_another_critic_is_refused_with_one_line_naming_the_parameter
     result = subprocess.run([sys.executable, "-c", _OTHER_AGENTS_STATE], capture_output=True, text=True, timeout=300,
                             env={**os.environ, "OMP_NUM_THREADS": "1"})
     assert result.returncode == 0, f"the child died ({result.returncode}): {result.stderr[-2000:]}"
-    lines = dict(line.split(" | ", 1) for line in result.stdout.splitlines())
+    lines = {case: rest for case, rest in (line.split(" | ", 1) for line in result.stdout.splitlines())}
+    kinds = {case: rest.split(" | ", 1)[0] for case, rest in lines.items() if case != "kept"}
+    assert kinds == {"load": "ConfigError", "step": "ConfigError", "step_with": "ValueError"}
+    lines = {case: rest.split(" | ", 1)[-1] for case, rest in lines.items()}
     assert lines["load"].startswith("optimizer parameter 0 of group 0 of shape (128, 9): its optimizer state exp_avg has shape (64, 9)")
     assert lines["kept"] == "(128, 9)"  # (the refused load left the optimizer's own state)
     assert lines["step"].startswith("optimizer parameter 0 of group 0 of shape (128, 9): its optimizer state exp_avg_sq has shape (3, 9)")
     assert lines["step_with"].startswith("optimizer parameter 2 of group 0 of shape (128, 2): its gradient has shape (5,)")
-    assert all("config it was written with" in lines[case] for case in ("load", "step", "step_with"))
+    assert all("config it was written with" in lines[case] for case in ("load", "step"))
+    assert lines["step_with"].endswith("step_with takes one gradient per parameter, of its shape")

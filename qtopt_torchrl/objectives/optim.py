@@ -27,6 +27,8 @@ from collections.abc import Iterable
 
 import torch
 
+from qtopt_torchrl.errors import ConfigError
+
 
 class ClippedAdam(torch.optim.Adam):
     """``torch.optim.Adam`` whose ``step`` first clips the global gradient norm to ``max_grad_norm``.
@@ -70,7 +72,8 @@ class ClippedAdam(torch.optim.Adam):
             raise
 
     def check_state(self, grads: list[torch.Tensor] | None = None) -> None:
-        """Raise ``ValueError`` naming the first parameter whose gradient or Adam state does not match it.
+        """Raise an error naming the first parameter whose gradient (``ValueError``) or Adam state
+        (``ConfigError``: a checkpoint of another critic) does not match it.
 
         Args:
             grads: the gradients of the one group's parameters, in order (``step_with``); ``None``: each
@@ -94,9 +97,13 @@ class ClippedAdam(torch.optim.Adam):
                             bad = f"its optimizer state step has shape {tuple(state['step'].shape)}, not a scalar"
                 if bad is not None:
                     name = names[i] if names else f"{i} of group {g}"
-                    raise ValueError(
-                        f"optimizer parameter {name} of shape {tuple(p.shape)}: {bad}; the optimizer state "
-                        "is of another critic (resume a checkpoint with the config it was written with)"
+                    where = f"optimizer parameter {name} of shape {tuple(p.shape)}: {bad}"
+                    if bad.startswith("its gradient"):  # (a bug of the caller's gradient code)
+                        raise ValueError(f"{where}; step_with takes one gradient per parameter, of its shape")
+                    # a checkpoint's state: ConfigError, which the command line prints as one line
+                    raise ConfigError(
+                        f"{where}; the optimizer state is of another critic (resume a checkpoint with the "
+                        "config it was written with)"
                     )
 
     def zero_grad(self, set_to_none: bool = True) -> None:
