@@ -1,0 +1,197 @@
+"""SAC baseline in this project's harness: TorchRL's ``SACLoss``, the project's env factory and evaluation protocol.
+
+The point is a side-by-side comparison on this machine: the same env (``qtopt_torchrl.envs.make_env``), the
+same curve (every 2048 frames, 10 deterministic episodes on ``make_eval_env`` seeded ``seed + 10_000``), the
+same ``eval.csv`` columns and the same 100-episode ``final_eval.json`` (seed ``seed + 20_000``) as the trainer.
+
+Settings: rl-baselines3-zoo's ``hyperparams/sac.yml`` entry for ReacherBulletEnv-v0 (learning rate 7.3e-4 for
+actor, critics and temperature; buffer 300k; batch 256; gamma 0.98; tau 0.02; train_freq 8 env steps then
+gradient_steps 8; learning_starts 10k uniformly random actions; actor and twin critics MLP [400, 300], ReLU;
+entropy coefficient learned from 1.0 towards target entropy -dim(A); one env). What differs: rl-zoo uses gSDE
+(``use_sde: True``, ``log_std_init: -3``), which TorchRL does not implement; this uses SAC's ordinary
+state-dependent Gaussian (TanhNormal) instead; the critic loss is the squared error (SB3's).
+
+Usage: python benchmarks/baseline_sac.py [--seed 133156] [--frames 300000] [--out runs/sac] [--threads 1]
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict.nn import NormalParamExtractor, TensorDictModule
+from torch import nn
+from tqdm import tqdm
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from torchrl.collectors import Collector  # noqa: E402
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer  # noqa: E402
+from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator  # noqa: E402
+from torchrl.objectives import SACLoss, SoftUpdate  # noqa: E402
+
+from qtopt_torchrl.envs import env_dims, make_env  # noqa: E402
+from qtopt_torchrl.evaluation import evaluate, evaluate_episodes, make_eval_env, summarize  # noqa: E402
+from qtopt_torchrl.trainer import EVAL_COLUMNS, final_eval_seed, seed_everything, solved_threshold  # noqa: E402
+
+RL_ZOO_REACHER = dict(
+    lr=7.3e-4, buffer_size=300_000, batch_size=256, gamma=0.98, tau=0.02, train_freq=8, gradient_steps=8,
+    learning_starts=10_000, hidden_sizes=[400, 300], alpha_init=1.0, target_entropy="auto",
+)
+
+
+def make_sac(env, hidden_sizes: list[int]):
+    """The tanh-Gaussian actor and the Q network (``SACLoss`` makes the twin copies) for ``env``."""
+    obs_dim, act_dim = env_dims(env)
+    spec = env.action_spec
+    actor_net = nn.Sequential(
+        MLP(in_features=obs_dim, out_features=2 * act_dim, num_cells=hidden_sizes, activation_class=nn.ReLU),
+        NormalParamExtractor(),
+    )
+    actor = ProbabilisticActor(
+        TensorDictModule(actor_net, in_keys=["observation"], out_keys=["loc", "scale"]),
+        in_keys=["loc", "scale"], spec=spec, distribution_class=TanhNormal,
+        distribution_kwargs={"low": spec.space.low, "high": spec.space.high},
+        return_log_prob=False,
+    )
+    qvalue = ValueOperator(
+        MLP(in_features=obs_dim + act_dim, out_features=1, num_cells=hidden_sizes, activation_class=nn.ReLU),
+        in_keys=["observation", "action"],
+    )
+    return actor, qvalue
+
+
+class EvalLog:
+    """Appends the trainer's ``eval.csv`` rows (same columns) for one run directory."""
+
+    def __init__(self, out: Path):
+        self.path = out / "eval.csv"
+        with self.path.open("w", newline="") as f:
+            csv.DictWriter(f, fieldnames=EVAL_COLUMNS).writeheader()
+
+    def write(self, row: dict) -> None:
+        with self.path.open("a", newline="") as f:
+            csv.DictWriter(f, fieldnames=EVAL_COLUMNS).writerow(row)
+
+
+def run(seed: int, frames: int, out: Path, threads: int | None, env_id: str = "ReacherBulletEnv-v0",
+        episode_cap: int = 150, eval_interval: int = 2048, eval_episodes: int = 10, final_episodes: int = 100,
+        progress: bool = True, **overrides) -> dict:
+    """Train SAC for ``frames`` env frames into ``out``; returns the final evaluation's dict (or ``{}``).
+
+    Args:
+        seed: seeds Python, NumPy, torch and the training env (evaluation envs: ``seed + 10_000``, final ``+ 20_000``).
+        frames: env frames to train for.
+        out: run directory (``config.json``, ``eval.csv``, ``final_eval.json``).
+        threads: torch intra-op threads (``None``: torch's default).
+        overrides: any key of ``RL_ZOO_REACHER`` (tests shrink the budget with them).
+    """
+    unknown = set(overrides) - set(RL_ZOO_REACHER)
+    if unknown:
+        raise SystemExit(f"unknown SAC setting(s) {sorted(unknown)}; known: {sorted(RL_ZOO_REACHER)}")
+    hp = {**RL_ZOO_REACHER, **overrides}
+    if threads:
+        torch.set_num_threads(threads)
+    out.mkdir(parents=True, exist_ok=True)
+    if (out / "eval.csv").exists():
+        raise SystemExit(f"{out} already holds a run (eval.csv): choose another --out")
+    config = dict(algorithm="sac", env_id=env_id, seed=seed, frames=frames, threads=threads,
+                  episode_cap=episode_cap, eval_interval_frames=eval_interval, eval_episodes=eval_episodes,
+                  final_episodes=final_episodes, gsde=False, loss_function="l2", **hp)
+    (out / "config.json").write_text(json.dumps(config, indent=2) + "\n")
+    seed_everything(seed)
+
+    env = make_env(env_id, seed=seed, max_episode_steps=episode_cap)
+    actor, qvalue = make_sac(env, hp["hidden_sizes"])
+    with torch.no_grad():  # materialise nothing lazily: run the modules once on a reset state
+        actor(env.reset())
+    loss = SACLoss(actor, qvalue, num_qvalue_nets=2, loss_function="l2", alpha_init=hp["alpha_init"],
+                   target_entropy=hp["target_entropy"], action_spec=env.action_spec, delay_qvalue=True)
+    loss.make_value_estimator(gamma=hp["gamma"])
+    target = SoftUpdate(loss, tau=hp["tau"])
+    optimizer = torch.optim.Adam(loss.parameters(), lr=hp["lr"])
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(hp["buffer_size"]), batch_size=hp["batch_size"])
+    eval_env = make_eval_env(env_id, eval_episodes, seed + 10_000, episode_cap)
+    log = EvalLog(out)
+
+    collector = Collector(env, actor, frames_per_batch=hp["train_freq"], total_frames=frames,
+                          init_random_frames=hp["learning_starts"], device="cpu", storing_device="cpu",
+                          auto_register_policy_transforms=False)
+    start = time.perf_counter()
+    done_frames = updates = 0
+    next_eval = 0
+    train_returns: list[float] = []
+
+    def evaluate_now():
+        result = evaluate(eval_env, actor, episode_cap)
+        recent = train_returns[-10:]
+        log.write({
+            "frames": done_frames, "updates": updates, "wall_time_s": round(time.perf_counter() - start, 2),
+            "return_mean": result.return_mean, "return_std": result.return_std,
+            "reward_per_step": result.reward_per_step, "episode_length": result.episode_length,
+            "train_return": float(np.mean(recent)) if recent else math.nan,
+        })
+        return result
+
+    bar = tqdm(total=frames, unit="frame", dynamic_ncols=True, disable=not progress,
+               mininterval=1.0 if sys.stderr.isatty() else 30.0)
+    try:
+        last, last_frames = evaluate_now(), 0
+        next_eval = eval_interval
+        for batch in collector:
+            batch = batch.reshape(-1)
+            done = batch["next", "done"].reshape(-1)
+            train_returns += batch["next", "episode_reward"].reshape(-1)[done].tolist()
+            buffer.extend(batch)
+            done_frames += batch.numel()
+            bar.update(batch.numel())
+            if done_frames >= hp["learning_starts"]:  # SB3 trains once the random warm-up is collected
+                for _ in range(hp["gradient_steps"]):
+                    losses = loss(buffer.sample())
+                    total = losses["loss_actor"] + losses["loss_qvalue"] + losses["loss_alpha"]
+                    optimizer.zero_grad(set_to_none=True)
+                    total.backward()
+                    optimizer.step()
+                    target.step()
+                    updates += 1
+            if done_frames >= next_eval:
+                last, last_frames = evaluate_now(), done_frames
+                next_eval = (done_frames // eval_interval + 1) * eval_interval
+                bar.set_postfix(eval_return=f"{last.return_mean:.1f}", updates=updates, refresh=False)
+        if last_frames != done_frames:  # the curve ends at the last frame, as the trainer's does
+            evaluate_now()
+        if not final_episodes:
+            return {}
+        fseed = final_eval_seed(seed)
+        returns, lengths = evaluate_episodes(eval_env, actor, episode_cap, final_episodes, fseed)
+        result = summarize(returns, lengths, solved_threshold(env_id), frames=done_frames, updates=updates,
+                           seed=fseed).to_dict()
+        (out / "final_eval.json").write_text(json.dumps(result, indent=2) + "\n")
+        return result
+    finally:
+        bar.close()
+        collector.shutdown()
+        eval_env.close()
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seed", type=int, default=133156)
+    parser.add_argument("--frames", type=int, default=300_000)
+    parser.add_argument("--out", type=Path, default=Path("runs/sac-reacher"))
+    parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--env", default="ReacherBulletEnv-v0")
+    args = parser.parse_args(argv)
+    result = run(args.seed, args.frames, args.out, args.threads, env_id=args.env)
+    if result:
+        print(f"final_eval mean={result['mean']:.2f} stderr={result['stderr']:.2f} episodes={result['episodes']}")
+
+
+if __name__ == "__main__":
+    main()
