@@ -61,6 +61,13 @@ eval:                       # the paper's protocol: every 2048 frames, 10 determ
 checkpoint:
   interval_frames: 50000    # frames between checkpoints (one is also written at the end)
 
+stabilizers:                # issue 20's candidates against the critic's failure to rank actions (docs/learning.md); all off: vanilla QT-Opt
+  target_noise: 0.0         # TD3 target smoothing: std of the Gaussian added to the target's a*, in half-widths of the box (TD3: 0.2)
+  target_noise_clip: 0.5    # that noise is clipped to +-this many half-widths (TD3: 0.5)
+  twin: false               # an independent twin critic; the target's minimum over both critics' Polyak targets replaces the lagged copy
+  n_step: 1                 # n-step returns (gamma^m bootstrap, m = steps until the episode or rollout ends, at most n)
+  layer_norm: false         # LayerNorm before each hidden ReLU of the critic (off the fused fast path)
+
 logging:
   tensorboard: true         # TensorBoard scalars under <run dir>/tensorboard
   progress: true            # progress bar (frames, eval return, updates/s, ETA) on stderr

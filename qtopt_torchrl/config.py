@@ -148,6 +148,9 @@ def validate(cfg: DictConfig) -> None:
     if cfg.env.max_episode_steps is not None:
         positive("env.max_episode_steps")
     _validate_extensions(cfg)
+    from qtopt_torchrl.objectives.stabilized import Stabilizers
+
+    Stabilizers.of(cfg)
     _validate_data(cfg)
     _validate_distributional(cfg)
     _validate_distributed(cfg)

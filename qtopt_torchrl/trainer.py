@@ -55,6 +55,8 @@ from qtopt_torchrl.evaluation import EvalResult, evaluate, evaluate_episodes, ma
 from qtopt_torchrl.modules import CEMConfig, compile_scoring, fused_scoring, make_actor, make_critic, make_exploration_policy, resolve_device
 from qtopt_torchrl.objectives import make_loss, make_optimizer, make_target_updater
 from qtopt_torchrl.objectives.plain import PlainUpdate
+from qtopt_torchrl.objectives.stabilized import DISCOUNT_KEY, Stabilizers
+from qtopt_torchrl.data.nstep import n_step_rollout
 
 logging.getLogger("torchrl").setLevel(logging.WARNING)  # it logs every storage allocation at INFO
 
@@ -140,7 +142,10 @@ class Trainer:
             self.env = make_batched_env(cfg.env.id, self.num_envs, cfg.seed, self.episode_cap, cfg.collector.kind)
         observation_dim, action_dim = env_dims(self.env)
         cem = CEMConfig(**cfg.cem)
-        critic = make_critic(cfg.agent, observation_dim, action_dim, cfg.exploration).to(self.device)
+        self.stabilizers = Stabilizers.of(cfg)  # (issue 20's candidates; all off in vanilla QT-Opt)
+        critic = make_critic(
+            cfg.agent, observation_dim, action_dim, cfg.exploration, layer_norm=self.stabilizers.layer_norm
+        ).to(self.device)
         compile_scoring(cfg.precision.get("compile", False))
         fused_scoring(cfg.precision.get("fused", True))
         self.actor = make_actor(critic, self.env.action_spec, cem, cfg.precision.cem).to(self.device)
@@ -371,12 +376,22 @@ class Trainer:
         else:
             frames = rollout.numel()
             ended = rollouts_ended(rollout, self.cfg.data.rollout_frames, (self.frames + frames) // frames)
-            self.data.extend(select_transitions(rollout).to(self.device))
+            self.data.extend(self._transitions(rollout).to(self.device))
         self.frames += frames
         self.train_episodes += ended
         if rollout is not None:
             self._record_training_episodes(rollout.reshape(-1))
         return frames, ended
+
+    def _transitions(self, rollout):
+        """The data buffer's transitions of a rollout: n-step ones (``stabilizers.n_step``, computed along each
+        env's time axis before the flattening, with their ``discount``) or the rollout's own."""
+        if self.stabilizers.n_step == 1:
+            return select_transitions(rollout)
+        steps = n_step_rollout(rollout, self.stabilizers.n_step, self.cfg.gamma)
+        transitions = select_transitions(steps)
+        transitions.set(DISCOUNT_KEY, steps.get(DISCOUNT_KEY).reshape(-1, 1))
+        return transitions
 
     def _check_finite(self, loss: torch.Tensor) -> None:
         if not torch.isfinite(loss):

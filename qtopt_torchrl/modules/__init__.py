@@ -30,15 +30,23 @@ __all__ = [
 ]
 
 
-def make_critic(agent_cfg, observation_dim: int, action_dim: int, exploration_cfg=None) -> TensorDictModule:
+def make_critic(agent_cfg, observation_dim: int, action_dim: int, exploration_cfg=None,
+                layer_norm: bool = False) -> TensorDictModule:
     """The critic named by ``agent.critic``, as ``(observation, action) -> state_action_value``.
 
-    With ``exploration.name=noisy`` its last layer is a ``NoisyLinear`` of ``exploration.sigma_init``.
+    With ``exploration.name=noisy`` its last layer is a ``NoisyLinear`` of ``exploration.sigma_init``; with
+    ``layer_norm`` (``stabilizers.layer_norm``, scalar critics only) it is a ``LayerNormCritic``.
     """
     noisy = exploration_cfg is not None and exploration_cfg.name == "noisy"
     sigma = float(exploration_cfg.sigma_init) if noisy else None
     hidden = list(agent_cfg.hidden_sizes)
-    if agent_cfg.critic == "mlp":
+    if layer_norm and agent_cfg.critic != "mlp":
+        raise ValueError(f"stabilizers.layer_norm is for agent.critic=mlp, not {agent_cfg.critic!r}")
+    if agent_cfg.critic == "mlp" and layer_norm:
+        from qtopt_torchrl.modules.layernorm import LayerNormCritic
+
+        network = LayerNormCritic(observation_dim, action_dim, hidden, noisy_sigma=sigma)
+    elif agent_cfg.critic == "mlp":
         network = MLPCritic(observation_dim, action_dim, hidden, noisy_sigma=sigma)
     elif agent_cfg.critic == "qr":
         network = QRCritic(observation_dim, action_dim, hidden, agent_cfg.num_quantiles, agent_cfg.risk,

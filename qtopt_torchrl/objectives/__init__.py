@@ -4,12 +4,14 @@ from __future__ import annotations
 import torch
 
 from qtopt_torchrl.envs import action_bounds
+from qtopt_torchrl.errors import ConfigError
 from qtopt_torchrl.modules.critic import network_of
 from qtopt_torchrl.objectives.optim import ClippedAdam
 from qtopt_torchrl.objectives.qtopt import PolyakLagUpdate, QTOptLoss
 from qtopt_torchrl.objectives.quantile import QuantileQTOptLoss
+from qtopt_torchrl.objectives.stabilized import Stabilizers, StabilizedQTOptLoss
 
-__all__ = ["ClippedAdam", "PolyakLagUpdate", "QTOptLoss", "QuantileQTOptLoss", "make_loss", "make_optimizer", "make_target_updater"]
+__all__ = ["ClippedAdam", "PolyakLagUpdate", "QTOptLoss", "QuantileQTOptLoss", "StabilizedQTOptLoss", "Stabilizers", "make_loss", "make_optimizer", "make_target_updater"]
 
 
 def make_loss(cfg, critic, action_spec, cem, precision: str) -> QTOptLoss:
@@ -19,10 +21,19 @@ def make_loss(cfg, critic, action_spec, cem, precision: str) -> QTOptLoss:
         cem=cem, gamma=cfg.gamma, loss_function=cfg.loss.name, precision=precision,
         kappa=cfg.loss.get("kappa", 1.0), pal_alpha=cfg.loss.get("alpha", 0.4),
     )
+    stabilizers = Stabilizers.of(cfg)
     if getattr(network_of(critic), "distributional", False):
+        if stabilizers.in_loss:
+            raise ConfigError("stabilizers.target_noise, twin and n_step are for the scalar critic (agent=qtopt): "
+                              "set them back to 0, false and 1 with a distributional agent")
         return QuantileQTOptLoss(
             critic, low, high, num_taus=cfg.agent.get("num_taus", 32),
             num_target_taus=cfg.agent.get("num_target_taus", 32), **common,
+        )
+    if stabilizers.in_loss:  # (issue 20's candidates; the default trains on PlainUpdate's QTOptLoss)
+        return StabilizedQTOptLoss(
+            critic, low, high, target_noise=stabilizers.target_noise,
+            target_noise_clip=stabilizers.target_noise_clip, twin=stabilizers.twin, **common,
         )
     return QTOptLoss(critic, low, high, **common)
 
