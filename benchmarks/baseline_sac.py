@@ -76,8 +76,8 @@ class EvalLog:
             csv.DictWriter(f, fieldnames=EVAL_COLUMNS).writeheader()
 
     def write(self, row: dict) -> None:
-        with self.path.open("a", newline="") as f:
-            csv.DictWriter(f, fieldnames=EVAL_COLUMNS).writerow(row)
+        with self.path.open("a", newline="") as f:  # (only the trainer's columns, whichever they are)
+            csv.DictWriter(f, fieldnames=EVAL_COLUMNS, extrasaction="ignore").writerow(row)
 
 
 def run(seed: int, frames: int, out: Path, threads: int | None, env_id: str = "ReacherBulletEnv-v0",
@@ -136,6 +136,7 @@ def run(seed: int, frames: int, out: Path, threads: int | None, env_id: str = "R
             "return_mean": result.return_mean, "return_std": result.return_std,
             "reward_per_step": result.reward_per_step, "episode_length": result.episode_length,
             "train_return": float(np.mean(recent)) if recent else math.nan,
+            "train_episodes": len(train_returns),  # (ended training episodes, as the trainer counts them)
         })
         return result
 

@@ -190,3 +190,22 @@ def test_settings_default_off_and_bad_values_are_one_line_errors():
     with pytest.raises(ConfigError, match="for the scalar critic"):
         from qtopt_torchrl.trainer import Trainer
         Trainer(_compose("agent=q2r_opt", "stabilizers.twin=true", "threads=1"), "/tmp/unused-stabilizers")
+
+
+def test_the_trainer_stores_n_step_transitions(tmp_path):
+    from qtopt_torchrl.trainer import Trainer
+
+    cfg = _compose("stabilizers.n_step=3", "collector.num_envs=1", "batch_size=32", "agent.hidden_sizes=[16]",
+                   "threads=1", "logging.tensorboard=false", "replay.capacity=1000")
+    trainer = Trainer(cfg, tmp_path)
+    rollout = trainer.env.rollout(20, break_when_any_done=False)
+    trainer._ingest(rollout, 150)
+    stored = trainer.data.online.storage[: len(trainer.data.online)]
+    expected = n_step_rollout(rollout, 3, cfg.gamma)
+    assert len(stored) == 20
+    assert torch.allclose(stored["next", "reward"].reshape(-1), expected["next", "reward"].reshape(-1))
+    assert torch.equal(stored["next", "observation"], expected["next", "observation"])
+    assert torch.allclose(stored["discount"].reshape(-1)[:18], torch.full((18,), cfg.gamma**3))
+    assert torch.allclose(stored["discount"].reshape(-1)[18:], torch.tensor([cfg.gamma**2, cfg.gamma]))
+    assert trainer.plain_update is None  # (the general path runs the n-step loss)
+    trainer.eval_env.close()
