@@ -15,7 +15,7 @@ from qtopt_torchrl.modules.fused import fused_quantile_applies, fused_quantile_h
 
 
 def clipped_double_q_target(
-    reward: torch.Tensor, terminated: torch.Tensor, gamma: float, q1: torch.Tensor, q2: torch.Tensor
+    reward: torch.Tensor, terminated: torch.Tensor, gamma: float | torch.Tensor, q1: torch.Tensor, q2: torch.Tensor
 ) -> torch.Tensor:
     """QT-Opt's clipped double-Q target (Kalashnikov et al. 2018, section 4.2; Fujimoto et al. 2018's clip):
     ``y = r + gamma (1 - terminated) min(Q_theta1, Q_theta2)(s', a*)``, ``a*`` the CEM argmax over theta1.
@@ -23,7 +23,7 @@ def clipped_double_q_target(
     Args:
         reward: ``r`` ``[B]``.
         terminated: ``[B]`` as float, 1 where ``s'`` is terminal (truncation still bootstraps).
-        gamma: the discount.
+        gamma: the discount, or ``[B]`` per-transition discounts (``gamma^m`` of an m-step return).
         q1, q2: ``Q_theta1(s', a*)`` and ``Q_theta2(s', a*)`` ``[B]`` (theta1 Polyak, theta2 lagged).
     Returns ``y`` ``[B]``.
     """

@@ -28,6 +28,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from qtopt_torchrl.modules.cem import cem_maximize, compiled_target_cem, critic_scorer, scoring_dtype
 from qtopt_torchrl.modules.critic import network_of
+from qtopt_torchrl.objectives.functional import clipped_double_q_target
 from qtopt_torchrl.objectives.qtopt import QTOptLoss
 
 DISCOUNT_KEY = "discount"
@@ -113,7 +114,7 @@ class StabilizedQTOptLoss(QTOptLoss):
         else:
             with set_exploration_type(ExplorationType.RANDOM), self.params_in(self.lagged_value_network_params):
                 q2 = network(next_obs, action).squeeze(-1)
-        return reward + self.discount(tensordict) * (1.0 - terminated) * torch.minimum(q1, q2)
+        return clipped_double_q_target(reward, terminated, self.discount(tensordict), q1, q2)
 
     # ----------------------------------------------------------------------------- loss
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
