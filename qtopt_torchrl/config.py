@@ -1,6 +1,10 @@
 """Checks of a composed config, run before anything is built: one line per problem, naming the key."""
 from __future__ import annotations
 
+import math
+import os
+from pathlib import Path
+
 from omegaconf import DictConfig, OmegaConf
 
 from qtopt_torchrl.errors import ConfigError
@@ -62,6 +66,172 @@ CHOICES = {
     "exploration.name": ("epsilon", "noisy"),
     "data.mode": ("online", "mixed", "offline"),
     "precision.cem": ("auto", "fp32", "bf16"),
+    "collector.kind": ("vector", "serial", "parallel"),
+    "replay.prioritize": ("data", "training", "both"),
+    "agent.embedding_layer": ("first", "last"),
+}
+
+
+class Int:
+    """An integer key (``bool`` is not one) in ``[low, high]``; ``None`` allowed with ``null=True``."""
+
+    def __init__(self, low: int | None = None, high: int | None = None, null: bool = False):
+        self.low, self.high, self.null = low, high, null
+
+    def problem(self, value) -> str | None:
+        if value is None and self.null:
+            return None
+        bounds = " and ".join(
+            f"{op} {b}" for op, b in ((">=", self.low), ("<=", self.high)) if b is not None
+        )
+        wanted = f"an integer{' ' + bounds if bounds else ''}{' or null' if self.null else ''}"
+        if isinstance(value, bool) or not isinstance(value, int):
+            return f"must be {wanted}"
+        if (self.low is not None and value < self.low) or (self.high is not None and value > self.high):
+            return f"must be {wanted}"
+        return None
+
+
+class Float:
+    """A finite number in a range; ``lo_open`` / ``hi_open`` exclude the ends; ``None`` with ``null``."""
+
+    def __init__(self, low=None, high=None, lo_open=False, hi_open=False, null=False):
+        self.low, self.high, self.lo_open, self.hi_open, self.null = low, high, lo_open, hi_open, null
+
+    def _range(self) -> str:
+        if self.low is not None and self.high is not None:
+            return f" in {'(' if self.lo_open else '['}{self.low}, {self.high}{')' if self.hi_open else ']'}"
+        if self.low is not None:
+            return f" {'>' if self.lo_open else '>='} {self.low}"
+        if self.high is not None:
+            return f" {'<' if self.hi_open else '<='} {self.high}"
+        return ""
+
+    def problem(self, value) -> str | None:
+        if value is None and self.null:
+            return None
+        wanted = f"a finite number{self._range()}{' or null' if self.null else ''}"
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            return f"must be {wanted}"
+        lo_ok = self.low is None or (value > self.low if self.lo_open else value >= self.low)
+        hi_ok = self.high is None or (value < self.high if self.hi_open else value <= self.high)
+        return None if lo_ok and hi_ok else f"must be {wanted}"
+
+
+class Bool:
+    def problem(self, value) -> str | None:
+        return None if isinstance(value, bool) else "must be true or false"
+
+
+class Str:
+    """A string (non-empty unless ``empty``); ``None`` allowed with ``null=True``."""
+
+    def __init__(self, null: bool = False, empty: bool = False):
+        self.null, self.empty = null, empty
+
+    def problem(self, value) -> str | None:
+        if value is None and self.null:
+            return None
+        if isinstance(value, str) and (value or self.empty):
+            return None
+        return f"must be a{'' if self.empty else ' non-empty'} string{' or null' if self.null else ''}"
+
+
+class Choice:
+    def __init__(self, *allowed: str):
+        self.allowed = allowed
+
+    def problem(self, value) -> str | None:
+        return None if value in self.allowed else f"is not one of {', '.join(self.allowed)}"
+
+
+class Sizes:
+    """A non-empty list of positive integers (``agent.hidden_sizes``)."""
+
+    def problem(self, value) -> str | None:
+        ok = isinstance(value, (list, tuple)) and len(value) > 0 and all(
+            isinstance(h, int) and not isinstance(h, bool) and h > 0 for h in value
+        )
+        return None if ok else "must be positive integers"
+
+
+UNIT = dict(low=0.0, high=1.0)
+# Every key of conf/ with its type and range, checked before anything is built or written. A key
+# absent from the composed config (another group's key) is skipped; relations between keys follow.
+SCHEMA = {
+    "seed": Int(0, 2**32 - 1),  # (Gymnasium seeds must be non-negative; NumPy's fit in 32 bits)
+    "total_frames": Int(1),
+    "batch_size": Int(1),
+    "gamma": Float(**UNIT),
+    "resume": Bool(),
+    "threads": Int(1, null=True),
+    "frames_scale": Float(0.0, 1.0, lo_open=True),
+    "experiment_name": Str(null=True),
+    "variant_name": Str(),
+    "cem.num_samples": Int(1),
+    "cem.num_elites": Int(1),
+    "cem.num_iterations": Int(1),
+    "cem.init_std": Float(0.0, lo_open=True),
+    "cem.std_floor": Float(0.0, lo_open=True),
+    "collector.num_envs": Int(1),
+    **{key: Choice(*allowed) for key, allowed in CHOICES.items()},
+    "precision.fused": Bool(),
+    "precision.compile": Bool(),
+    "target.tau": Float(0.0, 1.0, lo_open=True),
+    "target.lag": Int(1),
+    "optim.lr": Float(0.0, lo_open=True),
+    "optim.max_grad_norm": Float(0.0, lo_open=True, null=True),
+    "training.gpb": Int(1),
+    "training.buffer_size": Int(1, null=True),
+    "training.updates_per_rollout": Int(1),
+    "eval.interval_frames": Int(1),
+    "eval.episodes": Int(1),
+    "eval.final_episodes": Int(0),
+    "checkpoint.interval_frames": Int(1),
+    "checkpoint.interval_minutes": Float(0.0, lo_open=True, null=True),
+    "logging.tensorboard": Bool(),
+    "logging.progress": Bool(),
+    "env.name": Str(),
+    "env.id": Str(),
+    "env.max_episode_steps": Int(1, null=True),
+    "env.paper_frames": Int(1),
+    "agent.name": Str(),
+    "agent.hidden_sizes": Sizes(),
+    "agent.num_quantiles": Int(1),
+    "agent.num_cosines": Int(1),
+    "agent.num_taus": Int(1),
+    "agent.num_target_taus": Int(1),
+    "agent.num_scoring_taus": Int(1),
+    "agent.risk": Str(),
+    "agent.risk_eta": Float(),
+    "loss.kappa": Float(0.0, lo_open=True),
+    "loss.alpha": Float(0.0),
+    "replay.capacity": Int(1),
+    "replay.alpha": Float(0.0),
+    "replay.beta_start": Float(**UNIT),
+    "replay.beta_end": Float(**UNIT),
+    "replay.eps": Float(0.0, lo_open=True),
+    "exploration.epsilon": Float(**UNIT),
+    "exploration.sigma_init": Float(0.0, lo_open=True),
+    "data.offline_path": Str(null=True),
+    "data.warmup_frames": Int(0),
+    "data.rollout_frames": Int(1, null=True),
+    "data.save_dataset": Bool(),
+    "data.dataset_path": Str(null=True),
+    "data.online_fraction.start": Float(**UNIT),
+    "data.online_fraction.end": Float(**UNIT),
+    "data.online_fraction.ramp_fraction": Float(**UNIT),
+    "distributed.name": Choice("none", "ray"),
+    "distributed.address": Str(empty=True),
+    "distributed.num_cpus": Int(1, null=True),
+    "distributed.collectors": Int(1),
+    "distributed.bellman_updaters": Int(1),
+    "distributed.bellman_inflight": Int(1),
+    "distributed.policy_sync_interval": Int(1),
+    "distributed.target_sync_interval": Int(1),
+    "distributed.max_restarts": Int(-1),
+    "distributed.threads": Int(1),
+    "distributed.worker_logs": Bool(),
 }
 
 
@@ -72,28 +242,82 @@ def _get(cfg: DictConfig, dotted: str):
     return node
 
 
+def _value(cfg: DictConfig, key: str):
+    """``(present, value)`` of a dotted key; an unresolvable interpolation is a one-line error."""
+    parent, _, leaf = key.rpartition(".")
+    node = OmegaConf.select(cfg, parent) if parent else cfg
+    if not isinstance(node, DictConfig) or leaf not in node:
+        return False, None
+    if OmegaConf.is_missing(node, leaf):
+        return True, "???"
+    try:
+        value = node[leaf]
+    except Exception as err:  # noqa: BLE001  (an interpolation that does not resolve)
+        raise ConfigError(f"{key} cannot be resolved ({type(err).__name__}: {str(err).splitlines()[0]})") from None
+    return True, OmegaConf.to_container(value, resolve=True) if OmegaConf.is_config(value) else value
+
+
+def _non_finite(node, prefix: str = ""):
+    """The first key under ``node`` holding NaN or an infinity (also keys the schema does not know)."""
+    items = node.items() if isinstance(node, dict) else enumerate(node)
+    for key, value in items:
+        name = f"{prefix}{key}" if isinstance(node, dict) else f"{prefix[:-1]}[{key}]"
+        if isinstance(value, float) and not math.isfinite(value):
+            return name, value
+        if isinstance(value, (dict, list)):
+            found = _non_finite(value, name + ".")
+            if found:
+                return found
+    return None
+
+
+def _check_device(value) -> None:
+    """``auto``, ``cpu``, ``cuda`` or ``cuda:N``, and CUDA only where it is present."""
+    import re
+
+    if not isinstance(value, str) or not re.fullmatch(r"auto|cpu|cuda(:\d+)?", value):
+        raise ConfigError(f"device={value!r} is not one of auto, cpu, cuda, cuda:N")
+    if value.startswith("cuda"):
+        import torch
+
+        if not torch.cuda.is_available():
+            raise ConfigError(f"device={value} but this machine has no CUDA device: use device=cpu (or auto)")
+        index = int(value.partition(":")[2] or 0)
+        if index >= torch.cuda.device_count():
+            raise ConfigError(
+                f"device={value} but this machine has {torch.cuda.device_count()} CUDA device(s): "
+                f"use cuda:0 to cuda:{torch.cuda.device_count() - 1}"
+            )
+
+
+def check_types(cfg: DictConfig) -> None:
+    """Every key of ``SCHEMA`` present in ``cfg`` has its type and range; no value anywhere is NaN or inf."""
+    for key, rule in SCHEMA.items():
+        present, value = _value(cfg, key)
+        if not present:
+            continue
+        if value == "???":
+            raise ConfigError(f"{key} must be set (it has no default): pass {key}=...")
+        problem = rule.problem(value)
+        if problem:
+            raise ConfigError(f"{key}={value!r} {problem}")
+    found = _non_finite(OmegaConf.to_container(cfg, resolve=True))
+    if found:
+        raise ConfigError(f"{found[0]}={found[1]} must be a finite number")
+    _check_device(cfg.get("device", "auto"))
+
+
 def validate(cfg: DictConfig) -> None:
-    """Raise ``ConfigError`` naming the first inconsistent key of ``cfg``."""
-    for key, allowed in CHOICES.items():
-        value = _get(cfg, key)
-        if value not in allowed:
-            raise ConfigError(f"{key}={value!r} is not one of {', '.join(allowed)}")
-
-    def positive(key: str, allow_zero: bool = False):
-        value = _get(cfg, key)
-        ok = isinstance(value, int) and not isinstance(value, bool) and (value >= 0 if allow_zero else value > 0)
-        if not ok:
-            raise ConfigError(f"{key}={value!r} must be an integer {'>= 0' if allow_zero else '> 0'}")
-
-    for key in (
-        "total_frames", "batch_size", "cem.num_samples", "cem.num_elites", "cem.num_iterations",
-        "target.lag", "training.gpb", "training.updates_per_rollout", "replay.capacity",
-        "eval.interval_frames", "eval.episodes", "checkpoint.interval_frames",
+    """Raise ``ConfigError`` naming the first bad or inconsistent key of ``cfg``: each key's type and
+    range (``SCHEMA``), then the relations between keys."""
+    if cfg.data.mode in ("mixed", "offline") and (
+        OmegaConf.is_missing(cfg.data, "offline_path") or not cfg.data.offline_path
     ):
-        positive(key)
-    positive("data.warmup_frames", allow_zero=True)
-    if not 0 < float(cfg.frames_scale) <= 1:
-        raise ConfigError(f"frames_scale={cfg.frames_scale} must be in (0, 1]")
+        raise ConfigError(
+            f"data={cfg.data.mode} needs a dataset: pass data.offline_path=<dataset dir> (make one with "
+            f"data.save_dataset=true or `python -m qtopt_torchrl.datasets from-checkpoint RUN_DIR OUT`)"
+        )
+    check_types(cfg)
     if float(cfg.frames_scale) != 1 and not cfg.get("experiment_name"):
         # only an experiment's budget is frames_scale x the paper's: elsewhere it would be silently ignored
         raise ConfigError(
@@ -101,29 +325,18 @@ def validate(cfg: DictConfig) -> None:
             f"frames_scale={cfg.frames_scale}); for one run set total_frames instead (total_frames="
             f"{scale_frames(cfg.total_frames, cfg.frames_scale)})"
         )
-    positive("eval.final_episodes", allow_zero=True)
     if "collector" in cfg:
-        positive("collector.num_envs")
-        if cfg.collector.kind not in ("vector", "serial", "parallel"):
-            raise ConfigError(f"collector.kind={cfg.collector.kind!r} is not one of vector, serial, parallel")
         if cfg.collector.num_envs > 1 and OmegaConf.select(cfg, "distributed.name", default="none") != "none":
             raise ConfigError("collector.num_envs > 1 is for the single-process loop: with distributed=ray "
                               "scale out with distributed.collectors")
-    for key, default in (("compile", False), ("fused", True)):
-        if not isinstance(cfg.precision.get(key, default), bool):
-            raise ConfigError(f"precision.{key}={cfg.precision[key]!r} must be true or false")
     if cfg.cem.num_elites > cfg.cem.num_samples:
         raise ConfigError(
             f"cem.num_elites ({cfg.cem.num_elites}) must be <= cem.num_samples ({cfg.cem.num_samples})"
         )
-    if not all(isinstance(h, int) and h > 0 for h in cfg.agent.hidden_sizes) or not cfg.agent.hidden_sizes:
-        raise ConfigError(f"agent.hidden_sizes={list(cfg.agent.hidden_sizes)} must be positive integers")
-    if cfg.training.buffer_size is not None:
-        positive("training.buffer_size")
-        if cfg.training.buffer_size < cfg.batch_size:
-            raise ConfigError(
-                f"training.buffer_size ({cfg.training.buffer_size}) must be >= batch_size ({cfg.batch_size})"
-            )
+    if cfg.training.buffer_size is not None and cfg.training.buffer_size < cfg.batch_size:
+        raise ConfigError(
+            f"training.buffer_size ({cfg.training.buffer_size}) must be >= batch_size ({cfg.batch_size})"
+        )
     if cfg.training.updates_per_rollout % cfg.training.gpb:
         raise ConfigError(
             f"training.updates_per_rollout ({cfg.training.updates_per_rollout}) must be a multiple of "
@@ -131,22 +344,6 @@ def validate(cfg: DictConfig) -> None:
         )
     if cfg.replay.capacity < cfg.batch_size:
         raise ConfigError(f"replay.capacity ({cfg.replay.capacity}) must be >= batch_size ({cfg.batch_size})")
-    ranges = {
-        "gamma": (0.0, 1.0, True),
-        "target.tau": (0.0, 1.0, False),
-        "exploration.epsilon": (0.0, 1.0, True),
-    }
-    for key, (lo, hi, lo_ok) in ranges.items():
-        value = float(_get(cfg, key))
-        if not ((lo <= value if lo_ok else lo < value) and value <= hi):
-            raise ConfigError(f"{key}={value} must be in {'[' if lo_ok else '('}{lo}, {hi}]")
-    for key in ("optim.lr", "cem.init_std", "cem.std_floor"):
-        if not float(_get(cfg, key)) > 0:
-            raise ConfigError(f"{key}={_get(cfg, key)} must be > 0")
-    if cfg.optim.max_grad_norm is not None and not float(cfg.optim.max_grad_norm) > 0:
-        raise ConfigError(f"optim.max_grad_norm={cfg.optim.max_grad_norm} must be > 0 or null")
-    if cfg.env.max_episode_steps is not None:
-        positive("env.max_episode_steps")
     _validate_extensions(cfg)
     from qtopt_torchrl.objectives.stabilized import Stabilizers
 
@@ -154,6 +351,143 @@ def validate(cfg: DictConfig) -> None:
     _validate_data(cfg)
     _validate_distributional(cfg)
     _validate_distributed(cfg)
+
+
+# Keys a resume may change (the rest must equal the run's config.yaml): the budget, and what only
+# says how the run is watched or placed. distributed.* is placement: checkpoints resume across modes.
+RESUMABLE = ("total_frames", "frames_scale", "resume", "threads", "logging.", "checkpoint.",
+             "eval.final_episodes", "distributed.")
+
+
+def _flatten(node, prefix: str = "") -> dict:
+    out = {}
+    for key, value in node.items():
+        if isinstance(value, dict) and value:
+            out.update(_flatten(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = value
+    return out
+
+
+def config_differences(new: dict, old: dict) -> list[str]:
+    """``key=new (the run: old)`` for every key outside ``RESUMABLE`` that differs between two resolved configs."""
+    a, b = _flatten(new), _flatten(old)
+    absent = object()
+
+    def show(value) -> str:
+        return "<absent>" if value is absent else repr(value)
+
+    return [
+        f"{key}={show(a.get(key, absent))} (the run: {show(b.get(key, absent))})"
+        for key in sorted(set(a) | set(b))
+        if not key.startswith(RESUMABLE) and key not in RESUMABLE and a.get(key, absent) != b.get(key, absent)
+    ]
+
+
+def write_atomically(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file and a rename: a kill leaves old or new, never half."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def _saved_config(run_dir: Path, checkpoint: Path | None) -> dict | None:
+    """The run's resolved config: its ``config.yaml``, else the one in its checkpoint's manifest."""
+    from qtopt_torchrl.checkpoint import read_manifest
+
+    if (run_dir / "config.yaml").is_file():
+        try:
+            saved = OmegaConf.to_container(OmegaConf.load(run_dir / "config.yaml"), resolve=True)
+        except Exception as err:  # noqa: BLE001  (a hand-edited or damaged file)
+            raise ConfigError(f"{run_dir / 'config.yaml'} cannot be read ({str(err).splitlines()[0]})") from None
+        if isinstance(saved, dict):
+            return saved
+    if checkpoint is not None:
+        return read_manifest(checkpoint).get("config")
+    return None
+
+
+def finished_message(cfg: DictConfig, run_dir: Path) -> str:
+    """What resuming a finished run prints."""
+    final = "final_eval.json written" if cfg.eval.final_episodes else "eval.final_episodes=0"
+    return (
+        f"{run_dir} is a finished run (its checkpoint is at total_frames={cfg.total_frames} or past it, {final}): "
+        f"nothing was changed; pass a larger total_frames with resume=true to train it on"
+    )
+
+
+def check_run(cfg: DictConfig, run_dir) -> str:
+    """What starting ``cfg`` in ``run_dir`` does, refusing (one line) whatever would corrupt a run.
+
+    Returns ``"fresh"`` (a new run), ``"resume"`` (continue from the checkpoint), ``"restart"``
+    (``resume=true`` in a run killed before its first checkpoint: it starts again from frame 0) or
+    ``"finished"`` (``resume=true`` in a run already trained to ``total_frames``: nothing to do).
+    Reads only small files (``config.yaml``, the checkpoint's manifest), before anything is built.
+    """
+    run_dir = Path(run_dir)
+    state = _run_state(cfg, run_dir)
+    if state != "finished":
+        _check_dataset_paths(cfg, run_dir)
+    return state
+
+
+def _run_state(cfg: DictConfig, run_dir: Path) -> str:
+    from qtopt_torchrl.checkpoint import find_checkpoint, verify_checkpoint
+
+    checkpoint = find_checkpoint(run_dir)
+    if not cfg.resume:
+        if checkpoint is not None or (run_dir / "eval.csv").exists():
+            again = "" if checkpoint is not None else " (it holds no checkpoint yet: it starts again from frame 0)"
+            raise ConfigError(
+                f"{run_dir} already holds a run: pass resume=true to continue it{again}, or choose another "
+                f"hydra.run.dir (nothing there was changed)"
+            )
+        return "fresh"
+    saved = _saved_config(run_dir, checkpoint)
+    if saved is None:
+        raise ConfigError(
+            f"resume=true but {run_dir} holds no checkpoint: pass hydra.run.dir=<the run's directory>"
+        )
+    differences = config_differences(OmegaConf.to_container(cfg, resolve=True), saved)
+    if differences:
+        raise ConfigError(
+            f"resume=true with a config that differs from the run's in {run_dir}: {'; '.join(differences)}. "
+            f"Only {', '.join(k.rstrip('.') + ('.*' if k.endswith('.') else '') for k in RESUMABLE)} may "
+            f"change on resume: pass the run's values (nothing was loaded or changed)"
+        )
+    if checkpoint is None:
+        return "restart"
+    frames = verify_checkpoint(checkpoint).get("frames")  # (a damaged checkpoint is refused before any build)
+    final_written = (run_dir / "final_eval.json").is_file() or cfg.eval.final_episodes == 0
+    if isinstance(frames, int) and frames >= cfg.total_frames and final_written:
+        return "finished"
+    return "resume"
+
+
+def _check_dataset_paths(cfg: DictConfig, run_dir: Path) -> None:
+    """The dataset a run reads exists and can train; the one it will save can be written."""
+    from qtopt_torchrl.data.datasets import read_manifest
+
+    if cfg.data.mode in ("mixed", "offline"):
+        manifest = read_manifest(cfg.data.offline_path)
+        size = manifest.get("num_transitions")
+        if cfg.data.mode == "offline" and isinstance(size, int) and size < cfg.batch_size:
+            raise ConfigError(
+                f"data=offline with a dataset of {size} transitions ({cfg.data.offline_path}) and "
+                f"batch_size={cfg.batch_size}: no update could run; use batch_size <= {size} or a larger dataset"
+            )
+    if cfg.data.get("save_dataset"):
+        target = Path(cfg.data.dataset_path or run_dir / "dataset")
+        key = "data.dataset_path" if cfg.data.dataset_path else "data.save_dataset (to <run dir>/dataset)"
+        if target.exists():
+            raise ConfigError(f"{key}: {target} already exists, and the run would end by failing to save "
+                              f"there: choose another data.dataset_path or delete it first")
+        parent = target.parent
+        while not parent.exists() and parent != parent.parent:
+            parent = parent.parent
+        if not (parent.is_dir() and os.access(parent, os.W_OK | os.X_OK)):
+            raise ConfigError(f"{key}: {target} cannot be written ({parent} is not a writable directory): "
+                              f"choose another data.dataset_path")
 
 
 def _validate_distributional(cfg: DictConfig) -> None:

@@ -129,3 +129,98 @@ def test_help_shows_the_configs_comments():
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0 and "Traceback" not in proc.stderr, proc.stderr
     assert "experiment_name: fig5_pal" in proc.stdout and "hydra.sweeper.params" in proc.stderr
+
+
+# Bad values through the real entry point: (override, key the one line must name). Each is refused by
+# run.py before anything is built or written: one line, exit 2, no traceback, no run folder.
+BAD_VALUES = [
+    ("device=foo", "device"),
+    ("device=cuda:x", "device"),
+    ("seed=abc", "seed"),
+    ("seed=-1", "seed"),
+    ("seed=1.5", "seed"),
+    ("threads=abc", "threads"),
+    ("threads=0", "threads"),
+    ("optim.lr=abc", "optim.lr"),
+    ("optim.lr=inf", "optim.lr"),
+    ("optim.lr=nan", "optim.lr"),
+    ("optim.lr=-1", "optim.lr"),
+    ("optim.max_grad_norm=abc", "optim.max_grad_norm"),
+    ("gamma=abc", "gamma"),
+    ("gamma=1.5", "gamma"),
+    ("gamma=nan", "gamma"),
+    ("total_frames=0", "total_frames"),
+    ("total_frames=1e5", "total_frames"),
+    ("batch_size=abc", "batch_size"),
+    ("data.rollout_frames=-5", "data.rollout_frames"),
+    ("data.warmup_frames=abc", "data.warmup_frames"),
+    ("data.save_dataset=maybe", "data.save_dataset"),
+    ("cem.init_std=inf", "cem.init_std"),
+    ("cem.std_floor=0", "cem.std_floor"),
+    ("cem.num_iterations=0", "cem.num_iterations"),
+    ("collector.num_envs=0", "collector.num_envs"),
+    ("collector.kind=threads", "collector.kind"),
+    ("target.tau=abc", "target.tau"),
+    ("target.lag=0", "target.lag"),
+    ("exploration.epsilon=nan", "exploration.epsilon"),
+    ("eval.episodes=0", "eval.episodes"),
+    ("eval.final_episodes=-1", "eval.final_episodes"),
+    ("eval.interval_frames=abc", "eval.interval_frames"),
+    ("checkpoint.interval_frames=0", "checkpoint.interval_frames"),
+    ("checkpoint.interval_minutes=0", "checkpoint.interval_minutes"),
+    ("logging.progress=maybe", "logging.progress"),
+    ("logging.tensorboard=1", "logging.tensorboard"),
+    ("env.max_episode_steps=0", "env.max_episode_steps"),
+    ("env.id=NoSuchEnv-v0", "env.id"),
+    ("agent.hidden_sizes=abc", "agent.hidden_sizes"),
+    ("frames_scale=2", "frames_scale"),
+    ("replay.capacity=abc", "replay.capacity"),
+    ("training.buffer_size=abc", "training.buffer_size"),
+    ("training.updates_per_rollout=0", "training.updates_per_rollout"),
+    ("precision.fused=1", "precision.fused"),
+    ("loss=pal loss.alpha=-1", "loss.alpha"),
+    ("loss.kappa=inf", "loss.kappa"),
+    ("replay=per replay.alpha=abc", "replay.alpha"),
+    ("replay=per replay.eps=0", "replay.eps"),
+    ("exploration=noisy exploration.sigma_init=nan", "exploration.sigma_init"),
+    ("agent=q2r_opt agent.num_quantiles=abc", "agent.num_quantiles"),
+    ("agent=q2f_opt agent.risk_eta=inf", "agent.risk_eta"),
+    ("data=mixed data.offline_path=/nonexistent/ds", "/nonexistent/ds"),
+    ("data=mixed data.offline_path=x data.online_fraction.start=abc", "data.online_fraction.start"),
+]
+
+
+def _bad_value_lines(tmp_path, table):
+    """Run every row of ``table`` through run.py (three at a time); returns ``{override: (proc, dir)}``."""
+    import os
+    import subprocess
+    import sys
+    from concurrent.futures import ThreadPoolExecutor
+
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "OMP_WAIT_POLICY": "PASSIVE"}
+
+    def run(row):
+        override, _ = row
+        run_dir = tmp_path / f"run{table.index(row)}"
+        cmd = [sys.executable, str(CONF.parent / "run.py"), f"hydra.run.dir={run_dir}", "logging.progress=false",
+               *override.split()]
+        return override, (subprocess.run(cmd, capture_output=True, text=True, cwd="/", env=env, timeout=300), run_dir)
+
+    with ThreadPoolExecutor(3) as pool:
+        return dict(pool.map(run, table))
+
+
+def test_every_bad_value_gets_one_line_through_run_py(tmp_path):
+    import torch
+
+    table = BAD_VALUES + ([] if torch.cuda.is_available() else [("device=cuda", "device")])
+    results = _bad_value_lines(tmp_path, table)
+    problems = []
+    for override, key in table:
+        proc, run_dir = results[override]
+        lines = [line for line in proc.stderr.strip().splitlines() if line.strip()]
+        ok = (proc.returncode == 2 and len(lines) == 1 and lines[0].startswith("error: ") and key in lines[0]
+              and "Traceback" not in proc.stderr and not run_dir.exists())
+        if not ok:
+            problems.append(f"{override}: rc {proc.returncode}, dir left {run_dir.exists()}, stderr {proc.stderr[-600:]!r}")
+    assert not problems, "\n".join(problems)
