@@ -1,11 +1,15 @@
 """Checkpoints: weights, targets, optimizer, data buffer, RNG states and counters, written atomically.
 
-A checkpoint is the directory ``RUN_DIR/checkpoint`` holding ``state.pt`` and one folder per data
-buffer (TorchRL's ``ReplayBuffer.dumps`` format). It is written to ``checkpoint.tmp`` first and
-swapped in by renames, so a crash mid-write leaves the previous checkpoint intact.
+A checkpoint is the directory ``RUN_DIR/checkpoint`` holding ``state.pt``, one folder per data
+buffer (TorchRL's ``ReplayBuffer.dumps`` format, filled rows only) and ``manifest.json`` (format,
+version, frames and updates, and each file's byte size and SHA-256, as datasets have). It is written
+to ``checkpoint.tmp`` first and swapped in by renames, so a crash mid-write leaves the previous
+checkpoint intact; resume and ``evaluate`` verify every file against the manifest before reading it.
 """
 from __future__ import annotations
 
+import hashlib
+import json
 import random
 import shutil
 from pathlib import Path
@@ -16,7 +20,9 @@ import torch
 
 from qtopt_torchrl.errors import ConfigError
 
-FORMAT_VERSION = 1
+FORMAT = "qtopt-torchrl-checkpoint"
+FORMAT_VERSION = 2  # 2: manifest.json with each file's size and SHA-256; buffers hold their filled rows only
+MANIFEST = "manifest.json"
 
 
 def rng_state() -> dict[str, Any]:
@@ -35,14 +41,77 @@ def set_rng_state(state: dict[str, Any]) -> None:
         torch.cuda.set_rng_state_all(state["cuda"])
 
 
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with path.open("rb") as f:
+        for block in iter(lambda: f.read(1 << 22), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _checkpoint_bytes(state: dict[str, Any], buffers: dict[str, Any]) -> int:
+    """What a checkpoint of ``state`` and ``buffers`` will take on disk, from above."""
+    tensors = 0
+
+    def visit(node):
+        nonlocal tensors
+        if torch.is_tensor(node):
+            tensors += node.numel() * node.element_size()
+        elif isinstance(node, dict):
+            for value in node.values():
+                visit(value)
+        elif isinstance(node, (list, tuple)):
+            for value in node:
+                visit(value)
+
+    visit(state)
+    for buffer in buffers.values():
+        try:
+            storage = buffer.storage
+            data, filled = storage._storage, len(storage)  # (TorchRL has no public handle on the rows)
+            rows = data[:filled] if data is not None else None
+            tensors += rows.bytes() if rows is not None else 0
+            tensors += 16 * storage.max_size  # a prioritized sampler's two sum trees (float64)
+        except Exception:  # noqa: BLE001  (a Ray buffer actor: its rows live in another process)
+            tensors += 0
+    return tensors + (1 << 20)  # metadata, pickled RNG states, the manifest
+
+
 def save_checkpoint(run_dir: Path, state: dict[str, Any], buffers: dict[str, Any]) -> Path:
-    """Write ``state`` (``torch.save``-able) and ``buffers`` (name -> ReplayBuffer) atomically."""
+    """Write ``state`` (``torch.save``-able), ``buffers`` (name -> ReplayBuffer) and a manifest of
+    every file's size and SHA-256 atomically; a disk without room stops with one line first."""
     final, tmp, old = run_dir / "checkpoint", run_dir / "checkpoint.tmp", run_dir / "checkpoint.old"
     shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    for name, buffer in buffers.items():
-        buffer.dumps(tmp / name)
-    torch.save({"format_version": FORMAT_VERSION, **state}, tmp / "state.pt")
+    # Memmaps written onto a full disk end in SIGBUS, which nothing can catch: check the room first
+    # (the previous checkpoint stays until the new one is complete, so the new one needs all of it).
+    needed, free = _checkpoint_bytes(state, buffers), shutil.disk_usage(run_dir).free
+    if free < needed * 1.1:
+        raise ConfigError(
+            f"no room for a checkpoint in {run_dir}: it needs about {needed / 2**20:.0f} MiB and "
+            f"{free / 2**20:.0f} MiB are free; free some space, then resume=true ({describe_disk(run_dir)})"
+        )
+    try:
+        tmp.mkdir(parents=True)
+        for name, buffer in buffers.items():
+            buffer.dumps(tmp / name)
+        torch.save({"format_version": FORMAT_VERSION, **state}, tmp / "state.pt")
+        files = {
+            str(f.relative_to(tmp)): {"bytes": f.stat().st_size, "sha256": _sha256(f)}
+            for f in sorted(tmp.rglob("*")) if f.is_file()
+        }
+        counters = state.get("counters", {})
+        manifest = {
+            "format": FORMAT, "format_version": FORMAT_VERSION,
+            "frames": counters.get("frames"), "updates": counters.get("updates"),
+            "buffers": sorted(buffers), "config": state.get("config"), "files": files,
+        }
+        (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
+    except OSError as err:  # ENOSPC and kin mid-write: leave no half checkpoint behind
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise ConfigError(
+            f"writing the checkpoint in {run_dir} failed ({err.strerror or err}); {describe_disk(run_dir)}: "
+            f"fix it, then resume=true"
+        ) from None
     if final.exists():
         shutil.rmtree(old, ignore_errors=True)
         final.rename(old)
@@ -51,28 +120,90 @@ def save_checkpoint(run_dir: Path, state: dict[str, Any], buffers: dict[str, Any
     return final
 
 
+def describe_disk(run_dir: Path) -> str:
+    """What the run has on disk, in words, for messages that must tell the truth about it."""
+    path = find_checkpoint(run_dir)
+    if path is None:
+        return "no checkpoint was written yet"
+    frames = read_manifest(path, quiet=True).get("frames")
+    return f"the last checkpoint ({path}{f', frame {frames}' if frames is not None else ''}) is intact"
+
+
 def find_checkpoint(run_dir: Path) -> Path | None:
     """The run's last complete checkpoint (``checkpoint``, else ``checkpoint.old`` after a crash)."""
     for name in ("checkpoint", "checkpoint.old"):
-        path = run_dir / name
-        if (path / "state.pt").is_file():
+        path = Path(run_dir) / name
+        if (path / MANIFEST).is_file() or (path / "state.pt").is_file():
             return path
     return None
 
 
-def load_checkpoint(path: Path, buffers: dict[str, Any]) -> dict[str, Any]:
-    """Read ``state.pt`` and fill ``buffers`` from their folders; one-line errors if anything is off."""
+def read_manifest(path: Path, quiet: bool = False) -> dict[str, Any]:
+    """The manifest of the checkpoint ``path``; a one-line ``ConfigError`` unless it is one this
+    library reads (``quiet``: an empty dict instead)."""
     try:
-        state = torch.load(path / "state.pt", map_location="cpu", weights_only=False)
-    except Exception as err:  # torch raises several types for a truncated or foreign file
-        raise ConfigError(f"checkpoint {path / 'state.pt'} cannot be read ({type(err).__name__}: {err})") from None
-    if state.get("format_version") != FORMAT_VERSION:
+        manifest = json.loads((path / MANIFEST).read_text())
+        if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
+            raise ValueError(f"its {MANIFEST} is not a qtopt-torchrl checkpoint manifest")
+    except FileNotFoundError:
+        if quiet:
+            return {}
         raise ConfigError(
-            f"checkpoint {path} has format version {state.get('format_version')}, this library reads "
-            f"{FORMAT_VERSION}: resume it with the version that wrote it"
+            f"checkpoint {path} has no {MANIFEST}: it was written before format version {FORMAT_VERSION} or is "
+            f"incomplete; resume or evaluate it with the version that wrote it"
+        ) from None
+    except (OSError, ValueError) as err:
+        if quiet:
+            return {}
+        raise ConfigError(f"checkpoint {path}: {MANIFEST} cannot be read ({err})") from None
+    if manifest.get("format_version") != FORMAT_VERSION and not quiet:
+        raise ConfigError(
+            f"checkpoint {path} has format version {manifest.get('format_version')}, this library reads "
+            f"{FORMAT_VERSION}: resume or evaluate it with the version that wrote it"
         )
-    for name, buffer in buffers.items():
-        if not (path / name).is_dir():
+    files = manifest.get("files")
+    if not quiet and (not isinstance(files, dict) or "state.pt" not in files or not all(
+        isinstance(m, dict) and isinstance(m.get("bytes"), int) and isinstance(m.get("sha256"), str)
+        for m in files.values()
+    )):
+        raise ConfigError(f"checkpoint {path}: {MANIFEST} lists no valid files (it must list state.pt): it is damaged")
+    return manifest
+
+
+def verify_checkpoint(path: Path, buffers: tuple[str, ...] = ()) -> dict[str, Any]:
+    """Check every file of the checkpoint ``path`` against its manifest (size and SHA-256) and that it
+    holds the buffer folders ``buffers``; returns the manifest. A mismatch is one line naming the file."""
+    manifest = read_manifest(path)
+    for name, meta in manifest["files"].items():
+        file = path / name
+        if not file.is_file():
+            raise ConfigError(f"checkpoint {path} is missing {name}: it is incomplete")
+        size = file.stat().st_size
+        if size != meta["bytes"]:
+            raise ConfigError(
+                f"checkpoint {path}: {name} has {size} bytes, the manifest says {meta['bytes']}: it is truncated or altered"
+            )
+        if _sha256(file) != meta["sha256"]:
+            raise ConfigError(f"checkpoint {path}: {name} does not match its SHA-256 in {MANIFEST}: it is corrupted")
+    for name in buffers:
+        if not any(f.startswith(name + "/") for f in manifest["files"]):
             raise ConfigError(f"checkpoint {path} has no {name!r} buffer folder: it is incomplete")
+    return manifest
+
+
+def read_state(path: Path) -> dict[str, Any]:
+    """``state.pt`` of the verified checkpoint ``path``."""
+    try:
+        return torch.load(path / "state.pt", map_location="cpu", weights_only=False)
+    except Exception as err:  # torch raises several types for a foreign file
+        raise ConfigError(f"checkpoint {path / 'state.pt'} cannot be read ({type(err).__name__}: {err})") from None
+
+
+def load_checkpoint(path: Path, buffers: dict[str, Any]) -> dict[str, Any]:
+    """Verify the checkpoint ``path`` against its manifest, read ``state.pt`` and fill ``buffers``
+    from their folders; one-line errors if anything is off."""
+    verify_checkpoint(path, tuple(buffers))
+    state = read_state(path)
+    for name, buffer in buffers.items():
         buffer.loads(path / name)
     return state

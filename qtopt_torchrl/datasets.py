@@ -12,24 +12,23 @@ import argparse
 import json
 from pathlib import Path
 
-import torch
-
 from qtopt_torchrl.cli import main_guard, silence_c_stdout
 from qtopt_torchrl.errors import ConfigError
 
 
 def dataset_from_checkpoint(run_dir: Path, out: Path) -> dict:
     """Save the data buffer of ``run_dir``'s last checkpoint as the dataset ``out``; returns its manifest."""
-    from qtopt_torchrl.checkpoint import find_checkpoint
+    from qtopt_torchrl.checkpoint import find_checkpoint, read_state, verify_checkpoint
     from qtopt_torchrl.data import make_data_buffer
     from qtopt_torchrl.data.datasets import save_dataset
 
     checkpoint = find_checkpoint(Path(run_dir)) if not (Path(run_dir) / "state.pt").is_file() else Path(run_dir)
     if checkpoint is None:
         raise ConfigError(f"{run_dir} holds no checkpoint to take the data buffer from")
-    state = torch.load(checkpoint / "state.pt", map_location="cpu", weights_only=False)
     if not (checkpoint / "data_buffer").is_dir():
         raise ConfigError(f"checkpoint {checkpoint} has no data buffer")
+    verify_checkpoint(checkpoint, ("data_buffer",))  # a damaged checkpoint makes no dataset
+    state = read_state(checkpoint)
     config = state["config"]
     buffer = make_data_buffer(config["replay"]["capacity"], config["batch_size"])
     buffer.loads(checkpoint / "data_buffer")

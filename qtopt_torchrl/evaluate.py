@@ -13,6 +13,7 @@ the final evaluation's episodes (seed = the run's seed + 20000) and so reproduce
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import sys
 from pathlib import Path
@@ -20,7 +21,7 @@ from pathlib import Path
 import torch
 from omegaconf import OmegaConf, open_dict
 
-from qtopt_torchrl.checkpoint import FORMAT_VERSION, find_checkpoint
+from qtopt_torchrl.checkpoint import find_checkpoint, read_state, verify_checkpoint
 from qtopt_torchrl.cli import main_guard, silence_c_stdout
 from qtopt_torchrl.errors import ConfigError
 
@@ -30,24 +31,22 @@ def load_agent(path: Path):
     from qtopt_torchrl.trainer import Trainer
 
     path = Path(path)
-    checkpoint = path if (path / "state.pt").is_file() else find_checkpoint(path)
+    checkpoint = path if (path / "state.pt").is_file() or (path / "manifest.json").is_file() else find_checkpoint(path)
     if checkpoint is None:
         raise ConfigError(f"{path} is neither a run directory with a checkpoint nor a checkpoint directory")
-    try:
-        state = torch.load(checkpoint / "state.pt", map_location="cpu", weights_only=False)
-    except Exception as err:
-        raise ConfigError(f"checkpoint {checkpoint / 'state.pt'} cannot be read ({type(err).__name__}: {err})") from None
-    if state.get("format_version") != FORMAT_VERSION:
-        raise ConfigError(
-            f"checkpoint {checkpoint} has format version {state.get('format_version')}; this library reads "
-            f"{FORMAT_VERSION}: evaluate it with the version that wrote it"
-        )
+    verify_checkpoint(checkpoint)  # every file's size and SHA-256 against the manifest, before reading
+    state = read_state(checkpoint)
     cfg = OmegaConf.create(state["config"])
     with open_dict(cfg):
         cfg.resume = False
         cfg.logging.tensorboard = False
+    # The agent needs no training data: a mixed or offline run's dataset need not be in place.
+    build = copy.deepcopy(cfg)
+    with open_dict(build):
+        build.data.mode, build.data.offline_path, build.data.save_dataset = "online", None, False
+        build.data.warmup_frames = 0
     run_dir = checkpoint.parent
-    trainer = Trainer(cfg, run_dir)
+    trainer = Trainer(build, run_dir)
     try:
         trainer.loss.load_state_dict(state["loss"])
     except RuntimeError as err:

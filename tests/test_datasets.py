@@ -71,6 +71,9 @@ def test_save_refuses_to_overwrite(tmp_path):
         ("delete", "is missing"),
         ("manifest", "is not a dataset: it has no manifest.json"),
         ("version", "has format version 99"),
+        ("no key", "manifest.json has no 'num_transitions'"),
+        ("no files", "manifest.json lists no transitions/meta.json (files: 0)"),
+        ("no meta.json", "is missing transitions/meta.json"),
         ("nothing", "does not exist"),
     ],
 )
@@ -96,6 +99,13 @@ def test_bad_datasets_give_one_line_and_are_not_modified(tmp_path, damage, messa
     elif damage == "version":
         manifest = json.loads((path / "manifest.json").read_text())
         (path / "manifest.json").write_text(json.dumps({**manifest, "format_version": 99}))
+    elif damage in ("no key", "no files"):
+        manifest = json.loads((path / "manifest.json").read_text())
+        manifest = {k: v for k, v in manifest.items() if k != "num_transitions"} if damage == "no key" else {
+            **manifest, "files": {}}
+        (path / "manifest.json").write_text(json.dumps(manifest))
+    elif damage == "no meta.json":
+        (path / "transitions" / "meta.json").unlink()
     elif damage == "nothing":
         path = tmp_path / "absent"
     before = _tree(path) if path.exists() else {}

@@ -1,5 +1,6 @@
 """Final evaluation statistics, the evaluate command, videos, and refusals of bad checkpoints."""
 import json
+import shutil
 import subprocess
 import sys
 
@@ -142,17 +143,22 @@ def test_bad_checkpoints_are_refused_with_one_line(trained_run, tmp_path):
     assert proc.stderr.strip().splitlines()[-1] == (
         "error: the checkpoint was trained on 'ReacherBulletEnv-v0', not 'HalfCheetahBulletEnv-v0'"
     )
-    state = torch.load(trained_run / "checkpoint" / "state.pt", weights_only=False)
     old = tmp_path / "old" / "checkpoint"
-    old.mkdir(parents=True)
-    torch.save({**state, "format_version": 0}, old / "state.pt")
+    shutil.copytree(trained_run / "checkpoint", old)
+    manifest = json.loads((old / "manifest.json").read_text())
+    (old / "manifest.json").write_text(json.dumps({**manifest, "format_version": 0}))
     proc = _evaluate(old.parent)
     assert proc.returncode == 2 and "format version 0" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+    before = tmp_path / "v1" / "checkpoint"  # what this library wrote before the manifest
+    before.mkdir(parents=True)
+    shutil.copy(trained_run / "checkpoint" / "state.pt", before / "state.pt")
+    proc = _evaluate(before.parent)
+    assert proc.returncode == 2 and "has no manifest.json" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
     corrupt = tmp_path / "corrupt" / "checkpoint"
-    corrupt.mkdir(parents=True)
+    shutil.copytree(trained_run / "checkpoint", corrupt)
     (corrupt / "state.pt").write_bytes(b"not a checkpoint")
     proc = _evaluate(corrupt)
-    assert proc.returncode == 2 and "cannot be read" in proc.stderr
+    assert proc.returncode == 2 and "state.pt has 16 bytes, the manifest says" in proc.stderr
     proc = _evaluate(tmp_path / "nowhere")
     assert proc.returncode == 2 and "neither a run directory" in proc.stderr
 

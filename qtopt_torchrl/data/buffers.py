@@ -111,16 +111,52 @@ def combine_weights(batch: TensorDictBase) -> TensorDictBase:
     return batch
 
 
+class _SaveFilled:
+    """Save hook of a storage: only its filled rows go to disk (a 500k-transition storage holding 2,400
+    would otherwise write 47 MB of zeros at every checkpoint)."""
+
+    def __init__(self, storage: LazyTensorStorage):
+        self.storage = storage
+
+    def __call__(self, data, path=None):
+        return data[: len(self.storage)]
+
+
+class _LoadFilled:
+    """Load hook matching ``_SaveFilled``: the saved rows back at the front of a full-capacity storage."""
+
+    def __init__(self, storage: LazyTensorStorage):
+        self.storage = storage
+
+    def __call__(self, data, out=None):
+        capacity = self.storage.max_size
+        if data.shape[0] == capacity:  # (a full buffer, or a checkpoint from before filled-only saves)
+            return data
+        if out is None:  # an empty storage: TorchRL allocates it from the row shapes of what we return
+            out = data[0].expand(capacity).clone().zero_()
+        out[: data.shape[0]] = data
+        return out
+
+
+def keep_filled_rows(buffer: ReplayBuffer) -> ReplayBuffer:
+    """Make ``buffer.dumps`` write only its storage's filled rows, and ``buffer.loads`` read them back
+    (hooks go on the buffer, after it has set up its storage's checkpointer)."""
+    storage = buffer.storage
+    buffer.register_save_hook(_SaveFilled(storage))
+    buffer.register_load_hook(_LoadFilled(storage))
+    return buffer
+
+
 def _make_buffer(size: int, batch_size: int, device, per: PERConfig | None, sampler) -> TensorDictReplayBuffer:
     """A TorchRL buffer over a ``LazyTensorStorage``: prioritized with ``per``, else with ``sampler``."""
     storage = LazyTensorStorage(size, device=device)
     if per is None:
-        return TensorDictReplayBuffer(storage=storage, sampler=sampler, batch_size=batch_size)
+        return keep_filled_rows(TensorDictReplayBuffer(storage=storage, sampler=sampler, batch_size=batch_size))
     # New transitions enter at the running max priority (TorchRL's default), as in Schaul et al.
-    return PrioritizedReplay(
+    return keep_filled_rows(PrioritizedReplay(
         alpha=per.alpha, beta=per.beta_start, eps=per.eps, storage=storage, batch_size=batch_size,
         priority_key=PRIORITY_KEY,
-    )
+    ))
 
 
 def is_prioritized(buffer: ReplayBuffer) -> bool:

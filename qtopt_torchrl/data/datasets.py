@@ -123,7 +123,36 @@ def read_manifest(path: str | Path) -> dict[str, Any]:
             f"dataset {path} has format version {manifest.get('format_version')}, this library reads "
             f"{FORMAT_VERSION}: convert it with the version that wrote it"
         )
+    _check_manifest(path, manifest)
     return manifest
+
+
+def _check_manifest(path: Path, manifest: dict[str, Any]) -> None:
+    """Every key loading reads is there with its type, and the file list covers the transitions
+    (an empty ``files`` would skip verification)."""
+    def spec_ok(spec) -> bool:
+        return isinstance(spec, dict) and isinstance(spec.get("shape"), list) and isinstance(spec.get("dtype"), str)
+
+    checks = {
+        "env_id": lambda v: isinstance(v, str),
+        "observation": spec_ok,
+        "action": spec_ok,
+        "num_transitions": lambda v: isinstance(v, int) and not isinstance(v, bool) and v > 0,
+        "files": lambda v: isinstance(v, dict) and all(
+            isinstance(m, dict) and isinstance(m.get("bytes"), int) and isinstance(m.get("sha256"), str)
+            for m in v.values()
+        ),
+    }
+    for key, ok in checks.items():
+        if key not in manifest:
+            raise ConfigError(f"dataset {path}: {MANIFEST} has no {key!r}: it is damaged; save the dataset again")
+        if not ok(manifest[key]):
+            raise ConfigError(f"dataset {path}: {MANIFEST} has a malformed {key!r}: it is damaged; save the dataset again")
+    if "transitions/meta.json" not in manifest["files"]:
+        raise ConfigError(
+            f"dataset {path}: {MANIFEST} lists no transitions/meta.json (files: {len(manifest['files'])}): "
+            f"it is damaged or incomplete; save the dataset again"
+        )
 
 
 def verify_files(path: Path, manifest: dict[str, Any], checksums: bool = True) -> None:

@@ -29,7 +29,7 @@ from torchrl.data import (
 )
 from torchrl.data.replay_buffers.ray_buffer import RayReplayBuffer
 
-from qtopt_torchrl.data.buffers import PRIORITY_KEY, PERConfig, PrioritizedReplay
+from qtopt_torchrl.data.buffers import PRIORITY_KEY, PERConfig, PrioritizedReplay, keep_filled_rows
 
 
 class RayPrioritizedBuffer(PrioritizedReplay):
@@ -46,10 +46,20 @@ class RayPrioritizedBuffer(PrioritizedReplay):
         if callable(storage) and not hasattr(storage, "max_size"):
             storage = storage()
         super().__init__(storage=storage, **kwargs)
+        keep_filled_rows(self)  # (checkpoint folders as the single-process buffers write them)
 
     def set_beta(self, beta: float) -> None:
         """The importance-sampling exponent (annealed by the trainer from the frame count)."""
         self.sampler.beta = beta
+
+
+class RayUniformBuffer(TensorDictReplayBuffer):
+    """TorchRL's buffer inside a Ray actor, its checkpoint folder holding the filled rows only (as the
+    single-process buffers write it, so a checkpoint resumes in either mode)."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        keep_filled_rows(self)
 
 
 def driver_node_strategy() -> NodeAffinitySchedulingStrategy:
@@ -73,7 +83,7 @@ def make_ray_buffer(
     storage = partial(LazyTensorStorage, size, device="cpu")
     if per is None:
         return RayReplayBuffer(
-            replay_buffer_cls=TensorDictReplayBuffer, remote_config=remote_config, storage=storage,
+            replay_buffer_cls=RayUniformBuffer, remote_config=remote_config, storage=storage,
             sampler=SamplerWithoutReplacement if without_replacement else RandomSampler, batch_size=batch_size,
         )
     # New transitions enter at the running max priority (TorchRL's default), as in the single-process path.
