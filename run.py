@@ -10,7 +10,7 @@ from omegaconf import DictConfig
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # runnable from any directory
 
 import qtopt_torchrl.config  # noqa: E402,F401  (registers the config resolvers)
-from qtopt_torchrl.cli import main_guard, silence_c_stdout  # noqa: E402
+from qtopt_torchrl.cli import main_guard, remove_unstarted_run, silence_c_stdout  # noqa: E402
 
 
 @hydra.main(version_base="1.3", config_path="conf", config_name="config")
@@ -28,7 +28,7 @@ def main(cfg: DictConfig) -> float | None:
             record_failure(err)
             return None
     else:
-        with main_guard():
+        with main_guard(on_config_error=remove_unstarted_run):
             result = train(cfg)
     return None if result is None else result.return_mean
 

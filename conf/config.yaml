@@ -21,7 +21,7 @@ total_frames: 300000        # environment frames to train for, the x-axis everyw
 batch_size: 256             # Bellman-update batch = gradient batch (paper: both equal the training-buffer size)
 gamma: 0.9                  # discount of the Bellman target (QT-Opt: 0.9; 0.99 overestimated on Reacher, see README)
 device: auto                # auto (CUDA when present, else CPU), cpu, cuda, cuda:N
-resume: false               # continue from the last checkpoint in this run dir (pass hydra.run.dir=<run dir>)
+resume: false               # continue from the last checkpoint in this run dir (pass hydra.run.dir=<run dir>); only total_frames, threads, logging, checkpoint and distributed keys may differ from the run's
 threads: null               # torch intra-op threads (null: torch's default, all cores)
 
 cem:                        # the CEM maximiser of Q over actions (QT-Opt: 64 / 6 / 2)
@@ -60,6 +60,7 @@ eval:                       # the paper's protocol: every 2048 frames, 10 determ
 
 checkpoint:
   interval_frames: 50000    # frames between checkpoints (one is also written at the end)
+  interval_minutes: 5       # also checkpoint when this much wall time passed since the last one (null: frames only)
 
 stabilizers:                # issue 20's candidates against the critic's failure to rank actions (docs/learning.md); all off: vanilla QT-Opt
   target_noise: 0.0         # TD3 target smoothing: std of the Gaussian added to the target's a*, in half-widths of the box (TD3: 0.2)
@@ -87,6 +88,8 @@ hydra:
 
       Use --hydra-help for Hydra's own options.
   callbacks:
+    startup_check:          # checks every value and the run dir before Hydra creates or writes anything there
+      _target_: qtopt_torchrl.cli.StartupCheck
     sweep_report:           # lists the failed jobs of a multirun at its end (a failed job does not stop it)
       _target_: qtopt_torchrl.sweeps.SweepReport
   run:

@@ -2,22 +2,75 @@
 from __future__ import annotations
 
 import contextlib
+import copy
 import os
+import shutil
 import sys
+from pathlib import Path
+
+from hydra.experimental.callback import Callback
 
 from qtopt_torchrl.errors import ConfigError
 
+_created_run_dir: Path | None = None  # the run dir Hydra is about to create for this process (StartupCheck)
+
 
 @contextlib.contextmanager
-def main_guard():
-    """Turn ``ConfigError`` and ``TrainingDiverged`` into ``error: <one line>`` and exit 2."""
+def main_guard(on_config_error=None):
+    """Turn ``ConfigError`` and ``TrainingDiverged`` into ``error: <one line>`` and exit 2.
+
+    Args:
+        on_config_error: called before exiting on a ``ConfigError`` (``run.py``: ``remove_unstarted_run``).
+    """
     from qtopt_torchrl.trainer import TrainingDiverged
 
     try:
         yield
     except (ConfigError, TrainingDiverged) as err:
+        if on_config_error is not None and isinstance(err, ConfigError):
+            on_config_error()
         print(f"error: {err}", file=sys.stderr)
         sys.exit(2)
+
+
+def remove_unstarted_run() -> None:
+    """A run refused at start-up leaves no folder behind: remove the run dir Hydra created for this
+    process, unless the trainer got as far as writing its ``config.yaml`` (then the run had started)."""
+    path = _created_run_dir
+    if path is not None and path.is_dir() and not (path / "config.yaml").exists():
+        shutil.rmtree(path, ignore_errors=True)
+
+
+class StartupCheck(Callback):
+    """Hydra callback (``conf/config.yaml``): before Hydra creates the run dir or writes its ``.hydra/``
+    files, check every config value and what the run dir holds (``config.check_run``); a refusal is
+    one line and exit 2, a finished run's resume says so and exits 0, and nothing is created or changed."""
+
+    def on_run_start(self, config, **kwargs) -> None:
+        global _created_run_dir
+        from hydra.core.hydra_config import HydraConfig
+        from omegaconf import open_dict, read_write
+
+        from qtopt_torchrl.config import check_run, finished_message, validate
+
+        try:
+            HydraConfig.instance().set_config(config)  # (so that hydra: interpolations resolve)
+            run_dir = Path(str(config.hydra.run.dir)).absolute()
+            cfg = copy.deepcopy(config)
+            with read_write(cfg), open_dict(cfg):
+                del cfg["hydra"]
+            validate(cfg)
+            from qtopt_torchrl.envs import check_env_id  # (imports TorchRL: after the cheap checks)
+
+            check_env_id(cfg.env.id)
+            state = check_run(cfg, run_dir)
+        except ConfigError as err:
+            print(f"error: {err}", file=sys.stderr)
+            sys.exit(2)
+        if state == "finished":
+            print(finished_message(cfg, run_dir), file=sys.stderr)
+            sys.exit(0)
+        _created_run_dir = None if run_dir.exists() else run_dir
 
 
 def silence_c_stdout() -> None:

@@ -16,6 +16,7 @@ that a variant is a config, never a copied loop.
 from __future__ import annotations
 
 import csv
+import io
 import json
 import logging
 import math
@@ -34,8 +35,8 @@ from tqdm import tqdm
 from qtopt_torchrl import __version__
 from qtopt_torchrl.allocator import keep_freed_memory
 from qtopt_torchrl.bellman import BellmanUpdater
-from qtopt_torchrl.checkpoint import find_checkpoint, load_checkpoint, rng_state, save_checkpoint, set_rng_state
-from qtopt_torchrl.config import validate
+from qtopt_torchrl.checkpoint import describe_disk, find_checkpoint, load_checkpoint, rng_state, save_checkpoint, set_rng_state
+from qtopt_torchrl.config import check_run, finished_message, validate, write_atomically
 from qtopt_torchrl.data import (
     PERConfig,
     combine_weights,
@@ -67,7 +68,11 @@ EVAL_COLUMNS = (
 
 
 class TrainingDiverged(RuntimeError):
-    """The loss became NaN or infinite; the last checkpoint on disk is left as it was."""
+    """The loss, the parameters or the Q estimates became non-finite or left ``q_bound``; nothing of
+    that state is saved, and the message says what is on disk."""
+
+
+Q_BOUND_FACTOR = 100.0  # |Q| beyond 100 x max|r| / (1 - gamma) is divergence (README: "Divergence")
 
 
 def final_eval_seed(seed: int) -> int:
@@ -185,6 +190,7 @@ class Trainer:
         self.wall_time = 0.0
         self.next_eval = 0
         self.next_checkpoint = cfg.checkpoint.interval_frames
+        self.reward_max = 0.0  # largest |reward| in the data so far (the divergence bound's scale)
         self.train_returns: list[float] = []
         self.last_eval: EvalResult | None = None
         self.logger = None
@@ -241,15 +247,20 @@ class Trainer:
     def train(self) -> EvalResult | None:
         """Run until ``total_frames``; returns the last evaluation."""
         cfg = self.cfg
-        if cfg.resume:
+        start_as = check_run(cfg, self.run_dir)  # refusals come before anything is loaded or written
+        if start_as == "finished":
+            logging.getLogger(__name__).warning(finished_message(cfg, self.run_dir))
+            return None
+        if start_as == "resume":
             self._resume()
-        else:
-            if find_checkpoint(self.run_dir) is not None or (self.run_dir / "eval.csv").exists():
-                raise ConfigError(
-                    f"{self.run_dir} already holds a run: pass resume=true to continue it, or choose another "
-                    f"hydra.run.dir (nothing there was changed)"
-                )
-            (self.run_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
+        elif start_as == "restart":  # resume=true in a run killed before its first checkpoint
+            logging.getLogger(__name__).warning(
+                "%s holds no checkpoint yet: the run starts again from frame 0", self.run_dir
+            )
+            (self.run_dir / "eval.csv").unlink(missing_ok=True)
+        # (after a resume too: config.yaml says the budget this run now has)
+        write_atomically(self.run_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
+        self._last_checkpoint_time = time.perf_counter()
         logging.getLogger(__name__).info(
             "%s %s on %s, seed %d: %d frames into %s", cfg.get("variant_name"), cfg.agent.name, cfg.env.id,
             cfg.seed, cfg.total_frames, self.run_dir,
@@ -294,6 +305,8 @@ class Trainer:
                 if self.frames >= self.next_checkpoint:
                     self._checkpoint(start)
                     self.next_checkpoint += cfg.checkpoint.interval_frames
+                elif self._checkpoint_overdue():  # slow runs: a kill loses minutes, not interval_frames
+                    self._checkpoint(start)
                 if self.frames >= cfg.total_frames:
                     break
             if self._last_eval_frames != self.frames:
@@ -335,10 +348,10 @@ class Trainer:
         """``updates_per_rollout`` gradient steps per ended rollout, ``gpb`` per Bellman update (paper: 32, 1)."""
         cfg = self.cfg.training
         losses, q_means, target_means = [], [], []
+        first_update = self.updates
         for _ in range(rollouts * cfg.updates_per_rollout // cfg.gpb):
             if self.plain_update is not None:  # (the same update on plain tensors: objectives.plain)
                 loss, q_mean, target_mean = self.plain_update()
-                self._check_finite(loss)
                 self.updates += 1
                 losses.append(loss), q_means.append(q_mean), target_means.append(target_mean)
                 continue
@@ -347,7 +360,6 @@ class Trainer:
                 batch = latest if latest is not None else combine_weights(self.training_buffer.sample())
                 out = self.loss(batch)
                 loss = out["loss_value"]
-                self._check_finite(loss)
                 self.optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 self.optimizer.step()  # (clipping the gradient norm to optim.max_grad_norm first)
@@ -359,13 +371,10 @@ class Trainer:
                 losses.append(loss.detach())
                 q_means.append(out["q_mean"])
                 target_means.append(out["target_mean"])
-        self._log(
-            {
-                "train/loss": torch.stack(losses).mean().item(),
-                "train/q_mean": torch.stack(q_means).mean().item(),
-                "train/target_mean": torch.stack(target_means).mean().item(),
-            }
-        )
+        values = torch.stack([torch.stack(losses), torch.stack(q_means), torch.stack(target_means)]).detach()
+        self._check_finite(values, first_update)
+        loss, q_mean, target_mean = values.mean(1).tolist()
+        self._log({"train/loss": loss, "train/q_mean": q_mean, "train/target_mean": target_mean})
 
     # ------------------------------------------------------- hooks (distributed mode overrides them)
     def _ingest(self, rollout, offline_frames: int) -> tuple[int, int]:
@@ -377,6 +386,7 @@ class Trainer:
             frames = rollout.numel()
             ended = rollouts_ended(rollout, self.cfg.data.rollout_frames, (self.frames + frames) // frames)
             self.data.extend(self._transitions(rollout).to(self.device))
+            self.reward_max = max(self.reward_max, rollout["next", "reward"].abs().max().item())  # (q_bound)
         self.frames += frames
         self.train_episodes += ended
         if rollout is not None:
@@ -393,13 +403,56 @@ class Trainer:
         transitions.set(DISCOUNT_KEY, steps.get(DISCOUNT_KEY).reshape(-1, 1))
         return transitions
 
-    def _check_finite(self, loss: torch.Tensor) -> None:
-        if not torch.isfinite(loss):
-            raise TrainingDiverged(
-                f"the loss became {loss.item()} at update {self.updates} (frame {self.frames}); "
-                f"the last checkpoint in {self.run_dir} is intact: lower optim.lr or set "
-                f"optim.max_grad_norm, then rerun (or resume=true)"
+    def q_bound(self) -> float:
+        """The largest ``|Q|`` (and Bellman target) a sane critic reaches: ``Q_BOUND_FACTOR`` times the
+        discounted sum of the largest reward, ``max(1, max |r| seen) / (1 - gamma)`` (inf at gamma = 1)."""
+        if self.data.offline is not None and not getattr(self, "_offline_rewards_seen", False):
+            self._offline_rewards_seen = True
+            try:  # a local offline buffer: its rewards count from the start (a Ray actor's do not)
+                rewards = self.data.offline.storage[: len(self.data.offline)]["next", "reward"]
+                self.reward_max = max(self.reward_max, rewards.abs().max().item())
+            except Exception:  # noqa: BLE001
+                pass
+        gamma = float(self.cfg.gamma)
+        return math.inf if gamma >= 1 else Q_BOUND_FACTOR * max(1.0, self.reward_max) / (1 - gamma)
+
+    def _check_finite(self, values: torch.Tensor, first_update: int) -> None:
+        """Stop when a rollout's losses, mean Q estimates or mean targets (``values`` ``[3, U]``, one
+        column per update) or the parameters are non-finite or beyond ``q_bound``: one sync per rollout."""
+        bound = self.q_bound()
+        bad = ~torch.isfinite(values)
+        bad[1:] |= values[1:].abs() > bound
+        if bad.any():
+            column = int(bad.any(0).nonzero()[0])
+            row = int(bad[:, column].nonzero()[0])
+            value = values[row, column].item()
+            what = ("the loss", "the mean Q estimate", "the mean Bellman target")[row]
+            beyond = "" if not math.isfinite(value) or row == 0 else (
+                f", beyond the bound |Q| <= {bound:.4g} = {Q_BOUND_FACTOR:g} x max(1, max|r| = "
+                f"{self.reward_max:.3g}) / (1 - gamma)"
             )
+            self._diverged(f"{what} became {value:.4g}{beyond}", first_update + column + 1)
+        self._check_parameters()
+
+    def _check_parameters(self, update: int | None = None) -> None:
+        """The critic's, the targets' and the optimizer's tensors are all finite (before any checkpoint)."""
+        tensors = [t for t in self.loss.state_dict().values() if torch.is_tensor(t) and t.is_floating_point()]
+        for state in self.optimizer.state_dict().get("state", {}).values():
+            tensors += [t for t in state.values() if torch.is_tensor(t) and t.is_floating_point()]
+        if tensors and not bool(torch.stack([t.isfinite().all() for t in tensors]).all()):
+            self._diverged("the parameters became non-finite", self.updates if update is None else update)
+
+    def _diverged(self, what: str, update: int) -> None:
+        saved = describe_disk(self.run_dir)
+        raise TrainingDiverged(
+            f"training diverged: {what} at update {update} (frame {self.frames}); nothing of this state was "
+            f"saved, {saved}: lower optim.lr or set optim.max_grad_norm, then rerun"
+            + (" (or resume=true)" if find_checkpoint(self.run_dir) is not None else "")
+        )
+
+    def _checkpoint_overdue(self) -> bool:
+        minutes = self.cfg.checkpoint.get("interval_minutes")
+        return minutes is not None and time.perf_counter() - self._last_checkpoint_time >= 60 * float(minutes)
 
     def _bellman_update(self) -> TensorDictBase | None:
         """Put one Bellman-updated batch into the training buffer; or, where that buffer would only hand
@@ -517,11 +570,13 @@ class Trainer:
             self.logger.log_scalar(name, value, step=self.frames)
 
     def _checkpoint(self, start: float) -> None:
+        self._check_parameters()  # never a checkpoint of a diverged state
         state = {
             "loss": self.loss.state_dict(),
             "optimizer": self.optimizer.state_dict(),
             "target_updater": self.target_updater.state_dict(),
             "counters": {
+                "reward_max": self.reward_max,
                 "frames": self.frames,
                 "updates": self.updates,
                 "train_episodes": self.train_episodes,
@@ -538,14 +593,11 @@ class Trainer:
             "config": OmegaConf.to_container(self.cfg, resolve=True),
         }
         save_checkpoint(self.run_dir, state, self._buffers_to_checkpoint())
+        self._last_checkpoint_time = time.perf_counter()
 
     def _resume(self) -> None:
         path = find_checkpoint(self.run_dir)
-        if path is None:
-            raise ConfigError(
-                f"resume=true but {self.run_dir} holds no checkpoint: pass hydra.run.dir=<the run's directory>"
-            )
-        state = load_checkpoint(path, self._buffers_to_checkpoint())
+        state = load_checkpoint(path, self._buffers_to_checkpoint())  # (verified against its manifest)
         if state["env_id"] != self.cfg.env.id:
             raise ConfigError(
                 f"checkpoint {path} was trained on {state['env_id']!r}, not env.id={self.cfg.env.id!r}"
@@ -559,6 +611,7 @@ class Trainer:
         self.next_eval, self.next_checkpoint, self._eval_frames = c["next_eval"], c["next_checkpoint"], c["eval_frames"]
         self.train_returns = list(state["train_returns"])
         self._restore_env_states(state.get("envs"))
+        self.reward_max = c.get("reward_max", 0.0)
         set_rng_state(state["rng"])
         self._truncate_eval_csv(self._eval_frames)
         logging.getLogger(__name__).info("resumed from %s at frame %d", path, self.frames)
@@ -592,12 +645,14 @@ class Trainer:
         path = self.run_dir / "eval.csv"
         if not path.exists():
             return
-        with path.open() as f:
-            rows = [r for r in csv.DictReader(f) if int(r["frames"]) <= last_frames]
-        with path.open("w", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=EVAL_COLUMNS)
-            writer.writeheader()
-            writer.writerows(rows)
+        with path.open() as f:  # (a row cut short by a kill has empty columns: it goes too)
+            rows = [r for r in csv.DictReader(f) if None not in r.values() and r["frames"].isdigit()
+                    and int(r["frames"]) <= last_frames]
+        text = io.StringIO()
+        writer = csv.DictWriter(text, fieldnames=EVAL_COLUMNS)
+        writer.writeheader()
+        writer.writerows(rows)
+        write_atomically(path, text.getvalue())  # a kill mid-write leaves the old file, never half of it
 
 
 def train(cfg: DictConfig, run_dir: str | Path | None = None) -> EvalResult | None:

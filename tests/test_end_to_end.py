@@ -73,6 +73,7 @@ def test_smoke_run_writes_outputs_and_resumes(tmp_path):
     assert [int(r["frames"]) for r in rows] == [0, 300, 600, 900]
     assert int(rows[-1]["updates"]) == 24 + 2 * 8  # counters continue from the checkpoint
     assert float(rows[-1]["wall_time_s"]) > float(rows[2]["wall_time_s"])
+    assert "total_frames: 900" in (run_dir / "config.yaml").read_text()  # the budget the run now has
 
 
 @pytest.mark.parametrize("num_envs, kill_after", [(2, 0.0), (1, 1.5)])
@@ -119,10 +120,10 @@ def test_a_new_run_never_overwrites_an_existing_one(tmp_path):
     run_dir = tmp_path / "run"
     assert _run(run_dir, "total_frames=300").returncode == 0
     before = {p: p.read_bytes() for p in sorted(run_dir.rglob("*")) if p.is_file()}
-    proc = _run(run_dir, "total_frames=300")
+    # Other overrides than the run's: Hydra would write them into .hydra/ if it got that far.
+    proc = _run(run_dir, "total_frames=600", "seed=5")
     assert proc.returncode == 2 and "already holds a run: pass resume=true" in proc.stderr
-    after = {p: p.read_bytes() for p in sorted(run_dir.rglob("*")) if p.is_file() and p.name != "run.log"}
-    assert after == {p: b for p, b in before.items() if p.name != "run.log"}
+    assert {p: p.read_bytes() for p in sorted(run_dir.rglob("*")) if p.is_file()} == before  # .hydra/ and run.log too
 
 
 def test_same_seed_same_numbers(tmp_path):
@@ -141,17 +142,23 @@ def test_same_seed_same_numbers(tmp_path):
     assert first != other
 
 
-def test_nan_in_training_stops_with_one_line_and_keeps_the_checkpoint(tmp_path):
+@pytest.mark.parametrize("overrides", [["optim.lr=1e9"], ["optim.lr=1e30", "optim.max_grad_norm=null"]])
+def test_divergence_stops_with_one_line_and_keeps_the_checkpoint(tmp_path, overrides):
     run_dir = tmp_path / "run"
-    # lr 1e30 sends the weights to infinity within a few updates; the warm-up checkpoint at 300 frames
-    # (before any update) must survive untouched.
-    proc = _run(run_dir, "total_frames=1500", "optim.lr=1e30", "optim.max_grad_norm=null", "data.warmup_frames=450")
-    assert proc.returncode == 2
-    last = proc.stderr.strip().splitlines()[-1]
-    assert last.startswith("error: the loss became") and "the last checkpoint in" in last and "is intact" in last
+    # lr 1e9 (clipped gradients) sends Q past the bound, 1e30 unclipped to NaN, within the first
+    # rollout of updates; the warm-up checkpoint at 300 frames (before any update) must survive untouched.
+    proc = _run(run_dir, "total_frames=1500", "data.warmup_frames=450", *overrides)
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    lines = proc.stderr.strip().splitlines()
+    last = lines[-1]
+    assert last.startswith("error: training diverged: ") and " at update " in last and "(frame 450)" in last
+    assert f"the last checkpoint ({run_dir / 'checkpoint'}, frame 300) is intact" in last
+    assert not any("Traceback" in line for line in lines)
     state = torch.load(run_dir / "checkpoint" / "state.pt", weights_only=False)
     assert state["counters"]["frames"] == 300
     assert all(torch.isfinite(v).all() for v in state["loss"].values() if torch.is_tensor(v) and v.is_floating_point())
+    assert not (run_dir / "final_eval.json").exists()
+    assert [int(r["frames"]) for r in _rows(run_dir)] == [0, 300]  # no evaluation of the diverged critic
 
 
 def test_batched_collection_steps_envs_together_at_the_papers_updates_per_frame(tmp_path):

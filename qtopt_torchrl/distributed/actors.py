@@ -127,7 +127,8 @@ class CollectorWorker:
         returns = rollout["next", "episode_reward"].reshape(-1)[done].tolist()
         self.data_buffer.extend(select_transitions(rollout))
         return {"frames": rollout.numel(), "returns": returns, "incarnation": self.incarnation,
-                "policy_version": self.version}
+                "policy_version": self.version,
+                "reward_max": float(rollout["next", "reward"].abs().max())}  # (the driver's divergence bound)
 
     def shutdown(self) -> None:
         if self.rollouts is not None:

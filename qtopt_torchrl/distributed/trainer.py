@@ -287,6 +287,7 @@ class DistributedTrainer(Trainer):
         self.train_episodes += 1
         if rollout is not None:
             self.train_returns.extend(rollout["returns"])
+            self.reward_max = max(self.reward_max, rollout.get("reward_max", 0.0))  # (the divergence bound)
             for value in rollout["returns"]:
                 self._log({"train/episode_return": value})
         return frames, 1
