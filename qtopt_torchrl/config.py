@@ -207,6 +207,7 @@ SCHEMA = {
     "loss.kappa": Float(0.0, lo_open=True),
     "loss.alpha": Float(0.0),
     "replay.capacity": Int(1),
+    "replay.training_buffer_batches": Int(1),
     "replay.alpha": Float(0.0),
     "replay.beta_start": Float(**UNIT),
     "replay.beta_end": Float(**UNIT),
@@ -469,7 +470,10 @@ def _check_dataset_paths(cfg: DictConfig, run_dir: Path) -> None:
     from qtopt_torchrl.data.datasets import read_manifest
 
     if cfg.data.mode in ("mixed", "offline"):
-        manifest = read_manifest(cfg.data.offline_path)
+        try:
+            manifest = read_manifest(cfg.data.offline_path)
+        except ConfigError as err:
+            raise ConfigError(f"data.offline_path: {err}") from None
         size = manifest.get("num_transitions")
         if cfg.data.mode == "offline" and isinstance(size, int) and size < cfg.batch_size:
             raise ConfigError(

@@ -185,7 +185,7 @@ BAD_VALUES = [
     ("exploration=noisy exploration.sigma_init=nan", "exploration.sigma_init"),
     ("agent=q2r_opt agent.num_quantiles=abc", "agent.num_quantiles"),
     ("agent=q2f_opt agent.risk_eta=inf", "agent.risk_eta"),
-    ("data=mixed data.offline_path=/nonexistent/ds", "/nonexistent/ds"),
+    ("data=mixed data.offline_path=/nonexistent/ds", "data.offline_path: dataset /nonexistent/ds does not exist"),
     ("data=mixed data.offline_path=x data.online_fraction.start=abc", "data.online_fraction.start"),
 ]
 

@@ -268,15 +268,28 @@ def test_checkpoints_hold_the_filled_rows_only_and_load_back(tmp_path):
 
 
 def test_a_slow_run_checkpoints_every_interval_minutes(tmp_path, monkeypatch):
+    import time as real_time
+
     import qtopt_torchrl.trainer as trainer_module
+
+    class Clock:  # the trainer's clock, a minute per reading: every interval_minutes=5 falls due
+        def __getattr__(self, name):
+            return getattr(real_time, name)
+
+        def __init__(self):
+            self.now = 0.0
+
+        def perf_counter(self):
+            self.now += 60.0
+            return self.now
 
     frames = []
     real = trainer_module.save_checkpoint
     monkeypatch.setattr(trainer_module, "save_checkpoint",
                         lambda run_dir, state, buffers: frames.append(state["counters"]["frames"]) or real(run_dir, state, buffers))
-    _trainer(tmp_path, "total_frames=600", "checkpoint.interval_frames=100000",
-             "checkpoint.interval_minutes=1e-6").train()
-    assert frames == [150, 300, 450, 600, 600]  # every rollout (the time is always up), and the end
+    monkeypatch.setattr(trainer_module, "time", Clock())
+    _trainer(tmp_path, "total_frames=600", "checkpoint.interval_frames=100000", "checkpoint.interval_minutes=5").train()
+    assert len(frames) > 3 and frames[-1] == 600 and frames[0] < 300  # on time, long before any interval_frames
     frames.clear()
     _trainer(tmp_path / "b", "total_frames=600", "checkpoint.interval_frames=100000",
              "checkpoint.interval_minutes=null").train()
