@@ -187,6 +187,7 @@ class Trainer:
         self.updates = 0
         self.train_episodes = 0  # training rollouts ended so far (episodes, unless data.rollout_frames)
         self._carry = None  # the training envs' next-step tensordict (observations, step counts, returns)
+        self._pending = []  # n-step returns: the last n - 1 env steps, whose windows are not complete yet
         self.wall_time = 0.0
         self.next_eval = 0
         self.next_checkpoint = cfg.checkpoint.interval_frames
@@ -385,7 +386,9 @@ class Trainer:
         else:
             frames = rollout.numel()
             ended = rollouts_ended(rollout, self.cfg.data.rollout_frames, (self.frames + frames) // frames)
-            self.data.extend(self._transitions(rollout).to(self.device))
+            transitions = self._transitions(rollout)
+            if transitions is not None:
+                self.data.extend(transitions.to(self.device))
             self.reward_max = max(self.reward_max, rollout["next", "reward"].abs().max().item())  # (q_bound)
         self.frames += frames
         self.train_episodes += ended
@@ -393,14 +396,19 @@ class Trainer:
             self._record_training_episodes(rollout.reshape(-1))
         return frames, ended
 
-    def _transitions(self, rollout):
-        """The data buffer's transitions of a rollout: n-step ones (``stabilizers.n_step``, computed along each
-        env's time axis before the flattening, with their ``discount``) or the rollout's own."""
-        if self.stabilizers.n_step == 1:
-            return select_transitions(rollout)
-        steps = n_step_rollout(rollout, self.stabilizers.n_step, self.cfg.gamma)
-        transitions = select_transitions(steps)
-        transitions.set(DISCOUNT_KEY, steps.get(DISCOUNT_KEY).reshape(-1, 1))
+    def _transitions(self, step):
+        """The data buffer's transitions of a batched env step: the step's own, or (``stabilizers.n_step``
+        = n > 1) the n-step transitions of the step n - 1 steps back, whose window (its env's next n steps,
+        cut at the episode's end) is now complete; ``None`` while the first n - 1 steps are pending."""
+        n = self.stabilizers.n_step
+        if n == 1:
+            return select_transitions(step)
+        self._pending = [*self._pending[-(n - 1):], step]
+        if len(self._pending) < n:
+            return None
+        window = n_step_rollout(torch.stack(self._pending, dim=-1), n, self.cfg.gamma)[..., 0]
+        transitions = select_transitions(window)
+        transitions.set(DISCOUNT_KEY, window.get(DISCOUNT_KEY).reshape(-1, 1))
         return transitions
 
     def q_bound(self) -> float:
@@ -623,6 +631,7 @@ class Trainer:
         return {
             "train": [r.episode_state() for r in train] if train is not None else None,
             "carry": self._carry,
+            "pending": self._pending,
             "eval_rng": [r.rng_state() for r in evaluation] if evaluation is not None else None,
         }
 
@@ -636,6 +645,7 @@ class Trainer:
         for recorder, episode in zip(train, states["train"]):
             recorder.restore(episode)
         self._carry = states["carry"]
+        self._pending = list(states.get("pending", []))
         if evaluation is not None and states["eval_rng"] is not None and len(evaluation) == len(states["eval_rng"]):
             for recorder, rng in zip(evaluation, states["eval_rng"]):
                 recorder.set_rng_state(rng)

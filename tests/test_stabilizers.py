@@ -199,13 +199,13 @@ def test_the_trainer_stores_n_step_transitions(tmp_path):
                    "threads=1", "logging.tensorboard=false", "replay.capacity=1000")
     trainer = Trainer(cfg, tmp_path)
     rollout = trainer.env.rollout(20, break_when_any_done=False)
-    trainer._ingest(rollout, 150)
+    for t in range(20):  # the trainer's collection: one env step at a time
+        trainer._ingest(rollout[t], 150)
     stored = trainer.data.online.storage[: len(trainer.data.online)]
     expected = n_step_rollout(rollout, 3, cfg.gamma)
-    assert len(stored) == 20
-    assert torch.allclose(stored["next", "reward"].reshape(-1), expected["next", "reward"].reshape(-1))
-    assert torch.equal(stored["next", "observation"], expected["next", "observation"])
-    assert torch.allclose(stored["discount"].reshape(-1)[:18], torch.full((18,), cfg.gamma**3))
-    assert torch.allclose(stored["discount"].reshape(-1)[18:], torch.tensor([cfg.gamma**2, cfg.gamma]))
+    assert len(stored) == 18  # the last two steps' windows are still open
+    assert torch.allclose(stored["next", "reward"].reshape(-1), expected["next", "reward"].reshape(-1)[:18])
+    assert torch.equal(stored["next", "observation"], expected["next", "observation"][:18])
+    assert torch.allclose(stored["discount"].reshape(-1), torch.full((18,), cfg.gamma**3))
     assert trainer.plain_update is None  # (the general path runs the n-step loss)
     trainer.eval_env.close()
