@@ -371,9 +371,14 @@ def _flatten(node, prefix: str = "") -> dict:
 
 
 def config_differences(new: dict, old: dict) -> list[str]:
-    """``key=new (the run: old)`` for every key outside ``RESUMABLE`` that differs between two resolved configs."""
+    """``key=new (the run: old)`` for every key outside ``RESUMABLE`` that differs between two resolved configs.
+
+    A key the run's config does not have was added to the library after the run started (its default keeps
+    the old behaviour): it does not count, so runs and sweeps started before an upgrade still resume.
+    """
     a, b = _flatten(new), _flatten(old)
     absent = object()
+    a = {key: value for key, value in a.items() if key in b}
 
     def show(value) -> str:
         return "<absent>" if value is absent else repr(value)

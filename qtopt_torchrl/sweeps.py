@@ -113,11 +113,12 @@ def job_status(run_dir: Path) -> str:
 
 
 def config_differences(saved: dict, current: dict, prefix: str = "") -> list[str]:
-    """The dotted keys whose values differ between two resolved configs, ``IGNORED_KEYS`` left out."""
+    """The dotted keys whose values differ between two resolved configs, ``IGNORED_KEYS`` left out, and keys
+    the saved config does not have (added to the library since the job ran; their defaults keep its behaviour)."""
     keys = []
     for key in sorted(set(saved) | set(current), key=str):
         dotted = f"{prefix}{key}"
-        if not prefix and key in IGNORED_KEYS:
+        if (not prefix and key in IGNORED_KEYS) or key not in saved:
             continue
         a, b = saved.get(key, "<absent>"), current.get(key, "<absent>")
         if isinstance(a, dict) and isinstance(b, dict):

@@ -224,3 +224,15 @@ def test_every_bad_value_gets_one_line_through_run_py(tmp_path):
         if not ok:
             problems.append(f"{override}: rc {proc.returncode}, dir left {run_dir.exists()}, stderr {proc.stderr[-600:]!r}")
     assert not problems, "\n".join(problems)
+
+
+def test_keys_added_since_a_run_started_do_not_block_its_resume_or_its_sweep():
+    """A run's config.yaml predates keys the library added later (their defaults keep its behaviour)."""
+    from qtopt_torchrl.config import config_differences
+    from qtopt_torchrl.sweeps import config_differences as sweep_differences
+
+    old = {"seed": 1, "optim": {"lr": 0.1}}
+    new = {"seed": 1, "optim": {"lr": 0.1, "new_key": 3}, "stabilizers": {"twin": False}}
+    assert config_differences(new, old) == []
+    assert config_differences({"seed": 2, "optim": {"lr": 0.1}}, old) == ["seed=2 (the run: 1)"]
+    assert sweep_differences(old, new) == [] and sweep_differences(old, {"seed": 2, "optim": {"lr": 0.1}}) == ["seed"]
