@@ -10,14 +10,14 @@ from pathlib import Path
 
 from hydra.experimental.callback import Callback
 
-from qtopt_torchrl.errors import ConfigError
+from qtopt_torchrl.errors import ConfigError, RunStopped
 
 _created_run_dir: Path | None = None  # the run dir Hydra is about to create for this process (StartupCheck)
 
 
 @contextlib.contextmanager
 def main_guard(on_config_error=None):
-    """Turn ``ConfigError`` and ``TrainingDiverged`` into ``error: <one line>`` and exit 2.
+    """Turn ``ConfigError``, ``TrainingDiverged`` and ``RunStopped`` into ``error: <one line>`` and exit 2.
 
     Args:
         on_config_error: called before exiting on a ``ConfigError`` (``run.py``: ``remove_unstarted_run``).
@@ -26,7 +26,7 @@ def main_guard(on_config_error=None):
 
     try:
         yield
-    except (ConfigError, TrainingDiverged) as err:
+    except (ConfigError, TrainingDiverged, RunStopped) as err:
         if on_config_error is not None and isinstance(err, ConfigError):
             on_config_error()
         print(f"error: {err}", file=sys.stderr)

@@ -433,7 +433,7 @@ def check_run(cfg: DictConfig, run_dir) -> str:
     run_dir = Path(run_dir)
     state = _run_state(cfg, run_dir)
     if state != "finished":
-        _check_dataset_paths(cfg, run_dir)
+        _check_dataset_paths(cfg, run_dir, resumed=state in ("resume", "restart"))
     return state
 
 
@@ -470,8 +470,21 @@ def _run_state(cfg: DictConfig, run_dir: Path) -> str:
     return "resume"
 
 
-def _check_dataset_paths(cfg: DictConfig, run_dir: Path) -> None:
-    """The dataset a run reads exists and can train; the one it will save can be written."""
+def saved_dataset_is_own(cfg: DictConfig, target: Path) -> bool:
+    """Whether the dataset at ``target`` was saved by this run (its manifest's config is ``cfg`` but for the
+    keys that may change on resume): a resumed run replaces it at its end instead of refusing the path."""
+    from qtopt_torchrl.data.datasets import read_manifest
+
+    try:
+        saved = read_manifest(target).get("config")
+    except ConfigError:
+        return False
+    return isinstance(saved, dict) and not config_differences(OmegaConf.to_container(cfg, resolve=True), saved)
+
+
+def _check_dataset_paths(cfg: DictConfig, run_dir: Path, resumed: bool = False) -> None:
+    """The dataset a run reads exists and can train; the one it will save can be written (a resumed run
+    may find there the dataset it saved before: it replaces that one)."""
     from qtopt_torchrl.data.datasets import read_manifest
 
     if cfg.data.mode in ("mixed", "offline"):
@@ -488,9 +501,9 @@ def _check_dataset_paths(cfg: DictConfig, run_dir: Path) -> None:
     if cfg.data.get("save_dataset"):
         target = Path(cfg.data.dataset_path or run_dir / "dataset")
         key = "data.dataset_path" if cfg.data.dataset_path else "data.save_dataset (to <run dir>/dataset)"
-        if target.exists():
-            raise ConfigError(f"{key}: {target} already exists, and the run would end by failing to save "
-                              f"there: choose another data.dataset_path or delete it first")
+        if target.exists() and not (resumed and saved_dataset_is_own(cfg, target)):
+            raise ConfigError(f"{key}: {target} already exists (not saved by this run), and the run would end "
+                              f"by failing to save there: choose another data.dataset_path or delete it first")
         parent = target.parent
         while not parent.exists() and parent != parent.parent:
             parent = parent.parent

@@ -3,3 +3,8 @@
 
 class ConfigError(ValueError):
     """Bad user input (config value, env id, dataset path). ``run.py`` prints it as one line."""
+
+
+class RunStopped(RuntimeError):
+    """A run that cannot go on (a lost Ray buffer or worker): ``run.py`` prints it as one line, which says
+    what is on disk and how to continue."""

@@ -36,7 +36,7 @@ from qtopt_torchrl import __version__
 from qtopt_torchrl.allocator import keep_freed_memory
 from qtopt_torchrl.bellman import BellmanUpdater
 from qtopt_torchrl.checkpoint import describe_disk, find_checkpoint, load_checkpoint, rng_state, save_checkpoint, set_rng_state
-from qtopt_torchrl.config import check_run, finished_message, validate, write_atomically
+from qtopt_torchrl.config import check_run, finished_message, saved_dataset_is_own, validate, write_atomically
 from qtopt_torchrl.data import (
     PERConfig,
     combine_weights,
@@ -542,9 +542,9 @@ class Trainer:
         ``RUN_DIR/dataset``)."""
         path = Path(path or self.cfg.data.dataset_path or self.run_dir / "dataset")
         transitions = self.data.online.storage[: len(self.data.online)]
-        save_dataset(
+        save_dataset(  # (one this run saved before it was resumed is replaced; any other is refused)
             transitions, path, env_id=self.cfg.env.id, frames_collected=self.frames,
-            config=OmegaConf.to_container(self.cfg, resolve=True),
+            config=OmegaConf.to_container(self.cfg, resolve=True), replace=saved_dataset_is_own(self.cfg, path),
         )
         logging.getLogger(__name__).info("saved %d transitions as a dataset in %s", len(self.data.online), path)
         return path

@@ -103,6 +103,36 @@ def test_killing_a_bellman_updater_mid_run_does_not_stop_a_resumed_distributed_r
     assert ray.is_initialized()  # a Ray the trainer did not start is left running
 
 
+@pytest.mark.slow
+def test_a_dead_buffer_actor_stops_the_run_with_its_name_and_the_checkpoint_intact(
+    distributed_run, tmp_path, local_ray
+):
+    """Buffers are not restarted (their transitions die with them): the run stops with a line naming the
+    buffer, not as a Bellman updater that "kept failing", and the last checkpoint is left as it was."""
+    from qtopt_torchrl.distributed.trainer import DistributedTrainer
+    from qtopt_torchrl.errors import RunStopped
+
+    copy = tmp_path / "run"
+    shutil.copytree(distributed_run, copy)
+    checkpoint = {p: p.read_bytes() for p in sorted((copy / "checkpoint").rglob("*")) if p.is_file()}
+    cfg = _compose(*TINY, *RAY, "replay=per", "total_frames=900", "resume=true", "logging.tensorboard=false",
+                   "eval.final_episodes=0", "checkpoint.interval_frames=100000", "checkpoint.interval_minutes=null")
+    trainer = DistributedTrainer(cfg, copy)
+    original, calls = trainer._bellman_update, []
+
+    def bellman_update_with_a_dead_buffer():
+        calls.append(1)
+        if len(calls) == 2:
+            ray.kill(trainer.training_buffer._rb, no_restart=True)
+        original()
+
+    trainer._bellman_update = bellman_update_with_a_dead_buffer
+    with pytest.raises(RunStopped, match=r"^the training buffer actor died .* continue from it with resume=true"):
+        trainer.train()
+    assert trainer.restarts["bellman_updaters"] == 0
+    assert {p: p.read_bytes() for p in sorted((copy / "checkpoint").rglob("*")) if p.is_file()} == checkpoint
+
+
 def test_priorities_reach_the_source_buffer_actor(local_ray):
     from qtopt_torchrl.data import route_priorities
     from qtopt_torchrl.distributed.buffers import make_ray_buffer

@@ -171,6 +171,37 @@ def test_dataset_problems_are_found_before_training(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["file", "small", "taken"]
 
 
+def test_a_resumed_run_replaces_the_dataset_it_saved_and_no_other(tmp_path):
+    """A run that saved its dataset and is resumed to a larger budget saves over its own dataset (whole, at
+    the new size); a resume whose dataset path holds another run's dataset is refused before training."""
+    from qtopt_torchrl.data.datasets import load_dataset, read_manifest
+
+    run, dataset = tmp_path / "run", tmp_path / "ds"
+    proc = _run(run, "total_frames=300", "eval.final_episodes=0", "data.save_dataset=true", f"data.dataset_path={dataset}")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert read_manifest(dataset)["num_transitions"] == 300
+    proc = _run(run, "total_frames=600", "eval.final_episodes=0", "data.save_dataset=true",
+                f"data.dataset_path={dataset}", "resume=true")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    manifest = read_manifest(dataset)
+    assert manifest["num_transitions"] == 600 and manifest["frames_collected"] == 600
+    assert load_dataset(dataset)[0].numel() == 600  # (its checksums hold)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ds", "run"]  # (no ds.tmp or ds.old left)
+
+    other, taken = tmp_path / "other", tmp_path / "taken"  # a run whose dataset path now holds another's dataset
+    proc = _run(other, "total_frames=300", "eval.final_episodes=0", "seed=1", "data.save_dataset=true",
+                f"data.dataset_path={taken}")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    shutil.rmtree(taken)
+    shutil.copytree(dataset, taken)
+    before = _tree(taken)
+    proc = _run(other, "total_frames=600", "eval.final_episodes=0", "seed=1", "data.save_dataset=true",
+                f"data.dataset_path={taken}", "resume=true")
+    assert proc.returncode == 2
+    assert "already exists (not saved by this run)" in _error_line(proc)
+    assert _tree(taken) == before
+
+
 def test_evaluating_a_mixed_run_needs_no_dataset(tmp_path):
     from test_datasets import _transitions
 

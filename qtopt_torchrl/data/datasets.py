@@ -57,8 +57,9 @@ def save_dataset(
     env_id: str,
     frames_collected: int | None = None,
     config: dict | None = None,
+    replace: bool = False,
 ) -> dict[str, Any]:
-    """Write ``transitions`` as a dataset at ``path`` (which must not exist); returns the manifest.
+    """Write ``transitions`` as a dataset at ``path``; returns the manifest.
 
     Args:
         transitions: transitions with at least ``TRANSITION_KEYS`` (any batch shape; flattened).
@@ -66,9 +67,13 @@ def save_dataset(
         env_id: the Gymnasium id the transitions come from.
         frames_collected: environment frames of the run that collected them.
         config: the resolved config of that run.
+        replace: a dataset already at ``path`` is replaced (a resumed run saving over the dataset it wrote
+            before); it stays whole until the new one is complete, and a kill leaves the old one (at
+            ``path``, or moved aside to ``path.old`` in the instant of the swap) or the new one.
+            Without it, an existing ``path`` is refused.
     """
     path = Path(path)
-    if path.exists():
+    if path.exists() and not replace:
         raise ConfigError(f"dataset path {path} already exists: choose another path or delete it first")
     flat = select_transitions(transitions).cpu()
     if flat.numel() == 0:
@@ -95,7 +100,14 @@ def save_dataset(
             "files": files,
         }
         (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
-        tmp.rename(path)
+        if path.exists():  # (replace): the old one moves aside only once the new one is whole
+            old = path.with_name(path.name + ".old")
+            shutil.rmtree(old, ignore_errors=True)
+            path.rename(old)
+            tmp.rename(path)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            tmp.rename(path)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

@@ -37,7 +37,7 @@ from qtopt_torchrl.data.mixing import MixedReplay, OnlineFraction
 from qtopt_torchrl.distributed.actors import BellmanWorker, CollectorWorker, WeightStore
 from qtopt_torchrl.distributed.buffers import driver_node_strategy, make_ray_buffer
 from qtopt_torchrl.envs import env_dims
-from qtopt_torchrl.errors import ConfigError
+from qtopt_torchrl.errors import ConfigError, RunStopped
 from qtopt_torchrl.trainer import Trainer
 
 log = logging.getLogger(__name__)
@@ -230,12 +230,14 @@ class DistributedTrainer(Trainer):
         self._dead.pop((kind, slot), None)
 
     def _note_failure(self, kind: str, slot: int, err: Exception) -> None:
-        """A worker's task failed: it died (Ray restarts it) or is unreachable; its work is resubmitted."""
+        """A worker's task failed: it died (Ray restarts it) or is unreachable; its work is resubmitted.
+        A buffer actor's death fails the tasks of the workers that call it: it is named, not blamed on them."""
+        self._check_buffers()
         self._failures[kind][slot] += 1
         self._cooldown[kind][slot] = time.monotonic() + 1.0  # while Ray restarts it, queue work elsewhere
         limit = int(self.dist.max_restarts)
         if limit >= 0 and self._failures[kind][slot] > limit + 1 or self._failures[kind][slot] > 100:
-            raise RuntimeError(
+            raise RunStopped(
                 f"{kind[:-1]} {slot} kept failing ({type(err).__name__}) after distributed.max_restarts="
                 f"{limit} restarts; see the Ray worker logs (distributed.worker_logs=true)"
             ) from err
@@ -244,6 +246,22 @@ class DistributedTrainer(Trainer):
             log.warning("%s %d died or is unreachable (%s); Ray restarts it and its work is resubmitted",
                         kind[:-1], slot, type(err).__name__)
             self._count_restart(kind, +1, slot)
+
+    def _check_buffers(self) -> None:
+        """Stop with one line if a buffer actor died: buffers are not restarted (their transitions went
+        with the process), so the run continues only from its last checkpoint, which holds them."""
+        for name, buffer in (("online data", self.data.online), ("offline data", self.data.offline),
+                             ("training", self.training_buffer)):
+            if buffer is None:
+                continue
+            try:
+                len(buffer)  # a live actor answers at once
+            except WORKER_ERRORS as err:
+                raise RunStopped(
+                    f"the {name} buffer actor died ({type(err).__name__}) at frame {self.frames}, update "
+                    f"{self.updates}: its transitions are lost with it; the last checkpoint is untouched: continue "
+                    f"from it with resume=true (distributed.worker_logs=true shows the actor's last words)"
+                ) from None
 
     def _count_restart(self, kind: str, change: int, slot: int | None = None) -> None:
         self.restarts[kind] += change
@@ -328,6 +346,9 @@ class DistributedTrainer(Trainer):
     def train(self):
         try:
             return super().train()
+        except WORKER_ERRORS:  # the driver's own calls (sampling the training buffer) reach a dead buffer
+            self._check_buffers()
+            raise
         finally:
             if any(self.restarts.values()):
                 log.warning("restarts: %s", ", ".join(f"{k}={v}" for k, v in self.restarts.items()))
