@@ -10,7 +10,7 @@ from omegaconf import DictConfig
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # runnable from any directory
 
 import qtopt_torchrl.config  # noqa: E402,F401  (registers the config resolvers)
-from qtopt_torchrl.cli import main_guard, remove_unstarted_run, silence_c_stdout  # noqa: E402
+from qtopt_torchrl.cli import check_override_keys, main_guard, remove_unstarted_run, silence_c_stdout  # noqa: E402
 
 
 @hydra.main(version_base="1.3", config_path="conf", config_name="config")
@@ -45,6 +45,8 @@ def _cfg_without_multirun(argv: list[str]) -> list[str]:
 
 if __name__ == "__main__":
     sys.argv = _cfg_without_multirun(sys.argv)
+    with main_guard():  # a typo in a key or a group option: one line, before Hydra composes anything
+        check_override_keys(sys.argv, Path(__file__).resolve().parent / "conf")
     silence_c_stdout()  # pybullet's C-level prints would interleave with the progress bar
     main()
     from qtopt_torchrl import sweeps

@@ -89,3 +89,48 @@ def silence_c_stdout() -> None:
     os.dup2(devnull, 1)
     os.close(devnull)
     sys.stdout = os.fdopen(saved, "w", buffering=1)
+
+
+def check_override_keys(argv: list[str], conf_dir: Path) -> None:
+    """Refuse, with one line, a command-line override whose key no config of ``conf_dir`` has (a typo:
+    Hydra would print four lines and a hint about HYDRA_FULL_ERROR) or a group option that does not exist.
+
+    Known keys: ``config.yaml``'s, and for each group those of any of its options (under the group's
+    name, or at the top for ``# @package _global_`` files). ``+key``/``++key``/``~key`` overrides,
+    ``hydra.*`` and ``hydra/*`` are Hydra's own and pass untouched, as do flags (``-m``, ``--cfg``).
+    """
+    import difflib
+
+    import yaml
+
+    def flatten(node, prefix=""):
+        if isinstance(node, dict):
+            for key, value in node.items():
+                if key == "defaults":
+                    continue
+                yield f"{prefix}{key}"
+                yield from flatten(value, f"{prefix}{key}.")
+
+    keys = set(flatten(yaml.safe_load((conf_dir / "config.yaml").read_text())))
+    groups = {}
+    for group in sorted(p for p in conf_dir.iterdir() if p.is_dir()):
+        groups[group.name] = sorted(f.stem for f in group.glob("*.yaml"))
+        for option in group.glob("*.yaml"):
+            text = option.read_text()
+            global_package = "# @package _global_" in text.splitlines()[:3]  # (Hydra's header: the file's top)
+            keys |= set(flatten(yaml.safe_load(text) or {}, "" if global_package else f"{group.name}."))
+    for arg in argv[1:]:
+        if arg.startswith(("-", "+", "~", "hydra.", "hydra/")) or "=" not in arg or "@" in arg.split("=", 1)[0]:
+            continue
+        key, value = arg.split("=", 1)
+        if key in groups:
+            values = value.split(",") if any(a in ("-m", "--multirun") for a in argv) else [value]
+            for option in values:
+                if option.strip() not in groups[key] and option.strip() not in ("null", ""):
+                    raise ConfigError(f"{key}={option.strip()}: no such option; choose one of {', '.join(groups[key])} "
+                                      f"(conf/{key}/*.yaml)")
+        elif key not in keys:
+            close = difflib.get_close_matches(key, sorted(keys), n=1, cutoff=0.6) or [
+                k for k in sorted(keys) if k.endswith("." + key)][:1]
+            hint = f"; did you mean {close[0]}?" if close else "; `python run.py --help` lists the keys"
+            raise ConfigError(f"{key}: no such config key{hint} (+{key}=... adds a new one)")

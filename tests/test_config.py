@@ -187,7 +187,25 @@ BAD_VALUES = [
     ("agent=q2f_opt agent.risk_eta=inf", "agent.risk_eta"),
     ("data=mixed data.offline_path=/nonexistent/ds", "data.offline_path: dataset /nonexistent/ds does not exist"),
     ("data=mixed data.offline_path=x data.online_fraction.start=abc", "data.online_fraction.start"),
+    ("progress=false", "progress: no such config key; did you mean logging.progress?"),
+    ("cem.num_sample=3", "cem.num_sample: no such config key; did you mean cem.num_samples?"),
+    ("agent=q3_opt", "agent=q3_opt: no such option; choose one of q2f_opt, q2r_opt, qtopt"),
 ]
+
+
+def test_override_keys_are_checked_against_every_config_file():
+    """Keys of config.yaml, of any group option (under the group, or at the top for _global_ files) and
+    Hydra's own pass; a typo or an unknown option is one ConfigError naming it."""
+    from qtopt_torchrl.cli import check_override_keys
+
+    good = ["run.py", "agent=q2f_opt", "agent.num_quantiles=8", "data.online_fraction.start=0.5", "loss.alpha=0.5",
+            "distributed.collectors=2", "stabilizers.twin=true", "env.max_episode_steps=100", "experiment=fig5_pal",
+            "hydra.run.dir=x", "hydra/launcher=joblib", "+new_key=1", "~logging", "-m", "variant=pal,per", "--cfg", "job"]
+    check_override_keys(good, CONF)
+    for arg, message in [("tau=0.1", "did you mean target.tau?"), ("optim.learning_rate=1", "no such config key"),
+                         ("env=mars", "env=mars: no such option"), ("variant=pal,nope", "variant=nope: no such option")]:
+        with pytest.raises(ConfigError, match=message):
+            check_override_keys(["run.py", "-m", arg], CONF)
 
 
 def _bad_value_lines(tmp_path, table):
