@@ -11,6 +11,12 @@ entropy coefficient learned from 1.0 towards target entropy -dim(A); one env). W
 (``use_sde: True``, ``log_std_init: -3``), which TorchRL does not implement; this uses SAC's ordinary
 state-dependent Gaussian (TanhNormal) instead; the critic loss is the squared error (SB3's).
 
+Speed (same algorithm and settings, fewer CPU cycles per update): ``SACLoss(deactivate_vmap=True)`` loops over the
+two critics' parameter sets instead of vmapping them, Adam is ``fused=True`` (one kernel for all parameters instead
+of a loop over tensors) and glibc keeps freed activations for reuse (``allocator.keep_freed_memory``). One update
+is about 1 GFLOP of matrix products (actor and twin critics at [400, 300], batch 256), which bounds it at ~15 ms on
+one thread of the 2-core host; see ``benchmarks/profile_sac.py``.
+
 Usage: python benchmarks/baseline_sac.py [--seed 133156] [--frames 300000] [--out runs/sac] [--threads 1]
 """
 from __future__ import annotations
@@ -36,6 +42,7 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer  # noqa: E402
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator  # noqa: E402
 from torchrl.objectives import SACLoss, SoftUpdate  # noqa: E402
 
+from qtopt_torchrl.allocator import keep_freed_memory  # noqa: E402
 from qtopt_torchrl.envs import env_dims, make_env  # noqa: E402
 from qtopt_torchrl.evaluation import evaluate, evaluate_episodes, make_eval_env, summarize  # noqa: E402
 from qtopt_torchrl.trainer import EVAL_COLUMNS, final_eval_seed, seed_everything, solved_threshold  # noqa: E402
@@ -98,6 +105,7 @@ def run(seed: int, frames: int, out: Path, threads: int | None, env_id: str = "R
     hp = {**RL_ZOO_REACHER, **overrides}
     if threads:
         torch.set_num_threads(threads)
+    keep_freed_memory()  # activations reused from the heap, not faulted in afresh each update
     out.mkdir(parents=True, exist_ok=True)
     if (out / "eval.csv").exists():
         raise SystemExit(f"{out} already holds a run (eval.csv): choose another --out")
@@ -112,10 +120,11 @@ def run(seed: int, frames: int, out: Path, threads: int | None, env_id: str = "R
     with torch.no_grad():  # materialise nothing lazily: run the modules once on a reset state
         actor(env.reset())
     loss = SACLoss(actor, qvalue, num_qvalue_nets=2, loss_function="l2", alpha_init=hp["alpha_init"],
-                   target_entropy=hp["target_entropy"], action_spec=env.action_spec, delay_qvalue=True)
+                   target_entropy=hp["target_entropy"], action_spec=env.action_spec, delay_qvalue=True,
+                   deactivate_vmap=True)
     loss.make_value_estimator(gamma=hp["gamma"])
     target = SoftUpdate(loss, tau=hp["tau"])
-    optimizer = torch.optim.Adam(loss.parameters(), lr=hp["lr"])
+    optimizer = torch.optim.Adam(loss.parameters(), lr=hp["lr"], fused=True)
     buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(hp["buffer_size"]), batch_size=hp["batch_size"])
     eval_env = make_eval_env(env_id, eval_episodes, seed + 10_000, episode_cap)
     log = EvalLog(out)
