@@ -50,3 +50,44 @@ def test_sac_baseline_writes_the_trainers_files(tmp_path):
 def test_sac_baseline_refuses_unknown_settings(tmp_path):
     with pytest.raises(SystemExit, match="unknown SAC setting"):
         _baseline().run(5, 16, tmp_path, threads=1, progress=False, learning_rate=1e-3)
+
+
+def test_sac_baseline_resumed_mid_episode_writes_the_uninterrupted_curve(tmp_path, monkeypatch):
+    sac = _baseline()
+    whole = sac.run(5, 160, tmp_path / "whole", threads=1, **TINY)
+    real_save, saved_at = sac.save_checkpoint, []
+
+    def killed_at_frame_64(out, state, buffers):
+        # a checkpoint after every batch (8 frames); the kill comes as frame 64's is about to be written, so
+        # the last one is frame 56's: mid-episode (cap 20), past the 48-frame warm-up, with frame 64's eval
+        # row already on disk (the resumed run must drop it and write it again)
+        if state["counters"]["frames"] == 64:
+            raise KeyboardInterrupt
+        saved_at.append(state["counters"]["frames"])
+        return real_save(out, state, buffers)
+
+    monkeypatch.setattr(sac, "save_checkpoint", killed_at_frame_64)
+    with pytest.raises(KeyboardInterrupt):
+        sac.run(5, 160, tmp_path / "cut", threads=1, checkpoint_minutes=0, **TINY)
+    assert saved_at[-1] == 56 and [int(r["frames"]) for r in _rows(tmp_path / "cut")] == [0, 64]
+    monkeypatch.setattr(sac, "save_checkpoint", real_save)
+    resumed = sac.run(5, 160, tmp_path / "cut", threads=1, resume=True, checkpoint_minutes=0, **TINY)
+
+    assert resumed == whole  # the final evaluation: the same weights at the end
+    strip = lambda rows: [{k: v for k, v in r.items() if k != "wall_time_s"} for r in rows]  # noqa: E731
+    assert strip(_rows(tmp_path / "cut")) == strip(_rows(tmp_path / "whole"))
+    with pytest.raises(SystemExit, match="finished run"):
+        sac.run(5, 160, tmp_path / "cut", threads=1, resume=True, **TINY)
+
+
+def test_sac_baseline_resume_refuses_other_settings_and_restarts_without_a_checkpoint(tmp_path, monkeypatch):
+    sac = _baseline()
+    monkeypatch.setattr(sac, "save_checkpoint", lambda *a: (_ for _ in ()).throw(KeyboardInterrupt))
+    with pytest.raises(KeyboardInterrupt):  # killed before its first checkpoint
+        sac.run(5, 64, tmp_path / "a", threads=1, checkpoint_minutes=0, **TINY)
+    assert (tmp_path / "a" / "eval.csv").exists() and not (tmp_path / "a" / "checkpoint").exists()
+    monkeypatch.undo()
+    sac.run(5, 64, tmp_path / "a", threads=1, resume=True, **{**TINY, "final_episodes": 0})
+    assert [int(r["frames"]) for r in _rows(tmp_path / "a")] == [0, 64]  # started again from frame 0
+    with pytest.raises(SystemExit, match="other settings.*batch_size"):
+        sac.run(5, 128, tmp_path / "a", threads=1, resume=True, **{**TINY, "final_episodes": 0, "batch_size": 8})
