@@ -3,11 +3,11 @@
 Variants are built in one process and timed in interleaved windows (the machine is shared), by wall time and by
 the thread's CPU time (what the update costs, whatever else runs): ``vmap`` (``SACLoss``'s default, the twin
 critics vmapped) against ``loop`` (``deactivate_vmap=True``), Adam's ``for``-loop against ``fused``, and ``bf16``
-(the loss under CPU autocast, not what the baseline runs). ``--profile`` prints torch.profiler's top operators
-for the baseline's variant (``loop,fused``); ``--system-malloc`` leaves glibc's thresholds alone
+(the loss under CPU autocast, not what the baseline runs). ``--profile VARIANT`` prints torch.profiler's top operators
+for one variant (the baseline's: ``loop+fused``; before: ``vmap``); ``--system-malloc`` leaves glibc's thresholds alone
 (``allocator.keep_freed_memory`` is process-wide: compare in two processes).
 
-Usage: python benchmarks/profile_sac.py [--variants vmap,loop,loop+fused] [--windows 6] [--updates 20] [--profile]
+Usage: python benchmarks/profile_sac.py [--variants vmap,loop,loop+fused] [--windows 6] [--updates 20] [--profile loop+fused]
 """
 from __future__ import annotations
 
@@ -64,7 +64,7 @@ def main(argv=None) -> None:
     parser.add_argument("--updates", type=int, default=20, help="updates per window")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--system-malloc", action="store_true")
-    parser.add_argument("--profile", action="store_true")
+    parser.add_argument("--profile", metavar="VARIANT", help="torch.profiler's top operators of this variant")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     if not args.system_malloc:
@@ -74,13 +74,13 @@ def main(argv=None) -> None:
     if args.profile:
         from torch.profiler import ProfilerActivity, profile
 
-        update = make_update(env, data, "loop+fused")
+        update = make_update(env, data, args.profile)
         for _ in range(10):
             update()
         with profile(activities=[ProfilerActivity.CPU]) as prof:
             for _ in range(args.updates):
                 update()
-        print(f"(over {args.updates} updates)")
+        print(f"{args.profile}: over {args.updates} updates")
         print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=15))
         return
     variants = args.variants.split(",")
