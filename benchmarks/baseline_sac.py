@@ -20,12 +20,14 @@ one thread of the 2-core host; see ``benchmarks/profile_sac.py``. The env is ste
 the run's own and a checkpoint can hold it.
 
 Checkpoints: every ``--checkpoint-minutes`` (after a batch's updates and evaluation) and at the end, the
-directory ``<out>/checkpoint`` (``qtopt_torchrl.checkpoint``: written to a temporary directory, then renamed;
-a manifest of sizes and SHA-256s) holds the loss module's state (actor, twin critics, their targets, the
-temperature), Adam's state, the replay buffer's filled rows, the torch / NumPy / Python RNG states, the training
-env's episode so far (its RNG before the reset and the actions since, replayed on resume) and the carried
-tensordict, the evaluation envs' RNGs, and the counters. ``--resume`` continues from it: eval.csv rows written
-after it are dropped and written again, and the resumed run's curve is the uninterrupted run's (the wall time apart).
+directory ``<out>/checkpoint`` (``qtopt_torchrl.checkpoint``: written to a temporary directory, then renamed; a
+manifest of sizes and SHA-256s) holds the loss module's state (actor, twin critics, their targets, the temperature),
+Adam's state, the replay buffer (TorchRL's ``dumps``: the storage as allocated, 38 MB at 300k rows), the torch /
+NumPy / Python RNG states, the training env's episode so far (its RNG before the reset and the actions since,
+replayed on resume) and the carried tensordict, the evaluation envs' RNGs, and the counters. ``--resume``
+continues from it (a run with no checkpoint yet starts again from frame 0, so one command starts and resumes):
+eval.csv rows written after the checkpoint are dropped and written again, and the resumed run's curve is the
+uninterrupted run's, wall time apart (``tests/test_baseline_sac.py`` kills one mid-episode).
 
 Usage: python benchmarks/baseline_sac.py [--seed 133156] [--frames 300000] [--out runs/sac] [--threads 1]
        [--resume] [--checkpoint-minutes 5]
