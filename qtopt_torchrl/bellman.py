@@ -24,16 +24,17 @@ from tensordict import TensorDictBase
 from torchrl.data import ReplayBuffer
 from torchrl.data.replay_buffers import SamplerWithoutReplacement
 
-from qtopt_torchrl.data.buffers import DATA_WEIGHT_KEY, WEIGHT_KEY, is_prioritized
+from qtopt_torchrl.data.buffers import DATA_WEIGHT_KEY, is_prioritized, loss_keys, rename
 from qtopt_torchrl.data.mixing import MixedReplay
 from qtopt_torchrl.objectives.qtopt import QTOptLoss
 
 
-def keep_data_weights(batch: TensorDictBase, training_prioritized: bool) -> TensorDictBase:
-    """Where the training buffer is prioritized its sampling writes ``priority_weight``: keep the data
-    buffer's weights under ``data_priority_weight`` for the product (``combine_weights``)."""
-    if training_prioritized and WEIGHT_KEY in batch.keys():
-        batch.set(DATA_WEIGHT_KEY, batch.pop(WEIGHT_KEY))
+def keep_data_weights(batch: TensorDictBase, training_prioritized: bool, keys=None) -> TensorDictBase:
+    """Where the training buffer is prioritized its sampling writes its own weights: keep the data
+    buffer's (the loss's ``priority_weight`` key of ``keys``) under ``data_priority_weight`` for the
+    product (``combine_weights``)."""
+    if training_prioritized:
+        rename(batch, loss_keys(keys).priority_weight, DATA_WEIGHT_KEY)
     return batch
 
 
@@ -66,8 +67,8 @@ class BellmanUpdater:
 
     def sample(self) -> TensorDictBase:
         """A Bellman batch from the data buffer(s), tagged with its source and index."""
-        batch = self.data.sample(self.batch_size)
-        return keep_data_weights(batch, is_prioritized(self.training_buffer))
+        batch = self.data.sample(self.batch_size, self.loss.tensor_keys)
+        return keep_data_weights(batch, is_prioritized(self.training_buffer), self.loss.tensor_keys)
 
     @property
     def holds_one_batch(self) -> bool:

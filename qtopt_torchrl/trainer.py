@@ -358,7 +358,7 @@ class Trainer:
                 continue
             latest = self._bellman_update()
             for _ in range(cfg.gpb):
-                batch = latest if latest is not None else combine_weights(self.training_buffer.sample())
+                batch = latest if latest is not None else combine_weights(self.training_buffer.sample(), self.loss.tensor_keys)
                 out = self.loss(batch)
                 loss = out["loss_value"]
                 self.optimizer.zero_grad(set_to_none=True)
@@ -367,7 +367,7 @@ class Trainer:
                 self.target_updater.step()
                 self.loss.reset_noise()  # noisy nets: fresh noise after every gradient step
                 if self.prioritized:
-                    route_priorities(batch, self.data.buffers, self.training_buffer)
+                    route_priorities(batch, self.data.buffers, self.training_buffer, self.loss.tensor_keys)
                 self.updates += 1
                 losses.append(loss.detach())
                 q_means.append(out["q_mean"])

@@ -4,12 +4,9 @@ trip (data buffer prioritized: sample, Bellman target, loss, priorities routed b
 the loss, the targets theta1 and theta2 get no gradient, and ``reset_noise``
 resamples a noisy critic's noise in all three parameter sets.
 
-The PER loop still hard-codes two of the loss's keys: the priority it routes back (``data.buffers.PRIORITY_KEY``,
-``"td_error"``, read by ``route_priorities``) and the importance weight (TorchRL's sampler writes
-``"priority_weight"``; ``data/buffers.py``, ``data/mixing.py`` and ``bellman.py`` read and write that literal, as
-they do ``data_source`` and ``data_index``). Remapping those two is marked as the known failure below: the
-priority's breaks ``route_priorities`` (``batch.get("td_error")`` is ``None``), the weight's leaves the loss
-unweighted, silently.
+The PER loop takes all its keys from the loss's ``tensor_keys``: the priority it routes back, the importance
+weight, ``data_source`` and ``data_index`` (``data/buffers.py``, ``data/mixing.py``, ``bellman.py``), so remapping
+any of them holds through a round trip over the data buffer, the training buffer or both.
 """
 import pytest
 import torch
@@ -17,7 +14,7 @@ from tensordict import TensorDict
 
 from qtopt_torchrl.bellman import BellmanUpdater
 from qtopt_torchrl.data import make_data_buffer, make_training_buffer
-from qtopt_torchrl.data.buffers import PERConfig, route_priorities
+from qtopt_torchrl.data.buffers import PERConfig, combine_weights, is_prioritized, route_priorities
 from qtopt_torchrl.modules import CEMConfig, IQNCritic, MLPCritic, QRCritic
 from qtopt_torchrl.modules.critic import critic_module
 from qtopt_torchrl.objectives import QTOptLoss, QuantileQTOptLoss
@@ -29,7 +26,9 @@ CASES = {  # loss class, critic
     "iqn": (QuantileQTOptLoss, lambda **kw: IQNCritic(OBS, ACT, [16], num_cosines=8, num_scoring_taus=4, **kw)),
 }
 REMAPPED = dict(observation="obs", action="act", next_observation=("next", "obs"), reward=("next", "rew"),
-                terminated=("next", "term"), value="q_value", target_value="bellman_target")
+                terminated=("next", "term"), value="q_value", target_value="bellman_target",
+                data_source="came_from", data_index=("where", "row"))
+PER_KEYS = dict(priority="priority", priority_weight="is_weight")  # (the PER loop's own two)
 
 
 def _loss(case, noisy_sigma=None, **keys):
@@ -59,23 +58,32 @@ def _transitions(loss, n=200, seed=0):
     return data
 
 
-def _per_round_trip(loss):
-    """A Bellman batch from a prioritized data buffer, the loss on it, its priorities routed back; returns the
-    batch, the loss's output and the data buffer."""
+def _per_round_trip(loss, prioritize="data"):
+    """A Bellman batch from the data buffer, the loss on it (straight, or through a training buffer of 4 batches),
+    its priorities routed back with the loss's keys; ``prioritize`` says which buffers are prioritized. Returns the
+    batch, the loss's output, the data buffer, the training buffer and the PER settings."""
     per = PERConfig()
-    data = make_data_buffer(200, N, per=per)
+    data = make_data_buffer(200, N, per=per if prioritize in ("data", "both") else None)
     data.extend(_transitions(loss))
-    # uneven priorities, so that the importance weights are not all 1
-    data.update_priority(torch.arange(200), torch.rand(200, generator=torch.Generator().manual_seed(4)) * 5 + 0.1)
-    bellman = BellmanUpdater(loss, data, make_training_buffer(N, N), N)
-    batch = bellman.update(push=False)
+    if prioritize in ("data", "both"):  # uneven priorities, so that the importance weights are not all 1
+        data.update_priority(torch.arange(200), torch.rand(200, generator=torch.Generator().manual_seed(4)) * 5 + 0.1)
+    if prioritize == "data":
+        bellman = BellmanUpdater(loss, data, make_training_buffer(N, N), N)
+        batch = bellman.update(push=False)
+    else:
+        bellman = BellmanUpdater(loss, data, make_training_buffer(4 * N, N, per=per), N)
+        for _ in range(4):
+            bellman.update()
+        training = bellman.training_buffer
+        training.update_priority(torch.arange(4 * N), torch.rand(4 * N, generator=torch.Generator().manual_seed(5)) + 0.1)
+        batch = combine_weights(training.sample(), loss.tensor_keys)
     out = loss(batch)
     out["loss_value"].backward()
-    route_priorities(batch, bellman.data_buffers, bellman.training_buffer)
-    return batch, out, data, per
+    route_priorities(batch, bellman.data_buffers, bellman.training_buffer, loss.tensor_keys)
+    return batch, out, data, bellman.training_buffer, per
 
 
-def _check_round_trip(loss, batch, out, data, per):
+def _check_round_trip(loss, batch, out, data, training, per):
     k = loss.tensor_keys
     assert batch.get(k.target_value).shape[0] == N and batch.get(k.value).shape == (N, 1)
     weight = batch.get(k.priority_weight, None)
@@ -84,11 +92,16 @@ def _check_round_trip(loss, batch, out, data, per):
     priority = batch.get(k.priority).reshape(-1)
     # the loss is the importance-weighted mean of the per-sample losses it wrote as priorities
     torch.testing.assert_close(out["loss_value"].detach(), (priority * weight.reshape(-1)).mean())
-    index = batch.get("data_index").reshape(-1)
-    once = (index.unsqueeze(0) == index.unsqueeze(1)).sum(0) == 1  # (a transition drawn twice keeps one of its two)
-    assert once.sum() > N // 2
-    stored = torch.as_tensor([data.sampler._sum_tree[int(i)] for i in index[once]])  # (p + eps) ** alpha
-    torch.testing.assert_close(stored, (priority[once] + per.eps).pow(per.alpha), rtol=1e-5, atol=1e-7)
+    assert (batch.get(k.data_source) == 0).all()
+    for buffer, index in ((data, batch.get(k.data_index)), (training, batch.get("index", None))):
+        if not is_prioritized(buffer):
+            continue
+        index = index.reshape(-1)
+        once = (index.unsqueeze(0) == index.unsqueeze(1)).sum(0) == 1  # (a transition drawn twice keeps one of its two)
+        assert once.sum() > N // 4
+        stored = torch.as_tensor([buffer.sampler._sum_tree[int(i)] for i in index[once]])  # (p + eps) ** alpha
+        torch.testing.assert_close(stored, (priority[once] + per.eps).pow(per.alpha), rtol=1e-5, atol=1e-7)
+    return batch
 
 
 @pytest.mark.parametrize("case", CASES)
@@ -98,12 +111,20 @@ def test_remapped_keys_survive_a_per_round_trip(case):
     _check_round_trip(loss, *_per_round_trip(loss))
 
 
-@pytest.mark.xfail(strict=True, raises=(AttributeError, AssertionError), reason="the PER loop hard-codes 'td_error' and TorchRL's 'priority_weight' "
-                   "(data/buffers.py, data/mixing.py, bellman.py), not the loss's tensor_keys")
-@pytest.mark.parametrize("key", [dict(priority="priority"), dict(priority_weight="is_weight")], ids=["priority", "weight"])
-def test_remapped_priority_keys_survive_a_per_round_trip(key):
+@pytest.mark.parametrize("prioritize", ["data", "training", "both"])
+@pytest.mark.parametrize("key", [dict(priority="priority"), dict(priority_weight="is_weight"), PER_KEYS],
+                         ids=["priority", "weight", "both_keys"])
+def test_remapped_priority_keys_survive_a_per_round_trip(key, prioritize):
     loss = _loss("qtopt", **REMAPPED, **key)
-    _check_round_trip(loss, *_per_round_trip(loss))
+    batch = _check_round_trip(loss, *_per_round_trip(loss, prioritize))
+    defaults = {"priority": "td_error", "priority_weight": "priority_weight"}
+    assert not any(defaults[name] in batch.keys() for name in key)  # (nothing left under the default names)
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_every_loss_routes_remapped_priorities_through_both_buffers(case):
+    loss = _loss(case, **REMAPPED, **PER_KEYS)
+    _check_round_trip(loss, *_per_round_trip(loss, "both"))
 
 
 @pytest.mark.parametrize("case", CASES)

@@ -1,10 +1,10 @@
 """Replay: the data buffer(s) the collector fills and the training buffer the Bellman updater fills."""
 from qtopt_torchrl.data.buffers import (
     PERConfig,
-    PRIORITY_KEY,
     TRANSITION_KEYS,
     combine_weights,
     is_prioritized,
+    loss_keys,
     make_data_buffer,
     make_training_buffer,
     route_priorities,
@@ -15,10 +15,10 @@ from qtopt_torchrl.data.buffers import (
 
 __all__ = [
     "PERConfig",
-    "PRIORITY_KEY",
     "TRANSITION_KEYS",
     "combine_weights",
     "is_prioritized",
+    "loss_keys",
     "make_data_buffer",
     "make_training_buffer",
     "route_priorities",

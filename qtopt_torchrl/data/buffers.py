@@ -20,6 +20,12 @@ transition as ``data_priority_weight`` and the loss applies the product of both 
 Priorities (``td_error``, written by the loss) go back to the buffer(s) that were prioritized:
 ``route_priorities`` sends each sample's priority to the data buffer named by its ``data_source``,
 at its ``data_index``, and the training buffer's own priorities to the training buffer.
+
+Keys. The loop's four keys (the priority, the importance weight, ``data_source``, ``data_index``) are the
+loss's: every function here takes ``keys``, a loss's ``tensor_keys`` (``QTOptLoss._AcceptedKeys``), so
+``loss.set_keys(priority=...)`` holds end to end; ``None`` means the loss's defaults. TorchRL's samplers
+write their weight under ``priority_weight`` and the sampled positions under ``index``: those two names are
+TorchRL's, renamed to the loss's keys as soon as a sample leaves a buffer.
 """
 from __future__ import annotations
 
@@ -36,10 +42,25 @@ from torchrl.data import (
     TensorDictReplayBuffer,
 )
 
-PRIORITY_KEY = "td_error"
-WEIGHT_KEY = "priority_weight"  # TorchRL's importance-weight key (the loss's ``priority_weight``)
+SAMPLER_WEIGHT_KEY = "priority_weight"  # where TorchRL's prioritized sampler writes its importance weights
 DATA_WEIGHT_KEY = "data_priority_weight"  # the data sampling's weight, kept in a prioritized training buffer
 MAX_WEIGHT_KEY = "max_weight"  # the largest importance weight of the buffer a sample came from
+
+
+def loss_keys(keys=None):
+    """The PER loop's keys: ``keys`` (a loss's ``tensor_keys``), else the loss's defaults."""
+    if keys is not None:
+        return keys
+    from qtopt_torchrl.objectives.qtopt import QTOptLoss
+
+    return QTOptLoss.default_keys()
+
+
+def rename(batch: TensorDictBase, old, new) -> TensorDictBase:
+    """Move ``batch[old]`` to ``batch[new]`` (nothing when ``old`` is absent or the names are equal)."""
+    if old != new and old in batch.keys(include_nested=True):
+        batch.set(new, batch.pop(old))
+    return batch
 
 
 @dataclass(frozen=True)
@@ -96,18 +117,20 @@ class PrioritizedReplay(TensorDictPrioritizedReplayBuffer):
         return batch
 
 
-def combine_weights(batch: TensorDictBase) -> TensorDictBase:
+def combine_weights(batch: TensorDictBase, keys=None) -> TensorDictBase:
     """The loss's importance weight of a training batch: the training buffer's times the data buffer's.
 
     With both buffers prioritized (``replay.prioritize=both``) each sample went through two non-uniform
     samplings, so its gradient carries both corrections, ``w = w_training * w_data``; with one of them
-    prioritized, its weight alone.
+    prioritized, its weight alone. It lands under the loss's weight key (``keys``: a loss's ``tensor_keys``).
     """
+    key = loss_keys(keys).priority_weight
     batch.pop(MAX_WEIGHT_KEY, None)
+    rename(batch, SAMPLER_WEIGHT_KEY, key)  # (the training buffer's own sampling)
     data_weight = batch.pop(DATA_WEIGHT_KEY, None)
     if data_weight is not None:
-        weight = batch.get(WEIGHT_KEY, None)
-        batch.set(WEIGHT_KEY, data_weight if weight is None else weight * data_weight.reshape(weight.shape))
+        weight = batch.get(key, None)
+        batch.set(key, data_weight if weight is None else weight * data_weight.reshape(weight.shape))
     return batch
 
 
@@ -152,10 +175,10 @@ def _make_buffer(size: int, batch_size: int, device, per: PERConfig | None, samp
     storage = LazyTensorStorage(size, device=device)
     if per is None:
         return keep_filled_rows(TensorDictReplayBuffer(storage=storage, sampler=sampler, batch_size=batch_size))
-    # New transitions enter at the running max priority (TorchRL's default), as in Schaul et al.
+    # New transitions enter at the running max priority (TorchRL's default), as in Schaul et al.; priorities
+    # come back by index (route_priorities), so the buffer's own priority_key is never read.
     return keep_filled_rows(PrioritizedReplay(
         alpha=per.alpha, beta=per.beta_start, eps=per.eps, storage=storage, batch_size=batch_size,
-        priority_key=PRIORITY_KEY,
     ))
 
 
@@ -222,7 +245,7 @@ def set_beta(buffers: list[ReplayBuffer], per: PERConfig | None, progress: float
 
 
 def route_priorities(
-    batch: TensorDictBase, data_buffers: list[ReplayBuffer | None], training_buffer: ReplayBuffer
+    batch: TensorDictBase, data_buffers: list[ReplayBuffer | None], training_buffer: ReplayBuffer, keys=None
 ) -> None:
     """Send the loss's priorities back to every prioritized buffer the samples of ``batch`` came from.
 
@@ -231,12 +254,14 @@ def route_priorities(
             training buffer's own ``index``).
         data_buffers: the data buffers, indexed by ``data_source`` (``None`` for an absent one).
         training_buffer: the training buffer the batch was sampled from.
+        keys: the loss's ``tensor_keys`` (its names of those three keys); ``None``: the defaults.
     """
-    priority = batch.get(PRIORITY_KEY).reshape(-1)
+    keys = loss_keys(keys)
+    priority = batch.get(keys.priority).reshape(-1)
     if is_prioritized(training_buffer):
         training_buffer.update_priority(batch.get("index"), priority)
-    source = batch.get("data_source").reshape(-1)
-    index = batch.get("data_index").reshape(-1)
+    source = batch.get(keys.data_source).reshape(-1)
+    index = batch.get(keys.data_index).reshape(-1)
     for source_id, buffer in enumerate(data_buffers):
         if buffer is not None and is_prioritized(buffer):
             mask = source == source_id

@@ -21,7 +21,7 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.data import ReplayBuffer
 
-from qtopt_torchrl.data.buffers import MAX_WEIGHT_KEY, WEIGHT_KEY
+from qtopt_torchrl.data.buffers import MAX_WEIGHT_KEY, SAMPLER_WEIGHT_KEY, loss_keys, rename
 
 ONLINE, OFFLINE = 0, 1  # data_source ids
 
@@ -78,9 +78,11 @@ class MixedReplay:
             return batch_size
         return int(round(self.online_fraction * batch_size))
 
-    def sample(self, batch_size: int) -> TensorDictBase:
+    def sample(self, batch_size: int, keys=None) -> TensorDictBase:
         """A batch with ``online_count`` online and the rest offline samples, tagged with
-        ``data_source`` and ``data_index``."""
+        ``data_source`` and ``data_index``, the importance weights (prioritized buffers) under
+        ``priority_weight``: the names of ``keys``, a loss's ``tensor_keys`` (``None``: the defaults)."""
+        keys = loss_keys(keys)
         n_online = self.online_count(batch_size)
         parts = []
         for source, buffer, n in ((ONLINE, self.online, n_online), (OFFLINE, self.offline, batch_size - n_online)):
@@ -89,12 +91,13 @@ class MixedReplay:
             with warnings.catch_warnings():  # the split changes from batch to batch, by design
                 warnings.filterwarnings("ignore", message="Got conflicting batch_sizes")
                 part = buffer.sample(n)
-            part.set("data_index", part.pop("index"))
-            part.set("data_source", torch.full(part.shape, source, dtype=torch.long, device=part.device))
-            parts.append(part)
+            part.set(keys.data_index, part.pop("index"))
+            part.set(keys.data_source, torch.full(part.shape, source, dtype=torch.long, device=part.device))
+            parts.append(rename(part, SAMPLER_WEIGHT_KEY, keys.priority_weight))
         scales = [part.pop(MAX_WEIGHT_KEY, None) for part in parts]
         if len(parts) > 1 and all(s is not None for s in scales):  # one scale for both halves' weights
             largest = max(float(s[0]) for s in scales)
             for part, scale in zip(parts, scales):
-                part.set(WEIGHT_KEY, part.get(WEIGHT_KEY) * (scale.reshape(part.get(WEIGHT_KEY).shape) / largest))
+                weight = part.get(keys.priority_weight)
+                part.set(keys.priority_weight, weight * (scale.reshape(weight.shape) / largest))
         return parts[0] if len(parts) == 1 else torch.cat(parts, dim=0)

@@ -153,7 +153,8 @@ class RemoteBellmanUpdater(BellmanUpdater):
         self.device = device
 
     def sample(self) -> TensorDictBase:
-        return keep_data_weights(self.data.sample(self.batch_size).to(self.device), self.training_prioritized)
+        keys = self.loss.tensor_keys
+        return keep_data_weights(self.data.sample(self.batch_size, keys).to(self.device), self.training_prioritized, keys)
 
 
 class BellmanWorker:

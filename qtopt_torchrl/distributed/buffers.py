@@ -29,7 +29,7 @@ from torchrl.data import (
 )
 from torchrl.data.replay_buffers.ray_buffer import RayReplayBuffer
 
-from qtopt_torchrl.data.buffers import PRIORITY_KEY, PERConfig, PrioritizedReplay, keep_filled_rows
+from qtopt_torchrl.data.buffers import PERConfig, PrioritizedReplay, keep_filled_rows
 
 
 class RayPrioritizedBuffer(PrioritizedReplay):
@@ -89,5 +89,5 @@ def make_ray_buffer(
     # New transitions enter at the running max priority (TorchRL's default), as in the single-process path.
     return RayReplayBuffer(
         replay_buffer_cls=RayPrioritizedBuffer, remote_config=remote_config, storage=storage,
-        alpha=per.alpha, beta=per.beta_start, eps=per.eps, batch_size=batch_size, priority_key=PRIORITY_KEY,
+        alpha=per.alpha, beta=per.beta_start, eps=per.eps, batch_size=batch_size,
     )

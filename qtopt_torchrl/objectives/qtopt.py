@@ -64,6 +64,9 @@ class QTOptLoss(LossModule):
         target_value: NestedKey = "target_value"
         priority: NestedKey = "td_error"
         priority_weight: NestedKey = "priority_weight"
+        # where each sample came from (the PER loop's routing of priorities: data.buffers.route_priorities)
+        data_source: NestedKey = "data_source"
+        data_index: NestedKey = "data_index"
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
