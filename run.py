@@ -9,7 +9,8 @@ from omegaconf import DictConfig
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # runnable from any directory
 
-import qtopt_torchrl.config  # noqa: E402,F401  (registers the config resolvers)
+import qtopt_torchrl.config  # noqa: E402,F401  (registers the config resolvers: run_name, scale_frames, config_help)
+import qtopt_torchrl.sweeps  # noqa: E402,F401  (registers the sweep resolvers: job_dir, sweep_name)
 from qtopt_torchrl.cli import check_override_keys, main_guard, remove_unstarted_run, silence_c_stdout  # noqa: E402
 
 

@@ -3,15 +3,15 @@ from __future__ import annotations
 
 import logging
 
-__version__ = "0.1.0"
+from qtopt_torchrl.version import __version__
 
 # TorchRL logs every storage initialisation at INFO; keep the progress bar readable.
 logging.getLogger("torchrl").setLevel(logging.WARNING)
 
 
 def train(cfg, run_dir=None):
-    """Train the agent described by a composed config (see ``qtopt_torchrl.trainer.train``)."""
-    from qtopt_torchrl.trainer import train as _train
+    """Train the agent described by a composed config (see ``qtopt_torchrl.cli.train``)."""
+    from qtopt_torchrl.cli import train as _train
 
     return _train(cfg, run_dir)
 

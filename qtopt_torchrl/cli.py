@@ -1,4 +1,5 @@
-"""Shared command-line plumbing: bad input becomes one line on stderr and exit code 2."""
+"""The command line's plumbing: it picks the trainer (single-process or distributed), and bad input becomes one
+line on stderr and exit code 2."""
 from __future__ import annotations
 
 import contextlib
@@ -9,10 +10,43 @@ import sys
 from pathlib import Path
 
 from hydra.experimental.callback import Callback
+from omegaconf import OmegaConf
 
 from qtopt_torchrl.errors import ConfigError, RunStopped
 
 _created_run_dir: Path | None = None  # the run dir Hydra is about to create for this process (StartupCheck)
+
+
+def distributed(cfg) -> bool:
+    """Whether ``cfg`` trains on Ray (``distributed=ray``); then Ray must be installed (one line saying how)."""
+    if OmegaConf.select(cfg, "distributed.name", default="none") != "ray":
+        return False
+    from qtopt_torchrl.distributed import require_ray
+
+    require_ray()
+    return True
+
+
+def trainer_class(cfg):
+    """The trainer ``cfg`` asks for: the single-process ``Trainer``, or ``DistributedTrainer`` (Ray's) with
+    ``distributed=ray``. The config checks know neither: the choice is the command line's, here."""
+    if distributed(cfg):
+        from qtopt_torchrl.distributed import distributed_trainer
+
+        return distributed_trainer()
+    from qtopt_torchrl.trainer import Trainer
+
+    return Trainer
+
+
+def train(cfg, run_dir: str | Path | None = None):
+    """Train the agent ``cfg`` describes, in ``run_dir`` (default: Hydra's output directory); returns the
+    last evaluation (``None`` for a finished run resumed)."""
+    if run_dir is None:
+        from hydra.core.hydra_config import HydraConfig
+
+        run_dir = HydraConfig.get().runtime.output_dir if HydraConfig.initialized() else Path.cwd()
+    return trainer_class(cfg)(cfg, run_dir).train()
 
 
 @contextlib.contextmanager
@@ -60,6 +94,7 @@ class StartupCheck(Callback):
             with read_write(cfg), open_dict(cfg):
                 del cfg["hydra"]
             validate(cfg)
+            distributed(cfg)  # (Ray installed, where the run needs it)
             from qtopt_torchrl.envs import check_env_id  # (imports TorchRL: after the cheap checks)
 
             check_env_id(cfg.env.id)

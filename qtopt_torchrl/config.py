@@ -17,11 +17,6 @@ def scale_frames(frames, scale) -> int:
 
 if not OmegaConf.has_resolver("scale_frames"):
     OmegaConf.register_new_resolver("scale_frames", scale_frames)
-if not OmegaConf.has_resolver("job_dir"):  # (conf/config.yaml: hydra.sweep, the stable job directories)
-    from qtopt_torchrl.sweeps import job_dirname, sweep_name
-
-    OmegaConf.register_new_resolver("job_dir", job_dirname)
-    OmegaConf.register_new_resolver("sweep_name", sweep_name)
 
 
 def run_name(env, agent, variant, replay, prioritize, exploration, loss, data, distributed) -> str:
@@ -601,16 +596,13 @@ def _validate_extensions(cfg: DictConfig) -> None:
 
 
 def _validate_distributed(cfg: DictConfig) -> None:
-    """``distributed=ray``: Ray installed, actor counts, intervals, resources (conf/distributed/ray.yaml)."""
+    """``distributed=ray``: actor counts, intervals, resources (conf/distributed/ray.yaml). Whether Ray is
+    installed is the command line's check (``cli.distributed``): these checks import nothing of Ray's."""
     dist = cfg.get("distributed")
     if dist is None or dist.get("name", "none") == "none":
         return
     if dist.name != "ray":
         raise ConfigError(f"distributed.name={dist.name!r} is not one of none, ray")
-    from qtopt_torchrl.distributed import require_ray
-
-    require_ray()
-
     def integer(key: str, low: int):
         value = dist[key]
         if not (isinstance(value, int) and not isinstance(value, bool) and value >= low):

@@ -186,6 +186,11 @@ def prepare_job(cfg: DictConfig, run_dir: Path | None = None) -> JobPlan:
     return JobPlan(status, cfg)
 
 
+if not OmegaConf.has_resolver("job_dir"):  # (conf/config.yaml: hydra.sweep, the stable job directories)
+    OmegaConf.register_new_resolver("job_dir", job_dirname)
+    OmegaConf.register_new_resolver("sweep_name", sweep_name)
+
+
 def expected_jobs(sweep_dir: Path) -> list[Path] | None:
     """The job directories a sweep launched from ``sweep_dir/multirun.yaml`` has (Hydra's basic sweep: the
     product of its swept values), or ``None`` where there is no ``multirun.yaml`` or its jobs do not live in

@@ -32,7 +32,6 @@ from tensordict import TensorDictBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from tqdm import tqdm
 
-from qtopt_torchrl import __version__
 from qtopt_torchrl.allocator import keep_freed_memory
 from qtopt_torchrl.bellman import BellmanUpdater
 from qtopt_torchrl.checkpoint import describe_disk, find_checkpoint, load_checkpoint, rng_state, save_checkpoint, set_rng_state
@@ -58,6 +57,7 @@ from qtopt_torchrl.objectives import make_loss, make_optimizer, make_target_upda
 from qtopt_torchrl.objectives.plain import PlainUpdate
 from qtopt_torchrl.objectives.stabilized import DISCOUNT_KEY, Stabilizers
 from qtopt_torchrl.data.nstep import n_step_rollout
+from qtopt_torchrl.version import __version__
 
 logging.getLogger("torchrl").setLevel(logging.WARNING)  # it logs every storage allocation at INFO
 
@@ -664,15 +664,3 @@ class Trainer:
         writer.writerows(rows)
         write_atomically(path, text.getvalue())  # a kill mid-write leaves the old file, never half of it
 
-
-def train(cfg: DictConfig, run_dir: str | Path | None = None) -> EvalResult | None:
-    """Train the agent ``cfg`` describes, in ``run_dir`` (default: Hydra's output directory)."""
-    if run_dir is None:
-        from hydra.core.hydra_config import HydraConfig
-
-        run_dir = HydraConfig.get().runtime.output_dir if HydraConfig.initialized() else Path.cwd()
-    if OmegaConf.select(cfg, "distributed.name", default="none") == "ray":
-        from qtopt_torchrl.distributed import distributed_trainer
-
-        return distributed_trainer()(cfg, run_dir).train()
-    return Trainer(cfg, run_dir).train()

@@ -165,8 +165,11 @@ def test_priorities_reach_the_source_buffer_actor(local_ray):
 def test_missing_ray_stops_with_one_line_naming_the_install(monkeypatch):
     find_spec = importlib.util.find_spec
     monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "ray" else find_spec(name, *a))
+    from qtopt_torchrl.cli import trainer_class
+
+    validate(_compose("distributed=ray"))  # (the config checks import nothing of Ray's)
     with pytest.raises(ConfigError) as err:
-        validate(_compose("distributed=ray"))
+        trainer_class(_compose("distributed=ray"))
     assert str(err.value) == 'distributed=ray needs Ray, an optional extra: pip install -e ".[distributed]"'
 
 

@@ -32,7 +32,7 @@ def _library_versions() -> dict[str, str]:
     import tensordict
     import torchrl
 
-    from qtopt_torchrl import __version__
+    from qtopt_torchrl.version import __version__
 
     return {"qtopt_torchrl": __version__, "torch": torch.__version__, "torchrl": torchrl.__version__,
             "tensordict": tensordict.__version__}
