@@ -8,7 +8,6 @@ checkpoint intact; resume and ``evaluate`` verify every file against the manifes
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import random
 import shutil
@@ -19,10 +18,10 @@ import numpy as np
 import torch
 
 from qtopt_torchrl.errors import ConfigError
+from qtopt_torchrl.manifest import MANIFEST, list_files, valid_file_list, verify_files
 
 FORMAT = "qtopt-torchrl-checkpoint"
 FORMAT_VERSION = 2  # 2: manifest.json with each file's size and SHA-256; buffers hold their filled rows only
-MANIFEST = "manifest.json"
 
 
 def rng_state() -> dict[str, Any]:
@@ -39,14 +38,6 @@ def set_rng_state(state: dict[str, Any]) -> None:
     torch.set_rng_state(state["torch"])
     if "cuda" in state and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(state["cuda"])
-
-
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with path.open("rb") as f:
-        for block in iter(lambda: f.read(1 << 22), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def _checkpoint_bytes(state: dict[str, Any], buffers: dict[str, Any]) -> int:
@@ -95,10 +86,7 @@ def save_checkpoint(run_dir: Path, state: dict[str, Any], buffers: dict[str, Any
         for name, buffer in buffers.items():
             buffer.dumps(tmp / name)
         torch.save({"format_version": FORMAT_VERSION, **state}, tmp / "state.pt")
-        files = {
-            str(f.relative_to(tmp)): {"bytes": f.stat().st_size, "sha256": _sha256(f)}
-            for f in sorted(tmp.rglob("*")) if f.is_file()
-        }
+        files = list_files(tmp)
         counters = state.get("counters", {})
         manifest = {
             "format": FORMAT, "format_version": FORMAT_VERSION,
@@ -162,10 +150,7 @@ def read_manifest(path: Path, quiet: bool = False) -> dict[str, Any]:
             f"{FORMAT_VERSION}: resume or evaluate it with the version that wrote it"
         )
     files = manifest.get("files")
-    if not quiet and (not isinstance(files, dict) or "state.pt" not in files or not all(
-        isinstance(m, dict) and isinstance(m.get("bytes"), int) and isinstance(m.get("sha256"), str)
-        for m in files.values()
-    )):
+    if not quiet and (not valid_file_list(files) or "state.pt" not in files):
         raise ConfigError(f"checkpoint {path}: {MANIFEST} lists no valid files (it must list state.pt): it is damaged")
     return manifest
 
@@ -174,17 +159,7 @@ def verify_checkpoint(path: Path, buffers: tuple[str, ...] = ()) -> dict[str, An
     """Check every file of the checkpoint ``path`` against its manifest (size and SHA-256) and that it
     holds the buffer folders ``buffers``; returns the manifest. A mismatch is one line naming the file."""
     manifest = read_manifest(path)
-    for name, meta in manifest["files"].items():
-        file = path / name
-        if not file.is_file():
-            raise ConfigError(f"checkpoint {path} is missing {name}: it is incomplete")
-        size = file.stat().st_size
-        if size != meta["bytes"]:
-            raise ConfigError(
-                f"checkpoint {path}: {name} has {size} bytes, the manifest says {meta['bytes']}: it is truncated or altered"
-            )
-        if _sha256(file) != meta["sha256"]:
-            raise ConfigError(f"checkpoint {path}: {name} does not match its SHA-256 in {MANIFEST}: it is corrupted")
+    verify_files(path, manifest["files"], "checkpoint")
     for name in buffers:
         if not any(f.startswith(name + "/") for f in manifest["files"]):
             raise ConfigError(f"checkpoint {path} has no {name!r} buffer folder: it is incomplete")

@@ -4,6 +4,7 @@ from __future__ import annotations
 import math
 import os
 from pathlib import Path
+from typing import NamedTuple
 
 from omegaconf import DictConfig, OmegaConf
 
@@ -365,23 +366,39 @@ def _flatten(node, prefix: str = "") -> dict:
     return out
 
 
-def config_differences(new: dict, old: dict) -> list[str]:
-    """``key=new (the run: old)`` for every key outside ``RESUMABLE`` that differs between two resolved configs.
+class Difference(NamedTuple):
+    """A dotted key whose value differs between a config and a run's; ``str`` is ``key=new (the run: old)``."""
+
+    key: str
+    new: object
+    old: object
+
+    def __str__(self) -> str:
+        def show(value) -> str:
+            return "<absent>" if value is _ABSENT else repr(value)
+
+        return f"{self.key}={show(self.new)} (the run: {show(self.old)})"
+
+
+_ABSENT = object()
+
+
+def config_differences(new: dict, old: dict, ignored: tuple[str, ...] = RESUMABLE) -> list[Difference]:
+    """The keys that differ between two resolved configs, ``new`` and the run's ``old``, sorted, less ``ignored``
+    (a key, or every key under a prefix ending in ``.``): what a resume (``RESUMABLE``) or a sweep's rerun
+    (``sweeps.IGNORED_KEYS``) may change.
 
     A key the run's config does not have was added to the library after the run started (its default keeps
     the old behaviour): it does not count, so runs and sweeps started before an upgrade still resume.
     """
     a, b = _flatten(new), _flatten(old)
-    absent = object()
-    a = {key: value for key, value in a.items() if key in b}
 
-    def show(value) -> str:
-        return "<absent>" if value is absent else repr(value)
+    def counted(key: str) -> bool:
+        return not any(key == k or (k.endswith(".") and key.startswith(k)) for k in ignored)
 
     return [
-        f"{key}={show(a.get(key, absent))} (the run: {show(b.get(key, absent))})"
-        for key in sorted(set(a) | set(b))
-        if not key.startswith(RESUMABLE) and key not in RESUMABLE and a.get(key, absent) != b.get(key, absent)
+        Difference(key, a.get(key, _ABSENT), b[key])
+        for key in sorted(b) if counted(key) and a.get(key, _ABSENT) != b[key]
     ]
 
 
@@ -452,7 +469,7 @@ def _run_state(cfg: DictConfig, run_dir: Path) -> str:
     differences = config_differences(OmegaConf.to_container(cfg, resolve=True), saved)
     if differences:
         raise ConfigError(
-            f"resume=true with a config that differs from the run's in {run_dir}: {'; '.join(differences)}. "
+            f"resume=true with a config that differs from the run's in {run_dir}: {'; '.join(map(str, differences))}. "
             f"Only {', '.join(k.rstrip('.') + ('.*' if k.endswith('.') else '') for k in RESUMABLE)} may "
             f"change on resume: pass the run's values (nothing was loaded or changed)"
         )

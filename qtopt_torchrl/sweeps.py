@@ -76,7 +76,7 @@ def job_label(cfg) -> str | None:
 # stopped after a checkpoint resumes from it (the trainer's resume=true), the rest start.
 
 JOB_DIR_MAX = 120  # longer override lists (a test's dozen tiny-budget overrides) get a hash in the name
-IGNORED_KEYS = ("resume", "threads", "logging")  # config keys that do not change what a job computes
+IGNORED_KEYS = ("resume", "threads", "logging.")  # config keys that do not change what a job computes
 PROGRESS_FILES = ("eval.csv", "config.yaml", "tensorboard", FAILED)  # what a job writes before its first checkpoint
 
 
@@ -112,22 +112,6 @@ def job_status(run_dir: Path) -> str:
     return "missing"
 
 
-def config_differences(saved: dict, current: dict, prefix: str = "") -> list[str]:
-    """The dotted keys whose values differ between two resolved configs, ``IGNORED_KEYS`` left out, and keys
-    the saved config does not have (added to the library since the job ran; their defaults keep its behaviour)."""
-    keys = []
-    for key in sorted(set(saved) | set(current), key=str):
-        dotted = f"{prefix}{key}"
-        if (not prefix and key in IGNORED_KEYS) or key not in saved:
-            continue
-        a, b = saved.get(key, "<absent>"), current.get(key, "<absent>")
-        if isinstance(a, dict) and isinstance(b, dict):
-            keys += config_differences(a, b, dotted + ".")
-        elif a != b:
-            keys.append(dotted)
-    return keys
-
-
 @dataclass
 class JobPlan:
     """What a sweep job does: ``status`` as found (``job_status``), the config to train with (``resume=true``
@@ -147,6 +131,7 @@ def prepare_job(cfg: DictConfig, run_dir: Path | None = None) -> JobPlan:
     import shutil
 
     from qtopt_torchrl.checkpoint import find_checkpoint
+    from qtopt_torchrl.config import config_differences
     from qtopt_torchrl.errors import ConfigError
 
     run_dir = Path(run_dir if run_dir is not None else HydraConfig.get().runtime.output_dir)
@@ -155,8 +140,8 @@ def prepare_job(cfg: DictConfig, run_dir: Path | None = None) -> JobPlan:
     if status == "done" or checkpoint is not None:
         saved_path = run_dir / "config.yaml"
         saved = yaml.safe_load(saved_path.read_text()) if saved_path.is_file() else None
-        differ = ["<config.yaml missing>"] if saved is None else config_differences(
-            saved, OmegaConf.to_container(cfg, resolve=True))
+        differ = ["<config.yaml missing>"] if saved is None else [
+            d.key for d in config_differences(OmegaConf.to_container(cfg, resolve=True), saved, IGNORED_KEYS)]
         if differ:
             shown = ", ".join(differ[:6]) + (f" and {len(differ) - 6} more" if len(differ) > 6 else "")
             raise ConfigError(

@@ -247,10 +247,13 @@ def test_every_bad_value_gets_one_line_through_run_py(tmp_path):
 def test_keys_added_since_a_run_started_do_not_block_its_resume_or_its_sweep():
     """A run's config.yaml predates keys the library added later (their defaults keep its behaviour)."""
     from qtopt_torchrl.config import config_differences
-    from qtopt_torchrl.sweeps import config_differences as sweep_differences
+    from qtopt_torchrl.sweeps import IGNORED_KEYS
 
-    old = {"seed": 1, "optim": {"lr": 0.1}}
-    new = {"seed": 1, "optim": {"lr": 0.1, "new_key": 3}, "stabilizers": {"twin": False}}
-    assert config_differences(new, old) == []
-    assert config_differences({"seed": 2, "optim": {"lr": 0.1}}, old) == ["seed=2 (the run: 1)"]
-    assert sweep_differences(old, new) == [] and sweep_differences(old, {"seed": 2, "optim": {"lr": 0.1}}) == ["seed"]
+    old = {"seed": 1, "optim": {"lr": 0.1}, "threads": 1, "total_frames": 10}
+    new = {"seed": 1, "optim": {"lr": 0.1, "new_key": 3}, "stabilizers": {"twin": False}, "threads": 1,
+           "total_frames": 10}
+    assert config_differences(new, old) == [] and config_differences(new, old, IGNORED_KEYS) == []
+    changed = {"seed": 2, "optim": {}, "threads": 2, "total_frames": 20}
+    assert list(map(str, config_differences(changed, old))) == ["optim.lr=<absent> (the run: 0.1)", "seed=2 (the run: 1)"]
+    # a sweep's rerun may change less than a resume: the budget is part of what a job computes
+    assert [d.key for d in config_differences(changed, old, IGNORED_KEYS)] == ["optim.lr", "seed", "total_frames"]

@@ -67,7 +67,7 @@ def test_save_refuses_to_overwrite(tmp_path):
         ("env", "was collected on 'ReacherBulletEnv-v0', not on 'HopperBulletEnv-v0'"),
         ("shape", "has observation shape [9], the env has [15]"),
         ("truncate", "is truncated or altered"),
-        ("flip", "does not match its checksum"),
+        ("flip", "does not match its SHA-256 in manifest.json"),
         ("delete", "is missing"),
         ("manifest", "is not a dataset: it has no manifest.json"),
         ("version", "has format version 99"),

@@ -148,7 +148,7 @@ def test_a_start_up_refusal_leaves_no_folder_behind(tmp_path):
     save_dataset(_transitions(), dataset, env_id="ReacherBulletEnv-v0")
     _flip(dataset / "transitions" / "observation.memmap")
     proc = _run(tmp_path / "mixed", "data=mixed", f"data.offline_path={dataset}")
-    assert proc.returncode == 2 and "does not match its checksum" in _error_line(proc)
+    assert proc.returncode == 2 and "does not match its SHA-256" in _error_line(proc)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ds"]
 
 

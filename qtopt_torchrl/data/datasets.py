@@ -11,7 +11,6 @@ failed or interrupted save leaves nothing half-written, and loading only reads.
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import shutil
 from pathlib import Path
@@ -22,10 +21,10 @@ from tensordict import TensorDict, TensorDictBase
 
 from qtopt_torchrl.data.buffers import TRANSITION_KEYS, select_transitions
 from qtopt_torchrl.errors import ConfigError
+from qtopt_torchrl.manifest import MANIFEST, list_files, valid_file_list, verify_files
 
 FORMAT = "qtopt-torchrl-dataset"
 FORMAT_VERSION = 1
-MANIFEST = "manifest.json"
 
 
 def _library_versions() -> dict[str, str]:
@@ -36,14 +35,6 @@ def _library_versions() -> dict[str, str]:
 
     return {"qtopt_torchrl": __version__, "torch": torch.__version__, "torchrl": torchrl.__version__,
             "tensordict": tensordict.__version__}
-
-
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with path.open("rb") as f:
-        for block in iter(lambda: f.read(1 << 22), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def _spec(tensor: torch.Tensor) -> dict[str, Any]:
@@ -83,10 +74,7 @@ def save_dataset(
     tmp.mkdir(parents=True)
     try:
         flat.memmap(tmp / "transitions")
-        files = {
-            str(f.relative_to(tmp)): {"bytes": f.stat().st_size, "sha256": _sha256(f)}
-            for f in sorted((tmp / "transitions").rglob("*")) if f.is_file()
-        }
+        files = list_files(tmp, tmp / "transitions")
         manifest = {
             "format": FORMAT,
             "format_version": FORMAT_VERSION,
@@ -150,10 +138,7 @@ def _check_manifest(path: Path, manifest: dict[str, Any]) -> None:
         "observation": spec_ok,
         "action": spec_ok,
         "num_transitions": lambda v: isinstance(v, int) and not isinstance(v, bool) and v > 0,
-        "files": lambda v: isinstance(v, dict) and all(
-            isinstance(m, dict) and isinstance(m.get("bytes"), int) and isinstance(m.get("sha256"), str)
-            for m in v.values()
-        ),
+        "files": valid_file_list,
     }
     for key, ok in checks.items():
         if key not in manifest:
@@ -165,21 +150,6 @@ def _check_manifest(path: Path, manifest: dict[str, Any]) -> None:
             f"dataset {path}: {MANIFEST} lists no transitions/meta.json (files: {len(manifest['files'])}): "
             f"it is damaged or incomplete; save the dataset again"
         )
-
-
-def verify_files(path: Path, manifest: dict[str, Any], checksums: bool = True) -> None:
-    """Every file the manifest lists exists with its size (and SHA-256 when ``checksums``)."""
-    for name, meta in manifest["files"].items():
-        file = path / name
-        if not file.is_file():
-            raise ConfigError(f"dataset {path} is missing {name}: it is incomplete; save it again")
-        size = file.stat().st_size
-        if size != meta["bytes"]:
-            raise ConfigError(
-                f"dataset {path}: {name} has {size} bytes, the manifest says {meta['bytes']}: it is truncated or altered"
-            )
-        if checksums and _sha256(file) != meta["sha256"]:
-            raise ConfigError(f"dataset {path}: {name} does not match its checksum: it is corrupted")
 
 
 def load_dataset(
@@ -210,7 +180,7 @@ def load_dataset(
             raise ConfigError(
                 f"dataset {path} has {key} shape {manifest[key]['shape']}, the env has [{dim}]"
             )
-    verify_files(path, manifest, checksums)
+    verify_files(path, manifest["files"], "dataset", "; save it again", checksums)
     try:
         transitions = TensorDict.load_memmap(path / "transitions")
     except Exception as err:  # tensordict raises several types for damaged metadata
