@@ -48,7 +48,7 @@ from qtopt_torchrl.data import (
     training_buffer_size,
 )
 from qtopt_torchrl.data.datasets import load_dataset, save_dataset
-from qtopt_torchrl.data.mixing import MixedReplay, OnlineFraction
+from qtopt_torchrl.data.mixing import MixedReplay
 from qtopt_torchrl.envs import check_env_id, env_dims, episode_recorders, make_batched_env, make_env
 from qtopt_torchrl.errors import ConfigError
 from qtopt_torchrl.evaluation import EvalResult, evaluate, evaluate_episodes, make_eval_env, summarize
@@ -57,6 +57,7 @@ from qtopt_torchrl.objectives import make_loss, make_optimizer, make_target_upda
 from qtopt_torchrl.objectives.plain import PlainUpdate
 from qtopt_torchrl.objectives.stabilized import DISCOUNT_KEY, Stabilizers
 from qtopt_torchrl.data.nstep import n_step_rollout
+from qtopt_torchrl.schedule import Schedule, rollouts_ended
 from qtopt_torchrl.version import __version__
 
 logging.getLogger("torchrl").setLevel(logging.WARNING)  # it logs every storage allocation at INFO
@@ -90,27 +91,6 @@ def collector_envs(cfg: DictConfig) -> int:
     return int(OmegaConf.select(cfg, "collector.num_envs", default=1))
 
 
-def rollouts_ended(step: TensorDictBase, rollout_frames: int | None = None, steps: int = 0) -> int:
-    """Training rollouts that end in ``step`` (one batched env step, ``[num_envs]``, or one env's ``[]``).
-
-    A rollout is an episode (terminated or truncated: a time limit ends one, as in the paper); with
-    ``rollout_frames``, it is instead every ``rollout_frames`` steps of each env across episode ends
-    (fixed-size rollouts), ``steps`` being the batched steps taken so far, this one included.
-    """
-    if rollout_frames:
-        return step.numel() if steps % rollout_frames == 0 else 0
-    return int(step["next", "done"].sum())
-
-
-def make_per_config(replay_cfg) -> PERConfig | None:
-    """Prioritized-replay settings of ``replay=per`` (``None`` for uniform replay)."""
-    if replay_cfg.name != "per":
-        return None
-    return PERConfig(
-        alpha=replay_cfg.alpha, beta_start=replay_cfg.beta_start, beta_end=replay_cfg.beta_end, eps=replay_cfg.eps
-    )
-
-
 def seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed % 2**32)
@@ -138,6 +118,7 @@ class Trainer:
         seed_everything(cfg.seed)
         self.device = resolve_device(cfg.device)
         self.episode_cap = cfg.env.max_episode_steps or check_env_id(cfg.env.id).max_episode_steps or 1000
+        self.schedule = Schedule.of(cfg, self.episode_cap)  # updates, evaluations, checkpoints, annealing
 
         # Environment and the DNN model / CEM blocks.
         self.num_envs = collector_envs(cfg)
@@ -162,7 +143,7 @@ class Trainer:
         self.optimizer = make_optimizer(self.loss.parameters(), cfg.optim.lr, self.device, cfg.optim.max_grad_norm)
 
         # Replay: data buffer(s) -> Bellman updater -> training buffer (any of them prioritized).
-        self.per = make_per_config(cfg.replay)
+        self.per = self.schedule.per
         where = cfg.replay.get("prioritize", "none")
         data_per = self.per if where in ("data", "both") else None
         training_per = self.per if where in ("training", "both") else None
@@ -189,8 +170,6 @@ class Trainer:
         self._carry = None  # the training envs' next-step tensordict (observations, step counts, returns)
         self._pending = []  # n-step returns: the last n - 1 env steps, whose windows are not complete yet
         self.wall_time = 0.0
-        self.next_eval = 0
-        self.next_checkpoint = cfg.checkpoint.interval_frames
         self.reward_max = 0.0  # largest |reward| in the data so far (the divergence bound's scale)
         self.train_returns: list[float] = []
         self.last_eval: EvalResult | None = None
@@ -209,8 +188,8 @@ class Trainer:
             # Offline priorities start fresh (the paper saves none): every transition at priority 1.
             offline = make_data_buffer(transitions.numel(), cfg.batch_size, self.device, per)
             offline.extend(transitions.to(self.device))
-        self.online_fraction = OnlineFraction(**cfg.data.online_fraction) if cfg.data.mode == "mixed" else None
-        return MixedReplay(online, offline, self.online_fraction(0.0) if self.online_fraction else 1.0)
+        share = self.schedule.online_share(0)
+        return MixedReplay(online, offline, 1.0 if share is None else share)
 
     @property
     def data_buffer(self):
@@ -261,7 +240,7 @@ class Trainer:
             (self.run_dir / "eval.csv").unlink(missing_ok=True)
         # (after a resume too: config.yaml says the budget this run now has)
         write_atomically(self.run_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
-        self._last_checkpoint_time = time.perf_counter()
+        self.schedule.checkpointed(time.perf_counter())  # (time-based checkpoints count from the start)
         logging.getLogger(__name__).info(
             "%s %s on %s, seed %d: %d frames into %s", cfg.get("variant_name"), cfg.agent.name, cfg.env.id,
             cfg.seed, cfg.total_frames, self.run_dir,
@@ -270,7 +249,7 @@ class Trainer:
         rollouts = self._rollouts()
         # Offline mode collects nothing: each round of updates_per_rollout updates counts one rollout's
         # worth of frames, so that its curves share both axes (frames, updates) with online and mixed runs.
-        offline_frames = cfg.data.rollout_frames or self.episode_cap
+        offline_frames, schedule = self.schedule.offline_rollout_frames, self.schedule
         from qtopt_torchrl.sweeps import job_label
 
         progress = tqdm(
@@ -279,7 +258,7 @@ class Trainer:
         )
         start, update_clock, updates_at_clock = time.perf_counter(), time.perf_counter(), self.updates
         try:
-            if self.frames >= self.next_eval:
+            if schedule.evaluation_due(self.frames):
                 self._evaluate(start)
             # (a run resumed from its final checkpoint, killed in the final evaluation, collects nothing more)
             for rollout in rollouts if self.frames < cfg.total_frames else ():
@@ -287,14 +266,15 @@ class Trainer:
                 frames, ended = self._ingest(rollout, offline_frames)
                 progress.update(frames)
                 # 2-3. For each training rollout that ended: Bellman updates and gradient steps.
-                fraction_done = self.frames / cfg.total_frames
-                self._set_beta(fraction_done)
-                if self.online_fraction is not None:
-                    self.data.online_fraction = self.online_fraction(fraction_done)
+                beta, share = schedule.beta(self.frames), schedule.online_share(self.frames)
+                if beta is not None:
+                    self._set_beta(beta)
+                if share is not None:
+                    self.data.online_fraction = share
                 if ended and self._ready_to_train():
                     self._train_on_rollouts(ended)
                 # 4. Evaluate, log, checkpoint.
-                if self.frames >= self.next_eval:
+                if schedule.evaluation_due(self.frames):
                     self._evaluate(start)
                     now = time.perf_counter()
                     ups = (self.updates - updates_at_clock) / max(now - update_clock, 1e-9)
@@ -303,11 +283,11 @@ class Trainer:
                         eval_return=f"{self.last_eval.return_mean:.1f}", updates=self.updates,
                         updates_per_s=f"{ups:.1f}", refresh=False,
                     )
-                if self.frames >= self.next_checkpoint:
+                due = schedule.checkpoint_due(self.frames, time.perf_counter())
+                if due is not None:  # (by frames, or by wall time: a kill of a slow run loses minutes)
                     self._checkpoint(start)
-                    self.next_checkpoint += cfg.checkpoint.interval_frames
-                elif self._checkpoint_overdue():  # slow runs: a kill loses minutes, not interval_frames
-                    self._checkpoint(start)
+                    if due == "frames":
+                        schedule.passed_checkpoint_interval()
                 if self.frames >= cfg.total_frames:
                     break
             if self._last_eval_frames != self.frames:
@@ -350,7 +330,7 @@ class Trainer:
         cfg = self.cfg.training
         losses, q_means, target_means = [], [], []
         first_update = self.updates
-        for _ in range(rollouts * cfg.updates_per_rollout // cfg.gpb):
+        for _ in range(self.schedule.bellman_updates(rollouts)):
             if self.plain_update is not None:  # (the same update on plain tensors: objectives.plain)
                 loss, q_mean, target_mean = self.plain_update()
                 self.updates += 1
@@ -458,10 +438,6 @@ class Trainer:
             + (" (or resume=true)" if find_checkpoint(self.run_dir) is not None else "")
         )
 
-    def _checkpoint_overdue(self) -> bool:
-        minutes = self.cfg.checkpoint.get("interval_minutes")
-        return minutes is not None and time.perf_counter() - self._last_checkpoint_time >= 60 * float(minutes)
-
     def _bellman_update(self) -> TensorDictBase | None:
         """Put one Bellman-updated batch into the training buffer; or, where that buffer would only hand
         the batch back reordered (``BellmanUpdater.holds_one_batch``), return the batch to train on."""
@@ -470,9 +446,9 @@ class Trainer:
         self.bellman.update()
         return None
 
-    def _set_beta(self, fraction_done: float) -> None:
-        """Anneal the importance-sampling exponent of every prioritized buffer."""
-        set_beta([*self.data.buffers, self.training_buffer], self.per, fraction_done)
+    def _set_beta(self, beta: float) -> None:
+        """Set the importance-sampling exponent of every prioritized buffer (annealed by ``schedule.beta``)."""
+        set_beta([*self.data.buffers, self.training_buffer], beta)
 
     # ----------------------------------------------------------------------------- pieces
     def _make_collector(self):
@@ -510,7 +486,7 @@ class Trainer:
     def _evaluate(self, start: float) -> None:
         result = evaluate(self.eval_env, self.actor, self.episode_cap)
         self.last_eval, self._eval_frames = result, self.frames
-        self.next_eval = (self.frames // self.cfg.eval.interval_frames + 1) * self.cfg.eval.interval_frames
+        self.schedule.evaluated(self.frames)
         recent = self.train_returns[-10:]
         row = {
             "frames": self.frames,
@@ -589,8 +565,7 @@ class Trainer:
                 "updates": self.updates,
                 "train_episodes": self.train_episodes,
                 "wall_time_s": self.wall_time + time.perf_counter() - start,
-                "next_eval": self.next_eval,
-                "next_checkpoint": self.next_checkpoint,
+                **self.schedule.state_dict(),  # next_eval, next_checkpoint
                 "eval_frames": self._last_eval_frames,
             },
             "train_returns": self.train_returns[-100:],
@@ -601,7 +576,7 @@ class Trainer:
             "config": OmegaConf.to_container(self.cfg, resolve=True),
         }
         save_checkpoint(self.run_dir, state, self._buffers_to_checkpoint())
-        self._last_checkpoint_time = time.perf_counter()
+        self.schedule.checkpointed(time.perf_counter())
 
     def _resume(self) -> None:
         path = find_checkpoint(self.run_dir)
@@ -616,7 +591,8 @@ class Trainer:
         c = state["counters"]
         self.frames, self.updates, self.wall_time = c["frames"], c["updates"], c["wall_time_s"]
         self.train_episodes = c.get("train_episodes", 0)
-        self.next_eval, self.next_checkpoint, self._eval_frames = c["next_eval"], c["next_checkpoint"], c["eval_frames"]
+        self.schedule.load_state_dict(c)
+        self._eval_frames = c["eval_frames"]
         self.train_returns = list(state["train_returns"])
         self._restore_env_states(state.get("envs"))
         self.reward_max = c.get("reward_max", 0.0)

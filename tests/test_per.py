@@ -49,7 +49,7 @@ def test_beta_is_annealed_linearly_over_training():
     buffer = _filled()
     per = PERConfig(beta_start=0.4, beta_end=1.0)
     for progress, beta in ((0.0, 0.4), (0.5, 0.7), (1.0, 1.0), (1.3, 1.0)):
-        set_beta([buffer], per, progress)
+        set_beta([buffer], per.beta(progress))
         assert buffer.sampler.beta == pytest.approx(beta)
 
 

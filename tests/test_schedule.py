@@ -9,7 +9,8 @@ import torch
 from hydra import compose, initialize_config_dir
 from tensordict import TensorDict
 
-from qtopt_torchrl.trainer import Trainer, rollouts_ended
+from qtopt_torchrl.schedule import rollouts_ended
+from qtopt_torchrl.trainer import Trainer
 
 from test_end_to_end import ROOT, TINY
 
@@ -69,3 +70,43 @@ def test_offline_online_and_mixed_make_the_same_updates_at_the_same_frames(tmp_p
     # Reacher's episodes are 150 frames: four rollouts in 600 frames, 8 updates each, in every mode
     assert counts["online"][-1] == (600, 32)
     assert counts["mixed"] == counts["online"] and counts["offline"] == counts["online"]
+
+
+def _schedule(*overrides, episode_cap=150):
+    from qtopt_torchrl.schedule import Schedule
+
+    return Schedule.of(_compose(*overrides), episode_cap)
+
+
+def test_schedule_reads_the_config():
+    s = _schedule("total_frames=1000", "training.updates_per_rollout=8", "training.gpb=2", "eval.interval_frames=300",
+                  "checkpoint.interval_frames=400", "checkpoint.interval_minutes=5")
+    assert (s.total_frames, s.updates_per_rollout, s.gpb, s.eval_interval) == (1000, 8, 2, 300)
+    assert (s.checkpoint_interval, s.checkpoint_minutes, s.next_eval, s.next_checkpoint) == (400, 5.0, 0, 400)
+    assert s.per is None and s.online_fraction is None and s.beta(500) is None and s.online_share(500) is None
+    assert s.offline_rollout_frames == 150 and _schedule("data.rollout_frames=20").offline_rollout_frames == 20
+    assert s.bellman_updates(3) == 3 * 8 // 2  # (gpb gradient steps follow each Bellman update)
+
+
+def test_beta_and_the_online_share_anneal_by_frames():
+    s = _schedule("total_frames=1000", "replay=per", "data=mixed", "data.offline_path=x")
+    assert [s.beta(f) for f in (0, 500, 1000, 2000)] == pytest.approx([0.4, 0.7, 1.0, 1.0])
+    # the paper's mixed policy: online share 0 -> 0.5 over the first half, then constant
+    assert [s.online_share(f) for f in (0, 250, 500, 900)] == pytest.approx([0.0, 0.25, 0.5, 0.5])
+
+
+def test_evaluations_at_each_multiple_and_checkpoints_by_frames_or_minutes():
+    s = _schedule("eval.interval_frames=50", "checkpoint.interval_frames=100", "checkpoint.interval_minutes=1")
+    assert s.evaluation_due(0)
+    s.evaluated(0)
+    assert not s.evaluation_due(49) and s.evaluation_due(52)
+    s.evaluated(52)  # (a batched step past the multiple: the next is still due at the next multiple)
+    assert s.next_eval == 100
+    s.checkpointed(now=0.0)
+    assert s.checkpoint_due(99, now=59.0) is None and s.checkpoint_due(99, now=60.0) == "time"
+    assert s.checkpoint_due(100, now=1.0) == "frames"
+    s.passed_checkpoint_interval()
+    assert s.next_checkpoint == 200
+    restored = _schedule("eval.interval_frames=50", "checkpoint.interval_frames=100", "checkpoint.interval_minutes=null")
+    restored.load_state_dict(s.state_dict())
+    assert (restored.next_eval, restored.next_checkpoint) == (100, 200) and restored.checkpoint_due(150, 1e9) is None

@@ -231,17 +231,15 @@ def training_buffer_size(batch_size: int, size: int | None, prioritized: bool, b
     return batch_size * (batches if prioritized else 1)
 
 
-def set_beta(buffers: list[ReplayBuffer], per: PERConfig | None, progress: float) -> None:
-    """Anneal beta of every prioritized buffer to its value at ``progress`` (0 to 1) of training.
+def set_beta(buffers: list[ReplayBuffer | None], beta: float) -> None:
+    """Set beta of every prioritized buffer among ``buffers`` (annealed by ``schedule.Schedule.beta``).
 
     TorchRL's ``LinearScheduler`` counts its own ``step()`` calls; training here is measured in
     frames and rollouts vary in length, so beta is set from the frame count instead.
     """
-    if per is None:
-        return
     for buffer in buffers:
-        if is_prioritized(buffer):
-            buffer.sampler.beta = per.beta(progress)
+        if buffer is not None and is_prioritized(buffer):
+            buffer.sampler.beta = beta
 
 
 def route_priorities(

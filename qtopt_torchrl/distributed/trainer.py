@@ -8,11 +8,12 @@ The driver runs ``Trainer.train`` unchanged: its loop, evaluation, logging, ``ev
 checkpoints. This subclass replaces what the loop's hooks do: ``_rollouts`` yields the summaries of
 rollouts that collectors already wrote into the data buffer, ``_ingest`` counts their frames and
 one training rollout each (a collector's task is one episode, or ``data.rollout_frames``),
-``_bellman_update`` waits for one Bellman batch from the updaters' pipeline, ``_set_beta`` anneals
-beta inside the buffer actors. Priorities go back through the single-process ``route_priorities``:
+``_bellman_update`` waits for one Bellman batch from the updaters' pipeline, ``_set_beta`` sets the
+annealed beta inside the buffer actors. Priorities go back through the single-process ``route_priorities``:
 the buffers it is handed are TorchRL ``RayReplayBuffer`` owners, whose ``update_priority`` is a call
-to the buffer actor each sample came from. The schedule is the single-process one
-(``training.updates_per_rollout`` gradient steps per ended rollout), so curves compare.
+to the buffer actor each sample came from. The schedule is the single-process one (``schedule.Schedule``:
+``training.updates_per_rollout`` gradient steps per ended rollout, evaluations, checkpoints, beta and the
+online fraction by frames), so curves compare.
 
 Weights flow one way, through the ``WeightStore`` actor: the trainer publishes the policy every
 ``distributed.policy_sync_interval`` gradient steps and the loss (online, Polyak and lagged critics)
@@ -33,7 +34,7 @@ from ray.exceptions import ActorUnavailableError, RayActorError
 from qtopt_torchrl.config import validate
 from qtopt_torchrl.data import is_prioritized, training_buffer_size
 from qtopt_torchrl.data.datasets import load_dataset
-from qtopt_torchrl.data.mixing import MixedReplay, OnlineFraction
+from qtopt_torchrl.data.mixing import MixedReplay
 from qtopt_torchrl.distributed.actors import BellmanWorker, CollectorWorker, WeightStore
 from qtopt_torchrl.distributed.buffers import driver_node_strategy, make_ray_buffer
 from qtopt_torchrl.envs import env_dims
@@ -158,8 +159,8 @@ class DistributedTrainer(Trainer):
             )
             offline = make_ray_buffer(transitions.numel(), cfg.batch_size, per, False, self._buffer_resources())
             offline.extend(transitions.cpu())
-        self.online_fraction = OnlineFraction(**cfg.data.online_fraction) if cfg.data.mode == "mixed" else None
-        return MixedReplay(online, offline, self.online_fraction(0.0) if self.online_fraction else 1.0)
+        share = self.schedule.online_share(0)
+        return MixedReplay(online, offline, 1.0 if share is None else share)
 
     # ----------------------------------------------------------------------------- workers
     def _worker_options(self, kind: str) -> dict:
@@ -310,10 +311,7 @@ class DistributedTrainer(Trainer):
                 self._log({"train/episode_return": value})
         return frames, 1
 
-    def _set_beta(self, fraction_done: float) -> None:
-        if self.per is None:
-            return
-        beta = self.per.beta(fraction_done)
+    def _set_beta(self, beta: float) -> None:
         for client in self._beta_clients:  # the sampler lives in the actor: set it there
             client.set_beta(beta)
 
