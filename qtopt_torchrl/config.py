@@ -55,9 +55,23 @@ def config_help() -> str:
 if not OmegaConf.has_resolver("config_help"):
     OmegaConf.register_new_resolver("config_help", config_help)
 
-CHOICES = {
-    "agent.critic": ("mlp", "qr", "iqn"),
-    "loss.name": ("huber", "mse", "pal"),
+def critic_names() -> tuple[str, ...]:
+    """``agent.critic``'s options: the registered critics (``modules.registry``)."""
+    from qtopt_torchrl.modules.registry import CRITICS
+
+    return tuple(CRITICS)
+
+
+def element_loss_names() -> tuple[str, ...]:
+    """``loss.name``'s options: the registered element losses (``objectives.elements``)."""
+    from qtopt_torchrl.objectives.elements import ELEMENT_LOSSES
+
+    return tuple(ELEMENT_LOSSES)
+
+
+CHOICES = {  # (a callable: the options a registry holds, read when a config is checked)
+    "agent.critic": critic_names,
+    "loss.name": element_loss_names,
     "replay.name": ("uniform", "per"),
     "exploration.name": ("epsilon", "noisy"),
     "data.mode": ("online", "mixed", "offline"),
@@ -134,11 +148,14 @@ class Str:
 
 
 class Choice:
-    def __init__(self, *allowed: str):
+    """One of ``allowed``, or of what ``Choice(names)`` returns, ``names`` a callable (a registry's names)."""
+
+    def __init__(self, *allowed):
         self.allowed = allowed
 
     def problem(self, value) -> str | None:
-        return None if value in self.allowed else f"is not one of {', '.join(self.allowed)}"
+        allowed = self.allowed[0]() if len(self.allowed) == 1 and callable(self.allowed[0]) else self.allowed
+        return None if value in allowed else f"is not one of {', '.join(allowed)}"
 
 
 class Sizes:
@@ -170,7 +187,7 @@ SCHEMA = {
     "cem.init_std": Float(0.0, lo_open=True),
     "cem.std_floor": Float(0.0, lo_open=True),
     "collector.num_envs": Int(1),
-    **{key: Choice(*allowed) for key, allowed in CHOICES.items()},
+    **{key: Choice(*allowed) if isinstance(allowed, tuple) else Choice(allowed) for key, allowed in CHOICES.items()},
     "precision.fused": Bool(),
     "precision.compile": Bool(),
     "target.tau": Float(0.0, 1.0, lo_open=True),
@@ -326,10 +343,6 @@ def validate(cfg: DictConfig) -> None:
         if cfg.collector.num_envs > 1 and OmegaConf.select(cfg, "distributed.name", default="none") != "none":
             raise ConfigError("collector.num_envs > 1 is for the single-process loop: with distributed=ray "
                               "scale out with distributed.collectors")
-    if cfg.cem.num_elites > cfg.cem.num_samples:
-        raise ConfigError(
-            f"cem.num_elites ({cfg.cem.num_elites}) must be <= cem.num_samples ({cfg.cem.num_samples})"
-        )
     if cfg.training.buffer_size is not None and cfg.training.buffer_size < cfg.batch_size:
         raise ConfigError(
             f"training.buffer_size ({cfg.training.buffer_size}) must be >= batch_size ({cfg.batch_size})"
@@ -346,7 +359,7 @@ def validate(cfg: DictConfig) -> None:
 
     Stabilizers.of(cfg)
     _validate_data(cfg)
-    _validate_distributional(cfg)
+    _validate_parts(cfg)
     _validate_distributed(cfg)
 
 
@@ -524,61 +537,41 @@ def _check_dataset_paths(cfg: DictConfig, run_dir: Path, resumed: bool = False) 
                               f"choose another data.dataset_path")
 
 
-def _validate_distributional(cfg: DictConfig) -> None:
-    """Q2R-Opt and Q2F-Opt: quantile counts, risk distortion, and the element losses they support."""
-    from qtopt_torchrl.modules.risk import check_risk
+def _validate_parts(cfg: DictConfig) -> None:
+    """The parts' own checks, stated once, in their classes: the CEM's (``CEMConfig``), the critic's (its
+    constructor, run once at the config's sizes: risk measure, IQN's embedding layer, ...), and whether the
+    element loss has the form the critic needs (``objectives.elements``: a quantile form for a distributional one)."""
+    from qtopt_torchrl.modules.cem import CEMConfig
+    from qtopt_torchrl.modules.registry import build_critic, critic_class
+    from qtopt_torchrl.objectives.elements import element_loss
 
-    if cfg.agent.critic == "mlp":
-        return
-    if cfg.loss.name == "mse":
-        raise ConfigError(f"loss=mse has no quantile form for agent={cfg.agent.name}: use loss=huber or loss=pal")
-    keys = ["num_quantiles"] if cfg.agent.critic == "qr" else ["num_cosines", "num_taus", "num_target_taus", "num_scoring_taus"]
-    for key in keys:
-        value = cfg.agent[key]
-        if not (isinstance(value, int) and value > 0):
-            raise ConfigError(f"agent.{key}={value!r} must be an integer > 0")
-    if cfg.agent.critic == "iqn":
-        layer = cfg.agent.get("embedding_layer", "last")
-        if layer not in ("first", "last"):
-            raise ConfigError(f"agent.embedding_layer={layer!r} is not one of first, last")
-        if layer == "first" and len(cfg.agent.hidden_sizes) < 2:
-            raise ConfigError("agent.embedding_layer=first needs agent.hidden_sizes with at least 2 layers")
     try:
-        check_risk(cfg.agent.risk, float(cfg.agent.risk_eta))
-    except ValueError as err:
+        CEMConfig(**cfg.cem)
+    except (TypeError, ValueError) as err:
         raise ConfigError(str(err)) from None
+    agent = OmegaConf.to_container(cfg.agent, resolve=True)
+    cls = critic_class(agent["critic"])
+    try:
+        build_critic(agent, 1, 1, cls=cls)  # (one state and one action dimension: only the hidden sizes cost)
+    except (TypeError, ValueError) as err:
+        message = str(err)
+        named = [f"agent.{key}={value!r}" for key, value in agent.items() if key in message and f"agent.{key}" not in message]
+        raise ConfigError(f"{', '.join(named) + ': ' if named else ''}{message} (agent={agent['name']})") from None
+    if getattr(cls, "distributional", False) and element_loss(cfg.loss.name).quantile is None:
+        raise ConfigError(f"loss={cfg.loss.name} has no quantile form for agent={cfg.agent.name}: use loss=huber or loss=pal")
 
 
 def _validate_data(cfg: DictConfig) -> None:
     """The data modes: online, mixed (offline dataset + online), offline."""
-    mode = cfg.data.mode
-    if mode in ("mixed", "offline"):
-        if OmegaConf.is_missing(cfg.data, "offline_path") or not cfg.data.offline_path:
-            raise ConfigError(
-                f"data={mode} needs a dataset: pass data.offline_path=<dataset dir> (make one with "
-                f"data.save_dataset=true or `python -m qtopt_torchrl.datasets from-checkpoint RUN_DIR OUT`)"
-            )
-    if mode == "mixed":
-        for key in ("start", "end", "ramp_fraction"):
-            value = float(cfg.data.online_fraction[key])
-            if not 0.0 <= value <= 1.0:
-                raise ConfigError(f"data.online_fraction.{key}={value} must be in [0, 1]")
+    mode = cfg.data.mode  # (data.offline_path of mixed and offline runs: validate's first check)
     if mode == "offline" and cfg.data.save_dataset:
         raise ConfigError("data.save_dataset=true with data=offline: nothing is collected offline, so there is no buffer to save")
 
 
 def _validate_extensions(cfg: DictConfig) -> None:
     """The Rainbow-style options: prioritized replay, PAL, noisy nets."""
+    # (each key's type and range, replay.alpha's, kappa's, sigma_init's..., are SCHEMA's: these are relations)
     if cfg.replay.name == "per":
-        if cfg.replay.prioritize not in ("data", "training", "both"):
-            raise ConfigError(f"replay.prioritize={cfg.replay.prioritize!r} is not one of data, training, both")
-        if not float(cfg.replay.alpha) >= 0:
-            raise ConfigError(f"replay.alpha={cfg.replay.alpha} must be >= 0")
-        for key in ("beta_start", "beta_end"):
-            if not 0.0 <= float(cfg.replay[key]) <= 1.0:
-                raise ConfigError(f"replay.{key}={cfg.replay[key]} must be in [0, 1]")
-        if not float(cfg.replay.eps) > 0:
-            raise ConfigError(f"replay.eps={cfg.replay.eps} must be > 0 (no priority may be zero)")
         if cfg.replay.prioritize in ("training", "both"):
             batches = cfg.replay.get("training_buffer_batches", 1)
             if not (isinstance(batches, int) and not isinstance(batches, bool) and batches >= 2):
@@ -593,18 +586,15 @@ def _validate_extensions(cfg: DictConfig) -> None:
                     f"training buffer of one batch samples uniformly; set it above batch_size ({cfg.batch_size}) "
                     f"or null (replay.training_buffer_batches x batch_size)"
                 )
-        if cfg.loss.name == "pal":
+        from qtopt_torchrl.objectives.elements import ELEMENT_LOSSES, element_loss
+
+        if element_loss(cfg.loss.name).corrects_sampling:
+            others = "|".join(name for name, form in ELEMENT_LOSSES.items() if not form.corrects_sampling)
             raise ConfigError(
-                "loss=pal with replay=per corrects for prioritization twice: use loss=pal with "
-                "replay=uniform (PAL is the paper's alternative to PER), or PER with loss=huber|mse"
+                f"loss={cfg.loss.name} with replay=per corrects for prioritization twice: use loss={cfg.loss.name} "
+                f"with replay=uniform (PAL is the paper's alternative to PER), or PER with loss={others}"
             )
-    if cfg.loss.name in ("huber", "pal") and not float(cfg.loss.kappa) > 0:
-        raise ConfigError(f"loss.kappa={cfg.loss.kappa} must be > 0")
-    if cfg.loss.name == "pal" and not float(cfg.loss.alpha) >= 0:
-        raise ConfigError(f"loss.alpha={cfg.loss.alpha} must be >= 0")
     if cfg.exploration.name == "noisy":
-        if not float(cfg.exploration.sigma_init) > 0:
-            raise ConfigError(f"exploration.sigma_init={cfg.exploration.sigma_init} must be > 0")
         if float(cfg.exploration.epsilon) != 0.0:
             raise ConfigError(
                 f"exploration.epsilon={cfg.exploration.epsilon} with exploration=noisy: noisy nets replace "
@@ -620,19 +610,7 @@ def _validate_distributed(cfg: DictConfig) -> None:
         return
     if dist.name != "ray":
         raise ConfigError(f"distributed.name={dist.name!r} is not one of none, ray")
-    def integer(key: str, low: int):
-        value = dist[key]
-        if not (isinstance(value, int) and not isinstance(value, bool) and value >= low):
-            raise ConfigError(f"distributed.{key}={value!r} must be an integer >= {low}")
-
-    for key in ("collectors", "bellman_updaters", "bellman_inflight", "policy_sync_interval",
-                "target_sync_interval", "threads"):
-        integer(key, 1)
-    integer("max_restarts", -1)
-    if dist.num_cpus is not None and not (isinstance(dist.num_cpus, int) and dist.num_cpus > 0):
-        raise ConfigError(f"distributed.num_cpus={dist.num_cpus!r} must be an integer > 0 or null")
-    if dist.address is None or not isinstance(dist.address, str):
-        raise ConfigError(f"distributed.address={dist.address!r} must be empty, auto or host:port")
+    # (the actor counts, intervals, num_cpus and address are SCHEMA's; the resource groups' keys are free)
     for group in ("collector_resources", "bellman_resources", "buffer_resources"):
         for key, value in dist[group].items():
             if key == "num_cpus" and value == "auto" and group != "buffer_resources":

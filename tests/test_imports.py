@@ -99,6 +99,18 @@ def test_config_checks_import_nothing_of_the_trainers_or_ray():
     assert "qtopt_torchrl.distributed" not in reachable("qtopt_torchrl.trainer")
 
 
+def test_the_readme_names_every_module():
+    """README's "How it is built" tree names every module of the package (and the C kernel)."""
+    readme = (PACKAGE.parent / "README.md").read_text()
+    start = readme.index("```\nqtopt_torchrl/\n")
+    tree = readme[start:readme.index("```", start + 3)]
+    files = [p for p in PACKAGE.rglob("*") if p.suffix in (".py", ".c") and p.stem not in ("__init__", "__main__")]
+    missing = sorted(str(p.relative_to(PACKAGE)) for p in files if p.name not in tree)
+    assert not missing, f"README's module tree does not name {missing}"
+    packages = sorted(p.parent.name + "/" for p in PACKAGE.rglob("__init__.py") if p.parent != PACKAGE)
+    assert all(f"  {name}" in tree for name in packages), packages
+
+
 if __name__ == "__main__":
     graph = import_graph()
     found = cycles(graph)

@@ -1,5 +1,6 @@
-# AntBulletEnv-v0: paper episode cap 1000 (the id's own cap is kept when max_episode_steps is null).
-name: ant                    # short name used in run directories and plots
-id: AntBulletEnv-v0                      # Gymnasium id (any id with Box observations and actions works: env.id=...)
-max_episode_steps: 1000       # episode cap for training and evaluation (paper: 150 Reacher, 1000 others)
-paper_frames: 839680  # the paper's training budget on this env (experiments scale it by frames_scale)
+# AntBulletEnv-v0: one of the paper's locomotion tasks (Figs. 4 and 8). Episode cap 1000, the paper's
+# (section 5: "1000 for other environments") and the id's own; budget 839,680 frames, the paper's (Fig. 8's note).
+name: ant                # short name used in run directories and plots
+id: AntBulletEnv-v0      # Gymnasium id (any id with Box observations and actions works: env.id=...)
+max_episode_steps: 1000  # episode cap for training and evaluation (the paper's: 1000); null keeps the id's own
+paper_frames: 839680     # the paper's training budget on Ant (Fig. 8: 839,680 steps)

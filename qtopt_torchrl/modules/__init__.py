@@ -10,8 +10,10 @@ from qtopt_torchrl.envs import action_bounds
 from qtopt_torchrl.modules.cem import CEMActor, CEMConfig, cem_maximize, critic_scorer, scoring_dtype
 from qtopt_torchrl.modules.critic import IQNCritic, MLPCritic, QRCritic, compile_scoring, critic_module, network_of
 from qtopt_torchrl.modules.fused import fused_scoring
+from qtopt_torchrl.modules.registry import CRITICS, build_critic, critic_class, register_critic
 
 __all__ = [
+    "CRITICS",
     "CEMActor",
     "CEMConfig",
     "IQNCritic",
@@ -26,38 +28,28 @@ __all__ = [
     "network_of",
     "make_actor",
     "make_exploration_policy",
+    "register_critic",
     "scoring_dtype",
 ]
 
 
 def make_critic(agent_cfg, observation_dim: int, action_dim: int, exploration_cfg=None,
                 layer_norm: bool = False) -> TensorDictModule:
-    """The critic named by ``agent.critic``, as ``(observation, action) -> state_action_value``.
+    """The critic named by ``agent.critic`` (``modules.registry``), as ``(observation, action) -> state_action_value``.
 
     With ``exploration.name=noisy`` its last layer is a ``NoisyLinear`` of ``exploration.sigma_init``; with
     ``layer_norm`` (``stabilizers.layer_norm``, scalar critics only) it is a ``LayerNormCritic``.
     """
     noisy = exploration_cfg is not None and exploration_cfg.name == "noisy"
     sigma = float(exploration_cfg.sigma_init) if noisy else None
-    hidden = list(agent_cfg.hidden_sizes)
-    if layer_norm and agent_cfg.critic != "mlp":
-        raise ValueError(f"stabilizers.layer_norm is for agent.critic=mlp, not {agent_cfg.critic!r}")
-    if agent_cfg.critic == "mlp" and layer_norm:
+    cls = critic_class(agent_cfg.critic)
+    if layer_norm:
+        if cls is not MLPCritic:
+            raise ValueError(f"stabilizers.layer_norm is for agent.critic=mlp, not {agent_cfg.critic!r}")
         from qtopt_torchrl.modules.layernorm import LayerNormCritic
 
-        network = LayerNormCritic(observation_dim, action_dim, hidden, noisy_sigma=sigma)
-    elif agent_cfg.critic == "mlp":
-        network = MLPCritic(observation_dim, action_dim, hidden, noisy_sigma=sigma)
-    elif agent_cfg.critic == "qr":
-        network = QRCritic(observation_dim, action_dim, hidden, agent_cfg.num_quantiles, agent_cfg.risk,
-                           agent_cfg.risk_eta, noisy_sigma=sigma)
-    elif agent_cfg.critic == "iqn":
-        network = IQNCritic(observation_dim, action_dim, hidden, agent_cfg.num_cosines, agent_cfg.num_scoring_taus,
-                            agent_cfg.risk, agent_cfg.risk_eta, noisy_sigma=sigma,
-                            embedding_layer=agent_cfg.get("embedding_layer", "last"))
-    else:
-        raise ValueError(f"agent.critic must be mlp, qr or iqn, got {agent_cfg.critic!r}")
-    return critic_module(network)
+        cls = LayerNormCritic
+    return critic_module(build_critic(agent_cfg, observation_dim, action_dim, sigma, cls))
 
 
 def make_actor(critic: nn.Module, action_spec, cem: CEMConfig, precision: str) -> CEMActor:

@@ -31,9 +31,8 @@ from torchrl.objectives import LossModule, SoftUpdate
 
 from qtopt_torchrl.modules.critic import network_of
 from qtopt_torchrl.modules.cem import CEMConfig, cem_maximize, compiled_target_cem, critic_scorer, scoring_dtype
-from qtopt_torchrl.objectives.functional import clipped_double_q_target, huber_element, mse_element, pal_element, pal_lambda
-
-LOSS_FUNCTIONS = ("huber", "mse", "pal")
+from qtopt_torchrl.objectives.elements import element_loss
+from qtopt_torchrl.objectives.functional import clipped_double_q_target
 
 
 class QTOptLoss(LossModule):
@@ -44,7 +43,7 @@ class QTOptLoss(LossModule):
         action_low, action_high: action bounds ``[A]`` for the target CEM.
         cem: CEM hyper-parameters of the target maximisation.
         gamma: discount.
-        loss_function: ``huber``, ``mse`` or ``pal``.
+        loss_function: an element loss's name (``objectives.elements``: ``huber``, ``mse``, ``pal``).
         kappa: Huber / PAL threshold between the quadratic and the linear (power) branch.
         pal_alpha: PAL's exponent (Fujimoto et al.: 0.4; the paper: 0.5).
         precision: ``auto|fp32|bf16``, dtype the target CEM scores candidates in; the chosen
@@ -89,8 +88,7 @@ class QTOptLoss(LossModule):
         pal_alpha: float = 0.4,
     ):
         super().__init__()
-        if loss_function not in LOSS_FUNCTIONS:
-            raise ValueError(f"loss.name must be one of {', '.join(LOSS_FUNCTIONS)}, got {loss_function!r}")
+        element_loss(loss_function)  # (a ValueError naming the registered ones)
         if not 0.0 <= gamma <= 1.0:
             raise ValueError(f"loss.gamma must be in [0, 1], got {gamma}")
         self._set_in_keys()
@@ -117,21 +115,20 @@ class QTOptLoss(LossModule):
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         self._set_in_keys()
 
+    @property
+    def element_form(self):
+        """The element loss ``loss_function`` names (``objectives.elements``)."""
+        return element_loss(self.loss_function)
+
     def element_loss(self, delta: torch.Tensor) -> torch.Tensor:
         """Per-sample loss of TD errors ``[B]`` (for PAL, before its ``1 / lambda``)."""
-        if self.loss_function == "huber":
-            return huber_element(delta, self.kappa)
-        if self.loss_function == "mse":
-            return mse_element(delta)
-        return pal_element(delta, self.pal_alpha, self.kappa)
+        return self.element_form.element(delta, self.kappa, self.pal_alpha)
 
     def reduce(self, element: torch.Tensor, delta: torch.Tensor, weight: torch.Tensor | None) -> torch.Tensor:
-        """The scalar loss: importance-weighted mean, or PAL's mean divided by its ``lambda``."""
-        if self.loss_function == "pal":
-            if weight is not None:
-                raise ValueError("PAL already corrects for prioritization: use it with uniform replay")
-            return element.mean() / pal_lambda(delta, self.pal_alpha, self.kappa)
-        return (element * weight.reshape(-1)).mean() if weight is not None else element.mean()
+        """The scalar loss: importance-weighted mean, or (PAL) the mean divided by the normaliser ``lambda``."""
+        normaliser = self.element_form.normaliser
+        lam = None if normaliser is None else normaliser(delta, self.kappa, self.pal_alpha)
+        return weighted_mean(element, weight, lam, self.loss_function)
 
     @contextlib.contextmanager
     def params_in(self, params: TensorDictParams):
@@ -216,6 +213,17 @@ class QTOptLoss(LossModule):
         return TensorDict(
             {"loss_value": loss, "q_mean": q.detach().mean(), "target_mean": target.mean()}, batch_size=[]
         )
+
+
+def weighted_mean(element: torch.Tensor, weight: torch.Tensor | None, lam: torch.Tensor | None = None,
+                  name: str = "") -> torch.Tensor:
+    """``mean(w_i l_i)`` of per-sample losses ``[B]`` (``mean(l_i)`` without weights), or, for an element loss
+    with a normaliser (PAL), ``mean(l_i) / lam``, refusing importance weights (it would correct twice)."""
+    if lam is not None:
+        if weight is not None:
+            raise ValueError(f"loss.name={name} already corrects for prioritization: use it with uniform replay")
+        return element.mean() / lam
+    return (element * weight.reshape(-1)).mean() if weight is not None else element.mean()
 
 
 class PolyakLagUpdate(SoftUpdate):

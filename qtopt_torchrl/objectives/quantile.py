@@ -17,8 +17,9 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from qtopt_torchrl.modules.cem import cem_maximize, critic_scorer, scoring_dtype
 from qtopt_torchrl.modules.critic import network_of
 from qtopt_torchrl.modules.fused import fused_iqn_heads
-from qtopt_torchrl.objectives.functional import lower_mean_target, quantile_huber_loss, quantile_pal_loss
-from qtopt_torchrl.objectives.qtopt import QTOptLoss
+from qtopt_torchrl.objectives.elements import element_loss
+from qtopt_torchrl.objectives.functional import lower_mean_target
+from qtopt_torchrl.objectives.qtopt import QTOptLoss, weighted_mean
 
 
 class QuantileQTOptLoss(QTOptLoss):
@@ -26,7 +27,8 @@ class QuantileQTOptLoss(QTOptLoss):
 
     Args:
         critic, action_low, action_high, cem, gamma, precision: as ``QTOptLoss``.
-        loss_function: ``huber`` (quantile Huber) or ``pal`` (quantile PAL).
+        loss_function: an element loss with a quantile form (``objectives.elements``: ``huber``, the quantile
+            Huber loss, or ``pal``, the quantile PAL).
         kappa: threshold of the element loss (default 1; Q2-Opt used 0.002 on [0, 1] rewards).
         pal_alpha: PAL's exponent.
         num_taus: N, fractions of the online prediction (IQN: sampled; QR: its fixed N).
@@ -34,8 +36,9 @@ class QuantileQTOptLoss(QTOptLoss):
     """
 
     def __init__(self, critic, action_low, action_high, *, num_taus: int = 32, num_target_taus: int = 32, **kwargs):
-        if kwargs.get("loss_function", "huber") == "mse":
-            raise ValueError("loss.name=mse has no quantile form: use loss=huber or loss=pal with a distributional agent")
+        name = kwargs.get("loss_function", "huber")
+        if element_loss(name).quantile is None:
+            raise ValueError(f"loss.name={name} has no quantile form: use loss=huber or loss=pal with a distributional agent")
         super().__init__(critic, action_low, action_high, **kwargs)
         self.num_taus, self.num_target_taus = num_taus, num_target_taus
 
@@ -74,15 +77,8 @@ class QuantileQTOptLoss(QTOptLoss):
             z, taus = network_of(self.value_network).quantiles(
                 tensordict.get(k.observation), tensordict.get(k.action), num_taus=self.num_taus
             )
-        weight = tensordict.get(k.priority_weight, None)
-        if self.loss_function == "pal":
-            if weight is not None:
-                raise ValueError("PAL already corrects for prioritization: use it with uniform replay")
-            element, lam = quantile_pal_loss(z, target, taus, self.pal_alpha, self.kappa)
-            loss = element.mean() / lam
-        else:
-            element = quantile_huber_loss(z, target, taus, self.kappa)
-            loss = (element * weight.reshape(-1)).mean() if weight is not None else element.mean()
+        element, lam = self.element_form.quantile(z, target, taus, self.kappa, self.pal_alpha)
+        loss = weighted_mean(element, tensordict.get(k.priority_weight, None), lam, self.loss_function)
         q = z.detach().mean(-1)
         tensordict.set(k.value, q.unsqueeze(-1))
         tensordict.set(k.priority, element.detach().abs().unsqueeze(-1))  # per-sample loss (Rainbow)
