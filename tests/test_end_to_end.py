@@ -108,7 +108,7 @@ def test_bad_input_stops_with_one_line(tmp_path):
     proc = _run(tmp_path / "bad", "cem.num_elites=99")
     assert proc.returncode == 2
     assert proc.stderr.strip().splitlines()[-1] == (
-        "error: cem.num_elites (99) must be <= cem.num_samples (16)"
+        "error: cem.num_elites (99) must not exceed cem.num_samples (16)"  # (CEMConfig's own check)
     )
     proc = _run(tmp_path / "bad_env", "env.id=NoSuchEnv-v0")
     assert proc.returncode == 2 and "unknown env id 'NoSuchEnv-v0'" in proc.stderr
