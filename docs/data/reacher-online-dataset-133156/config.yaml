@@ -37,6 +37,13 @@ eval:
   final_episodes: 100
 checkpoint:
   interval_frames: 50000
+  interval_minutes: 5
+stabilizers:
+  target_noise: 0.0
+  target_noise_clip: 0.5
+  twin: false
+  n_step: 1
+  layer_norm: false
 logging:
   tensorboard: true
   progress: true
