@@ -2,7 +2,7 @@
 
 Per call over 256 states (CEM 64/6/2, 256x256 critic), the variants taking turns in windows in one
 process, each variant's best window:
-- ``score``: one scoring pass over ``[256, 64]`` candidates: the fused AMX kernel (``modules/fused.py``)
+- ``score``: one scoring pass over ``[256, 64]`` candidates: the fused AMX kernel (``fast/kernel.py``)
   against oneDNN's three calls (``precision.fused=false``);
 - ``cem``: the whole CEM: the kernel's (``FusedScorer.maximize``: one state per thread), ``cem_maximize``'s
   torch loop over the kernel's scoring, and that loop over oneDNN's (the default until session 5);
@@ -25,7 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from qtopt_torchrl.allocator import keep_freed_memory  # noqa: E402
 from qtopt_torchrl.modules import CEMConfig, MLPCritic, cem_maximize, fused_scoring  # noqa: E402
-from qtopt_torchrl.modules import fused  # noqa: E402
+from qtopt_torchrl.fast import kernel as fused, make_scorer  # noqa: E402
 from qtopt_torchrl.objectives.functional import quantile_huber_loss  # noqa: E402
 
 SIZES = {"reacher": (9, 2), "halfcheetah": (26, 6)}
@@ -81,8 +81,8 @@ def main() -> None:
     with torch.no_grad():
         score = timed(
             {
-                "kernel": (lambda: critic.scorer(states, bf16)(candidates), True),
-                "onednn": (lambda: critic.scorer(states, bf16)(candidates), False),
+                "kernel": (lambda: make_scorer(critic, states, bf16)(candidates), True),
+                "onednn": (lambda: make_scorer(critic, states, bf16)(candidates), False),
             },
             args.calls,
         )
@@ -90,9 +90,9 @@ def main() -> None:
               f"({score['onednn'] / score['kernel']:.2f}x)")
         cem = timed(
             {
-                "kernel": (lambda: cem_maximize(critic.scorer(states, bf16), low, high, 256, config), True),
-                "loop+kernel": (lambda: cem_maximize(TorchLoop(critic.scorer(states, bf16)), low, high, 256, config), True),
-                "loop+onednn": (lambda: cem_maximize(critic.scorer(states, bf16), low, high, 256, config), False),
+                "kernel": (lambda: cem_maximize(make_scorer(critic, states, bf16), low, high, 256, config), True),
+                "loop+kernel": (lambda: cem_maximize(TorchLoop(make_scorer(critic, states, bf16)), low, high, 256, config), True),
+                "loop+onednn": (lambda: cem_maximize(make_scorer(critic, states, bf16), low, high, 256, config), False),
             },
             args.calls,
         )

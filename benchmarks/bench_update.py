@@ -8,7 +8,7 @@ training buffer holds exactly one batch, so the trainer trains on the batch itse
 
 Compared in the same process, on the same data:
 - ``project``: the library's update with ``precision.cem=auto`` (bf16 scoring where supported: on an
-  AMX CPU, the fused AMX kernel), as the trainer runs it: on plain tensors (``objectives.plain.PlainUpdate``)
+  AMX CPU, the fused AMX kernel), as the trainer runs it: on plain tensors (``fast.update.PlainUpdate``)
   where that applies, as at these settings; ``general``: the same update through the replay buffer, the
   loss module and autograd (what every other configuration runs);
 - ``onednn``: the general update with ``precision.fused=false``, the scorer of three oneDNN calls per pass (the
@@ -42,10 +42,10 @@ from qtopt_torchrl.allocator import keep_freed_memory  # noqa: E402
 from qtopt_torchrl.bellman import BellmanUpdater  # noqa: E402
 from qtopt_torchrl.data import make_data_buffer, make_training_buffer  # noqa: E402
 from qtopt_torchrl.modules import CEMConfig, IQNCritic, MLPCritic, QRCritic, compile_scoring, scoring_dtype  # noqa: E402
-from qtopt_torchrl.modules import critic as critic_module  # noqa: E402
-from qtopt_torchrl.modules.fused import fused_scoring  # noqa: E402
+from qtopt_torchrl.fast import fused_scoring  # noqa: E402
+from qtopt_torchrl.fast import scorers as scorer_module  # noqa: E402
 from qtopt_torchrl.objectives import PolyakLagUpdate, QTOptLoss, QuantileQTOptLoss, make_optimizer  # noqa: E402
-from qtopt_torchrl.objectives.plain import PlainUpdate  # noqa: E402
+from qtopt_torchrl.update import make_update  # noqa: E402
 from tensordict import TensorDict  # noqa: E402
 
 SIZES = {"reacher": (9, 2), "halfcheetah": (26, 6)}  # (observation_dim, action_dim)
@@ -102,22 +102,11 @@ def update_parts(obs_dim: int, act_dim: int, precision: str, agent: str = "qtopt
 
 
 def project_update(obs_dim: int, act_dim: int, precision: str, agent: str = "qtopt", plain: bool = True):
-    """The library's own update step, built from its components as the trainer builds it: ``PlainUpdate``
-    (``objectives/plain.py``) where it applies and ``plain``, else the general update."""
+    """The library's own update step, built from its components as the trainer builds it (``update.make_update``):
+    ``PlainUpdate`` (``fast/update.py``) where it applies and ``plain``, else the general update (the paper's
+    one-batch training buffer skipped: ``BellmanUpdater.holds_one_batch``)."""
     loss, updater, optimizer, training, bellman = update_parts(obs_dim, act_dim, precision, agent)
-    if plain and PlainUpdate.applies(loss, optimizer, updater, bellman, gpb=1):
-        return PlainUpdate(loss, optimizer, updater, bellman)
-
-    def step():
-        # as the trainer: the paper's one-batch training buffer is skipped (BellmanUpdater.holds_one_batch)
-        latest = bellman.update(push=not bellman.holds_one_batch)
-        out = loss(latest if bellman.holds_one_batch else training.sample())
-        optimizer.zero_grad(set_to_none=True)
-        out["loss_value"].backward()
-        optimizer.step()  # (with the clip to optim.max_grad_norm)
-        updater.step()
-
-    return step
+    return make_update(loss, optimizer, updater, bellman, 1, fast=plain)
 
 
 class ConcatCritic(torch.nn.Module):
@@ -178,18 +167,18 @@ def per_state_update(obs_dim: int, act_dim: int):
 @contextlib.contextmanager
 def scorer_path(path: str):
     """Which bf16 CEM scorer the project's update uses: ``fused`` (the default on AMX CPUs: the fused AMX
-    kernel, ``modules/fused.py``), ``onednn`` (three oneDNN calls per scoring pass: the default on AMX /
+    kernel, ``fast/kernel.py``), ``onednn`` (three oneDNN calls per scoring pass: the default on AMX /
     AVX512-BF16 CPUs until session 5, and where the kernel cannot run), ``generic`` (the state half
     broadcast into the first layer, an fp32 head: what every other device runs, and the CPU default until
     session 3); ``+compile`` adds ``precision.compile``."""
-    width = critic_module._CONCAT_MAX_WIDTH
-    critic_module._CONCAT_MAX_WIDTH = 0 if path.startswith("generic") else width  # 0: no input is narrow enough
+    width = scorer_module._CONCAT_MAX_WIDTH
+    scorer_module._CONCAT_MAX_WIDTH = 0 if path.startswith("generic") else width  # 0: no input is narrow enough
     fused_scoring(path.startswith("fused"))
     compile_scoring(path.endswith("+compile"))
     try:
         yield
     finally:
-        critic_module._CONCAT_MAX_WIDTH = width
+        scorer_module._CONCAT_MAX_WIDTH = width
         fused_scoring(True)
         compile_scoring(False)
 

@@ -7,7 +7,7 @@ the critic's modules and autograd. ``plain`` below does the same arithmetic with
   and theta2 (``addmm`` chains), clipped double Q;
 - the gradient step: forward, the Huber loss's gradient and backward written out (no autograd), the norm
   clip and Adam in one call of torch's fused kernel (as ``ClippedAdam``), the Polyak step.
-It is the floor of ``objectives/plain.py: PlainUpdate`` (the library's version, which the trainer runs): the
+It is the floor of ``fast/update.py: PlainUpdate`` (the library's version, which the trainer runs): the
 same arithmetic without the buffer's own sampler, the loss module's element loss and the reported means.
 
 Both run in one process, interleaved in windows (``bench_update.compare``), each keeping its best window.
@@ -29,8 +29,9 @@ from bench_update import BATCH, CEM, HIDDEN, compare, project_update  # noqa: E4
 
 from qtopt_torchrl.allocator import keep_freed_memory  # noqa: E402
 from qtopt_torchrl.modules import MLPCritic  # noqa: E402
-from qtopt_torchrl.modules.critic import fused_scorer, plain_forward  # noqa: E402
-from qtopt_torchrl.modules.fused import fused_scores  # noqa: E402
+from qtopt_torchrl.fast.plain import plain_forward  # noqa: E402
+from qtopt_torchrl.fast.scorers import fused_scorer  # noqa: E402
+from qtopt_torchrl.fast.kernel import fused_scores  # noqa: E402
 
 
 def plain_update(obs_dim: int = 9, act_dim: int = 2, store: int = 50_000, gamma: float = 0.99, tau: float = 0.005,

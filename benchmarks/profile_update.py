@@ -1,7 +1,7 @@
 """Where one QT-Opt update's time goes: wall time per phase of the library's general update, paper settings.
 
 The general update is the one every configuration can run (replay buffer, loss module, autograd); the
-trainer runs the default configuration's on plain tensors instead (``objectives.plain.PlainUpdate``), one
+trainer runs the default configuration's on plain tensors instead (``fast.update.PlainUpdate``), one
 call with no phases to time apart: ``bench_update.py`` compares the two (``project`` and ``general``).
 
 The phases are the trainer's, in its order: sample the data buffer, compute the Bellman targets (the CEM

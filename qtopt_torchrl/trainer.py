@@ -38,7 +38,6 @@ from qtopt_torchrl.checkpoint import describe_disk, find_checkpoint, load_checkp
 from qtopt_torchrl.config import check_run, finished_message, saved_dataset_is_own, validate, write_atomically
 from qtopt_torchrl.data import (
     PERConfig,
-    combine_weights,
     is_prioritized,
     make_data_buffer,
     make_training_buffer,
@@ -54,10 +53,10 @@ from qtopt_torchrl.errors import ConfigError
 from qtopt_torchrl.evaluation import EvalResult, evaluate, evaluate_episodes, make_eval_env, summarize
 from qtopt_torchrl.modules import CEMConfig, compile_scoring, fused_scoring, make_actor, make_critic, make_exploration_policy, resolve_device
 from qtopt_torchrl.objectives import make_loss, make_optimizer, make_target_updater
-from qtopt_torchrl.objectives.plain import PlainUpdate
 from qtopt_torchrl.objectives.stabilized import DISCOUNT_KEY, Stabilizers
 from qtopt_torchrl.data.nstep import n_step_rollout
 from qtopt_torchrl.schedule import Schedule, rollouts_ended
+from qtopt_torchrl.update import bellman_step, make_update
 from qtopt_torchrl.version import __version__
 
 logging.getLogger("torchrl").setLevel(logging.WARNING)  # it logs every storage allocation at INFO
@@ -105,7 +104,7 @@ class Trainer:
         run_dir: where ``eval.csv``, TensorBoard scalars, the config and checkpoints go.
     """
 
-    plain_updates = True  # PlainUpdate where it applies (the distributed trainer's updates are its workers')
+    plain_updates = True  # the fast update where it applies (the distributed trainer's data buffers are actors)
 
     def __init__(self, cfg: DictConfig, run_dir: str | Path):
         validate(cfg)
@@ -157,11 +156,14 @@ class Trainer:
         self.prioritized = any(
             b is not None and is_prioritized(b) for b in [*self.data.buffers, self.training_buffer]
         )
-        self.plain_update = None  # the default configuration's update on plain tensors, where it applies
-        if self.plain_updates and PlainUpdate.applies(
-            self.loss, self.optimizer, self.target_updater, self.bellman, cfg.training.gpb
-        ):
-            self.plain_update = PlainUpdate(self.loss, self.optimizer, self.target_updater, self.bellman)
+        # One gradient step a call, picked here once: the fast update on plain tensors where every setting allows
+        # it, else the general one through the buffers, the loss module and autograd (qtopt_torchrl.update).
+        # (Its hooks are looked up at each call: the distributed trainer replaces the training buffer after this.)
+        self.update = make_update(
+            self.loss, self.optimizer, self.target_updater, self.bellman, cfg.training.gpb,
+            bellman_update=lambda: self._bellman_update(), sample=lambda: self.training_buffer.sample(),
+            route_priorities=self._route_priorities, fast=self.plain_updates,
+        )
 
         self.eval_env = make_eval_env(cfg.env.id, cfg.eval.episodes, cfg.seed + 10_000, self.episode_cap)
         self.frames = 0
@@ -330,28 +332,10 @@ class Trainer:
         cfg = self.cfg.training
         losses, q_means, target_means = [], [], []
         first_update = self.updates
-        for _ in range(self.schedule.bellman_updates(rollouts)):
-            if self.plain_update is not None:  # (the same update on plain tensors: objectives.plain)
-                loss, q_mean, target_mean = self.plain_update()
-                self.updates += 1
-                losses.append(loss), q_means.append(q_mean), target_means.append(target_mean)
-                continue
-            latest = self._bellman_update()
-            for _ in range(cfg.gpb):
-                batch = latest if latest is not None else combine_weights(self.training_buffer.sample(), self.loss.tensor_keys)
-                out = self.loss(batch)
-                loss = out["loss_value"]
-                self.optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-                self.optimizer.step()  # (clipping the gradient norm to optim.max_grad_norm first)
-                self.target_updater.step()
-                self.loss.reset_noise()  # noisy nets: fresh noise after every gradient step
-                if self.prioritized:
-                    route_priorities(batch, self.data.buffers, self.training_buffer, self.loss.tensor_keys)
-                self.updates += 1
-                losses.append(loss.detach())
-                q_means.append(out["q_mean"])
-                target_means.append(out["target_mean"])
+        for _ in range(self.schedule.bellman_updates(rollouts) * cfg.gpb):  # (gpb gradient steps per Bellman update)
+            loss, q_mean, target_mean = self.update()
+            self.updates += 1
+            losses.append(loss), q_means.append(q_mean), target_means.append(target_mean)
         values = torch.stack([torch.stack(losses), torch.stack(q_means), torch.stack(target_means)]).detach()
         self._check_finite(values, first_update)
         loss, q_mean, target_mean = values.mean(1).tolist()
@@ -439,12 +423,14 @@ class Trainer:
         )
 
     def _bellman_update(self) -> TensorDictBase | None:
-        """Put one Bellman-updated batch into the training buffer; or, where that buffer would only hand
-        the batch back reordered (``BellmanUpdater.holds_one_batch``), return the batch to train on."""
-        if self.bellman.holds_one_batch:
-            return self.bellman.update(push=False)
-        self.bellman.update()
-        return None
+        """One Bellman update for the general update (``update.bellman_step``): the batch to train on, or
+        ``None`` where it went into the training buffer."""
+        return bellman_step(self.bellman)
+
+    def _route_priorities(self, batch: TensorDictBase) -> None:
+        """After a gradient step: the batch's priorities back to the prioritized buffers it came from."""
+        if self.prioritized:
+            route_priorities(batch, self.data.buffers, self.training_buffer, self.loss.tensor_keys)
 
     def _set_beta(self, beta: float) -> None:
         """Set the importance-sampling exponent of every prioritized buffer (annealed by ``schedule.beta``)."""

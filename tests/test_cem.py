@@ -82,7 +82,7 @@ def test_cem_config_rejects_inconsistent_values():
 
 
 def test_scoring_dtype_choices(monkeypatch):
-    import qtopt_torchrl.modules.cem as cem
+    import qtopt_torchrl.fast.scorers as scorers
 
     cpu = torch.device("cpu")
     assert scoring_dtype("fp32", cpu) is None
@@ -90,5 +90,5 @@ def test_scoring_dtype_choices(monkeypatch):
     # auto: bf16 exactly where the CPU computes it natively (AMX or AVX-512 BF16), fp32 elsewhere
     for flags, expected in (({"amx_bf16", "avx512f"}, torch.bfloat16), ({"avx512_bf16"}, torch.bfloat16),
                             ({"avx2", "avx512f"}, None), (set(), None)):
-        monkeypatch.setattr(cem, "cpu_flags", lambda flags=flags: frozenset(flags))
+        monkeypatch.setattr(scorers, "cpu_flags", lambda flags=flags: frozenset(flags))
         assert scoring_dtype("auto", cpu) is expected, flags

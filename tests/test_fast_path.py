@@ -14,8 +14,10 @@ from torch.nn import functional as F
 
 from qtopt_torchrl.modules import CEMConfig, IQNCritic, MLPCritic, QRCritic, cem_maximize
 from qtopt_torchrl.modules.cem import scoring_dtype
-from qtopt_torchrl.modules import fused, fused_scoring
-from qtopt_torchrl.modules.critic import compile_scoring
+from qtopt_torchrl.fast import kernel as fused, make_scorer
+from qtopt_torchrl.fast import scorers as scorer_module
+from qtopt_torchrl.modules import fused_scoring
+from qtopt_torchrl.fast import compile_scoring
 from qtopt_torchrl.objectives import PolyakLagUpdate, QTOptLoss
 
 TOL = 0.01  # of the per-state Q spread over 64 uniform candidate actions
@@ -62,7 +64,7 @@ def _cem(critic, obs, dtype, seed):
     torch.manual_seed(seed)
     config = CEMConfig()
     noise = torch.randn(config.num_iterations, obs.shape[0], config.num_samples, ACT)
-    action, _ = cem_maximize(critic.scorer(obs, dtype), LOW, HIGH, obs.shape[0], config, noise)
+    action, _ = cem_maximize(make_scorer(critic, obs, dtype), LOW, HIGH, obs.shape[0], config, noise)
     return action
 
 
@@ -84,7 +86,7 @@ def _value_gaps(critic, dtype, seed_a=100, seed_b=100):
     """Per state: fp32 Q of the fp32 CEM's choice (seed_a) minus fp32 Q of the ``dtype`` CEM's choice
     (seed_b)."""
     obs = torch.randn(STATES, OBS)
-    rescore = critic.scorer(obs)
+    rescore = make_scorer(critic, obs)
     reference = rescore(_cem(critic, obs, None, seed_a).unsqueeze(1)).squeeze(1)
     other = rescore(_cem(critic, obs, dtype, seed_b).unsqueeze(1)).squeeze(1)
     return reference - other
@@ -98,7 +100,7 @@ def test_bf16_picks_the_fp32_best_candidate_on_98_percent_of_states(name, cpu_sc
     critic = _critic(name)
     obs, candidates = torch.randn(STATES, OBS), torch.rand(STATES, 64, ACT) * 2 - 1
     with torch.no_grad():
-        low, exact = critic.scorer(obs, torch.bfloat16)(candidates), critic.scorer(obs)(candidates)
+        low, exact = make_scorer(critic, obs, torch.bfloat16)(candidates), make_scorer(critic, obs)(candidates)
     best = exact.max(1).values
     gap = best - exact.gather(1, low.argmax(1, keepdim=True)).squeeze(1)
     spread = best - exact.min(1).values
@@ -125,10 +127,7 @@ def test_bf16_targets_agree_with_fp32_targets(compiled, cpu_scorer, monkeypatch)
     only enters through a*; from the same draws, y agrees within TOL * gamma * spread on >= 98% of
     transitions. With ``precision.compile`` the CEM and theta1's re-score are one compiled graph
     (``compiled_target_cem``), which draws the eager CEM's random numbers."""
-    from qtopt_torchrl.modules import cem as cem_module
-    from qtopt_torchrl.modules import critic as critic_module
-
-    monkeypatch.setattr(cem_module, "_COMPILED_CEM", {})  # what gets compiled below is this test's doing
+    monkeypatch.setattr(scorer_module, "_COMPILED_CEM", {})  # what gets compiled below is this test's doing
     _torch_draws_in_the_kernel(monkeypatch)
     critic = _critic("mlp")
     targets, batch, rng_after, compile_held = {}, _transitions(), {}, False
@@ -140,20 +139,20 @@ def test_bf16_targets_agree_with_fp32_targets(compiled, cpu_scorer, monkeypatch)
             compile_scoring(compiled and precision == "bf16")
             targets[precision] = loss.compute_target(batch)
             if precision == "bf16":
-                compile_held = critic_module.compiling_enabled()  # (a failed compile switches it off)
+                compile_held = scorer_module.compiling_enabled()  # (a failed compile switches it off)
         finally:
             compile_scoring(False)
         rng_after[precision] = torch.get_rng_state()
     if compiled and cpu_scorer == "fused":  # (the kernel runs the whole CEM: nothing is compiled)
-        assert "fn" not in cem_module._COMPILED_CEM
+        assert "fn" not in scorer_module._COMPILED_CEM
     elif compiled:
         if not compile_held:  # compiling failed and the targets were computed eagerly
             pytest.skip("torch.compile is unavailable here (no C++ compiler?)")
         # Built by this test's call, which then returned without failing: the targets are the graph's.
-        assert "fn" in cem_module._COMPILED_CEM
+        assert "fn" in scorer_module._COMPILED_CEM
         assert torch.equal(rng_after["fp32"], rng_after["bf16"])  # as many draws as the eager CEM's
     with torch.no_grad():
-        q = critic.scorer(batch["next", "observation"])(torch.rand(STATES, 64, ACT) * 2 - 1)
+        q = make_scorer(critic, batch["next", "observation"])(torch.rand(STATES, 64, ACT) * 2 - 1)
     spread = q.max(1).values - q.min(1).values
     diff = (targets["fp32"] - targets["bf16"]).abs()
     assert (diff <= TOL * 0.9 * spread).float().mean() >= 0.98
@@ -194,9 +193,9 @@ def test_cpu_bf16_scorer_is_as_close_to_fp32_as_the_plain_bf16_pass(cpu_scorer):
     critic = _critic("mlp")
     obs, actions = torch.randn(32, OBS), torch.rand(32, 16, ACT) * 2 - 1
     with torch.no_grad():
-        fast = critic.scorer(obs, torch.bfloat16)(actions)
+        fast = make_scorer(critic, obs, torch.bfloat16)(actions)
         plain = _plain_bf16_scores(critic, obs, actions, critic.head.weight, critic.head.bias)
-        exact = critic.scorer(obs)(actions)
+        exact = make_scorer(critic, obs)(actions)
     assert torch.allclose(exact, critic(obs, actions).squeeze(-1), atol=1e-4)
     assert (fast - exact).abs().mean() <= 1.1 * (plain - exact).abs().mean()
     assert (fast - exact).abs().max() < 0.02 * exact.abs().max()
@@ -205,21 +204,19 @@ def test_cpu_bf16_scorer_is_as_close_to_fp32_as_the_plain_bf16_pass(cpu_scorer):
 def test_compiled_scoring_equals_eager_scoring(monkeypatch):
     """``precision.compile`` fuses the element-wise stages of the generic scorer (the kernel and the oneDNN
     scorer have none, so they are switched off here); the scores are the eager ones."""
-    from qtopt_torchrl.modules import critic as critic_module
-
-    monkeypatch.setattr(critic_module, "_CONCAT_MAX_WIDTH", 0)  # no input is narrow enough for oneDNN's path
+    monkeypatch.setattr(scorer_module, "_CONCAT_MAX_WIDTH", 0)  # no input is narrow enough for oneDNN's path
     monkeypatch.setitem(fused._STATE, "enabled", False)  # nor the kernel: the generic path
     critic = _critic("mlp")
     obs, actions = torch.randn(8, OBS), torch.rand(8, 16, ACT) * 2 - 1
     dtype = scoring_dtype("auto", torch.device("cpu"))
     with torch.no_grad():
-        eager = critic.scorer(obs, dtype)(actions)
+        eager = make_scorer(critic, obs, dtype)(actions)
         try:
             compile_scoring(True)
-            compiled = critic.scorer(obs, dtype)(actions)
-            if not critic_module._COMPILE["enabled"]:  # the stages fell back to eager: nothing compared
+            compiled = make_scorer(critic, obs, dtype)(actions)
+            if not scorer_module._COMPILE["enabled"]:  # the stages fell back to eager: nothing compared
                 pytest.skip("torch.compile is unavailable here (no C++ compiler?)")
-            assert {"first", "head"} <= set(critic_module._COMPILED)  # the scorer was built on compiled stages
+            assert {"first", "head"} <= set(scorer_module._COMPILED)  # the scorer was built on compiled stages
         finally:
             compile_scoring(False)
     tol = 1e-5 if dtype is None else 0.02 * eager.abs().max().item()
@@ -229,14 +226,12 @@ def test_compiled_scoring_equals_eager_scoring(monkeypatch):
 def test_scoring_leaves_the_global_rng_alone():
     """Seeded evaluation relies on the CEM being the only consumer of the RNG: the first scoring call of
     a process (which probes oneDNN) must not draw from it."""
-    from qtopt_torchrl.modules import critic as critic_module
-
     critic = _critic("mlp")
     obs, actions = torch.randn(4, OBS), torch.rand(4, 8, ACT) * 2 - 1
-    critic_module._onednn_works.cache_clear()
+    scorer_module._onednn_works.cache_clear()
     state = torch.get_rng_state()
     with torch.no_grad():
-        critic.scorer(obs, torch.bfloat16)(actions)
+        make_scorer(critic, obs, torch.bfloat16)(actions)
     assert torch.equal(torch.get_rng_state(), state)
 
 
@@ -250,7 +245,7 @@ def test_bf16_scores_keep_their_resolution_when_q_is_large(cpu_scorer):
         critic.head.bias.fill_(1000.0)
     obs, candidates = torch.randn(STATES, OBS), torch.rand(STATES, 64, ACT) * 2 - 1
     with torch.no_grad():
-        low, exact = critic.scorer(obs, torch.bfloat16)(candidates), critic.scorer(obs)(candidates)
+        low, exact = make_scorer(critic, obs, torch.bfloat16)(candidates), make_scorer(critic, obs)(candidates)
     best, spread = exact.max(1).values, exact.max(1).values - exact.min(1).values
     assert 4.0 > 10 * TOL * spread.median()  # the premise: bf16's step at 1000 dwarfs the tolerance
 

@@ -1,4 +1,4 @@
-"""The fused AMX scoring kernel (``modules/fused.py``, ``fused_mlp.c``): its arithmetic, its build and its
+"""The fused AMX scoring kernel (``fast/kernel.py``, ``fast/fused_mlp.c``): its arithmetic, its build and its
 fallback. The CEM-level guards against fp32 (98% of choices, the targets) are in ``test_fast_path.py`` and
 run on it there, since it is the default bf16 CPU scorer."""
 import os
@@ -9,8 +9,8 @@ import pytest
 import torch
 
 from qtopt_torchrl.modules import CEMConfig, MLPCritic, cem_maximize, fused_scoring
-from qtopt_torchrl.modules import fused
-from qtopt_torchrl.modules.critic import fused_critic
+from qtopt_torchrl.fast import kernel as fused, make_scorer
+from qtopt_torchrl.fast.scorers import fused_critic
 
 needs_kernel = pytest.mark.skipif(fused._library() is None, reason="the fused AMX kernel does not run here (no AMX-BF16 CPU)")
 BF16 = torch.bfloat16
@@ -94,11 +94,11 @@ def test_the_critics_scorer_is_the_kernel_and_the_switch_turns_it_off():
     with torch.no_grad():
         exact = critic(obs, actions).squeeze(-1)
         assert fused_critic(critic)
-        kernel = critic.scorer(obs, BF16)(actions)
+        kernel = make_scorer(critic, obs, BF16)(actions)
         try:
             fused_scoring(False)
             assert not fused_critic(critic)
-            onednn = critic.scorer(obs, BF16)(actions)
+            onednn = make_scorer(critic, obs, BF16)(actions)
         finally:
             fused_scoring(True)
     for scores in (kernel, onednn):
@@ -121,7 +121,7 @@ def test_a_failed_build_says_so_once_and_the_cem_scores_with_onednn(monkeypatch,
             warnings.simplefilter("error")  # said once: the scorer does not warn again
             assert not fused_critic(critic)
             with torch.no_grad():
-                scores = critic.scorer(torch.randn(4, 9), BF16)(torch.rand(4, 8, 2))
+                scores = make_scorer(critic, torch.randn(4, 9), BF16)(torch.rand(4, 8, 2))
         assert scores.shape == (4, 8) and torch.isfinite(scores).all()
     finally:
         fused._library.cache_clear()  # the next caller builds (or finds) the real one
@@ -176,7 +176,7 @@ def test_the_kernel_cem_is_cem_maximize_over_the_kernel_scores(act_dim, samples,
     config = CEMConfig(samples, 6, 2)
     noise = torch.randn(2, batch, samples, act_dim)
     with torch.no_grad():
-        scorer = critic.scorer(states, BF16)
+        scorer = make_scorer(critic, states, BF16)
         assert isinstance(scorer, fused.FusedScorer)
         action, score = cem_maximize(scorer, low, high, batch, config, noise)
         loop_action, loop_score = cem_maximize(_PlainScorer(scorer), low, high, batch, config, noise)
@@ -231,7 +231,7 @@ def test_the_kernels_cem_on_its_own_draws_is_seeded_by_torch_and_as_good_as_the_
     config = CEMConfig()
     runs = {}
     with torch.no_grad():
-        scorer = critic.scorer(states, BF16)
+        scorer = make_scorer(critic, states, BF16)
         for name, seed, score in (("own", 5, scorer), ("again", 5, scorer), ("other", 6, scorer), ("loop", 5, _PlainScorer(scorer))):
             torch.manual_seed(seed)
             runs[name] = cem_maximize(score, low, high, 2000, config)[0]

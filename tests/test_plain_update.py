@@ -1,4 +1,4 @@
-"""``PlainUpdate`` (``objectives/plain.py``): the default configuration's update on plain tensors is the general
+"""``PlainUpdate`` (``fast/update.py``): the default configuration's update on plain tensors is the general
 update, sample for sample and parameter for parameter."""
 import copy
 
@@ -10,10 +10,10 @@ from qtopt_torchrl.bellman import BellmanUpdater
 from qtopt_torchrl.data import make_data_buffer, make_training_buffer
 from qtopt_torchrl.data.buffers import PERConfig
 from qtopt_torchrl.modules import CEMConfig, MLPCritic, QRCritic
-from qtopt_torchrl.modules import fused
+from qtopt_torchrl.fast import kernel as fused
 from qtopt_torchrl.modules.critic import critic_module
 from qtopt_torchrl.objectives import ClippedAdam, PolyakLagUpdate, QTOptLoss, QuantileQTOptLoss
-from qtopt_torchrl.objectives.plain import PlainUpdate
+from qtopt_torchrl.fast.update import PlainUpdate
 
 needs_kernel = pytest.mark.skipif(fused._library() is None, reason="the plain update needs the fused AMX kernel")
 OBS, ACT, BATCH = 9, 2, 64
@@ -95,7 +95,7 @@ def test_the_plain_update_is_the_general_update(loss_function):
 def test_its_gradients_are_autograds_through_the_loss_module(loss_function):
     """The written-out backward against autograd through ``QTOptLoss.forward``, every tensor of theta, on a
     critic of three hidden layers with targets large enough that the Huber loss is in both branches."""
-    from qtopt_torchrl.modules.critic import plain_layers
+    from qtopt_torchrl.fast.plain import plain_layers
 
     loss, optimizer, updater, bellman = _parts(loss_function, critic=MLPCritic(OBS, ACT, [64, 48, 32]))
     batch = bellman.sample()

@@ -11,10 +11,9 @@ from qtopt_torchrl.config import validate
 from qtopt_torchrl.data.nstep import n_step_rollout
 from qtopt_torchrl.errors import ConfigError
 from qtopt_torchrl.modules import CEMConfig, MLPCritic, make_critic, network_of
-from qtopt_torchrl.modules.critic import is_plain
 from qtopt_torchrl.modules.layernorm import LayerNormCritic
 from qtopt_torchrl.objectives import QTOptLoss, StabilizedQTOptLoss, Stabilizers
-from qtopt_torchrl.objectives.plain import PlainUpdate
+from qtopt_torchrl.fast.update import PlainUpdate, is_plain
 from test_config import _compose
 from test_plain_update import ACT, OBS, _parts, _transitions, needs_kernel
 
@@ -88,7 +87,7 @@ def test_off_it_is_qtopts_target():
 
 
 def _known_action(loss, monkeypatch, action):
-    monkeypatch.setattr(loss, "greedy_target_action", lambda next_obs: action.expand(next_obs.shape[0], -1))
+    monkeypatch.setattr(loss, "target_action", lambda next_obs: (action.expand(next_obs.shape[0], -1), None))
 
 
 def _q(loss, params, obs, action):
@@ -207,5 +206,5 @@ def test_the_trainer_stores_n_step_transitions(tmp_path):
     assert torch.allclose(stored["next", "reward"].reshape(-1), expected["next", "reward"].reshape(-1)[:18])
     assert torch.equal(stored["next", "observation"], expected["next", "observation"][:18])
     assert torch.allclose(stored["discount"].reshape(-1), torch.full((18,), cfg.gamma**3))
-    assert trainer.plain_update is None  # (the general path runs the n-step loss)
+    assert not isinstance(trainer.update, PlainUpdate)  # (the general path runs the n-step loss)
     trainer.eval_env.close()

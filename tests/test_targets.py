@@ -5,9 +5,11 @@ from tensordict import TensorDict
 
 from qtopt_torchrl.bellman import BellmanUpdater
 from qtopt_torchrl.data import make_data_buffer, make_training_buffer
-from qtopt_torchrl.modules import CEMConfig, MLPCritic, QRCritic, fused
+from qtopt_torchrl.fast import kernel as fused
+from qtopt_torchrl.fast import update as plain
+from qtopt_torchrl.modules import CEMConfig, MLPCritic, QRCritic
 from qtopt_torchrl.modules.critic import critic_module
-from qtopt_torchrl.objectives import ClippedAdam, functional, plain, qtopt, quantile
+from qtopt_torchrl.objectives import ClippedAdam, functional, qtopt, quantile
 
 
 def test_clipped_double_q_target_by_hand():
@@ -68,4 +70,4 @@ def test_every_target_path_calls_the_functions(monkeypatch):
     assert plain.PlainUpdate.applies(loss, optimizer, updater, bellman, 1)
     calls.clear()
     plain.PlainUpdate(loss, optimizer, updater, bellman)()
-    assert calls == ["plain.clipped_double_q_target"]
+    assert calls == ["update.clipped_double_q_target"]

@@ -170,11 +170,29 @@ def keep_filled_rows(buffer: ReplayBuffer) -> ReplayBuffer:
     return buffer
 
 
+class UniformReplay(TensorDictReplayBuffer):
+    """TorchRL's uniform buffer, with a batch as plain tensors (``sample_columns``) for the update on plain tensors
+    (``fast.update.PlainUpdate``)."""
+
+    _columns = None  # (the storage's TensorDict, the keys, their columns)
+
+    def sample_columns(self, keys: tuple, batch_size: int | None = None) -> list[torch.Tensor]:
+        """The columns ``keys`` of a batch of ``batch_size`` (default: the buffer's) its sampler draws, the draws
+        ``sample`` makes, gathered from the storage's tensors by ``index_select``: what ``sample`` returns without
+        its TensorDict of every key, its transforms and bookkeeping (0.02 against 0.14 ms for a Reacher batch).
+        Needs a ``LazyTensorStorage`` and no transforms."""
+        index, _ = self.sampler.sample(self.storage, batch_size or self.batch_size)
+        storage = self.storage._storage  # (made at the first write; a checkpoint's load writes into it)
+        if self._columns is None or self._columns[0] is not storage or self._columns[1] != keys:
+            self._columns = (storage, keys, [storage.get(key) for key in keys])
+        return [column.index_select(0, index) for column in self._columns[2]]
+
+
 def _make_buffer(size: int, batch_size: int, device, per: PERConfig | None, sampler) -> TensorDictReplayBuffer:
     """A TorchRL buffer over a ``LazyTensorStorage``: prioritized with ``per``, else with ``sampler``."""
     storage = LazyTensorStorage(size, device=device)
     if per is None:
-        return keep_filled_rows(TensorDictReplayBuffer(storage=storage, sampler=sampler, batch_size=batch_size))
+        return keep_filled_rows(UniformReplay(storage=storage, sampler=sampler, batch_size=batch_size))
     # New transitions enter at the running max priority (TorchRL's default), as in Schaul et al.; priorities
     # come back by index (route_priorities), so the buffer's own priority_key is never read.
     return keep_filled_rows(PrioritizedReplay(

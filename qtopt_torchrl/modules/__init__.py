@@ -7,9 +7,9 @@ from torch import nn
 from torchrl.modules import EGreedyModule
 
 from qtopt_torchrl.envs import action_bounds
+from qtopt_torchrl.fast import compile_scoring, fused_scoring  # (the switches of the fast scorers, re-exported)
 from qtopt_torchrl.modules.cem import CEMActor, CEMConfig, cem_maximize, critic_scorer, scoring_dtype
-from qtopt_torchrl.modules.critic import IQNCritic, MLPCritic, QRCritic, compile_scoring, critic_module, network_of
-from qtopt_torchrl.modules.fused import fused_scoring
+from qtopt_torchrl.modules.critic import IQNCritic, MLPCritic, QRCritic, critic_module, network_of
 from qtopt_torchrl.modules.registry import CRITICS, build_critic, critic_class, register_critic
 
 __all__ = [

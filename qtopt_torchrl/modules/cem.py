@@ -10,24 +10,26 @@ Everything is batched over states: one call scores a ``[B, S, A]`` tensor of can
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable
+from typing import Protocol, runtime_checkable
 
 import torch
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
-from qtopt_torchrl.modules.critic import (
-    MLPCritic,
-    compile_failed,
-    compiling_enabled,
-    cpu_bf16_scorer,
-    fused_critic,
-    network_of,
-    onednn_scores,
-)
-from qtopt_torchrl.modules.fused import cpu_flags
+from qtopt_torchrl.fast.scorers import Scorer, make_scorer, scoring_dtype
+from qtopt_torchrl.modules.critic import network_of
 
-Scorer = Callable[[torch.Tensor], torch.Tensor]  # actions [B, S, A] -> scores [B, S]
+
+@runtime_checkable
+class SearchingScorer(Protocol):
+    """A scorer that runs the whole CEM itself, from the given draws or its own (the fused AMX kernel's,
+    ``fast.kernel.FusedScorer``: one state's CEM per thread, where the torch loop's dozen small ops a round
+    between the scoring passes cost more than the passes); ``cem_maximize`` hands the search to it."""
+
+    def __call__(self, actions: torch.Tensor) -> torch.Tensor: ...
+
+    def maximize(self, low: torch.Tensor, high: torch.Tensor, num_elites: int, init_std: float, std_floor: float,
+                 noise: torch.Tensor | None, iterations: int, samples: int) -> tuple[torch.Tensor, torch.Tensor]: ...
 
 
 @dataclass(frozen=True)
@@ -82,15 +84,13 @@ def cem_maximize(
     Returns:
         ``(best_action [B, A], best_score [B])``: the best candidate scored in any iteration.
 
-    A scorer with a ``maximize`` method (the fused AMX kernel's, ``modules.fused.FusedScorer``) runs this
-    whole loop itself, one state per thread: from ``noise`` where it is given, else from draws of its own,
-    seeded from torch's generator (the kernel draws them in parallel, where ``torch.randn`` took 0.17 ms of
+    A ``SearchingScorer`` runs this whole loop itself: from ``noise`` where it is given, else from draws of its
+    own, seeded from torch's generator (the kernel draws them in parallel, where ``torch.randn`` took 0.17 ms of
     a target on one thread).
     """
-    maximize = getattr(score, "maximize", None)
-    if maximize is not None:
-        return maximize(low, high, config.num_elites, config.init_std, config.std_floor, noise,
-                        config.num_iterations, config.num_samples)
+    if isinstance(score, SearchingScorer):
+        return score.maximize(low, high, config.num_elites, config.init_std, config.std_floor, noise,
+                              config.num_iterations, config.num_samples)
     centre, half = (high + low) / 2, (high - low) / 2
     action_dim = low.shape[-1]
     # (addcmul, the explicit std, no refit after the last round and no comparison in the first: at these
@@ -119,76 +119,17 @@ def cem_maximize(
     return torch.addcmul(centre, half, best_u), best_score
 
 
-def scoring_dtype(precision: str, device: torch.device) -> torch.dtype | None:
-    """The autocast dtype for CEM scoring: ``None`` for fp32, ``torch.bfloat16`` for bf16.
-
-    ``auto`` picks bf16 where the hardware runs it natively (CUDA with bf16, or a CPU with AMX or
-    AVX-512 BF16) and fp32 elsewhere.
-    """
-    if precision == "fp32":
-        return None
-    if precision == "bf16":
-        return torch.bfloat16
-    if precision != "auto":
-        raise ValueError(f"precision.cem must be one of auto, fp32, bf16; got {precision!r}")
-    if device.type == "cuda":
-        return torch.bfloat16 if torch.cuda.is_bf16_supported() else None
-    return torch.bfloat16 if cpu_flags() & {"amx_bf16", "avx512_bf16"} else None
-
-
-_COMPILED_CEM: dict = {}  # "fn": the compiled CEM, built at its first use
-
-
-def compiled_target_cem(
-    network: nn.Module, observation: torch.Tensor, dtype: torch.dtype | None, low: torch.Tensor,
-    high: torch.Tensor, config: CEMConfig,
-) -> tuple[torch.Tensor, torch.Tensor] | None:
-    """The CEM's best actions ``[B, A]`` for the Bellman targets and their fp32 values under ``network``
-    ``[B]``, from one compiled graph. ``None`` where it does not apply: it needs ``precision.compile`` on
-    and a critic the oneDNN bf16 scorer serves (a scalar ReLU ``MLPCritic`` with a plain linear head, bf16
-    on an AMX / AVX512-BF16 CPU), and none where the fused kernel runs the whole CEM: there it would only
-    add the graph's overhead and eager draws (192.3 against 207.5 updates/s, ``bench_update.py``, session 6).
-
-    ``torch.compile`` fuses the CEM's sampling, elite refits and the scorer's input and head arithmetic
-    between the three oneDNN calls of each round (opaque custom ops), and theta1's fp32 re-score. At
-    paper settings that is 1.5% (Reacher sizes) to 6% (HalfCheetah) more updates/s (``bench_update.py``,
-    session 4). It compiles once per batch shape (about 6 s); the random draws stay eager, so the samples
-    are those of the eager CEM.
-    """
-    if (
-        not compiling_enabled()
-        or type(network) is not MLPCritic
-        or type(network.head) is not nn.Linear
-        or not onednn_scores(network, observation, dtype)
-        or fused_critic(network)
-    ):
-        return None
-    if "fn" not in _COMPILED_CEM:
-        def target_cem(network, observation, low, high, config, noise):
-            scorer = cpu_bf16_scorer(network, observation, False)
-            action = cem_maximize(scorer, low, high, observation.shape[0], config, noise)[0]
-            return action, network(observation, action).squeeze(-1)
-
-        _COMPILED_CEM["fn"] = torch.compile(target_cem, fullgraph=True, dynamic=False)
-    shape = (config.num_iterations, observation.shape[0], config.num_samples, low.shape[-1])
-    noise = torch.randn(shape, device=low.device, dtype=low.dtype)
-    try:
-        return _COMPILED_CEM["fn"](network, observation, low, high, config, noise)
-    except Exception as err:  # no C++ compiler, an unsupported torch: stay correct, say it once
-        compile_failed("the target CEM", err)
-        return None
-
-
 def critic_scorer(critic: nn.Module, observation: torch.Tensor, dtype: torch.dtype | None) -> Scorer:
-    """The CEM scorer of ``critic`` for states ``observation``: every critic network provides ``scorer``."""
-    return network_of(critic).scorer(observation, dtype)
+    """The CEM scorer of ``critic`` (a network or a TensorDict module) for states ``observation``: the one
+    ``fast.make_scorer`` picks for it."""
+    return make_scorer(network_of(critic), observation, dtype)
 
 
 class CEMActor(TensorDictModuleBase):
     """Greedy QT-Opt policy: ``action = CEM argmax_a Q(observation, a)``.
 
     Args:
-        critic: a critic (network or TensorDict module) whose network has ``scorer`` (see ``modules.critic``).
+        critic: a critic (network or TensorDict module, see ``modules.critic``).
         low, high: action bounds.
         config: CEM hyper-parameters.
         precision: ``auto|fp32|bf16``, the dtype the candidates are scored in.

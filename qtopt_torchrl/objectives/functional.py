@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import torch
 
-from qtopt_torchrl.modules.fused import fused_quantile_applies, fused_quantile_huber
+from qtopt_torchrl.fast.kernel import fused_quantile_applies, fused_quantile_huber
 
 
 def clipped_double_q_target(
@@ -117,7 +117,7 @@ def quantile_huber_loss(pred: torch.Tensor, target: torch.Tensor, taus: torch.Te
         taus: fractions of ``pred``, ``[B, N]`` (sampled, IQN) or ``[N]`` (fixed, QR).
         kappa: Huber threshold (Q2-Opt: 0.002 on [0, 1] rewards).
 
-    On CPUs that run the fused kernels (``modules.fused``) this is one pass over the pairs that also
+    On CPUs that run the fused kernels (``fast.kernel``) this is one pass over the pairs that also
     computes the gradient (Q2R-Opt's 256 x 100 x 100 pairs: 0.3 ms against 11.6 for this formula,
     ``benchmarks/bench_cem.py``).
     """

@@ -139,7 +139,7 @@ class ClippedAdam(torch.optim.Adam):
     @torch.no_grad()
     def step_with(self, grads: list[torch.Tensor]) -> None:
         """``step`` with the gradients given (in the parameters' order) rather than read from ``.grad``: a
-        gradient step computed without autograd (``objectives.plain``)."""
+        gradient step computed without autograd (``fast.update``)."""
         if not (len(self.param_groups) == 1 and len(grads) == len(self.param_groups[0]["params"])):
             raise ValueError("step_with takes one gradient per parameter of the optimizer's one group")
         group = self.param_groups[0]

@@ -29,8 +29,9 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import NoisyLinear
 from torchrl.objectives import LossModule, SoftUpdate
 
+from qtopt_torchrl.fast.scorers import compiled_target_cem
 from qtopt_torchrl.modules.critic import network_of
-from qtopt_torchrl.modules.cem import CEMConfig, cem_maximize, compiled_target_cem, critic_scorer, scoring_dtype
+from qtopt_torchrl.modules.cem import CEMConfig, cem_maximize, critic_scorer, scoring_dtype
 from qtopt_torchrl.objectives.elements import element_loss
 from qtopt_torchrl.objectives.functional import clipped_double_q_target
 
@@ -174,22 +175,32 @@ class QTOptLoss(LossModule):
                 for layer in noisy:
                     layer.reset_noise()
 
+    def target_inputs(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """What a target reads of a batch: ``(next observation [B, obs], reward [B], terminated [B] as float)``."""
+        k = self.tensor_keys
+        reward = tensordict.get(k.reward).reshape(-1)
+        return tensordict.get(k.next_observation), reward, tensordict.get(k.terminated).reshape(-1).float()
+
+    def target_action(self, next_obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """``a* = CEM argmax_a score_theta1(s', a)`` ``[B, A]`` and, where the compiled target CEM ran
+        (``fast.scorers.compiled_target_cem``), theta1's fp32 ``Q(s', a*)`` ``[B]`` with it (else ``None``). Call
+        it with theta1 in the network (``params_in``), under ``ExplorationType.RANDOM``."""
+        network = network_of(self.value_network)
+        dtype = scoring_dtype(self.precision, next_obs.device)
+        low, high = self.action_low, self.action_high
+        compiled = compiled_target_cem(network, next_obs, dtype, low, high, self.cem, cem_maximize)
+        if compiled is not None:
+            return compiled
+        return cem_maximize(critic_scorer(network, next_obs, dtype), low, high, next_obs.shape[0], self.cem)[0], None
+
     @torch.no_grad()
     def compute_target(self, tensordict: TensorDictBase) -> torch.Tensor:
         """Clipped double-Q target ``y [B]`` for a batch of transitions (no gradient)."""
-        k = self.tensor_keys
-        next_obs = tensordict.get(k.next_observation)
-        reward = tensordict.get(k.reward).reshape(-1)
-        terminated = tensordict.get(k.terminated).reshape(-1).float()
+        next_obs, reward, terminated = self.target_inputs(tensordict)
         network = network_of(self.value_network)
         with set_exploration_type(ExplorationType.RANDOM), self.params_in(self.target_value_network_params):
-            dtype = scoring_dtype(self.precision, next_obs.device)
-            compiled = compiled_target_cem(network, next_obs, dtype, self.action_low, self.action_high, self.cem)
-            if compiled is not None:
-                a_star, q1 = compiled
-            else:  # (precision.compile off, or a critic it does not cover)
-                scorer = critic_scorer(network, next_obs, dtype)
-                a_star, _ = cem_maximize(scorer, self.action_low, self.action_high, next_obs.shape[0], self.cem)
+            a_star, q1 = self.target_action(next_obs)
+            if q1 is None:
                 q1 = network(next_obs, a_star).squeeze(-1)  # fp32 re-score of the chosen action
         with set_exploration_type(ExplorationType.RANDOM), self.params_in(self.lagged_value_network_params):
             q2 = network(next_obs, a_star).squeeze(-1)

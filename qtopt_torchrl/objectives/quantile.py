@@ -14,9 +14,8 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from qtopt_torchrl.modules.cem import cem_maximize, critic_scorer, scoring_dtype
+from qtopt_torchrl.fast.kernel import fused_iqn_heads
 from qtopt_torchrl.modules.critic import network_of
-from qtopt_torchrl.modules.fused import fused_iqn_heads
 from qtopt_torchrl.objectives.elements import element_loss
 from qtopt_torchrl.objectives.functional import lower_mean_target
 from qtopt_torchrl.objectives.qtopt import QTOptLoss, weighted_mean
@@ -45,15 +44,11 @@ class QuantileQTOptLoss(QTOptLoss):
     @torch.no_grad()
     def compute_target(self, tensordict: TensorDictBase) -> torch.Tensor:
         """Target samples ``y [B, N']`` of the lower-mean lagged target distribution (no gradient)."""
-        k = self.tensor_keys
-        next_obs = tensordict.get(k.next_observation)
-        reward = tensordict.get(k.reward).reshape(-1)
-        terminated = tensordict.get(k.terminated).reshape(-1).float()
+        next_obs, reward, terminated = self.target_inputs(tensordict)
         network = network_of(self.value_network)
         with set_exploration_type(ExplorationType.RANDOM):
             with self.params_in(self.target_value_network_params):
-                scorer = critic_scorer(network, next_obs, scoring_dtype(self.precision, next_obs.device))
-                a_star, _ = cem_maximize(scorer, self.action_low, self.action_high, next_obs.shape[0], self.cem)
+                a_star, _ = self.target_action(next_obs)
                 fused = network.head_inputs(next_obs, a_star) if hasattr(network, "head_inputs") else None
                 if fused is None:
                     z1, taus = network.quantiles(next_obs, a_star, num_taus=self.num_target_taus)

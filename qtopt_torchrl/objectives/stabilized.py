@@ -13,7 +13,7 @@ options below attack that loop; all are off in vanilla QT-Opt (``stabilizers`` i
 - n-step returns (``data.nstep``): a transition may carry its own ``discount`` (``gamma^m`` for an
   ``m``-step return), used in place of ``gamma``.
 
-The default configuration trains on ``objectives.plain.PlainUpdate``; it takes only a plain ``QTOptLoss``
+The default configuration trains on ``fast.update.PlainUpdate``; it takes only a plain ``QTOptLoss``
 (``type(loss) is QTOptLoss``), so any of these runs the general path (``compute_target`` / ``forward``).
 """
 from __future__ import annotations
@@ -26,7 +26,6 @@ from tensordict import TensorDict, TensorDictBase, TensorDictParams
 from torch import nn
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from qtopt_torchrl.modules.cem import cem_maximize, compiled_target_cem, critic_scorer, scoring_dtype
 from qtopt_torchrl.modules.critic import network_of
 from qtopt_torchrl.objectives.functional import clipped_double_q_target
 from qtopt_torchrl.objectives.qtopt import QTOptLoss
@@ -77,17 +76,6 @@ class StabilizedQTOptLoss(QTOptLoss):
         noise = (torch.randn_like(action) * self.target_noise).clamp_(-self.target_noise_clip, self.target_noise_clip)
         return torch.maximum(torch.minimum(action + noise * half, self.action_high), self.action_low)
 
-    def greedy_target_action(self, next_obs: torch.Tensor) -> torch.Tensor:
-        """``a* = CEM argmax_a Q_theta1(s', a)`` (as ``QTOptLoss.compute_target`` finds it)."""
-        network = network_of(self.value_network)
-        with set_exploration_type(ExplorationType.RANDOM), self.params_in(self.target_value_network_params):
-            dtype = scoring_dtype(self.precision, next_obs.device)
-            compiled = compiled_target_cem(network, next_obs, dtype, self.action_low, self.action_high, self.cem)
-            if compiled is not None:
-                return compiled[0]
-            scorer = critic_scorer(network, next_obs, dtype)
-            return cem_maximize(scorer, self.action_low, self.action_high, next_obs.shape[0], self.cem)[0]
-
     def twin_q(self, observation: torch.Tensor, action: torch.Tensor, params) -> torch.Tensor:
         """The twin critic's ``Q [B]`` under ``params`` (its theta or its Polyak target)."""
         with set_exploration_type(ExplorationType.RANDOM), params.to_module(self.twin_value_network):
@@ -101,13 +89,10 @@ class StabilizedQTOptLoss(QTOptLoss):
     @torch.no_grad()
     def compute_target(self, tensordict: TensorDictBase) -> torch.Tensor:
         """Clipped double-Q target ``y [B]`` with the configured stabilisers (no gradient)."""
-        k = self.tensor_keys
-        next_obs = tensordict.get(k.next_observation)
-        reward = tensordict.get(k.reward).reshape(-1)
-        terminated = tensordict.get(k.terminated).reshape(-1).float()
+        next_obs, reward, terminated = self.target_inputs(tensordict)
         network = network_of(self.value_network)
-        action = self.smooth(self.greedy_target_action(next_obs))
         with set_exploration_type(ExplorationType.RANDOM), self.params_in(self.target_value_network_params):
+            action = self.smooth(self.target_action(next_obs)[0])  # (theta1's Q at a* would be of the unsmoothed a*)
             q1 = network(next_obs, action).squeeze(-1)
         if self.twin:
             q2 = self.twin_q(next_obs, action, self.target_twin_value_network_params)

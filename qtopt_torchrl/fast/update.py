@@ -7,7 +7,7 @@ arithmetic without it at 3.65 ms). ``PlainUpdate`` does the trainer's update, a 
 gradient step, with the same arithmetic and the same random draws, without it:
 
 - the batch: the data buffer's own sampler draws the indices (so the generator advances as it would), and
-  the storage's tensors are gathered with ``index_select``;
+  the storage's tensors are gathered with ``index_select`` (``data.buffers.UniformReplay.sample_columns``);
 - the targets: the fused kernel's CEM over theta1's tensors (``fused_scorer``, its own draws), the fp32
   re-score of a* by theta1 and theta2 (``plain_forward``), clipped double Q (``functional.clipped_double_q_target``,
   as ``QTOptLoss.compute_target``);
@@ -16,23 +16,32 @@ gradient step, with the same arithmetic and the same random draws, without it:
   step.
 
 It applies (``PlainUpdate.applies``) to a scalar ReLU ``MLPCritic`` with a plain linear head (no noisy nets),
-the Huber or MSE loss, bf16 scoring on the fused kernel, online data in a uniform TorchRL buffer over a
-``LazyTensorStorage``, the paper's one-batch training buffer, one gradient step per Bellman update and
-``ClippedAdam``. Anything else takes the general path. ``tests/test_plain_update.py`` checks that both give the
-same parameters after the same updates.
+the Huber or MSE loss, bf16 scoring on the fused kernel, online data in a uniform buffer over a
+``LazyTensorStorage`` (``UniformReplay``), the paper's one-batch training buffer, one gradient step per Bellman
+update and ``ClippedAdam``. Anything else takes the general path (``qtopt_torchrl.update.GeneralUpdate``; both
+are picked by ``make_update`` and called alike). ``tests/test_plain_update.py`` checks that both give the same
+parameters after the same updates, ``tests/test_update.py`` that every setting either leaves them equal or
+takes the general path.
 """
 from __future__ import annotations
 
 import torch
-from torchrl.data import LazyTensorStorage, RandomSampler, TensorDictReplayBuffer
+from torch import nn
+from torchrl.data import LazyTensorStorage, RandomSampler
 
 from qtopt_torchrl.bellman import BellmanUpdater
-from qtopt_torchrl.data.buffers import is_prioritized
-from qtopt_torchrl.modules.cem import scoring_dtype
-from qtopt_torchrl.modules.critic import fused_critic, fused_scorer, is_plain, network_of, plain_forward, plain_layers
+from qtopt_torchrl.data.buffers import UniformReplay, is_prioritized
+from qtopt_torchrl.fast.plain import plain_forward, plain_layers
+from qtopt_torchrl.fast.scorers import fused_critic, fused_scorer, relu_mlp, scoring_dtype
+from qtopt_torchrl.modules.critic import MLPCritic, network_of
 from qtopt_torchrl.objectives.functional import clipped_double_q_target
 from qtopt_torchrl.objectives.optim import ClippedAdam
 from qtopt_torchrl.objectives.qtopt import PolyakLagUpdate, QTOptLoss
+
+
+def is_plain(critic) -> bool:
+    """Whether ``critic`` is a scalar ``MLPCritic`` with ReLUs and a plain linear head (``plain_forward``)."""
+    return type(critic) is MLPCritic and relu_mlp(critic) and type(critic.head) is nn.Linear
 
 
 class PlainUpdate:
@@ -60,7 +69,8 @@ class PlainUpdate:
         by_identity = {id(p): i for i, p in enumerate(self.theta)}
         # where each of the optimizer's parameters is among plain_layers' tensors
         self.order = [by_identity[id(p)] for p in optimizer.param_groups[0]["params"]]
-        self._columns = None  # (the storage's TensorDict, its columns of the batch's keys)
+        k = loss.tensor_keys
+        self.keys = (k.observation, k.action, k.next_observation, k.reward, k.terminated)
 
     @staticmethod
     def applies(loss, optimizer, target_updater, bellman: BellmanUpdater, gpb: int) -> bool:
@@ -72,9 +82,9 @@ class PlainUpdate:
             and isinstance(optimizer, ClippedAdam) and len(optimizer.param_groups) == 1
             and isinstance(target_updater, PolyakLagUpdate) and gpb == 1
             and bellman.holds_one_batch and not is_prioritized(bellman.training_buffer)
-            and bellman.data.offline is None and type(buffer) is TensorDictReplayBuffer
-            and type(buffer._sampler) is RandomSampler and type(buffer._storage) is LazyTensorStorage
-            and not len(buffer._transform) and loss.action_low.device.type == "cpu"
+            and bellman.data.offline is None and type(buffer) is UniformReplay
+            and type(buffer.sampler) is RandomSampler and type(buffer.storage) is LazyTensorStorage
+            and not len(buffer.transform) and loss.action_low.device.type == "cpu"
             and scoring_dtype(loss.precision, loss.action_low.device) == torch.bfloat16 and fused_critic(network)
         ):
             return False
@@ -82,22 +92,12 @@ class PlainUpdate:
         params = optimizer.param_groups[0]["params"]
         return len(theta) == len(params) and all(id(p) in theta for p in params)
 
-    def _batch(self):
-        """``(observation, action, next observation, reward, terminated)`` of a batch the data buffer's
-        sampler draws, as ``TensorDictReplayBuffer.sample`` would."""
-        index, _ = self.buffer._sampler.sample(self.buffer._storage, self.batch_size)
-        storage = self.buffer._storage._storage  # (made at the first write; a checkpoint's load writes into it)
-        if self._columns is None or self._columns[0] is not storage:
-            k = self.loss.tensor_keys
-            keys = (k.observation, k.action, k.next_observation, k.reward, k.terminated)
-            self._columns = (storage, [storage.get(key) for key in keys])
-        return [column.index_select(0, index) for column in self._columns[1]]
-
     @torch.no_grad()
     def __call__(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """One update; ``(loss, mean Q, mean target)`` of its batch, as the loss module reports them."""
         loss, cem = self.loss, self.loss.cem
-        observation, action, next_observation, reward, terminated = self._batch()
+        batch = self.buffer.sample_columns(self.keys, self.batch_size)
+        observation, action, next_observation, reward, terminated = batch
         reward, terminated = reward.reshape(-1), terminated.reshape(-1).float()
 
         # The Bellman targets: QTOptLoss.compute_target's, on theta1's and theta2's tensors.

@@ -1,5 +1,5 @@
 // The CEM's bf16 scoring pass on AMX CPUs: Q([s, a]) through a ReLU MLP and a linear head, 32 rows at a time,
-// every layer of a block done before the next block starts (see fused.py for why, and for the layouts).
+// every layer of a block done before the next block starts (see kernel.py for why, and for the layouts).
 //
 // Per block of 32 candidate rows: the [s, a] inputs are built in bf16 in a per-thread buffer; each hidden layer
 // is AMX tile products (2 x 2 tiles of 16 x 16 fp32 accumulators, started from the bias) whose ReLU'd bf16
@@ -42,6 +42,44 @@ static void configure_tiles(void) {  // 8 tiles of 16 rows x 64 bytes
         cfg.rows[t] = 16;
     }
     _tile_loadconfig(&cfg);
+}
+
+// The 2 x 2 accumulator tiles (0-3: rows 0-15 and 16-31 of columns n0.. and n0 + 16..) every tile product of
+// this file uses. Start: from 32 fp32 values in every row (a layer's bias: a tile load of stride 0), or from
+// [32, 32] fp32 at c with row stride ldc floats; store: back to c.
+static inline __attribute__((always_inline)) void tiles_start_rows(const float *row) {
+    _tile_loadd(0, row, 0);
+    _tile_loadd(1, row + 16, 0);
+    _tile_loadd(2, row, 0);
+    _tile_loadd(3, row + 16, 0);
+}
+
+static inline __attribute__((always_inline)) void tiles_load(const float *c, int ldc) {
+    _tile_loadd(0, c, ldc * 4);
+    _tile_loadd(1, c + 16, ldc * 4);
+    _tile_loadd(2, c + 16 * ldc, ldc * 4);
+    _tile_loadd(3, c + 16 * ldc + 16, ldc * 4);
+}
+
+static inline __attribute__((always_inline)) void tiles_store(float *c, int ldc) {
+    _tile_stored(0, c, ldc * 4);
+    _tile_stored(1, c + 16, ldc * 4);
+    _tile_stored(2, c + 16 * ldc, ldc * 4);
+    _tile_stored(3, c + 16 * ldc + 16, ldc * 4);
+}
+
+// One K step of 32 into the accumulators: A rows 0-15 at a and 16-31 at a16 (row stride lda bf16 entries) times
+// the B tiles b0 (columns n0..) and b1 (n0 + 16..).
+static inline __attribute__((always_inline)) void tiles_step(const uint16_t *a, const uint16_t *a16, int lda,
+                                                             const uint16_t *b0, const uint16_t *b1) {
+    _tile_loadd(4, a, lda * 2);
+    _tile_loadd(5, a16, lda * 2);
+    _tile_loadd(6, b0, 64);
+    _tile_loadd(7, b1, 64);
+    _tile_dpbf16ps(0, 4, 6);
+    _tile_dpbf16ps(1, 4, 7);
+    _tile_dpbf16ps(2, 5, 6);
+    _tile_dpbf16ps(3, 5, 7);
 }
 
 // A layer's weight [n, k] fp32 (row-major) as the B tiles `layer` reads, bf16 rounded to nearest even as torch's
@@ -101,31 +139,18 @@ static void layer(const uint16_t *in, int k, const uint16_t *packed, const float
     const int per_step = (int)((ROWS + k_tiles - 1) / k_tiles);  // epilogue rows after each K step
     for (int n0 = 0; n0 < n; n0 += 32) {
         float *now = c + (n0 / 32 & 1) * ROWS * 32, *before = c + ((n0 / 32 + 1) & 1) * ROWS * 32;
-        _tile_loadd(0, bias + n0, 0);
-        _tile_loadd(1, bias + n0 + 16, 0);
-        _tile_loadd(2, bias + n0, 0);
-        _tile_loadd(3, bias + n0 + 16, 0);
+        tiles_start_rows(bias + n0);
         const uint16_t *b = packed + (int64_t)(n0 / 16) * k_tiles * TILE;  // this column pair's first B tile
         int r = 0;  // the previous pair's epilogue rows done
         for (int k0 = 0; k0 < k; k0 += 32, b += TILE) {
-            _tile_loadd(4, in + k0, k * 2);
-            _tile_loadd(5, in + 16 * k + k0, k * 2);
-            _tile_loadd(6, b, 64);
-            _tile_loadd(7, b + k_tiles * TILE, 64);
-            _tile_dpbf16ps(0, 4, 6);
-            _tile_dpbf16ps(1, 4, 7);
-            _tile_dpbf16ps(2, 5, 6);
-            _tile_dpbf16ps(3, 5, 7);
+            tiles_step(in + k0, in + 16 * k + k0, k, b, b + k_tiles * TILE);
             if (n0) {
                 const int to = r + per_step < ROWS ? r + per_step : ROWS;
                 epilogue(before, n0 - 32, n, out, head, acc, r, to);
                 r = to;
             }
         }
-        _tile_stored(0, now, 128);
-        _tile_stored(1, now + 16, 128);
-        _tile_stored(2, now + 16 * 32, 128);
-        _tile_stored(3, now + 16 * 32 + 16, 128);
+        tiles_store(now, 32);
     }
     epilogue(c + ((n / 32 - 1) & 1) * ROWS * 32, n - 32, n, out, head, acc, 0, ROWS);
 }
@@ -617,23 +642,13 @@ void qt_iqn_forward(const float *taus, int64_t batch, int t_rows, int t_pad, int
                 memset(acc, 0, sizeof acc);
                 for (int n0 = 0; n0 < hp; n0 += 32) {
                     float *now = c + (n0 / 32 & 1) * ROWS * 32, *before = c + ((n0 / 32 + 1) & 1) * ROWS * 32;
-                    _tile_loadd(0, bias + n0, 0);
-                    _tile_loadd(1, bias + n0 + 16, 0);
-                    _tile_loadd(2, bias + n0, 0);
-                    _tile_loadd(3, bias + n0 + 16, 0);
+                    tiles_start_rows(bias + n0);
                     int r = 0;
                     for (int m = 0; m < IQN_TERMS; ++m) {
                         const uint16_t *a = parts + IQN_C[m] * ROWS * np;
                         const uint16_t *w = packed + ((int64_t)(n0 / 16) * k_tiles + IQN_W[m] * np / 32) * TILE;
                         for (int k0 = 0; k0 < np; k0 += 32, w += TILE) {
-                            _tile_loadd(4, a + k0, np * 2);
-                            _tile_loadd(5, a + 16 * np + k0, np * 2);
-                            _tile_loadd(6, w, 64);
-                            _tile_loadd(7, w + k_tiles * TILE, 64);
-                            _tile_dpbf16ps(0, 4, 6);
-                            _tile_dpbf16ps(1, 4, 7);
-                            _tile_dpbf16ps(2, 5, 6);
-                            _tile_dpbf16ps(3, 5, 7);
+                            tiles_step(a + k0, a + 16 * np + k0, np, w, w + k_tiles * TILE);
                             if (n0) {
                                 const int to = r + per_step < ROWS ? r + per_step : ROWS;
                                 iqn_epilogue(before, ub, n0 - 32, acc, saved, hp, r, to);
@@ -641,10 +656,7 @@ void qt_iqn_forward(const float *taus, int64_t batch, int t_rows, int t_pad, int
                             }
                         }
                     }
-                    _tile_stored(0, now, 128);
-                    _tile_stored(1, now + 16, 128);
-                    _tile_stored(2, now + 16 * 32, 128);
-                    _tile_stored(3, now + 16 * 32 + 16, 128);
+                    tiles_store(now, 32);
                 }
                 iqn_epilogue(c + ((hp / 32 - 1) & 1) * ROWS * 32, ub, hp - 32, acc, saved, hp, 0, ROWS);
                 const int valid = t_rows - blk < ROWS ? t_rows - blk : ROWS;
@@ -715,25 +727,12 @@ void qt_iqn_backward(const float *taus, int64_t batch, int t_rows, int t_pad, in
                     _mm512_storeu_ps(gb + n0 + 16, _mm512_add_ps(_mm512_loadu_ps(gb + n0 + 16), gb1));
                     for (int i0 = 0; i0 < np; i0 += 32) {  // grad_wt[i0.., n0..] += c^T d, 2 x 2 tiles
                         float *acc = gw + (int64_t)i0 * hp + n0;
-                        _tile_loadd(0, acc, hp * 4);
-                        _tile_loadd(1, acc + 16, hp * 4);
-                        _tile_loadd(2, acc + 16 * hp, hp * 4);
-                        _tile_loadd(3, acc + 16 * hp + 16, hp * 4);
+                        tiles_load(acc, hp);
                         for (int m = 0; m < IQN_TERMS; ++m) {
                             const uint16_t *a = cols + IQN_C[m] * np * ROWS + i0 * ROWS;
-                            _tile_loadd(4, a, 64);
-                            _tile_loadd(5, a + 16 * ROWS, 64);
-                            _tile_loadd(6, d[IQN_D[m]], 64);
-                            _tile_loadd(7, d[IQN_D[m]] + TILE, 64);
-                            _tile_dpbf16ps(0, 4, 6);
-                            _tile_dpbf16ps(1, 4, 7);
-                            _tile_dpbf16ps(2, 5, 6);
-                            _tile_dpbf16ps(3, 5, 7);
+                            tiles_step(a, a + 16 * ROWS, 32, d[IQN_D[m]], d[IQN_D[m]] + TILE);
                         }
-                        _tile_stored(0, acc, hp * 4);
-                        _tile_stored(1, acc + 16, hp * 4);
-                        _tile_stored(2, acc + 16 * hp, hp * 4);
-                        _tile_stored(3, acc + 16 * hp + 16, hp * 4);
+                        tiles_store(acc, hp);
                     }
                 }
             }

@@ -313,19 +313,22 @@ class FusedScorer:
         return _run_cem(self.lib, *args, shape=(iterations, self.states.shape[0], samples, low.shape[-1]))
 
 
+def _runs_here(*tensors: torch.Tensor) -> bool:
+    """Whether a kernel may take ``tensors``: fp32 CPU tensors, outside ``torch.compile``, with ``precision.fused``
+    on and the kernel built here."""
+    return (
+        _STATE["enabled"]
+        and not torch.compiler.is_compiling()
+        and all(t.device.type == "cpu" and t.dtype == torch.float32 for t in tensors)
+        and _library() is not None
+    )
+
 
 def fused_quantile_applies(pred: torch.Tensor, target: torch.Tensor, taus: torch.Tensor) -> bool:
     """Whether ``quantile_huber_loss(pred, target, taus)`` runs on the kernel: fp32 CPU tensors, gradients
     wanted for ``pred`` only (the loss modules' targets and fractions carry none), outside
     ``torch.compile``, with ``precision.fused`` on and the kernel built here."""
-    return (
-        _STATE["enabled"]
-        and not torch.compiler.is_compiling()
-        and all(t.device.type == "cpu" and t.dtype == torch.float32 for t in (pred, target, taus))
-        and not target.requires_grad
-        and not taus.requires_grad
-        and _library() is not None
-    )
+    return not target.requires_grad and not taus.requires_grad and _runs_here(pred, target, taus)
 
 
 class _QuantileHuber(torch.autograd.Function):
@@ -359,14 +362,8 @@ def fused_iqn_applies(features: torch.Tensor, taus: torch.Tensor, weight: torch.
     """Whether ``fused_iqn_head(features, taus, weight, bias)`` runs on the kernel: fp32 CPU tensors, no
     gradient wanted for the fractions (they are sampled, not learned), at most ``MAX_WIDTH`` cosines, outside
     ``torch.compile``, with ``precision.fused`` on and the kernel built here."""
-    return (
-        _STATE["enabled"]
-        and not torch.compiler.is_compiling()
-        and all(t.device.type == "cpu" and t.dtype == torch.float32 for t in (features, taus, weight))
-        and not taus.requires_grad
-        and _library() is not None
-        and _pad(weight.shape[1]) <= _library().qt_max_width()
-    )
+    return (not taus.requires_grad and _runs_here(features, taus, weight)
+            and _pad(weight.shape[1]) <= _library().qt_max_width())
 
 
 def _split3(x: torch.Tensor) -> list[torch.Tensor]:

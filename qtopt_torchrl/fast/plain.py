@@ -1,0 +1,47 @@
+"""A ReLU MLP critic's pass on plain tensors: its layers as a list (``plain_layers``) and the forward pass over them
+(``plain_forward``), one ``addmm`` a layer, with the hidden outputs a hand-written backward needs.
+
+What the fused kernel's scorer (``fast.scorers.fused_scorer``) and ``fast.update.PlainUpdate`` run on: it reads a
+critic's ``state_layer``, ``action_layer``, ``torso`` and ``head`` (``modules.critic.MLPCritic``'s layout) and
+nothing else, so it serves any critic with that layout, a ReLU torso and a linear head.
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+from torch import nn
+
+
+def plain_layers(critic: nn.Module, params=None) -> list[torch.Tensor]:
+    """A ReLU critic's tensors in ``plain_forward``'s order: the state layer's weight and bias,
+    the action layer's weight, each torso layer's weight and bias, the head's weight and bias; from
+    ``params`` (a TensorDict of the critic's parameters, or of its ``critic_module``'s: theta, theta1, theta2 of
+    a loss) where given, else the module's own."""
+    if params is None:
+        layers = [m for m in critic.torso if type(m) is nn.Linear]
+        return [critic.state_layer.weight, critic.state_layer.bias, critic.action_layer.weight,
+                *(t for m in layers for t in (m.weight, m.bias)), critic.head.weight, critic.head.bias]
+    if "module" in params.keys() and "state_layer" not in params.keys():  # (a TensorDictModule's: critic_module)
+        params = params.get("module")
+    names = [str(i) for i, m in enumerate(critic.torso) if type(m) is nn.Linear]
+    keys = [("state_layer", "weight"), ("state_layer", "bias"), ("action_layer", "weight"),
+            *((("torso", n, w) for n in names for w in ("weight", "bias"))), ("head", "weight"), ("head", "bias")]
+    return [params[key] for key in keys]
+
+
+def plain_forward(layers: Sequence[torch.Tensor], observation: torch.Tensor, action: torch.Tensor):
+    """Q ``[B, 1]`` of a plain ReLU critic (``plain_layers``) over ``[B, obs]``, ``[B, A]``, with each hidden
+    layer's output ``[B, H]`` (what a backward needs): one ``addmm`` per layer, the action half and the
+    ReLUs in place. The module chain's dozen calls and separate adds cost as much as its matmuls at the 256
+    states a target re-scores (0.208 against 0.188 ms); the arithmetic is the same but for the order of
+    one add."""
+    state_weight, state_bias, action_weight, *torso, head_weight, head_bias = layers
+    x = torch.addmm(state_bias, observation, state_weight.t()).addmm_(action, action_weight.t()).relu_()
+    hidden = [x]
+    for weight, bias in zip(torso[::2], torso[1::2]):
+        x = torch.addmm(bias, x, weight.t()).relu_()
+        hidden.append(x)
+    return torch.addmm(head_bias, x, head_weight.t()), hidden
+
+
