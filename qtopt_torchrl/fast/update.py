@@ -26,22 +26,16 @@ takes the general path.
 from __future__ import annotations
 
 import torch
-from torch import nn
 from torchrl.data import LazyTensorStorage, RandomSampler
 
 from qtopt_torchrl.bellman import BellmanUpdater
 from qtopt_torchrl.data.buffers import UniformReplay, is_prioritized
 from qtopt_torchrl.fast.plain import plain_forward, plain_layers
-from qtopt_torchrl.fast.scorers import fused_critic, fused_scorer, relu_mlp, scoring_dtype
-from qtopt_torchrl.modules.critic import MLPCritic, network_of
+from qtopt_torchrl.fast.scorers import fused_critic, fused_scorer, scoring_dtype
+from qtopt_torchrl.modules.critic import is_plain, network_of
 from qtopt_torchrl.objectives.functional import clipped_double_q_target
 from qtopt_torchrl.objectives.optim import ClippedAdam
 from qtopt_torchrl.objectives.qtopt import PolyakLagUpdate, QTOptLoss
-
-
-def is_plain(critic) -> bool:
-    """Whether ``critic`` is a scalar ``MLPCritic`` with ReLUs and a plain linear head (``plain_forward``)."""
-    return type(critic) is MLPCritic and relu_mlp(critic) and type(critic.head) is nn.Linear
 
 
 class PlainUpdate:

@@ -113,6 +113,13 @@ class MLPCritic(nn.Module):
         return score
 
 
+def is_plain(critic) -> bool:
+    """Whether ``critic`` is a scalar ``MLPCritic`` with ReLUs and a plain linear head: its Q is then the addmm chain
+    of its layers (what ``fast.plain`` and ``fast.update.PlainUpdate`` compute on plain tensors)."""
+    return (type(critic) is MLPCritic and type(critic.head) is nn.Linear
+            and all(type(m) in (nn.Linear, nn.ReLU) for m in critic.torso))
+
+
 def _value(out) -> torch.Tensor:
     """The ``state_action_value`` of a critic's output (a distributional critic's comes first)."""
     return out[0] if isinstance(out, tuple) else out

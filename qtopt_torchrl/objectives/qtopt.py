@@ -29,8 +29,9 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import NoisyLinear
 from torchrl.objectives import LossModule, SoftUpdate
 
+from qtopt_torchrl.fast.plain import q_value
 from qtopt_torchrl.fast.scorers import compiled_target_cem
-from qtopt_torchrl.modules.critic import network_of
+from qtopt_torchrl.modules.critic import is_plain, network_of
 from qtopt_torchrl.modules.cem import CEMConfig, cem_maximize, critic_scorer, scoring_dtype
 from qtopt_torchrl.objectives.elements import element_loss
 from qtopt_torchrl.objectives.functional import clipped_double_q_target
@@ -175,6 +176,12 @@ class QTOptLoss(LossModule):
                 for layer in noisy:
                     layer.reset_noise()
 
+    @staticmethod
+    def q(network: nn.Module, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """``Q [B]`` of ``network`` at its current parameters (``params_in``); a plain critic's on plain tensors
+        (``fast.plain.q_value``)."""
+        return q_value(network, observation, action, is_plain(network)).squeeze(-1)
+
     def target_inputs(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """What a target reads of a batch: ``(next observation [B, obs], reward [B], terminated [B] as float)``."""
         k = self.tensor_keys
@@ -201,9 +208,9 @@ class QTOptLoss(LossModule):
         with set_exploration_type(ExplorationType.RANDOM), self.params_in(self.target_value_network_params):
             a_star, q1 = self.target_action(next_obs)
             if q1 is None:
-                q1 = network(next_obs, a_star).squeeze(-1)  # fp32 re-score of the chosen action
+                q1 = self.q(network, next_obs, a_star)  # fp32 re-score of the chosen action
         with set_exploration_type(ExplorationType.RANDOM), self.params_in(self.lagged_value_network_params):
-            q2 = network(next_obs, a_star).squeeze(-1)
+            q2 = self.q(network, next_obs, a_star)
         return clipped_double_q_target(reward, terminated, self.gamma, q1, q2)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
@@ -213,8 +220,7 @@ class QTOptLoss(LossModule):
             target = self.compute_target(tensordict)
         target = target.reshape(-1)
         with self.params_in(self.value_network_params):
-            q = network_of(self.value_network)(tensordict.get(k.observation), tensordict.get(k.action))
-        q = q.squeeze(-1)
+            q = self.q(network_of(self.value_network), tensordict.get(k.observation), tensordict.get(k.action))
         delta = q - target
         element = self.element_loss(delta)  # [B]
         loss = self.reduce(element, delta, tensordict.get(k.priority_weight, None))

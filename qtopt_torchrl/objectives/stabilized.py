@@ -79,7 +79,7 @@ class StabilizedQTOptLoss(QTOptLoss):
     def twin_q(self, observation: torch.Tensor, action: torch.Tensor, params) -> torch.Tensor:
         """The twin critic's ``Q [B]`` under ``params`` (its theta or its Polyak target)."""
         with set_exploration_type(ExplorationType.RANDOM), params.to_module(self.twin_value_network):
-            return network_of(self.twin_value_network)(observation, action).squeeze(-1)
+            return self.q(network_of(self.twin_value_network), observation, action)
 
     def discount(self, tensordict: TensorDictBase) -> torch.Tensor | float:
         """``gamma``, or each transition's own ``discount`` (``gamma^m`` of an m-step return) where stored."""
@@ -93,12 +93,12 @@ class StabilizedQTOptLoss(QTOptLoss):
         network = network_of(self.value_network)
         with set_exploration_type(ExplorationType.RANDOM), self.params_in(self.target_value_network_params):
             action = self.smooth(self.target_action(next_obs)[0])  # (theta1's Q at a* would be of the unsmoothed a*)
-            q1 = network(next_obs, action).squeeze(-1)
+            q1 = self.q(network, next_obs, action)
         if self.twin:
             q2 = self.twin_q(next_obs, action, self.target_twin_value_network_params)
         else:
             with set_exploration_type(ExplorationType.RANDOM), self.params_in(self.lagged_value_network_params):
-                q2 = network(next_obs, action).squeeze(-1)
+                q2 = self.q(network, next_obs, action)
         return clipped_double_q_target(reward, terminated, self.discount(tensordict), q1, q2)
 
     # ----------------------------------------------------------------------------- loss
