@@ -26,6 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from qtopt_torchrl.allocator import keep_freed_memory  # noqa: E402
 from qtopt_torchrl.modules import CEMConfig, MLPCritic, cem_maximize, fused_scoring  # noqa: E402
 from qtopt_torchrl.fast import kernel as fused, make_scorer  # noqa: E402
+from qtopt_torchrl.fast.quantile import fused_quantile_huber_loss  # noqa: E402
 from qtopt_torchrl.objectives.functional import quantile_huber_loss  # noqa: E402
 
 SIZES = {"reacher": (9, 2), "halfcheetah": (26, 6)}
@@ -101,10 +102,11 @@ def main() -> None:
     pred = torch.randn(256, 100, requires_grad=True)
     target, taus = torch.randn(256, 100), (torch.arange(100) + 0.5) / 100
 
-    def quantile():
-        quantile_huber_loss(pred, target, taus, 1.0).mean().backward()
+    def quantile(fused: bool):
+        loss = fused_quantile_huber_loss(pred, target, taus, 1.0) if fused else None
+        (quantile_huber_loss(pred, target, taus, 1.0) if loss is None else loss).mean().backward()
 
-    q = timed({"kernel": (quantile, True), "torch": (quantile, False)}, max(args.calls // 4, 10), rounds=5)
+    q = timed({"kernel": (lambda: quantile(True), True), "torch": (lambda: quantile(False), False)}, max(args.calls // 4, 10), rounds=5)
     print(f"quantile Huber loss, 256 x 100 x 100 pairs, forward + backward: kernel {q['kernel']:.3f} ms, "
           f"torch {q['torch']:.3f} ms ({q['torch'] / q['kernel']:.1f}x)")
     print(f"cem_ms={cem['kernel']:.3f} ratio_vs_onednn_loop={cem['loop+onednn'] / cem['kernel']:.2f}")

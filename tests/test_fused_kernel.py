@@ -258,6 +258,7 @@ def test_the_kernels_cem_on_its_own_draws_is_seeded_by_torch_and_as_good_as_the_
 def test_the_kernel_quantile_huber_loss_and_its_gradient_are_torchs(batch, n, m, per_sample, kappa):
     """``quantile_huber_loss`` on the kernel (one pass over the pairs, gradient included) equals the torch
     formula, value and gradient, within fp32 summation-order error (measured: 1e-7 to 3e-7 relative)."""
+    from qtopt_torchrl.fast.quantile import fused_quantile_huber_loss
     from qtopt_torchrl.objectives.functional import quantile_huber_loss
 
     g = torch.Generator().manual_seed(batch)
@@ -269,12 +270,8 @@ def test_the_kernel_quantile_huber_loss_and_its_gradient_are_torchs(batch, n, m,
     assert not fused.fused_quantile_applies(pred, target.clone().requires_grad_(), taus)  # (gradients it does not give)
     results = {}
     for kernel in (True, False):
-        try:
-            fused_scoring(kernel)
-            loss = quantile_huber_loss(pred, target, taus, kappa)
-            results[kernel] = (loss.detach(), *torch.autograd.grad((loss * weights).sum(), pred))
-        finally:
-            fused_scoring(True)
+        loss = fused_quantile_huber_loss(pred, target, taus, kappa) if kernel else quantile_huber_loss(pred, target, taus, kappa)
+        results[kernel] = (loss.detach(), *torch.autograd.grad((loss * weights).sum(), pred))
     for got, want in zip(results[True], results[False]):
         assert torch.allclose(got, want, rtol=1e-5, atol=1e-6 * want.abs().max().item())
 
@@ -323,11 +320,12 @@ def test_the_iqn_head_kernel_is_the_fp32_formula_values_and_gradients(batch, tau
 @needs_kernel
 @pytest.mark.parametrize("noisy", [None, 0.5], ids=["plain", "noisy"])
 def test_the_iqn_critic_runs_its_quantiles_on_the_kernel_with_torchs_values_and_gradients(noisy):
-    """``IQNCritic.quantiles`` (embedding at the last layer) takes the kernel on fp32 CPU tensors, in the CEM's
+    """``fast.quantile.quantiles`` of an IQN critic (embedding at the last layer) takes the kernel on fp32 CPU tensors, in the CEM's
     sample layout too, and gives the values and the gradients of every parameter that torch's modules give with
     ``precision.fused`` off; the embedding at the first layer keeps torch's path."""
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+    from qtopt_torchrl.fast import quantile as fq
     from qtopt_torchrl.modules import IQNCritic
 
     torch.manual_seed(3)
@@ -340,19 +338,19 @@ def test_the_iqn_critic_runs_its_quantiles_on_the_kernel_with_torchs_values_and_
             fused_scoring(kernel)
             critic.zero_grad()
             with set_exploration_type(ExplorationType.RANDOM):  # (a noisy head's noise on, as in the loss)
-                z, _ = critic.quantiles(obs, act, taus=taus)
+                z, _ = fq.quantiles(critic, obs, act, taus=taus)
             assert (type(z.grad_fn).__name__ == "ViewBackward0"
                     and "IQNHead" in type(z.grad_fn.next_functions[0][0].next_functions[0][0]).__name__) == kernel
             (z * torch.linspace(-1, 1, 32)).sum().backward()
             with torch.no_grad():  # the CEM's layout, [B, S, A] actions and shared fractions
-                sampled = critic.quantiles_at(critic.hidden(obs, act.unsqueeze(1).expand(-1, 3, -1)), taus[0])
+                sampled = fq.quantiles_at(critic, critic.hidden(obs, act.unsqueeze(1).expand(-1, 3, -1)), taus[0])
             results[kernel] = [z.detach(), sampled, *(p.grad.clone() for p in critic.parameters())]
         finally:
             fused_scoring(True)
     for got, want in zip(results[True], results[False]):
         assert torch.allclose(got, want, rtol=1e-5, atol=1e-5 * want.abs().max().item())
     first = IQNCritic(9, 2, [16, 16], embedding_layer="first")
-    z, _ = first.quantiles(obs, act, taus=taus)
+    z, _ = fq.quantiles(first, obs, act, taus=taus)
     assert "IQNHead" not in type(z.grad_fn.next_functions[0][0]).__name__
 
 
@@ -376,7 +374,7 @@ def test_the_iqn_targets_theta1_and_theta2_in_one_kernel_pass_are_the_two_torch_
                                  "terminated": torch.rand(32, 1) < 0.2}}, [32])
     targets, calls = {}, []
     original = fused.fused_iqn_heads
-    import qtopt_torchrl.objectives.quantile as quantile
+    import qtopt_torchrl.fast.quantile as quantile
 
     quantile.fused_iqn_heads = lambda taus, heads: calls.append(len(heads)) or original(taus, heads)
     try:

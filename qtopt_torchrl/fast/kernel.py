@@ -326,9 +326,14 @@ def _runs_here(*tensors: torch.Tensor) -> bool:
 
 def fused_quantile_applies(pred: torch.Tensor, target: torch.Tensor, taus: torch.Tensor) -> bool:
     """Whether ``quantile_huber_loss(pred, target, taus)`` runs on the kernel: fp32 CPU tensors, gradients
-    wanted for ``pred`` only (the loss modules' targets and fractions carry none), outside
+    wanted for ``pred`` only (the loss modules' targets and fractions carry none), shapes ``[B, N]``, ``[B, M]`` and
+    ``[B, N]`` or ``[N]``, outside
     ``torch.compile``, with ``precision.fused`` on and the kernel built here."""
-    return not target.requires_grad and not taus.requires_grad and _runs_here(pred, target, taus)
+    return (
+        pred.dim() == 2 and target.dim() == 2 and pred.shape[0] == target.shape[0]  # (else the formula says why not)
+        and taus.shape in (pred.shape, pred.shape[-1:])
+        and not target.requires_grad and not taus.requires_grad and _runs_here(pred, target, taus)
+    )
 
 
 class _QuantileHuber(torch.autograd.Function):

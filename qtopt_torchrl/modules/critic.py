@@ -25,7 +25,6 @@ from torch import nn
 from tensordict.nn import TensorDictModule
 from torch.nn import functional as F
 
-from qtopt_torchrl.fast.kernel import fused_iqn_applies, fused_iqn_head
 from qtopt_torchrl.modules.noisy import FactorisedNoisyLinear
 
 
@@ -244,31 +243,10 @@ class IQNCritic(MLPCritic):
         return self.torso[: self.split](embedding + self.action_layer(action))
 
     def quantiles_at(self, hidden: torch.Tensor, taus: torch.Tensor) -> torch.Tensor:
-        """Quantiles from ``hidden [*B, H]`` at ``taus`` (``[T]`` or ``[*B, T]``): ``[*B, T]``.
-
-        With the embedding at the last layer, on CPUs that run the fused kernels (``fast.kernel``), this is
-        ``fused_iqn_head``: ``Z = (w * h) . relu(W cos + b) + b_head`` with the cosines and the ``[*B, T, H]``
-        embedding made in the kernel, a block of rows at a time (torch's version writes and re-reads the cosines
-        and four ``[256, 32, 256]`` tensors, 8 MB each, forward and backward). The same quantity and gradients,
-        to fp32 precision (``tests/test_fused_kernel.py``)."""
-        if self.embedding_layer == "last" and fused_iqn_applies(hidden, taus, self.cosine.weight):
-            lead, count = hidden.shape[:-1], taus.shape[-1]
-            features = (hidden * self.head.weight[0]).reshape(-1, hidden.shape[-1])  # [B, H]: w * h
-            taus = taus.expand(*lead, count).reshape(features.shape[0], count)
-            z = fused_iqn_head(features, taus, self.cosine.weight, self.cosine.bias)
-            return (z + self.head.bias).view(*lead, count)
+        """Quantiles from ``hidden [*B, H]`` at ``taus`` (``[T]`` or ``[*B, T]``): ``[*B, T]``. (With the embedding at
+        the last layer ``fast.quantile.quantiles_at`` computes them in the fused kernel, where it runs.)"""
         x = hidden.unsqueeze(-2) * self.tau_embedding(taus)  # [*B, T, H]
         return self.head(self.torso[self.split:](x)).squeeze(-1)
-
-    def head_inputs(self, observation: torch.Tensor, action: torch.Tensor) -> tuple:
-        """What ``fused_iqn_heads`` takes of the critic's current parameters at ``(s, a)`` ``[B, obs], [B, A]``:
-        ``((w * h [B, H], embedding weight, embedding bias), head bias)``, or ``None`` where the kernel does
-        not serve this critic there (``quantiles_at``'s conditions)."""
-        hidden = self.hidden(observation, action)
-        # (the fractions are drawn after this: fp32 on hidden's device without gradient, what hidden stands for)
-        if self.embedding_layer != "last" or hidden.dim() != 2 or not fused_iqn_applies(hidden, hidden.detach(), self.cosine.weight):
-            return None
-        return (hidden * self.head.weight[0], self.cosine.weight, self.cosine.bias), self.head.bias
 
     def quantiles(self, observation, action, taus=None, num_taus: int = 32):
         """``(z [*B, T], taus)``; ``taus`` default to ``num_taus`` fresh draws of U[0, 1] per sample."""

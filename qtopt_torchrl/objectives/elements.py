@@ -17,6 +17,7 @@ from typing import Callable
 
 import torch
 
+from qtopt_torchrl.fast.quantile import fused_quantile_huber_loss
 from qtopt_torchrl.objectives.functional import (
     huber_element,
     mse_element,
@@ -71,10 +72,16 @@ def element_loss(name: str) -> ElementLoss:
     return ELEMENT_LOSSES[name]
 
 
+def _quantile_huber(pred, target, taus, kappa):
+    """The quantile Huber loss ``[B]``: on the fused kernel where it runs (``fast.quantile``), else the formula."""
+    loss = fused_quantile_huber_loss(pred, target, taus, kappa)
+    return quantile_huber_loss(pred, target, taus, kappa) if loss is None else loss
+
+
 register_element_loss(  # QT-Opt's; the quantile Huber loss of QR-DQN and IQN
     "huber",
     element=lambda d, kappa, alpha: huber_element(d, kappa),
-    quantile=lambda pred, target, taus, kappa, alpha: (quantile_huber_loss(pred, target, taus, kappa), None),
+    quantile=lambda pred, target, taus, kappa, alpha: (_quantile_huber(pred, target, taus, kappa), None),
 )
 register_element_loss("mse", element=lambda d, kappa, alpha: mse_element(d))  # 0.5 d^2: no quantile form
 register_element_loss(  # Fujimoto et al. 2020; the quantile PAL of the paper's Eq. 3

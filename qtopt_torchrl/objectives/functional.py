@@ -11,8 +11,6 @@ from __future__ import annotations
 
 import torch
 
-from qtopt_torchrl.fast.kernel import fused_quantile_applies, fused_quantile_huber
-
 
 def clipped_double_q_target(
     reward: torch.Tensor, terminated: torch.Tensor, gamma: float | torch.Tensor, q1: torch.Tensor, q2: torch.Tensor
@@ -117,13 +115,8 @@ def quantile_huber_loss(pred: torch.Tensor, target: torch.Tensor, taus: torch.Te
         taus: fractions of ``pred``, ``[B, N]`` (sampled, IQN) or ``[N]`` (fixed, QR).
         kappa: Huber threshold (Q2-Opt: 0.002 on [0, 1] rewards).
 
-    On CPUs that run the fused kernels (``fast.kernel``) this is one pass over the pairs that also
-    computes the gradient (Q2R-Opt's 256 x 100 x 100 pairs: 0.3 ms against 11.6 for this formula,
-    ``benchmarks/bench_cem.py``).
+    (``fast.quantile.fused_quantile_huber_loss`` computes it on the fused kernel, where that runs.)
     """
-    _check_pairs(pred, target, taus)
-    if fused_quantile_applies(pred, target, taus):
-        return fused_quantile_huber(pred, target, taus, kappa)
     u, weight = _pairwise(pred, target, taus)
     return (weight * huber_element(u, kappa) / kappa).mean(-1).sum(-1)
 

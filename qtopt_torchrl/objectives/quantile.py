@@ -14,7 +14,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from qtopt_torchrl.fast.kernel import fused_iqn_heads
+from qtopt_torchrl.fast.quantile import lagged_quantiles, quantiles
 from qtopt_torchrl.modules.critic import network_of
 from qtopt_torchrl.objectives.elements import element_loss
 from qtopt_torchrl.objectives.functional import lower_mean_target
@@ -49,18 +49,14 @@ class QuantileQTOptLoss(QTOptLoss):
         with set_exploration_type(ExplorationType.RANDOM):
             with self.params_in(self.target_value_network_params):
                 a_star, _ = self.target_action(next_obs)
-                fused = network.head_inputs(next_obs, a_star) if hasattr(network, "head_inputs") else None
-                if fused is None:
-                    z1, taus = network.quantiles(next_obs, a_star, num_taus=self.num_target_taus)
-            if fused is None:
+            both = lagged_quantiles(self, next_obs, a_star, self.num_target_taus)  # (the IQN kernel, one pass)
+            if both is not None:
+                z1, z2 = both
+            else:
+                with self.params_in(self.target_value_network_params):
+                    z1, taus = quantiles(network, next_obs, a_star, num_taus=self.num_target_taus)
                 with self.params_in(self.lagged_value_network_params):
-                    z2, _ = network.quantiles(next_obs, a_star, taus=taus)
-            else:  # the IQN kernel: theta1's and theta2's heads in one pass, the fractions' cosines computed once
-                with self.params_in(self.lagged_value_network_params):
-                    lagged = network.head_inputs(next_obs, a_star)
-                taus = torch.rand(next_obs.shape[0], self.num_target_taus, device=next_obs.device)  # (as quantiles draws them)
-                z1, z2 = fused_iqn_heads(taus, [fused[0], lagged[0]])
-                z1, z2 = z1 + fused[1], z2 + lagged[1]
+                    z2, _ = quantiles(network, next_obs, a_star, taus=taus)
         return lower_mean_target(reward, terminated, self.gamma, z1, z2)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
@@ -69,9 +65,8 @@ class QuantileQTOptLoss(QTOptLoss):
         if target is None:
             target = self.compute_target(tensordict)
         with self.params_in(self.value_network_params):
-            z, taus = network_of(self.value_network).quantiles(
-                tensordict.get(k.observation), tensordict.get(k.action), num_taus=self.num_taus
-            )
+            z, taus = quantiles(network_of(self.value_network), tensordict.get(k.observation), tensordict.get(k.action),
+                                num_taus=self.num_taus)
         element, lam = self.element_form.quantile(z, target, taus, self.kappa, self.pal_alpha)
         loss = weighted_mean(element, tensordict.get(k.priority_weight, None), lam, self.loss_function)
         q = z.detach().mean(-1)
