@@ -8,9 +8,13 @@
 2. The update (``fast.update``): one gradient step. ``PlainUpdate`` is the default configuration's on plain
    tensors; ``qtopt_torchrl.update.make_update`` picks it, or the general update, once, at build time.
 
+Beside them, what the losses call in place of the module's own pass, each falling back to it where it does not
+apply: ``fast.plain.q_value`` (a plain ReLU critic's Q as one addmm a layer), ``fast.quantile`` (IQN's head and
+the quantile Huber loss on the kernels), ``fast.params.params_in`` (a parameter set swapped in).
+
 ``fast.kernel``, ``fast.plain`` and ``fast.scorers`` read critics through their layers and ``score_head`` and
-import nothing else of the package (they sit below ``modules``); ``fast.update`` sits above ``objectives``
-and is imported by ``qtopt_torchrl.update`` only.
+import nothing else of the package (they sit below ``modules``); ``fast.quantile`` and ``fast.update`` sit above
+``modules`` and ``objectives`` respectively and are imported only by the losses and ``qtopt_torchrl.update``.
 """
 from __future__ import annotations
 

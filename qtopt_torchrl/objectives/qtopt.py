@@ -17,7 +17,6 @@ resamples the noise of all three parameter sets and is called after every gradie
 """
 from __future__ import annotations
 
-import contextlib
 from dataclasses import dataclass
 
 import torch
@@ -29,6 +28,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import NoisyLinear
 from torchrl.objectives import LossModule, SoftUpdate
 
+from qtopt_torchrl.fast.params import params_in
 from qtopt_torchrl.fast.plain import q_value
 from qtopt_torchrl.fast.scorers import compiled_target_cem
 from qtopt_torchrl.modules.critic import is_plain, network_of
@@ -132,36 +132,10 @@ class QTOptLoss(LossModule):
         lam = None if normaliser is None else normaliser(delta, self.kappa, self.pal_alpha)
         return weighted_mean(element, weight, lam, self.loss_function)
 
-    @contextlib.contextmanager
     def params_in(self, params: TensorDictParams):
-        """``params`` (theta, theta1 or theta2) in ``value_network`` for the ``with`` block.
-
-        What ``params.to_module(value_network)`` does, at a tenth of its cost: TensorDict's walks the
-        module tree and builds the swap back at every call, 65 µs at QT-Opt's sizes (an update makes
-        three), where this assigns the leaves into the parameter and buffer slots found once per network.
-        """
-        cached = self.__dict__.setdefault("_slots", {}).get(id(params))
-        slots = cached[1] if cached is not None and cached[0] is params else None
-        if slots is None:  # (dict, name) of each leaf: the module's _parameters or _buffers it lives in
-            slots = []
-            for key in params.keys(include_nested=True, leaves_only=True):
-                key = key if isinstance(key, tuple) else (key,)  # (a top-level leaf's key is its name)
-                module = self.value_network
-                for name in key[:-1]:
-                    module = module._modules[name]
-                slots.append((module._parameters if key[-1] in module._parameters else module._buffers, key[-1]))
-            self._slots[id(params)] = (params, slots)
-        leaves = list(params.values(include_nested=True, leaves_only=True))
-        if len(leaves) != len(slots):
-            raise RuntimeError("the critic's parameters changed their structure after the loss was built")
-        old = [slots_of[name] for slots_of, name in slots]
-        for (slots_of, name), leaf in zip(slots, leaves):
-            slots_of[name] = leaf
-        try:
-            yield
-        finally:
-            for (slots_of, name), value in zip(slots, old):
-                slots_of[name] = value
+        """``params`` (theta, theta1 or theta2) in ``value_network`` for the ``with`` block: what
+        ``params.to_module(value_network)`` does, at a third of its cost (``fast.params.params_in``)."""
+        return params_in(self.value_network, params, self.__dict__.setdefault("_slots", {}))
 
     @torch.no_grad()
     def reset_noise(self) -> None:
