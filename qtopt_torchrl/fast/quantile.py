@@ -67,6 +67,8 @@ def lagged_quantiles(loss, next_obs: torch.Tensor, a_star: torch.Tensor, num_tau
     where the kernel does not take the critic (the loss then makes the two passes itself). Call it under
     ``ExplorationType.RANDOM``."""
     network = network_of(loss.value_network)
+    if not _last_layer_iqn(network):  # (before any parameter swap: a QR critic's target is two torch passes)
+        return None
     with loss.params_in(loss.target_value_network_params):
         target = _head_inputs(network, next_obs, a_star)
     if target is None:
