@@ -114,6 +114,17 @@ class EvalLog:
             csv.DictWriter(f, fieldnames=EVAL_COLUMNS, extrasaction="ignore").writerow(row)
 
 
+def sac_update(loss, optimizer, target, batch) -> None:
+    """One gradient step of SAC: actor, twin critics and temperature (one Adam over their summed losses: their
+    gradients touch disjoint parameters), then the critics' Polyak targets."""
+    losses = loss(batch)
+    total = losses["loss_actor"] + losses["loss_qvalue"] + losses["loss_alpha"]
+    optimizer.zero_grad(set_to_none=True)
+    total.backward()
+    optimizer.step()
+    target.step()
+
+
 def run(seed: int, frames: int, out: Path, threads: int | None, env_id: str = "ReacherBulletEnv-v0",
         episode_cap: int = 150, eval_interval: int = 2048, eval_episodes: int = 10, final_episodes: int = 100,
         progress: bool = True, resume: bool = False, checkpoint_minutes: float = 5.0, **overrides) -> dict:
@@ -238,12 +249,7 @@ def run(seed: int, frames: int, out: Path, threads: int | None, env_id: str = "R
             bar.update(batch.numel())
             if done_frames >= hp["learning_starts"]:  # SB3 trains once the random warm-up is collected
                 for _ in range(hp["gradient_steps"]):
-                    losses = loss(buffer.sample())
-                    total = losses["loss_actor"] + losses["loss_qvalue"] + losses["loss_alpha"]
-                    optimizer.zero_grad(set_to_none=True)
-                    total.backward()
-                    optimizer.step()
-                    target.step()
+                    sac_update(loss, optimizer, target, buffer.sample())
                     updates += 1
             if done_frames >= next_eval:
                 last, last_frames = evaluate_now(), done_frames

@@ -24,7 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer  # noqa: E402
 from torchrl.objectives import SACLoss, SoftUpdate  # noqa: E402
 
-from baseline_sac import RL_ZOO_REACHER, make_sac  # noqa: E402
+from baseline_sac import RL_ZOO_REACHER, make_sac, sac_update  # noqa: E402
 from qtopt_torchrl.allocator import keep_freed_memory  # noqa: E402
 from qtopt_torchrl.envs import make_env  # noqa: E402
 
@@ -47,12 +47,7 @@ def make_update(env, data, variant: str):
 
     def update():
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled="bf16" in variant):
-            losses = loss(buffer.sample())
-        total = losses["loss_actor"] + losses["loss_qvalue"] + losses["loss_alpha"]
-        optimizer.zero_grad(set_to_none=True)
-        total.backward()
-        optimizer.step()
-        target.step()
+            sac_update(loss, optimizer, target, buffer.sample())
 
     return update
 
