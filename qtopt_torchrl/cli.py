@@ -51,16 +51,15 @@ def train(cfg, run_dir: str | Path | None = None):
 
 @contextlib.contextmanager
 def main_guard(on_config_error=None):
-    """Turn ``ConfigError``, ``TrainingDiverged`` and ``RunStopped`` into ``error: <one line>`` and exit 2.
+    """Turn ``ConfigError`` and ``RunStopped`` (``TrainingDiverged`` among them) into ``error: <one line>`` and
+    exit 2. (It imports nothing heavy: a refusal before training costs no torch import.)
 
     Args:
         on_config_error: called before exiting on a ``ConfigError`` (``run.py``: ``remove_unstarted_run``).
     """
-    from qtopt_torchrl.trainer import TrainingDiverged
-
     try:
         yield
-    except (ConfigError, TrainingDiverged, RunStopped) as err:
+    except (ConfigError, RunStopped) as err:
         if on_config_error is not None and isinstance(err, ConfigError):
             on_config_error()
         print(f"error: {err}", file=sys.stderr)

@@ -6,5 +6,5 @@ class ConfigError(ValueError):
 
 
 class RunStopped(RuntimeError):
-    """A run that cannot go on (a lost Ray buffer or worker): ``run.py`` prints it as one line, which says
-    what is on disk and how to continue."""
+    """A run that cannot go on (divergence: ``trainer.TrainingDiverged``; a lost Ray buffer or worker):
+    ``run.py`` prints it as one line, which says what is on disk and how to continue."""

@@ -49,7 +49,7 @@ from qtopt_torchrl.data import (
 from qtopt_torchrl.data.datasets import load_dataset, save_dataset
 from qtopt_torchrl.data.mixing import MixedReplay
 from qtopt_torchrl.envs import check_env_id, env_dims, episode_recorders, make_batched_env, make_env
-from qtopt_torchrl.errors import ConfigError
+from qtopt_torchrl.errors import ConfigError, RunStopped
 from qtopt_torchrl.evaluation import EvalResult, evaluate, evaluate_episodes, make_eval_env, summarize
 from qtopt_torchrl.modules import CEMConfig, compile_scoring, fused_scoring, make_actor, make_critic, make_exploration_policy, resolve_device
 from qtopt_torchrl.objectives import make_loss, make_optimizer, make_target_updater
@@ -67,7 +67,7 @@ EVAL_COLUMNS = (
 )
 
 
-class TrainingDiverged(RuntimeError):
+class TrainingDiverged(RunStopped):
     """The loss, the parameters or the Q estimates became non-finite or left ``q_bound``; nothing of
     that state is saved, and the message says what is on disk."""
 
