@@ -1,6 +1,6 @@
 # qtopt-torchrl: one training run. The defaults list is the table of contents: one group per
-# ablation axis of the paper. `python run.py` trains vanilla QT-Opt on ReacherBulletEnv-v0 for
-# 300k frames with seed 133156. Override anything on the command line: `python run.py env=hopper loss=mse`.
+# ablation axis of the paper. `python run.py` trains QT-Opt with issue 20's schedule (recipe=tuned) on
+# ReacherBulletEnv-v0 for 300k frames with seed 133156; `variant=vanilla` is the paper's vanilla QT-Opt. Override anything on the command line: `python run.py env=hopper loss=mse`.
 defaults:
   - _self_                  # this file's keys first, so groups and experiments can override them
   - env: reacher            # task: reacher, halfcheetah, ant, hopper, walker2d, inverted_pendulum, pendulum
@@ -8,18 +8,20 @@ defaults:
   - loss: huber             # element loss of the TD error: huber, mse, pal
   - replay: uniform         # data-buffer sampling: uniform, per
   - exploration: epsilon    # exploration around the CEM policy: epsilon (-greedy), noisy
+  - recipe: tuned           # the update schedule (gamma, lr, tau, updates per rollout, warmup): tuned (issue 20), paper
   - data: online            # where transitions come from: online (collection from scratch), mixed, offline
-  - variant: vanilla        # a combination of the above under one curve name (experiments sweep it)
+  - variant: tuned          # a combination of the above under one curve name (experiments sweep it); the paper's
+                            # variants (vanilla, pal, per, noisy, ...) and figures pin recipe=paper
   - distributed: none       # placement: none (one process), ray (Ray actors; pip install -e ".[distributed]")
   - optional experiment: null  # a paper figure: conf/experiment/*.yaml (run with -m)
 
 experiment_name: null       # the paper figure a run belongs to (set by conf/experiment/*.yaml)
-variant_name: vanilla       # the curve a run draws in its figure (set by conf/variant/*.yaml)
+variant_name: tuned         # the curve a run draws in its figure (set by conf/variant/*.yaml)
 frames_scale: 1.0           # experiments (-m experiment=...) train for frames_scale x the paper's budget, plots say so when < 1; one run: set total_frames
 seed: 133156                # seeds Python, NumPy, torch and the envs (paper: 133156, 254306, 369070)
 total_frames: 300000        # environment frames to train for, the x-axis everywhere (paper: 300k Reacher, 1M others)
 batch_size: 256             # Bellman-update batch = gradient batch (paper: both equal the training-buffer size)
-gamma: 0.9                  # discount of the Bellman target (QT-Opt: 0.9; 0.99 overestimated on Reacher, see README)
+# gamma: the discount of the Bellman target, set by the recipe (conf/recipe/*.yaml: tuned 0.98, paper 0.9)
 device: auto                # auto (CUDA when present, else CPU), cpu, cuda, cuda:N
 resume: false               # continue from the last checkpoint in this run dir (pass hydra.run.dir=<run dir>); only total_frames, threads, logging, checkpoint and distributed keys may differ from the run's
 threads: null               # torch intra-op threads (null: torch's default, all cores)
@@ -41,17 +43,17 @@ precision:
   compile: false            # torch.compile the targets' CEM (bf16 CPU path) or the generic scorer's element-wise stages (a C++ compiler, ~6 s)
 
 target:                     # QT-Opt's lagged targets: theta1 = Polyak(theta), theta2 = lagged copy of theta1
-  tau: 0.005                # Polyak step of theta1 (QT-Opt: 1e-4 over millions of steps; see README)
+  # tau: Polyak step of theta1, set by the recipe (tuned 0.02, paper 0.005; QT-Opt: 1e-4 over millions of steps)
   lag: 100                  # gradient steps between refreshes of theta2 from theta1 (QT-Opt: ~6000)
 
 optim:
-  lr: 3.0e-4                # Adam learning rate of the critic
+  # lr: Adam learning rate of the critic, set by the recipe (tuned 7.3e-4, paper 3e-4)
   max_grad_norm: 10.0       # gradient-norm clip (null: no clipping)
 
 training:
   gpb: 1                    # gradient steps per Bellman update (paper: 1)
   buffer_size: null         # training-buffer size (null: batch_size, the paper's choice)
-  updates_per_rollout: 32   # gradient steps per collected rollout (paper: 32)
+  # updates_per_rollout: gradient steps per ended episode of each env, set by the recipe (tuned 150, paper 32)
 
 eval:                       # the paper's protocol: every 2048 frames, 10 deterministic episodes
   interval_frames: 2048     # frames between evaluations

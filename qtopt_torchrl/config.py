@@ -23,9 +23,10 @@ if not OmegaConf.has_resolver("scale_frames"):
 def run_name(env, agent, variant, replay, prioritize, exploration, loss, data, distributed) -> str:
     """``${run_name:...}`` (``hydra.run.dir``): a run folder that says what it holds, e.g.
     ``reacher-qtopt-per-noisy-mixed-ray``: the env, the agent, then the variant and every choice that
-    differs from vanilla QT-Opt that the variant's name does not already say."""
+    differs from the default that the variant's name does not already say (the default variant, ``tuned``, goes
+    unsaid; the paper's ``vanilla`` is said)."""
     words = [str(env), str(agent)]
-    if variant and variant != "vanilla":
+    if variant and variant != "tuned":
         words.append(str(variant))
     said = set(str(variant or "").split("_"))
     extras = [

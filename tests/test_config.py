@@ -3,7 +3,7 @@ from pathlib import Path
 
 import pytest
 from hydra import compose, initialize_config_dir
-from omegaconf import open_dict
+from omegaconf import OmegaConf, open_dict
 
 from qtopt_torchrl.config import validate
 from qtopt_torchrl.errors import ConfigError
@@ -17,13 +17,34 @@ def _compose(*overrides):
         return compose(config_name="config", overrides=list(overrides))
 
 
-def test_default_is_vanilla_qtopt_on_reacher():
+SCHEDULE = ("gamma", "optim.lr", "target.tau", "training.updates_per_rollout", "data.warmup_frames")
+
+
+def _schedule(cfg):
+    return tuple(OmegaConf.select(cfg, key) for key in SCHEDULE)
+
+
+def test_default_is_qtopt_with_the_tuned_schedule_on_reacher():
     cfg = _compose()
-    assert cfg.env.id == "ReacherBulletEnv-v0" and cfg.agent.name == "qtopt"
+    assert cfg.env.id == "ReacherBulletEnv-v0" and cfg.agent.name == "qtopt" and cfg.variant_name == "tuned"
     assert cfg.total_frames == 300_000 and cfg.seed == 133156
     assert (cfg.cem.num_samples, cfg.cem.num_elites, cfg.cem.num_iterations) == (64, 6, 2)
-    assert cfg.exploration.epsilon == 0.02 and cfg.training.updates_per_rollout == 32 and cfg.gamma == 0.9
+    assert cfg.exploration.epsilon == 0.02 and cfg.replay.name == "uniform" and cfg.loss.name == "huber"
+    assert _schedule(cfg) == (0.98, 7.3e-4, 0.02, 150, 10000)
     validate(cfg)
+
+
+@pytest.mark.parametrize("variant", ["vanilla", "pal", "per", "noisy", "per_noisy"])
+def test_paper_variants_train_with_the_paper_schedule(variant):
+    assert _schedule(_compose(f"variant={variant}")) == (0.9, 3.0e-4, 0.005, 32, 1500)
+    # the command line still wins: a paper variant on the tuned schedule, and one key of it changed
+    assert _schedule(_compose(f"variant={variant}", "recipe=tuned", "gamma=0.95")) == (0.95, 7.3e-4, 0.02, 150, 10000)
+
+
+@pytest.mark.parametrize("recipe", ["paper", "tuned"])
+def test_mixed_and_offline_data_keep_no_warmup_under_either_recipe(recipe):
+    for mode in ("mixed", "offline"):
+        assert _compose(f"recipe={recipe}", f"data={mode}").data.warmup_frames == 0
 
 
 @pytest.mark.parametrize(
@@ -59,7 +80,7 @@ def test_every_env_option_builds_its_env():
         ("target.tau=0", "target.tau"),
         ("exploration.epsilon=1.5", "exploration.epsilon"),
         ("loss.name=l1", "loss.name"),
-        ("training.gpb=3", "training.updates_per_rollout"),
+        ("training.gpb=7", "training.updates_per_rollout"),
         ("precision.cem=fp16", "precision.cem"),
         ("precision.compile=maybe", "precision.compile"),
         ("precision.fused=yes", "precision.fused"),
@@ -96,6 +117,7 @@ def test_every_field_has_a_comment():
     (["variant=per_noisy", "data=mixed"], "reacher-qtopt-per_noisy-mixed"),
     (["exploration=noisy", "loss=pal", "data=offline"], "reacher-qtopt-noisy-pal-offline"),
     (["distributed=ray"], "reacher-qtopt-ray"),
+    (["variant=vanilla"], "reacher-qtopt-vanilla"),
     (["variant=fig6_q2r_per_noisy_mixed"], "reacher-q2r_opt-q2r_per_noisy_mixed"),
     (["env=hopper", "variant=pal"], "hopper-qtopt-pal"),
 ])

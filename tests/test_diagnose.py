@@ -87,7 +87,7 @@ def test_rollout_returns_match_a_hand_rollout():
 
 def test_diagnose_command_on_a_checkpoint(tmp_path):
     run_dir = tmp_path / "run"
-    proc = _run(run_dir, "total_frames=600")
+    proc = _run(run_dir, "total_frames=600", "gamma=0.9")  # (the horizon below)
     assert proc.returncode == 0, proc.stderr[-2000:]
     out = tmp_path / "diag.json"
     cmd = [sys.executable, "-m", "qtopt_torchrl.diagnose", str(run_dir), "--states", "3", "--actions", "4",

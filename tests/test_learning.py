@@ -26,7 +26,7 @@ def test_qtopt_learns_inverted_pendulum(tmp_path):
     overrides = [
         "env=inverted_pendulum", "total_frames=10000", "batch_size=64", "agent.hidden_sizes=[64,64]",
         "data.warmup_frames=500", "data.rollout_frames=50", "eval.interval_frames=1000", "eval.episodes=5",
-        "seed=0", "threads=1", "eval.final_episodes=0", "gamma=0.99", "collector.num_envs=1",
+        "seed=0", "threads=1", "eval.final_episodes=0", "recipe=paper", "gamma=0.99", "collector.num_envs=1",
         "logging.progress=false", "logging.tensorboard=false", "checkpoint.interval_frames=100000",
     ]
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):

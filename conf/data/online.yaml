@@ -1,6 +1,7 @@
 # The paper's on-policy training: start empty, collect with the current CEM policy.
 mode: online                # data mode: online, mixed, offline
-warmup_frames: 1500         # random frames before the CEM policy acts and training starts (in whole rollouts)
+# warmup_frames: set by the recipe (conf/recipe/*.yaml: tuned 10000, paper 1500): random frames before the CEM
+# policy acts and training starts (in whole rollouts)
 rollout_frames: null        # frames per rollout (null: one complete episode per rollout, as the paper)
 save_dataset: false         # at the end, save the online data buffer as an offline dataset
 dataset_path: null          # where (null: <run dir>/dataset); feed it to data=mixed data.offline_path=...

@@ -7,6 +7,8 @@
 #     '+hydra.sweeper.params.training.buffer_size="256,1024,4096"'
 # Run: python run.py -m experiment=fig2_batch_sizes [frames_scale=0.1] [hydra/launcher=joblib threads=1]
 defaults:
+  - override /recipe: paper  # the paper's schedule, whatever the variant
+  - override /variant: vanilla  # the base of every job (a swept variant replaces it)
   - override /env: reacher
 experiment_name: fig2_batch_sizes  # groups this sweep's runs into one figure
 total_frames: ${scale_frames:${env.paper_frames},${frames_scale}}  # the paper's budget for the env, times frames_scale

@@ -6,6 +6,7 @@
 # in the README, or pass data.offline_path=...).
 # Run: python run.py -m experiment=fig3_noisy_sigma [frames_scale=0.1]
 defaults:
+  - override /recipe: paper  # the paper's schedule, whatever the variant
   - override /env: reacher
   - override /variant: noisy
 experiment_name: fig3_noisy_sigma  # groups this sweep's runs into one figure

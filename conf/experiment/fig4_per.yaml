@@ -4,6 +4,9 @@
 # 254306, 369070 (Reacher; the other panels used one seed); PER alpha 0.5, beta 0.4 -> 1.
 # Mixed runs read datasets/<env>-online (the buffer of a full online run per env; see the README recipe).
 # Run: python run.py -m experiment=fig4_per [frames_scale=0.1] [hydra.sweeper.params.env=reacher]
+defaults:
+  - override /recipe: paper  # the paper's schedule, whatever the variant
+  - override /variant: vanilla  # the base of every job (a swept variant replaces it)
 experiment_name: fig4_per   # groups this sweep's runs into one figure
 total_frames: ${scale_frames:${env.paper_frames},${frames_scale}}  # the paper's budget for the env, times frames_scale
 data:

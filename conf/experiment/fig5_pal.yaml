@@ -4,6 +4,8 @@
 # PER alpha 0.5 / beta 0.4 -> 1. Mixed runs read datasets/reacher-online (see the README recipe).
 # Run: python run.py -m experiment=fig5_pal [frames_scale=0.1] [hydra/launcher=joblib threads=1]
 defaults:
+  - override /recipe: paper  # the paper's schedule, whatever the variant
+  - override /variant: vanilla  # the base of every job (a swept variant replaces it)
   - override /env: reacher
 experiment_name: fig5_pal   # groups this sweep's runs into one figure
 total_frames: ${scale_frames:${env.paper_frames},${frames_scale}}  # the paper's budget for the env, times frames_scale

@@ -5,6 +5,8 @@
 # The four curves are not a product of options: each is one conf/variant file (fig6_*).
 # Run: python run.py -m experiment=fig6_integrated [frames_scale=0.1]
 defaults:
+  - override /recipe: paper  # the paper's schedule, whatever the variant
+  - override /variant: vanilla  # the base of every job (a swept variant replaces it)
   - override /env: reacher
 experiment_name: fig6_integrated  # groups this sweep's runs into one figure
 total_frames: ${scale_frames:${env.paper_frames},${frames_scale}}  # the paper's budget for the env, times frames_scale

@@ -3,6 +3,8 @@
 # Paper settings: 300k frames, seeds 133156, 254306, 369070; noisy sigma 0.05 (mixed).
 # Run: python run.py -m experiment=fig7_q2opt [frames_scale=0.1]
 defaults:
+  - override /recipe: paper  # the paper's schedule, whatever the variant
+  - override /variant: vanilla  # the base of every job (a swept variant replaces it)
   - override /env: reacher
   - override /data: mixed
 experiment_name: fig7_q2opt # groups this sweep's runs into one figure

@@ -4,6 +4,8 @@
 # Paper settings: 1M frames (Ant 839,680), seed 254306 only, no tuning. Mixed runs read datasets/<env>-online.
 # Run: python run.py -m experiment=fig8_locomotion [frames_scale=0.1]
 defaults:
+  - override /recipe: paper  # the paper's schedule, whatever the variant
+  - override /variant: vanilla  # the base of every job (a swept variant replaces it)
   - override /data: mixed
 experiment_name: fig8_locomotion  # groups this sweep's runs into one figure
 total_frames: ${scale_frames:${env.paper_frames},${frames_scale}}  # the paper's budget for the env, times frames_scale

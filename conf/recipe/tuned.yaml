@@ -1,0 +1,12 @@
+# @package _global_
+# Issue 20's schedule (docs/learning.md), the default: SAC's update ratio, learning rate, Polyak step and warmup
+# on QT-Opt's critic and CEM, with a longer horizon. It breaks the paper schedule's plateau on Reacher (section 6).
+gamma: 0.98                 # a longer horizon than QT-Opt's 0.9 (150-step episodes)
+optim:
+  lr: 7.3e-4                # Adam learning rate of the critic (SAC's, rl-zoo)
+target:
+  tau: 0.02                 # Polyak step of theta1 (SAC's, rl-zoo)
+training:
+  updates_per_rollout: 150  # gradient steps per ended episode of each env: 1 per frame of Reacher's 150-step episodes (SAC's ratio); shorter episodes get more per frame
+data:
+  warmup_frames: 10000      # random frames before the CEM policy acts (data=mixed and offline set 0 after this)
