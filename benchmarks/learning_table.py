@@ -6,7 +6,10 @@ A run directory holds ``eval.csv`` (the trainer's, or ``baseline_sac.py``'s), op
 average of X" is the first evaluation at which the mean of the last ``--window`` evaluations (10: about 20k
 frames of 10-episode evaluations) reaches X; its wall time is that row's ``wall_time_s``.
 
-Usage: python benchmarks/learning_table.py NAME=RUN_DIR [NAME=RUN_DIR ...] [--threshold 18] [--plot PATH.png]
+Usage: python benchmarks/learning_table.py NAME=RUN_DIR[,RUN_DIR...] [...] [--threshold 18] [--plot PATH.png]
+
+A NAME given several run dirs (one per seed) gets a row per run and a row of their mean [min, max]; its curve
+is the mean over the seeds with a min-max band.
 """
 from __future__ import annotations
 
@@ -71,22 +74,53 @@ def markdown(rows: list[dict], threshold: float, window: int) -> str:
     return head + "\n".join(lines)
 
 
-def plot(runs: dict[str, Path], path: Path, threshold: float) -> None:
+def summary(name: str, rows: list[dict]) -> dict:
+    """The mean [min, max] over a group's runs (seeds) of the final evaluation, the late-curve average and the
+    frames and wall time to the threshold (``None`` where a run never reached it)."""
+    def span(values):
+        return None if any(v is None for v in values) else (float(np.mean(values)), min(values), max(values))
+
+    return {"name": name, "finals": span([r["final"] and r["final"][0] for r in rows]),
+            "lates": span([r["late"] for r in rows]), "runs": len(rows),
+            "reach_frames": span([r["to_threshold"] and r["to_threshold"][0] for r in rows]),
+            "reach_wall": span([r["to_threshold"] and r["to_threshold"][1] / 60 for r in rows])}
+
+
+def summary_markdown(groups: list[dict], threshold: float, window: int) -> str:
+    def fmt(span, scale=1.0, digits=2, unit=""):
+        if span is None:
+            return "not all"
+        mean, lo, hi = (v / scale for v in span)
+        return f"{mean:.{digits}f}{unit} [{lo:.{digits}f}, {hi:.{digits}f}]"
+
+    head = (f"| runs | seeds | final (100 ep.) mean [min, max] | last {window} evals | frames to a {window}-eval average "
+            f"of {threshold:g} | wall min to it |\n|---|---|---|---|---|---|\n")
+    return head + "\n".join(
+        f"| {g['name']} | {g['runs']} | {fmt(g['finals'])} | {fmt(g['lates'])} | "
+        f"{fmt(g['reach_frames'], 1000, 0, 'k')} | {fmt(g['reach_wall'], 1, 1)} |" for g in groups)
+
+
+def plot(runs: dict[str, list[Path]], path: Path, threshold: float, title: str) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(8, 4.5))
-    for name, run in runs.items():
-        curve = read_curve(run)
-        kernel = np.ones(5) / 5  # (a 5-evaluation moving average: the 10-episode evaluations are noisy)
-        smooth = np.convolve(curve["returns"], kernel, mode="valid")
-        ax.plot(curve["frames"][len(kernel) - 1:], smooth, label=name)
+    kernel = np.ones(5) / 5  # (a 5-evaluation moving average: the 10-episode evaluations are noisy)
+    for name, dirs in runs.items():
+        curves = [read_curve(run) for run in dirs]
+        frames = min((c["frames"] for c in curves), key=len)  # (the shortest run's evaluation frames)
+        smooth = np.stack([np.convolve(np.interp(frames, c["frames"], c["returns"]), kernel, mode="valid")
+                           for c in curves])
+        x = frames[len(kernel) - 1:]
+        line, = ax.plot(x, smooth.mean(0), label=f"{name} ({len(dirs)} seed{'s' if len(dirs) > 1 else ''})")
+        if len(dirs) > 1:
+            ax.fill_between(x, smooth.min(0), smooth.max(0), color=line.get_color(), alpha=0.2, lw=0)
     ax.axhline(threshold, color="grey", lw=0.8, ls="--")
     ax.set_xlabel("environment frames")
     ax.set_ylabel("evaluation return (10 episodes, 5-eval moving average)")
-    ax.set_title("ReacherBulletEnv-v0, seed 133156")
+    ax.set_title(title)
     ax.legend(fontsize=8)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -99,16 +133,22 @@ def main(argv=None) -> None:
     parser.add_argument("--threshold", type=float, default=18.0)
     parser.add_argument("--window", type=int, default=10)
     parser.add_argument("--plot", type=Path, default=None)
+    parser.add_argument("--title", default="ReacherBulletEnv-v0, seed 133156", help="the plot's title")
     args = parser.parse_args(argv)
-    runs = {}
+    runs: dict[str, list[Path]] = {}
     for item in args.runs:
-        name, _, path = item.partition("=")
-        if not path:
-            raise SystemExit(f"{item!r}: pass NAME=RUN_DIR")
-        runs[name] = Path(path)
-    print(markdown([row(n, p, args.threshold, args.window) for n, p in runs.items()], args.threshold, args.window))
+        name, _, paths = item.partition("=")
+        if not paths:
+            raise SystemExit(f"{item!r}: pass NAME=RUN_DIR[,RUN_DIR...]")
+        runs[name] = [Path(p) for p in paths.split(",")]
+    rows = {name: [row(name if len(dirs) == 1 else f"{name}: {d.name}", d, args.threshold, args.window) for d in dirs]
+            for name, dirs in runs.items()}
+    print(markdown([r for group in rows.values() for r in group], args.threshold, args.window))
+    groups = [summary(name, group) for name, group in rows.items() if len(group) > 1]
+    if groups:
+        print("\n" + summary_markdown(groups, args.threshold, args.window))
     if args.plot:
-        plot(runs, args.plot, args.threshold)
+        plot(runs, args.plot, args.threshold, args.title)
 
 
 if __name__ == "__main__":
