@@ -12,7 +12,7 @@ from qtopt_torchrl.data.buffers import PERConfig
 from qtopt_torchrl.modules import CEMConfig, MLPCritic, QRCritic
 from qtopt_torchrl.fast import kernel as fused
 from qtopt_torchrl.modules.critic import critic_module
-from qtopt_torchrl.objectives import ClippedAdam, PolyakLagUpdate, QTOptLoss, QuantileQTOptLoss
+from qtopt_torchrl.objectives import ClippedAdam, PolyakLagUpdate, QTOptLoss, QuantileQTOptLoss, StabilizedQTOptLoss
 from qtopt_torchrl.fast.update import PlainUpdate
 
 needs_kernel = pytest.mark.skipif(fused._library() is None, reason="the plain update needs the fused AMX kernel")
@@ -37,13 +37,13 @@ def _transitions(n, seed=0):
     )
 
 
-def _parts(loss_function="huber", critic=None, per=None, loss_cls=QTOptLoss):
+def _parts(loss_function="huber", critic=None, per=None, loss_cls=QTOptLoss, **loss_kwargs):
     """A loss, its optimizer, target updater and Bellman updater over 1,000 stored transitions, all from seed 0;
     the critic a TensorDict module, as the trainer builds it (``make_critic``)."""
     torch.manual_seed(0)
     critic = critic_module(critic or MLPCritic(OBS, ACT, [64, 48]))
     loss = loss_cls(critic, -torch.ones(ACT), torch.ones(ACT), cem=CEMConfig(), loss_function=loss_function,
-                    precision="auto", kappa=0.5)
+                    precision="auto", kappa=0.5, **loss_kwargs)
     updater = PolyakLagUpdate(loss, tau=0.2, lag=2)
     optimizer = ClippedAdam(loss.parameters(), lr=1e-3, max_grad_norm=1.0, fused=True)
     data = make_data_buffer(1000, BATCH, per=per)
@@ -63,18 +63,30 @@ def _general_update(loss, optimizer, updater, bellman):
 
 
 def _state(loss):
-    return [t.detach().clone() for params in (loss.value_network_params, loss.target_value_network_params,
-                                               loss.lagged_value_network_params) for t in params.values(True, True)]
+    sets = [loss.value_network_params, loss.target_value_network_params, loss.lagged_value_network_params]
+    if getattr(loss, "twin", False):
+        sets += [loss.twin_value_network_params, loss.target_twin_value_network_params]
+    return [t.detach().clone() for params in sets for t in params.values(True, True)]
+
+
+STABILIZED = {  # StabilizedQTOptLoss's settings the plain update runs (issue 20's candidates)
+    "smoothing": dict(target_noise=0.2),
+    "twin": dict(twin=True),
+    "twin+smoothing": dict(twin=True, target_noise=0.2, target_noise_clip=0.3),
+}
 
 
 @needs_kernel
-@pytest.mark.parametrize("loss_function", ["huber", "mse"])
-def test_the_plain_update_is_the_general_update(loss_function):
-    """From the same state and seed, the plain update draws the same batch and CEM samples, and leaves theta,
-    theta1 and theta2 where the general update does: after the first update to fp32 rounding (the backward's
-    matmuls are autograd's, in another order), after three within 1e-4 of the parameters' scale (a rounding
-    can move a bf16-scored CEM choice). The loss, mean Q and mean target it reports are the loss module's."""
-    general, plain = _parts(loss_function), _parts(loss_function)
+@pytest.mark.parametrize("loss_function, stabilizers", [("huber", None), ("mse", None), *(
+    ("huber", name) for name in STABILIZED)])
+def test_the_plain_update_is_the_general_update(loss_function, stabilizers):
+    """From the same state and seed, the plain update draws the same batch and CEM samples (and target noise),
+    and leaves theta, theta1 and theta2 (and the twin's theta and target) where the general update does: after
+    the first update to fp32 rounding (the backward's matmuls are autograd's, in another order), after three
+    within 1e-4 of the parameters' scale (a rounding can move a bf16-scored CEM choice). The loss, mean Q and
+    mean target it reports are the loss module's."""
+    kwargs = {} if stabilizers is None else dict(loss_cls=StabilizedQTOptLoss, **STABILIZED[stabilizers])
+    general, plain = _parts(loss_function, **kwargs), _parts(loss_function, **kwargs)
     assert PlainUpdate.applies(*plain, gpb=1)
     step = PlainUpdate(plain[0], plain[1], plain[2], plain[3])
     for update in range(3):
@@ -100,8 +112,9 @@ def test_its_gradients_are_autograds_through_the_loss_module(loss_function):
     loss, optimizer, updater, bellman = _parts(loss_function, critic=MLPCritic(OBS, ACT, [64, 48, 32]))
     batch = bellman.sample()
     batch.set("target_value", torch.randn(BATCH) * 2)
-    value, q, grads = PlainUpdate(loss, optimizer, updater, bellman).gradients(
-        batch["observation"], batch["action"], batch["target_value"])
+    step = PlainUpdate(loss, optimizer, updater, bellman)
+    value, q, grads = step.gradients(
+        step.theta, batch["observation"], batch["action"], batch["target_value"])
     out = loss(batch)
     theta = plain_layers(loss.value_network.module, loss.value_network_params)
     want = torch.autograd.grad(out["loss_value"], theta)
@@ -164,6 +177,8 @@ def test_it_applies_only_where_it_is_the_general_update():
     assert PlainUpdate.applies(bare, ClippedAdam(bare.parameters(), lr=1e-3, fused=True), PolyakLagUpdate(bare, tau=0.1, lag=2),
                                _parts()[3], gpb=1)
     assert not PlainUpdate.applies(*_parts(), gpb=2)
+    assert PlainUpdate.applies(*_parts(loss_cls=StabilizedQTOptLoss, twin=True, target_noise=0.2), gpb=1)
+    assert not PlainUpdate.applies(*_parts(loss_cls=StabilizedQTOptLoss, n_step=3), gpb=1)  # (per-transition discounts)
     assert not PlainUpdate.applies(*_parts(per=PERConfig()), gpb=1)
     assert not PlainUpdate.applies(*_parts("pal"), gpb=1)
     assert not PlainUpdate.applies(*_parts(critic=MLPCritic(OBS, ACT, [64], noisy_sigma=0.05)), gpb=1)

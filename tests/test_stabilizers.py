@@ -167,11 +167,14 @@ def test_layer_norm_critic_scores_as_it_evaluates():
 
 
 @needs_kernel
-def test_every_candidate_leaves_the_fast_path():
+def test_smoothing_and_the_twin_run_on_the_fast_path_n_step_and_layer_norm_do_not():
+    # (tests/test_plain_update.py: the fast path's smoothing and twin are the general path's, step for step)
     assert PlainUpdate.applies(*_parts(), gpb=1)
-    for options in ({"target_noise": 0.2}, {"twin": True}, {}):
+    for options in ({"target_noise": 0.2}, {"twin": True}, {"twin": True, "target_noise": 0.2}, {}):
         loss_cls = functools.partial(StabilizedQTOptLoss, **options)
-        assert not PlainUpdate.applies(*_parts(loss_cls=loss_cls), gpb=1), options
+        assert PlainUpdate.applies(*_parts(loss_cls=loss_cls), gpb=1), options
+    loss_cls = functools.partial(StabilizedQTOptLoss, twin=True, n_step=3)  # (per-transition discounts)
+    assert not PlainUpdate.applies(*_parts(loss_cls=loss_cls), gpb=1)
     assert not PlainUpdate.applies(*_parts(critic=LayerNormCritic(OBS, ACT, [64, 48])), gpb=1)
 
 

@@ -16,7 +16,8 @@ gradient step, with the same arithmetic and the same random draws, without it:
   step.
 
 It applies (``PlainUpdate.applies``) to a scalar ReLU ``MLPCritic`` with a plain linear head (no noisy nets),
-the Huber or MSE loss, bf16 scoring on the fused kernel, online data in a uniform buffer over a
+``QTOptLoss`` or ``StabilizedQTOptLoss`` with target smoothing and / or the twin critic (one-step data: the
+n-step returns' per-transition discounts take the general path), the Huber or MSE loss, bf16 scoring on the fused kernel, online data in a uniform buffer over a
 ``LazyTensorStorage`` (``UniformReplay``), the paper's one-batch training buffer, one gradient step per Bellman
 update and ``ClippedAdam``. Anything else takes the general path (``qtopt_torchrl.update.GeneralUpdate``; both
 are picked by ``make_update`` and called alike). ``tests/test_plain_update.py`` checks that both give the same
@@ -36,13 +37,14 @@ from qtopt_torchrl.modules.critic import is_plain, network_of
 from qtopt_torchrl.objectives.functional import clipped_double_q_target
 from qtopt_torchrl.objectives.optim import ClippedAdam
 from qtopt_torchrl.objectives.qtopt import PolyakLagUpdate, QTOptLoss
+from qtopt_torchrl.objectives.stabilized import StabilizedQTOptLoss
 
 
 class PlainUpdate:
     """The trainer's update (one Bellman update, one gradient step, one target step) on plain tensors.
 
     Args:
-        loss: the ``QTOptLoss`` whose theta, theta1 and theta2 it updates.
+        loss: the ``QTOptLoss`` (or ``StabilizedQTOptLoss``) whose theta, theta1 and theta2 (and twin) it updates.
         optimizer: the ``ClippedAdam`` over the loss's parameters.
         target_updater: the ``PolyakLagUpdate`` of theta1 and theta2.
         bellman: the Bellman updater whose data buffer and batch size it uses.
@@ -60,8 +62,15 @@ class PlainUpdate:
         self.theta = plain_layers(self.network, loss.value_network_params)
         self.theta1 = plain_layers(self.network, loss.target_value_network_params)
         self.theta2 = plain_layers(self.network, loss.lagged_value_network_params)
-        by_identity = {id(p): i for i, p in enumerate(self.theta)}
-        # where each of the optimizer's parameters is among plain_layers' tensors
+        self.smooth = getattr(loss, "target_noise", 0.0) > 0
+        self.twin = self.twin1 = None  # the twin critic's theta and Polyak target, where the loss has one
+        if getattr(loss, "twin", False):
+            twin_network = network_of(loss.twin_value_network)
+            self.twin = plain_layers(twin_network, loss.twin_value_network_params)
+            self.twin1 = plain_layers(twin_network, loss.target_twin_value_network_params)
+        trained = self.theta + (self.twin or [])
+        by_identity = {id(p): i for i, p in enumerate(trained)}
+        # where each of the optimizer's parameters is among plain_layers' tensors (theta's, then the twin's)
         self.order = [by_identity[id(p)] for p in optimizer.param_groups[0]["params"]]
         k = loss.tensor_keys
         self.keys = (k.observation, k.action, k.next_observation, k.reward, k.terminated)
@@ -71,8 +80,9 @@ class PlainUpdate:
         """Whether ``PlainUpdate`` does what the general update would (see the module's docstring)."""
         network = network_of(loss.value_network)
         buffer = bellman.data.online
+        stabilized = type(loss) is StabilizedQTOptLoss and loss.n_step == 1
         if not (
-            type(loss) is QTOptLoss and loss.loss_function in ("huber", "mse") and is_plain(network)
+            (type(loss) is QTOptLoss or stabilized) and loss.loss_function in ("huber", "mse") and is_plain(network)
             and isinstance(optimizer, ClippedAdam) and len(optimizer.param_groups) == 1
             and isinstance(target_updater, PolyakLagUpdate) and gpb == 1
             and bellman.holds_one_batch and not is_prioritized(bellman.training_buffer)
@@ -83,6 +93,11 @@ class PlainUpdate:
         ):
             return False
         theta = {id(t) for t in plain_layers(network, loss.value_network_params)}
+        if stabilized and loss.twin:
+            twin = network_of(loss.twin_value_network)
+            if not (is_plain(twin) and fused_critic(twin)):
+                return False
+            theta |= {id(t) for t in plain_layers(twin, loss.twin_value_network_params)}
         params = optimizer.param_groups[0]["params"]
         return len(theta) == len(params) and all(id(p) in theta for p in params)
 
@@ -94,27 +109,33 @@ class PlainUpdate:
         observation, action, next_observation, reward, terminated = batch
         reward, terminated = reward.reshape(-1), terminated.reshape(-1).float()
 
-        # The Bellman targets: QTOptLoss.compute_target's, on theta1's and theta2's tensors.
+        # The Bellman targets: QTOptLoss.compute_target's (StabilizedQTOptLoss's: a* smoothed, the twin's Polyak
+        # target in place of theta2), on theta1's and theta2's (or the twin's) tensors.
         theta1 = self.theta1
         scorer = fused_scorer(theta1[:-2], next_observation, *theta1[-2:])
         a_star, _ = scorer.maximize(loss.action_low, loss.action_high, cem.num_elites, cem.init_std, cem.std_floor,
                                     None, cem.num_iterations, cem.num_samples)
+        if self.smooth:
+            a_star = loss.smooth(a_star)
         q1 = plain_forward(theta1, next_observation, a_star)[0].squeeze(-1)
-        q2 = plain_forward(self.theta2, next_observation, a_star)[0]
+        q2 = plain_forward(self.theta2 if self.twin is None else self.twin1, next_observation, a_star)[0]
         target = clipped_double_q_target(reward, terminated, loss.gamma, q1, q2.squeeze(-1))
 
-        # The gradient step: the loss's mean element loss, its gradient written out.
-        value, q, grads = self.gradients(observation, action, target)
+        # The gradient step: the loss's mean element loss (plus the twin's), its gradient written out.
+        value, q, grads = self.gradients(self.theta, observation, action, target)
+        if self.twin is not None:
+            twin_value, _, twin_grads = self.gradients(self.twin, observation, action, target)
+            value, grads = value + twin_value, grads + twin_grads
         self.optimizer.step_with([grads[i] for i in self.order])
         self.target_updater.step()
         return value, q.mean(), target.mean()
 
     @torch.no_grad()
-    def gradients(self, observation, action, target) -> tuple[torch.Tensor, torch.Tensor, list[torch.Tensor]]:
+    def gradients(self, theta, observation, action, target) -> tuple[torch.Tensor, torch.Tensor, list[torch.Tensor]]:
         """The loss's value (the mean element loss), Q ``[B]`` and the gradient of the value with respect to
-        theta's tensors (in ``plain_layers``' order), for the batch ``observation``, ``action`` and its
-        targets ``[B]``: backpropagation through the ReLU layers, written out."""
-        loss, theta = self.loss, self.theta
+        ``theta``'s tensors (a critic's, in ``plain_layers``' order), for the batch ``observation``, ``action`` and
+        its targets ``[B]``: backpropagation through the ReLU layers, written out."""
+        loss = self.loss
         q, hidden = plain_forward(theta, observation, action)
         q = q.squeeze(-1)
         delta = q - target

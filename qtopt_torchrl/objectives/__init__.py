@@ -33,7 +33,8 @@ def make_loss(cfg, critic, action_spec, cem, precision: str) -> QTOptLoss:
     if stabilizers.in_loss:  # (issue 20's candidates; the default trains on PlainUpdate's QTOptLoss)
         return StabilizedQTOptLoss(
             critic, low, high, target_noise=stabilizers.target_noise,
-            target_noise_clip=stabilizers.target_noise_clip, twin=stabilizers.twin, **common,
+            target_noise_clip=stabilizers.target_noise_clip, twin=stabilizers.twin,
+            n_step=stabilizers.n_step, **common,
         )
     return QTOptLoss(critic, low, high, **common)
 

@@ -13,8 +13,9 @@ options below attack that loop; all are off in vanilla QT-Opt (``stabilizers`` i
 - n-step returns (``data.nstep``): a transition may carry its own ``discount`` (``gamma^m`` for an
   ``m``-step return), used in place of ``gamma``.
 
-The default configuration trains on ``fast.update.PlainUpdate``; it takes only a plain ``QTOptLoss``
-(``type(loss) is QTOptLoss``), so any of these runs the general path (``compute_target`` / ``forward``).
+``fast.update.PlainUpdate`` runs target smoothing and the twin on plain tensors too (the same draws and
+arithmetic as ``compute_target`` / ``forward`` here, ``tests/test_plain_update.py``); n-step returns take the
+general path.
 """
 from __future__ import annotations
 
@@ -50,6 +51,8 @@ class StabilizedQTOptLoss(QTOptLoss):
         target_noise: std of the Gaussian added to the target's ``a*``, in half-widths of the box (0: none).
         target_noise_clip: the noise is clipped to +-this many half-widths before the action is clipped to the box.
         twin: train an independent second critic; the target's minimum is over both critics' Polyak targets.
+        n_step: the data's n-step horizon (``stabilizers.n_step``): above 1 the transitions carry their own
+            ``discount``, which ``discount`` reads (the plain update does not: it leaves those to this path).
     """
 
     twin_value_network: nn.Module
@@ -57,13 +60,14 @@ class StabilizedQTOptLoss(QTOptLoss):
     target_twin_value_network_params: TensorDictParams
 
     def __init__(self, critic: nn.Module, action_low, action_high, *, target_noise: float = 0.0,
-                 target_noise_clip: float = 0.5, twin: bool = False, **kwargs):
+                 target_noise_clip: float = 0.5, twin: bool = False, n_step: int = 1, **kwargs):
         super().__init__(critic, action_low, action_high, **kwargs)
         if target_noise < 0 or target_noise_clip < 0:
             raise ValueError(
                 f"stabilizers.target_noise={target_noise} and target_noise_clip={target_noise_clip} must be >= 0"
             )
         self.target_noise, self.target_noise_clip, self.twin = float(target_noise), float(target_noise_clip), twin
+        self.n_step = int(n_step)
         if twin:  # its own parameters (trained) and a Polyak target (stepped by the same target updater)
             self.convert_to_functional(independent_copy(critic), "twin_value_network", create_target_params=True)
 
