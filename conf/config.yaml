@@ -71,6 +71,13 @@ stabilizers:                # issue 20's candidates against the critic's failure
   n_step: 1                 # n-step returns (gamma^m bootstrap, m = steps until the episode or rollout ends, at most n)
   layer_norm: false         # LayerNorm before each hidden ReLU of the critic (off the fused fast path)
 
+diagnose:                   # the critic diagnostic during training (python -m qtopt_torchrl.diagnose RUN does it on a checkpoint)
+  interval_frames: null     # frames between probes -> <run dir>/diagnose.csv and TensorBoard diagnose/* (null: none; PyBullet envs)
+  states: 10                # states per probe, from the greedy policy's own episodes
+  actions: 5                # actions per state: the greedy one and uniform ones, each rolled out with the greedy policy
+  episodes: 2               # greedy episodes the states come from
+  tolerance: 0.001          # discounted weight each rollout leaves out (horizon log(tolerance) / log(gamma) steps)
+
 logging:
   tensorboard: true         # TensorBoard scalars under <run dir>/tensorboard
   progress: true            # progress bar (frames, eval return, updates/s, ETA) on stderr

@@ -203,6 +203,11 @@ SCHEMA = {
     "eval.final_episodes": Int(0),
     "checkpoint.interval_frames": Int(1),
     "checkpoint.interval_minutes": Float(0.0, lo_open=True, null=True),
+    "diagnose.interval_frames": Int(1, null=True),
+    "diagnose.states": Int(1),
+    "diagnose.actions": Int(2),
+    "diagnose.episodes": Int(1),
+    "diagnose.tolerance": Float(0.0, 1.0, lo_open=True, hi_open=True),
     "logging.tensorboard": Bool(),
     "logging.progress": Bool(),
     "env.name": Str(),
@@ -348,6 +353,12 @@ def validate(cfg: DictConfig) -> None:
         raise ConfigError(
             f"training.buffer_size ({cfg.training.buffer_size}) must be >= batch_size ({cfg.batch_size})"
         )
+    if OmegaConf.select(cfg, "diagnose.interval_frames", default=None) is not None:
+        from qtopt_torchrl.diagnosis import is_pybullet
+
+        if not is_pybullet(cfg.env.id):
+            raise ConfigError(f"diagnose.interval_frames needs a PyBullet env (the probe restores its simulator "
+                              f"states), not {cfg.env.id!r}: set diagnose.interval_frames=null")
     if cfg.training.updates_per_rollout % cfg.training.gpb:
         raise ConfigError(
             f"training.updates_per_rollout ({cfg.training.updates_per_rollout}) must be a multiple of "

@@ -176,6 +176,11 @@ class Trainer:
         self.train_returns: list[float] = []
         self.last_eval: EvalResult | None = None
         self.logger = None
+        self.probe = None  # the critic diagnostic every diagnose.interval_frames (PyBullet envs; off by default)
+        if OmegaConf.select(cfg, "diagnose.interval_frames", default=None) is not None:
+            from qtopt_torchrl.diagnosis import DiagnosisProbe
+
+            self.probe = DiagnosisProbe.of(cfg)
 
     def _make_data(self, per: PERConfig | None, observation_dim: int, action_dim: int) -> MixedReplay:
         """The data buffers of ``data.mode``: online (collected), offline (a dataset), or both (mixed)."""
@@ -285,6 +290,8 @@ class Trainer:
                         eval_return=f"{self.last_eval.return_mean:.1f}", updates=self.updates,
                         updates_per_s=f"{ups:.1f}", refresh=False,
                     )
+                if self.probe is not None and self.probe.due(self.frames):
+                    self._probe()
                 due = schedule.checkpoint_due(self.frames, time.perf_counter())
                 if due is not None:  # (by frames, or by wall time: a kill of a slow run loses minutes)
                     self._checkpoint(start)
@@ -499,6 +506,24 @@ class Trainer:
             self.frames, result.return_mean, result.return_std, self.updates, row["wall_time_s"],
         )
 
+    def _probe(self) -> None:
+        """The critic diagnostic now (``diagnose.DiagnosisProbe``): a row of ``diagnose.csv``, ``diagnose/*`` scalars."""
+        from qtopt_torchrl.diagnosis import PROBE_COLUMNS
+
+        row = self.probe.run(self)
+        path = self.run_dir / "diagnose.csv"
+        new = not path.exists()
+        with path.open("a", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=PROBE_COLUMNS)
+            if new:
+                writer.writeheader()
+            writer.writerow(row)
+        self._log({f"diagnose/{k}": v for k, v in row.items() if k not in ("frames", "updates")})
+        logging.getLogger(__name__).info(
+            "critic probe at frame %d: bias %+.2f, Spearman %.2f, best-action agreement %.2f (chance %.2f), %.1f s",
+            self.frames, row["bias_mean"], row["spearman_mean"], row["best_action_agreement"],
+            row["chance_agreement"], row["seconds"])
+
     def save_dataset(self, path: str | Path | None = None) -> Path:
         """Save the online data buffer as an offline dataset (default: ``data.dataset_path`` or
         ``RUN_DIR/dataset``)."""
@@ -583,7 +608,12 @@ class Trainer:
         self._restore_env_states(state.get("envs"))
         self.reward_max = c.get("reward_max", 0.0)
         set_rng_state(state["rng"])
-        self._truncate_eval_csv(self._eval_frames)
+        self._truncate_csv("eval.csv", EVAL_COLUMNS, self._eval_frames)
+        if self.probe is not None:
+            from qtopt_torchrl.diagnosis import PROBE_COLUMNS
+
+            self.probe.resumed(self.frames)
+            self._truncate_csv("diagnose.csv", PROBE_COLUMNS, self.frames)
         logging.getLogger(__name__).info("resumed from %s at frame %d", path, self.frames)
 
     def _env_states(self) -> dict:
@@ -612,16 +642,17 @@ class Trainer:
             for recorder, rng in zip(evaluation, states["eval_rng"]):
                 recorder.set_rng_state(rng)
 
-    def _truncate_eval_csv(self, last_frames: int) -> None:
-        """Drop evaluation rows written after the checkpoint (they will be written again)."""
-        path = self.run_dir / "eval.csv"
+    def _truncate_csv(self, name: str, columns, last_frames: int) -> None:
+        """Drop the rows of ``name`` (``eval.csv``, ``diagnose.csv``) written after the checkpoint (they will be
+        written again)."""
+        path = self.run_dir / name
         if not path.exists():
             return
         with path.open() as f:  # (a row cut short by a kill has empty columns: it goes too)
             rows = [r for r in csv.DictReader(f) if None not in r.values() and r["frames"].isdigit()
                     and int(r["frames"]) <= last_frames]
         text = io.StringIO()
-        writer = csv.DictWriter(text, fieldnames=EVAL_COLUMNS)
+        writer = csv.DictWriter(text, fieldnames=columns)
         writer.writeheader()
         writer.writerows(rows)
         write_atomically(path, text.getvalue())  # a kill mid-write leaves the old file, never half of it

@@ -8,7 +8,7 @@ import tempfile
 import numpy as np
 import pytest
 
-from qtopt_torchrl.diagnose import (
+from qtopt_torchrl.diagnosis import (
     SimState,
     discounted_return,
     make_pybullet_env,
@@ -107,3 +107,39 @@ def test_diagnose_command_on_a_checkpoint(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "qtopt_torchrl.diagnose", str(tmp_path / "none")],
                          capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert bad.returncode == 2 and bad.stderr.startswith("error:") and len(bad.stderr.strip().splitlines()) == 1
+
+
+def test_the_periodic_probe_writes_its_rows_and_leaves_training_unchanged(tmp_path):
+    """``diagnose.interval_frames``: a row of ``diagnose.csv`` per interval (and ``diagnose/*`` scalars), a resumed
+    run continues the rows, and the run's own numbers are those of the same run without the probe (the probe
+    forks the generators it draws from)."""
+    import csv
+
+    from qtopt_torchrl.diagnosis import PROBE_COLUMNS
+
+    def rows(path):
+        with open(path) as f:
+            return list(csv.DictReader(f))
+
+    small = ("gamma=0.5", "checkpoint.interval_minutes=null", "eval.final_episodes=0")  # (a 7-step horizon)
+    probe = ("diagnose.interval_frames=300", "diagnose.states=2", "diagnose.actions=3", "diagnose.episodes=1")
+    plain, probed, resumed = tmp_path / "plain", tmp_path / "probed", tmp_path / "resumed"
+    assert _run(plain, "total_frames=600", *small).returncode == 0
+    proc = _run(probed, "total_frames=600", *small, *probe)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    found = rows(probed / "diagnose.csv")
+    assert list(found[0]) == list(PROBE_COLUMNS) and [int(r["frames"]) for r in found] == [300, 600]
+    assert all(-1 <= float(r["spearman_mean"]) <= 1 and float(r["chance_agreement"]) == 1 / 3 for r in found)
+    assert "critic probe at frame 300: bias" in (probed / "run.log").read_text()
+    same = ("frames", "updates", "return_mean", "return_std", "train_return")
+    assert [[r[k] for k in same] for r in rows(probed / "eval.csv")] == [[r[k] for k in same] for r in rows(plain / "eval.csv")]
+    # a run stopped at 450 frames and resumed to 600 probes at 300 and 600, once each
+    assert _run(resumed, "total_frames=450", *small, *probe).returncode == 0
+    assert _run(resumed, "total_frames=600", *small, *probe, "resume=true").returncode == 0
+    assert [int(r["frames"]) for r in rows(resumed / "diagnose.csv")] == [300, 600]
+
+
+def test_the_probe_on_an_env_it_cannot_restore_is_refused_in_one_line(tmp_path):
+    proc = _run(tmp_path / "run", "env=pendulum", "diagnose.interval_frames=300")
+    assert proc.returncode != 0
+    assert "diagnose.interval_frames needs a PyBullet env" in proc.stderr and "Traceback" not in proc.stderr

@@ -19,6 +19,12 @@ import pytest
 CONF = Path(__file__).resolve().parents[1] / "conf"
 RECORD = Path(__file__).resolve().parent / "data" / "figure_configs.json"
 ABSENT = "<absent>"  # a key the base config has and a job's config does not
+# Keys added to conf/ after the record, with the value that keeps the recorded behaviour (a sweep's rerun, too,
+# lets a finished job's config lack a key: config.config_differences). A new key is listed here or fails.
+ADDED = {
+    "diagnose.interval_frames": None, "diagnose.states": 10, "diagnose.actions": 5, "diagnose.episodes": 2,
+    "diagnose.tolerance": 0.001,
+}
 
 
 def _flat(tree: dict, prefix: str = "") -> dict[str, object]:
@@ -94,7 +100,7 @@ def test_figure_configs_are_unchanged(current):
     recorded = _expand(json.loads(RECORD.read_text()))
     changed = {}
     for name, flat in current.items():
-        old = recorded.get(name, {})
+        old = {**ADDED, **recorded.get(name, {})}
         keys = sorted(k for k in set(flat) | set(old) if flat.get(k, ABSENT) != old.get(k, ABSENT))
         if keys:
             changed[name] = {k: (old.get(k, ABSENT), flat.get(k, ABSENT)) for k in keys}
