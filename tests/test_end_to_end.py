@@ -170,3 +170,16 @@ def test_batched_collection_steps_envs_together_at_the_papers_updates_per_frame(
     rows = _rows(run_dir)
     assert [(int(r["frames"]), int(r["updates"])) for r in rows] == [(0, 0), (300, 16), (600, 32)]
     assert rows[-1]["train_return"] not in ("", "nan")
+
+
+def test_the_tuned_recipes_fixed_rollouts_are_reachers_episodes(tmp_path):
+    """recipe=tuned counts rollouts of 150 frames of each env (one update per frame on every env); on Reacher,
+    whose episodes are 150 frames, that is the per-episode schedule the issue-20 runs trained with, step for step."""
+    rows = {}
+    for frames in ("150", "null"):
+        run_dir = tmp_path / frames
+        proc = _run(run_dir, "recipe=tuned", "total_frames=900", "collector.num_envs=2", f"data.rollout_frames={frames}",
+                    "data.warmup_frames=300", "training.updates_per_rollout=8")
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        rows[frames] = [(r["frames"], r["updates"], r["return_mean"]) for r in _rows(run_dir)]
+    assert rows["150"] == rows["null"] and rows["150"][-1][:2] == ("900", str(8 * 2 * 3))  # 3 rollouts of 2 envs

@@ -37,7 +37,7 @@ def test_early_terminating_env_gets_updates_per_episode_and_evaluations_on_time(
     """InvertedPendulum's early episodes end after ~10-30 frames: each gets its 8 updates, with 4 envs
     stepped together, and an evaluation follows every multiple of 50 frames within 4 frames."""
     cfg = _compose(
-        "env=inverted_pendulum", "collector.num_envs=4", "batch_size=4", "data.warmup_frames=0",
+        "env=inverted_pendulum", "recipe=paper", "collector.num_envs=4", "batch_size=4", "data.warmup_frames=0",
         "total_frames=398", "eval.interval_frames=50", "eval.final_episodes=0", "checkpoint.interval_frames=100000",
     )
     Trainer(cfg, tmp_path).train()
@@ -54,6 +54,20 @@ def test_early_terminating_env_gets_updates_per_episode_and_evaluations_on_time(
         assert any(multiple <= f < multiple + 4 for f in frames), (multiple, frames)
     # evaluations at 0, every multiple of 50 and at the end: none skipped, none in between
     assert len(rows) == 1 + 398 // 50 + 1
+
+
+def test_the_tuned_recipe_makes_one_update_per_frame_whatever_the_episodes_lengths(tmp_path):
+    """recipe=tuned's rollouts are fixed blocks of frames of each env: on InvertedPendulum, whose early episodes
+    end after ~10-30 frames, the updates follow the frames (one per frame, in blocks of 20 here), not the episodes."""
+    cfg = _compose(
+        "env=inverted_pendulum", "recipe=tuned", "collector.num_envs=4", "batch_size=4", "data.warmup_frames=0",
+        "data.rollout_frames=20", "training.updates_per_rollout=20", "total_frames=400", "eval.interval_frames=80",
+        "eval.final_episodes=0", "checkpoint.interval_frames=100000",
+    )
+    Trainer(cfg, tmp_path).train()
+    rows = _rows(tmp_path)
+    # (per episode, as recipe=paper counts, the ~20 short episodes of each env would each bring 20 updates)
+    assert [int(r["updates"]) for r in rows] == [int(r["frames"]) // 80 * 80 for r in rows]
 
 
 @pytest.mark.parametrize("num_envs", [1, 2])

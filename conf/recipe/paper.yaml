@@ -8,6 +8,7 @@ optim:
 target:
   tau: 0.005                # Polyak step of theta1
 training:
-  updates_per_rollout: 32   # the paper's 32 gradient steps per collected rollout
+  updates_per_rollout: 32   # the paper's 32 gradient steps per ended episode of each env
 data:
   warmup_frames: 1500       # random frames before the CEM policy acts (data=mixed and offline set 0 after this)
+  rollout_frames: null      # one complete episode per rollout (the updates follow each ended episode)

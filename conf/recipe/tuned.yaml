@@ -7,6 +7,7 @@ optim:
 target:
   tau: 0.02                 # Polyak step of theta1 (SAC's, rl-zoo)
 training:
-  updates_per_rollout: 150  # gradient steps per ended episode of each env: 1 per frame of Reacher's 150-step episodes (SAC's ratio); shorter episodes get more per frame
+  updates_per_rollout: 150  # gradient steps per rollout of 150 frames of each env: one per frame (SAC's ratio), whatever the episodes' lengths
 data:
   warmup_frames: 10000      # random frames before the CEM policy acts (data=mixed and offline set 0 after this)
+  rollout_frames: 150       # rollouts of 150 frames of each env (Reacher: its episodes, as the paper's rollouts there)
