@@ -8,6 +8,8 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+from omegaconf import OmegaConf
+
 
 def _duration(seconds: float) -> str:
     minutes, secs = divmod(int(round(seconds)), 60)
@@ -40,11 +42,13 @@ def run_summary(cfg, run_dir: Path, frames: int, updates: int, wall_time_s: floa
     run_dir = Path(run_dir)
     shown = _shown(run_dir)
     variant = cfg.get("variant_name") or "run"
+    block = OmegaConf.select(cfg, "data.rollout_frames", default=None)  # (fixed rollouts: what the count counts)
+    rollouts = "training episodes" if not block else f"training rollouts of {block} frames"
     lines = [
         f"Done: {variant} {cfg.agent.name} on {cfg.env.id}, seed {cfg.seed}"
         + (f", {cfg.experiment_name}" if cfg.get("experiment_name") else ""),
         f"  {frames:,} frames, "
-        + (f"{train_episodes:,} training episodes, " if train_episodes is not None else "")
+        + (f"{train_episodes:,} {rollouts}, " if train_episodes is not None else "")
         + f"{updates:,} updates in {_duration(wall_time_s)}",
     ]
     if final is not None:

@@ -49,14 +49,14 @@ def test_smoke_run_writes_outputs_and_resumes(tmp_path):
     assert state["counters"]["frames"] == 600 and state["counters"]["updates"] == 24
     # It ends by saying what it did and where its results are; run.log holds the run's log.
     final = json.loads((run_dir / "final_eval.json").read_text())
-    summary = proc.stdout[proc.stdout.index("Done: vanilla qtopt on ReacherBulletEnv-v0, seed 133156"):]
-    assert "600 frames, 4 training episodes, 24 updates in " in summary
+    summary = proc.stdout[proc.stdout.index("Done: tuned qtopt on ReacherBulletEnv-v0, seed 133156"):]
+    assert "600 frames, 4 training rollouts of 150 frames, 24 updates in " in summary  # (recipe=tuned)
     assert f"final evaluation (3 deterministic episodes, seed 153156): {final['mean']:.2f} +- {final['stderr']:.2f}" in summary
     for name in ("eval.csv", "final_eval.json", "config.yaml", "checkpoint/", "tensorboard/", "run.log"):
         assert f"    {name}" in summary, name
     assert f"results in {run_dir}/" in summary
     log = (run_dir / "run.log").read_text()
-    assert "evaluation at frame 600: return" in log and "Done: vanilla qtopt" in log
+    assert "evaluation at frame 600: return" in log and "Done: tuned qtopt" in log
 
     # Killed in the final evaluation (after the last checkpoint): resuming collects nothing more, evaluates.
     before = _rows(run_dir)
