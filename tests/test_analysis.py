@@ -148,7 +148,7 @@ def test_tiny_multirun_through_the_joblib_launcher(tmp_path):
     assert f"python -m qtopt_torchrl.analysis table {sweep_dir}" in proc.stderr
     # each job's progress bar says which job it is
     labels = set(re.findall(r"job \d: [\w-]+ seed 1", proc.stderr))
-    assert {label.split(": ")[1] for label in labels} == {"reacher-qtopt-pal seed 1", "reacher-qtopt seed 1"}, labels
+    assert {label.split(": ")[1] for label in labels} == {"reacher-qtopt-pal seed 1", "reacher-qtopt-vanilla seed 1"}, labels
     found = scan(sweep_dir)
     assert len(found.runs) == 2 and len(found.failed) == 2
     assert all("does not exist" in error and "README's recipe" in error for _, error in found.failed)

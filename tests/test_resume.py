@@ -55,7 +55,7 @@ def run_copy(finished_run, tmp_path):
     "override, expected",
     [
         ("agent=q2r_opt", "agent.critic='qr' (the run: 'mlp'); agent.name='q2r_opt' (the run: 'qtopt')"),
-        ("optim.lr=0.001", "optim.lr=0.001 (the run: 0.0003)"),
+        ("optim.lr=0.001", "optim.lr=0.001 (the run: 0.00073)"),
         ("batch_size=64", "batch_size=64 (the run: 32)"),
         ("agent.hidden_sizes=[64,64]", "agent.hidden_sizes=[64, 64] (the run: [32, 32])"),
         ("replay=per", "replay.name='per' (the run: 'uniform')"),
@@ -251,7 +251,7 @@ def test_a_diverged_state_is_never_checkpointed(tmp_path):
 def test_a_q_estimate_beyond_the_bound_stops_the_run(tmp_path):
     from qtopt_torchrl.trainer import Q_BOUND_FACTOR, TrainingDiverged
 
-    trainer = _trainer(tmp_path, "total_frames=300")
+    trainer = _trainer(tmp_path, "total_frames=300", "gamma=0.9")
     trainer.reward_max = 0.5  # the bound's scale is max(1, max |r|): 100 x 1 / (1 - 0.9) = 1000
     assert trainer.q_bound() == pytest.approx(Q_BOUND_FACTOR / (1 - 0.9))
     ok = torch.tensor([[0.1, 0.2], [999.0, -999.0], [5.0, 6.0]])
