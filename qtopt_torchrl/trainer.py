@@ -492,13 +492,7 @@ class Trainer:
             "train_return": float(np.mean(recent)) if recent else math.nan,
             "train_episodes": self.train_episodes,
         }
-        path = self.run_dir / "eval.csv"
-        new = not path.exists()
-        with path.open("a", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=EVAL_COLUMNS)
-            if new:
-                writer.writeheader()
-            writer.writerow(row)
+        self._append_row("eval.csv", EVAL_COLUMNS, row)
         self._log({f"eval/{k}": row[k] for k in ("return_mean", "return_std", "reward_per_step", "episode_length")})
         self._log({"time/wall_time_s": row["wall_time_s"], "time/updates": self.updates})
         logging.getLogger(__name__).info(
@@ -506,18 +500,22 @@ class Trainer:
             self.frames, result.return_mean, result.return_std, self.updates, row["wall_time_s"],
         )
 
+    def _append_row(self, name: str, columns, row: dict) -> None:
+        """Append ``row`` to the run's CSV file ``name`` (its header first, in a new file)."""
+        path = self.run_dir / name
+        new = not path.exists()
+        with path.open("a", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=columns)
+            if new:
+                writer.writeheader()
+            writer.writerow(row)
+
     def _probe(self) -> None:
         """The critic diagnostic now (``diagnose.DiagnosisProbe``): a row of ``diagnose.csv``, ``diagnose/*`` scalars."""
         from qtopt_torchrl.diagnosis import PROBE_COLUMNS
 
         row = self.probe.run(self)
-        path = self.run_dir / "diagnose.csv"
-        new = not path.exists()
-        with path.open("a", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=PROBE_COLUMNS)
-            if new:
-                writer.writeheader()
-            writer.writerow(row)
+        self._append_row("diagnose.csv", PROBE_COLUMNS, row)
         self._log({f"diagnose/{k}": v for k, v in row.items() if k not in ("frames", "updates")})
         logging.getLogger(__name__).info(
             "critic probe at frame %d: bias %+.2f, Spearman %.2f, best-action agreement %.2f (chance %.2f), %.1f s",

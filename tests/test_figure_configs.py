@@ -27,23 +27,13 @@ ADDED = {
 }
 
 
-def _flat(tree: dict, prefix: str = "") -> dict[str, object]:
-    out: dict[str, object] = {}
-    for key, value in tree.items():
-        if isinstance(value, dict) and value:
-            out.update(_flat(value, f"{prefix}{key}."))
-        else:
-            out[f"{prefix}{key}"] = value
-    return out
-
-
 def resolved_configs() -> dict[str, dict[str, object]]:
     """Each figure job's resolved config (flat keys; the seed axis left out, it only sets ``seed``), by
     ``<experiment>: <the job's swept overrides>``, and each paper variant's own run by ``run: variant=<name>``."""
     from hydra import compose, initialize_config_dir
     from omegaconf import OmegaConf
 
-    import qtopt_torchrl.config  # noqa: F401  (its resolvers)
+    from qtopt_torchrl.config import _flatten  # (and its resolvers; the flattening a sweep's rerun compares)
     import qtopt_torchrl.sweeps  # noqa: F401
 
     jobs: dict[str, list[str]] = {}
@@ -57,7 +47,7 @@ def resolved_configs() -> dict[str, dict[str, object]]:
                 jobs[f"{experiment}: {','.join(swept)}"] = [f"experiment={experiment}", *swept]
         for variant in sorted(p.stem for p in (CONF / "variant").glob("*.yaml") if p.stem in PAPER_VARIANTS):
             jobs[f"run: variant={variant}"] = [f"variant={variant}"]
-        return {name: _flat(OmegaConf.to_container(compose(config_name="config", overrides=overrides), resolve=True))
+        return {name: _flatten(OmegaConf.to_container(compose(config_name="config", overrides=overrides), resolve=True))
                 for name, overrides in jobs.items()}
 
 
