@@ -1,0 +1,78 @@
+experiment_name: null
+variant_name: vanilla
+frames_scale: 1.0
+seed: 369070
+total_frames: 300000
+batch_size: 256
+gamma: 0.98
+device: auto
+resume: false
+threads: 1
+cem:
+  num_samples: 64
+  num_elites: 6
+  num_iterations: 2
+  init_std: 1.0
+  std_floor: 0.01
+collector:
+  num_envs: 8
+  kind: vector
+precision:
+  cem: auto
+  fused: true
+  compile: false
+target:
+  tau: 0.02
+  lag: 100
+optim:
+  lr: 0.00073
+  max_grad_norm: 10.0
+training:
+  gpb: 1
+  buffer_size: null
+  updates_per_rollout: 150
+eval:
+  interval_frames: 2048
+  episodes: 10
+  final_episodes: 100
+checkpoint:
+  interval_frames: 50000
+  interval_minutes: 5
+stabilizers:
+  target_noise: 0.0
+  target_noise_clip: 0.5
+  twin: false
+  n_step: 1
+  layer_norm: false
+logging:
+  tensorboard: true
+  progress: false
+env:
+  name: reacher
+  id: ReacherBulletEnv-v0
+  max_episode_steps: 150
+  paper_frames: 300000
+agent:
+  name: qtopt
+  critic: mlp
+  hidden_sizes:
+  - 256
+  - 256
+loss:
+  name: huber
+  kappa: 1.0
+replay:
+  name: uniform
+  capacity: 500000
+exploration:
+  name: epsilon
+  epsilon: 0.02
+data:
+  mode: online
+  warmup_frames: 10000
+  rollout_frames: null
+  save_dataset: false
+  dataset_path: null
+  offline_path: null
+distributed:
+  name: none
