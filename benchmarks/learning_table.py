@@ -100,7 +100,7 @@ def summary_markdown(groups: list[dict], threshold: float, window: int) -> str:
         f"{fmt(g['reach_frames'], 1000, 0, 'k')} | {fmt(g['reach_wall'], 1, 1)} |" for g in groups)
 
 
-def plot(runs: dict[str, list[Path]], path: Path, threshold: float, title: str) -> None:
+def plot(runs: dict[str, list[Path]], path: Path, threshold: float, title: str, ymin: float | None = None) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -121,6 +121,8 @@ def plot(runs: dict[str, list[Path]], path: Path, threshold: float, title: str) 
     ax.set_xlabel("environment frames")
     ax.set_ylabel("evaluation return (10 episodes, 5-eval moving average)")
     ax.set_title(title)
+    if ymin is not None:  # (the random warm-up's returns would set the scale)
+        ax.set_ylim(bottom=ymin)
     ax.legend(fontsize=8)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -134,6 +136,7 @@ def main(argv=None) -> None:
     parser.add_argument("--window", type=int, default=10)
     parser.add_argument("--plot", type=Path, default=None)
     parser.add_argument("--title", default="ReacherBulletEnv-v0, seed 133156", help="the plot's title")
+    parser.add_argument("--ymin", type=float, default=None, help="the plot's lowest return shown")
     args = parser.parse_args(argv)
     runs: dict[str, list[Path]] = {}
     for item in args.runs:
@@ -148,7 +151,7 @@ def main(argv=None) -> None:
     if groups:
         print("\n" + summary_markdown(groups, args.threshold, args.window))
     if args.plot:
-        plot(runs, args.plot, args.threshold, args.title)
+        plot(runs, args.plot, args.threshold, args.title, args.ymin)
 
 
 if __name__ == "__main__":
