@@ -1,6 +1,7 @@
 # qtopt-torchrl: one training run. The defaults list is the table of contents: one group per
 # ablation axis of the paper. `python run.py` trains QT-Opt with issue 20's schedule (recipe=tuned) on
-# ReacherBulletEnv-v0 for 300k frames with seed 133156; `variant=vanilla` is the paper's vanilla QT-Opt. Override anything on the command line: `python run.py env=hopper loss=mse`.
+# ReacherBulletEnv-v0 for 300k frames with seed 133156; `variant=vanilla` is the paper's vanilla QT-Opt.
+# Override anything on the command line: `python run.py env=hopper loss=mse`.
 defaults:
   - _self_                  # this file's keys first, so groups and experiments can override them
   - env: reacher            # task: reacher, halfcheetah, ant, hopper, walker2d, inverted_pendulum, pendulum
@@ -53,7 +54,8 @@ optim:
 training:
   gpb: 1                    # gradient steps per Bellman update (paper: 1)
   buffer_size: null         # training-buffer size (null: batch_size, the paper's choice)
-  # updates_per_rollout: gradient steps per ended episode of each env, set by the recipe (tuned 150, paper 32)
+  # updates_per_rollout: gradient steps per ended rollout of each env, set by the recipe (tuned 150 per 150 frames,
+  # paper 32 per episode; data.rollout_frames says which)
 
 eval:                       # the paper's protocol: every 2048 frames, 10 deterministic episodes
   interval_frames: 2048     # frames between evaluations

@@ -300,7 +300,7 @@ class DiagnosisProbe:
         import time
 
         start = time.perf_counter()
-        self.next = (trainer.frames // self.interval + 1) * self.interval
+        self.scheduled_after(trainer.frames)
         result = diagnose(trainer, self.states, self.actions, self.episodes,
                           seed=int(trainer.cfg.seed) + 30_000 + trainer.frames, tolerance=self.tolerance)
         return {"frames": trainer.frames, "updates": trainer.updates,
@@ -308,6 +308,6 @@ class DiagnosisProbe:
                 **{k: v for k, v in result["ranking"].items() if k in PROBE_COLUMNS},
                 "seconds": round(time.perf_counter() - start, 2)}
 
-    def resumed(self, frames: int) -> None:
-        """The run resumed at ``frames``: the next probe is at the next multiple of the interval."""
+    def scheduled_after(self, frames: int) -> None:
+        """A probe ran (or the run resumed) at ``frames``: the next is due at the next multiple of the interval."""
         self.next = (frames // self.interval + 1) * self.interval

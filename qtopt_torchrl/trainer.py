@@ -610,7 +610,7 @@ class Trainer:
         if self.probe is not None:
             from qtopt_torchrl.diagnosis import PROBE_COLUMNS
 
-            self.probe.resumed(self.frames)
+            self.probe.scheduled_after(self.frames)
             self._truncate_csv("diagnose.csv", PROBE_COLUMNS, self.frames)
         logging.getLogger(__name__).info("resumed from %s at frame %d", path, self.frames)
 

@@ -59,6 +59,10 @@ def test_early_terminating_env_gets_updates_per_episode_and_evaluations_on_time(
 def test_the_tuned_recipe_makes_one_update_per_frame_whatever_the_episodes_lengths(tmp_path):
     """recipe=tuned's rollouts are fixed blocks of frames of each env: on InvertedPendulum, whose early episodes
     end after ~10-30 frames, the updates follow the frames (one per frame, in blocks of 20 here), not the episodes."""
+    for mode in ("online", "mixed"):  # the recipe's own values: as many updates per rollout as its frames
+        with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+            tuned = compose(config_name="config", overrides=["recipe=tuned", f"data={mode}"])  # (no TINY)
+        assert tuned.data.rollout_frames and tuned.training.updates_per_rollout == tuned.data.rollout_frames
     cfg = _compose(
         "env=inverted_pendulum", "recipe=tuned", "collector.num_envs=4", "batch_size=4", "data.warmup_frames=0",
         "data.rollout_frames=20", "training.updates_per_rollout=20", "total_frames=400", "eval.interval_frames=80",
