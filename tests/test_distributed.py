@@ -21,6 +21,7 @@ from qtopt_torchrl.errors import ConfigError  # noqa: E402
 RAY = [
     "distributed=ray", "distributed.num_cpus=2", "distributed.collector_resources.num_cpus=0.5",
     "distributed.bellman_resources.num_cpus=0.5",
+    "data.rollout_frames=null",  # (a collector's task is one episode: the update counts below are per episode)
 ]
 
 
@@ -68,7 +69,7 @@ def test_distributed_run_through_run_py_writes_eval_csv_and_a_checkpoint_single_
 
     copy = tmp_path / "run"
     shutil.copytree(distributed_run, copy)
-    proc = _run(copy, "total_frames=750", "replay=per", "resume=true", "distributed=none")
+    proc = _run(copy, "total_frames=750", "replay=per", "resume=true", "distributed=none", "data.rollout_frames=null")
     assert proc.returncode == 0, proc.stderr[-3000:]
     rows = _rows(copy)
     assert [int(r["frames"]) for r in rows] == [0, 300, 600, 750]
