@@ -286,3 +286,60 @@ def test_unfinished_runs_stand_apart_and_a_seed_counts_once(tmp_path, sweep):
     assert "unfinished run (evaluated to 18432 of 38912 frames" in proc.stderr and "duplicate seed 1" in proc.stderr
     rows = [line for line in proc.stdout.splitlines() if line.startswith("| ")]
     assert any(row.startswith("| pal | 3 |") for row in rows) and not any("unfinished" in row for row in rows)
+
+
+def _claim_sweep(root: Path, finals_a, finals_b):
+    """Two curves, 'a' and 'b', whose seeds end at the given final values (straight lines from -20)."""
+    for name, finals in (("a", finals_a), ("b", finals_b)):
+        for seed, final in enumerate(finals):
+            _fake_run(root / f"{name}{seed}", name, seed, np.linspace(-20, final, len(FRAMES)))
+    return group_runs(scan(root).runs)["figX"]
+
+
+@pytest.mark.parametrize(
+    ("finals_a", "finals_b", "claim", "verdict"),
+    [
+        ([5, 6, 7], [1, 2, 3], "a > b", "confirmed"),        # every seed of a above every seed of b
+        ([1, 2, 3], [5, 6, 7], "a > b", "refuted"),          # every seed of a below
+        ([1, 5, 7], [2, 3, 4], "a > b", "not distinguishable"),  # the ranges overlap
+        ([1, 5, 7], [2, 3, 4], "a ~ b", "confirmed"),        # about as good: overlapping ranges
+        ([5, 6, 7], [1, 2, 3], "a ~ b", "confirmed"),        # ... or better
+        ([1, 2, 3], [5, 6, 7], "a ~ b", "refuted"),          # below on every seed
+    ],
+)
+def test_a_claim_is_decided_by_the_seed_ranges(tmp_path, finals_a, finals_b, claim, verdict):
+    from qtopt_torchrl.analysis.verdicts import judge, parse_claim
+
+    curves = _claim_sweep(tmp_path, finals_a, finals_b)
+    result = judge(parse_claim(claim + " final"), curves)
+    assert result.verdict == verdict
+    assert np.allclose(sorted(result.values_a), finals_a) and np.allclose(sorted(result.values_b), finals_b)
+
+
+def test_a_claim_on_the_area_under_the_curve(tmp_path):
+    from qtopt_torchrl.analysis.verdicts import judge, parse_claim
+
+    # same finals, but b rises late: a's straight lines have the larger area under the curve
+    for seed, final in enumerate([5, 6, 7]):
+        _fake_run(tmp_path / f"a{seed}", "a", seed, np.linspace(-20, final, len(FRAMES)))
+        late = np.where(FRAMES < FRAMES[-1] * 0.8, -20.0, final)
+        _fake_run(tmp_path / f"b{seed}", "b", seed, late)
+    curves = group_runs(scan(tmp_path).runs)["figX"]
+    assert judge(parse_claim("a > b final"), curves).verdict == "not distinguishable"
+    result = judge(parse_claim("a > b auc"), curves)
+    # a line from -20 to f has area (f - 20) / 2 per frame: -7.5, -7, -6.5
+    assert result.verdict == "confirmed" and np.allclose(sorted(result.values_a), [-7.5, -7.0, -6.5])
+
+
+def test_claims_name_the_curves_they_compare(tmp_path):
+    from qtopt_torchrl.analysis.verdicts import judge, parse_claim
+
+    curves = _claim_sweep(tmp_path, [1, 2, 3], [1, 2, 3])
+    with pytest.raises(ConfigError, match="no curve 'c'.*a, b"):
+        judge(parse_claim("c > b final"), curves)
+    with pytest.raises(ConfigError, match="A > B|A ~ B"):
+        parse_claim("a better than b")
+    out = subprocess.run([sys.executable, "-m", "qtopt_torchrl.analysis", "compare", str(tmp_path), "a ~ b final"],
+                         capture_output=True, text=True, cwd=ROOT)
+    assert out.returncode == 0, out.stderr
+    assert "a ~ b (final): confirmed" in out.stdout

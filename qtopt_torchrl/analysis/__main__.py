@@ -4,6 +4,8 @@
         one PNG per figure and env: <experiment>_<env>[_s<scale>]_<budget>.png
     python -m qtopt_torchrl.analysis table DIR [--threshold R] [--metric ...]
         the sweep's jobs done / partial / missing, then a markdown table per figure and env
+    python -m qtopt_torchrl.analysis compare DIR "A > B [final|auc]" ["A ~ B auc" ...]
+        each claim about two curves of a figure decided by their seed ranges (``analysis.verdicts``)
 
 Runs are grouped by their resolved configs (``experiment_name``, env and budget into figures, then
 every varying value but the seed into curves); seeds are averaged by frame. Failed, unfinished and
@@ -24,6 +26,7 @@ from qtopt_torchrl.analysis.curves import (
     scan,
     table,
 )
+from qtopt_torchrl.analysis.verdicts import judge, parse_claim
 from qtopt_torchrl.cli import main_guard
 from qtopt_torchrl.errors import ConfigError
 from qtopt_torchrl.sweeps import format_status, sweep_status
@@ -50,13 +53,18 @@ def main(argv=None) -> None:
     tab = sub.add_parser("table", help="a markdown table per figure and env of the runs under DIR")
     tab.add_argument("dir", type=Path)
     tab.add_argument("--threshold", type=float, default=None, help="return for 'frames to threshold' (default: the env's solved threshold)")
-    for p in (plot, tab):
+    compare = sub.add_parser("compare", help="decide claims about two curves by their seed ranges")
+    compare.add_argument("dir", type=Path)
+    compare.add_argument("claims", nargs="+", help="'A > B [final|auc]' or 'A ~ B [final|auc]', A and B curve labels")
+    for p in (plot, tab, compare):
         p.add_argument("--metric", choices=tuple(METRICS), default="return",
                        help="the evaluation's episode return (default) or its reward per step (the paper's y-axis)")
         p.add_argument("--unfinished", action="store_true",
                        help="also show unfinished runs, as curves of their own (never averaged with finished ones)")
     args = parser.parse_args(argv)
     with main_guard():
+        claims = [parse_claim(text) for text in args.claims] if args.command == "compare" else []
+        judged = set()
         if args.command == "table":  # which of the sweep's jobs are done, partial or missing
             print(format_status(sweep_status(args.dir), args.dir) + "\n")
         found = scan(args.dir)
@@ -76,9 +84,20 @@ def main(argv=None) -> None:
                 out = plot_figure(curves, (args.out or args.dir) / figure_filename(name, members, args.metric), name,
                                   args.metric, root=str(args.dir))
                 print(f"wrote {out} ({len(members)} runs, {len(curves)} curves)")
+            elif args.command == "compare":  # each claim in the figures that have both of its curves
+                here = [c for c in claims if {c.a, c.b} <= set(curves)] if len(grouped) > 1 else claims
+                if here:
+                    print(f"### {figure}")
+                for claim in here:
+                    print(judge(claim, curves, args.metric))
+                    judged.add(claim)
             else:
                 threshold = args.threshold if args.threshold is not None else default_threshold(members)
                 print(f"### {figure}\n\n{table(curves, threshold, args.metric)}\n")
+        for claim in claims:
+            if claim not in judged:
+                raise ConfigError(f"no figure under {args.dir} has both curves of '{claim}': see "
+                                  f"'python -m qtopt_torchrl.analysis table {args.dir}' for the curve labels")
 
 
 if __name__ == "__main__":

@@ -1,0 +1,88 @@
+"""A paper's finding, decided by the seed ranges: "confirmed", "refuted" or "not distinguishable".
+
+A claim compares two curves of a figure on one measure, each seed counted once:
+
+- ``A > B final``: A's final evaluation is higher. ``auc`` instead of ``final``: the area under the
+  evaluation curve (its mean over training, the table's "AUC"), the paper's "learning efficiency".
+  Confirmed when every seed of A is above every seed of B, refuted when every seed of A is below every
+  seed of B, not distinguishable when the ranges overlap.
+- ``A ~ B final``: A is about as good as B (or better). Refuted only when every seed of A is below every
+  seed of B; confirmed otherwise.
+
+With three seeds a side, complete separation is what a one-sided Mann-Whitney test at p = 1/20 = 0.05
+asks (one of the 20 ways to split six values into two threes), so "confirmed" and "refuted" are
+decisions at that level and "not distinguishable" is no decision, not evidence of equality.
+"""
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+import numpy as np
+
+from qtopt_torchrl.analysis.curves import RunCurve, aggregate
+from qtopt_torchrl.errors import ConfigError
+
+MEASURES = ("final", "auc")
+_CLAIM = re.compile(r"^\s*(?P<a>.+?)\s+(?P<op>[>~])\s+(?P<b>.+?)(?:\s+(?P<measure>final|auc))?\s*$")
+
+
+@dataclass(frozen=True)
+class Claim:
+    a: str
+    op: str  # ">" (A ahead) or "~" (A about as good as B, or better)
+    b: str
+    measure: str = "final"
+
+    def __str__(self) -> str:
+        return f"{self.a} {self.op} {self.b} ({self.measure})"
+
+
+@dataclass(frozen=True)
+class Judgement:
+    claim: Claim
+    verdict: str
+    values_a: list[float]
+    values_b: list[float]
+
+    def __str__(self) -> str:
+        def span(values):
+            return f"{np.mean(values):.2f} [{min(values):.2f}, {max(values):.2f}]"
+
+        return (f"{self.claim}: {self.verdict} ({self.claim.a} {span(self.values_a)} against "
+                f"{self.claim.b} {span(self.values_b)}, {len(self.values_a)} and {len(self.values_b)} seeds)")
+
+
+def parse_claim(text: str) -> Claim:
+    """``"A > B [final|auc]"`` or ``"A ~ B [final|auc]"`` (curve labels as the figure's legend and table name them)."""
+    match = _CLAIM.match(text)
+    if not match:
+        raise ConfigError(f"claim {text!r} is not 'A > B [final|auc]' or 'A ~ B [final|auc]' (A, B: curve labels)")
+    return Claim(match["a"], match["op"], match["b"], match["measure"] or "final")
+
+
+def seed_values(runs: list[RunCurve], measure: str, metric: str = "return") -> list[float]:
+    """Each seed's final evaluation, or its area under the curve over the frames every seed of the curve covers."""
+    if measure == "final":
+        return [r.final_value(metric) for r in runs]
+    frames = aggregate(runs, metric)[0]
+    span = frames[-1] - frames[0]
+    values = []
+    for run in runs:
+        curve = np.interp(frames, run.frames, run.metric(metric))
+        values.append(float(np.trapezoid(curve, frames) / span) if span > 0 else float(curve[-1]))
+    return values
+
+
+def judge(claim: Claim, curves: dict[str, list[RunCurve]], metric: str = "return") -> Judgement:
+    """The verdict on ``claim`` over one figure's ``{label: runs}``."""
+    for label in (claim.a, claim.b):
+        if label not in curves:
+            raise ConfigError(f"no curve {label!r} in this figure; its curves: {', '.join(sorted(curves))}")
+    a, b = (seed_values(curves[label], claim.measure, metric) for label in (claim.a, claim.b))
+    above, below = min(a) > max(b), max(a) < min(b)
+    if claim.op == ">":
+        verdict = "confirmed" if above else "refuted" if below else "not distinguishable"
+    else:
+        verdict = "refuted" if below else "confirmed"
+    return Judgement(claim, verdict, a, b)
