@@ -2,9 +2,7 @@
 # Figure 2 (top) of the paper: training efficiency against the gradient batch size, QT-Opt on-policy on
 # ReacherBulletEnv-v0 (training buffer = Bellman batch = gradient batch, as the paper then fixes).
 # Paper settings: 300k frames, seed 0. The batch sizes are not printed in the paper: 64, 128, 256, 512 here.
-# The bottom panel (training-buffer sizes at batch 256) is the same sweep over training.buffer_size:
-#   python run.py -m experiment=fig2_batch_sizes 'hydra.sweeper.params.batch_size=256' \
-#     '+hydra.sweeper.params.training.buffer_size="256,1024,4096"'
+# The bottom panel (training-buffer sizes at batch 256) is conf/experiment/fig2_buffer_sizes.yaml.
 # Run: python run.py -m experiment=fig2_batch_sizes [frames_scale=0.1] [hydra/launcher=joblib threads=1]
 defaults:
   - override /recipe: paper  # the paper's schedule, whatever the variant
