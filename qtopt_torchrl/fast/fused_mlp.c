@@ -617,15 +617,42 @@ static inline void iqn_epilogue(const float *c, const float *u, int n0, float *a
     }
 }
 
-// z[h] [B, t_rows] of heads h < heads (each its packed[h], bias[h], u[h]) at the same fractions: a block's
-// cosines are computed once for all (the Bellman target's theta1 and theta2); save (or NULL, and then any number
-// of heads): head 0's relu(pre) [B, t_pad, hp] fp32, what qt_iqn_backward reads. As `layer`, the epilogue of
-// column pair n0 is spread over pair n0 + 32's tile products.
-void qt_iqn_forward(const float *taus, int64_t batch, int t_rows, int t_pad, int n, int np, int hp, int heads,
-                    const uint16_t *const *packed_h, const float *const *bias_h, const float *const *u_h,
-                    float *const *z_h, float *save) {
+// One block's forward for one head: acc [ROWS, 16] (each row's 16 partial sums of z) from the block's cosine parts,
+// and relu(pre) into saved [ROWS, hp] where given (the backward's recomputation). As `layer`, the epilogue of
+// column pair n0 is spread over pair n0 + 32's tile products; c: two [ROWS, 32] fp32 accumulator stores.
+static void iqn_block(const uint16_t *parts, const uint16_t *packed, const float *bias, const float *ub, int np, int hp,
+                      float *c, float *acc, float *saved) {
     const int64_t k_tiles = 3 * np / 32, steps = IQN_TERMS * np / 32;  // (the packed weight's K tiles; K steps)
     const int per_step = (int)((ROWS + steps - 1) / steps);
+    memset(acc, 0, sizeof(float) * ROWS * 16);
+    for (int n0 = 0; n0 < hp; n0 += 32) {
+        float *now = c + (n0 / 32 & 1) * ROWS * 32, *before = c + ((n0 / 32 + 1) & 1) * ROWS * 32;
+        tiles_start_rows(bias + n0);
+        int r = 0;
+        for (int m = 0; m < IQN_TERMS; ++m) {
+            const uint16_t *a = parts + IQN_C[m] * ROWS * np;
+            const uint16_t *w = packed + ((int64_t)(n0 / 16) * k_tiles + IQN_W[m] * np / 32) * TILE;
+            for (int k0 = 0; k0 < np; k0 += 32, w += TILE) {
+                tiles_step(a + k0, a + 16 * np + k0, np, w, w + k_tiles * TILE);
+                if (n0) {
+                    const int to = r + per_step < ROWS ? r + per_step : ROWS;
+                    iqn_epilogue(before, ub, n0 - 32, acc, saved, hp, r, to);
+                    r = to;
+                }
+            }
+        }
+        tiles_store(now, 32);
+    }
+    iqn_epilogue(c + ((hp / 32 - 1) & 1) * ROWS * 32, ub, hp - 32, acc, saved, hp, 0, ROWS);
+}
+
+// z[h] [B, t_rows] of heads h < heads (each its packed[h], bias[h], u[h]) at the same fractions: a block's
+// cosines are computed once for all (the Bellman target's theta1 and theta2). Nothing of the [B, T, H] embedding
+// is kept: qt_iqn_backward recomputes a block's relu(pre) where it needs it (writing it here, 8 MB at paper sizes,
+// cost more than the block's whole forward on these hosts: 3.5 against 1.6 ms).
+void qt_iqn_forward(const float *taus, int64_t batch, int t_rows, int t_pad, int n, int np, int hp, int heads,
+                    const uint16_t *const *packed_h, const float *const *bias_h, const float *const *u_h,
+                    float *const *z_h) {
 #pragma omp parallel
     {
         uint16_t *parts = aligned_alloc(64, sizeof(uint16_t) * 3 * ROWS * np);
@@ -634,48 +661,29 @@ void qt_iqn_forward(const float *taus, int64_t batch, int t_rows, int t_pad, int
 #pragma omp for schedule(static)
         for (int64_t b = 0; b < batch; ++b)
             for (int blk = 0; blk < t_pad; blk += ROWS) {
-              iqn_cosine_rows(taus + b * t_rows, blk, t_rows, n, np, parts);
-              for (int head = 0; head < heads; ++head) {
-                const uint16_t *packed = packed_h[head];
-                const float *bias = bias_h[head], *ub = u_h[head] + b * hp;
-                float *z = z_h[head], *saved = save && head == 0 ? save + (b * t_pad + blk) * hp : NULL;
-                memset(acc, 0, sizeof acc);
-                for (int n0 = 0; n0 < hp; n0 += 32) {
-                    float *now = c + (n0 / 32 & 1) * ROWS * 32, *before = c + ((n0 / 32 + 1) & 1) * ROWS * 32;
-                    tiles_start_rows(bias + n0);
-                    int r = 0;
-                    for (int m = 0; m < IQN_TERMS; ++m) {
-                        const uint16_t *a = parts + IQN_C[m] * ROWS * np;
-                        const uint16_t *w = packed + ((int64_t)(n0 / 16) * k_tiles + IQN_W[m] * np / 32) * TILE;
-                        for (int k0 = 0; k0 < np; k0 += 32, w += TILE) {
-                            tiles_step(a + k0, a + 16 * np + k0, np, w, w + k_tiles * TILE);
-                            if (n0) {
-                                const int to = r + per_step < ROWS ? r + per_step : ROWS;
-                                iqn_epilogue(before, ub, n0 - 32, acc, saved, hp, r, to);
-                                r = to;
-                            }
-                        }
-                    }
-                    tiles_store(now, 32);
-                }
-                iqn_epilogue(c + ((hp / 32 - 1) & 1) * ROWS * 32, ub, hp - 32, acc, saved, hp, 0, ROWS);
+                iqn_cosine_rows(taus + b * t_rows, blk, t_rows, n, np, parts);
                 const int valid = t_rows - blk < ROWS ? t_rows - blk : ROWS;
-                for (int r = 0; r < valid; ++r) z[b * t_rows + blk + r] = _mm512_reduce_add_ps(_mm512_load_ps(acc + r * 16));
-              }
+                for (int head = 0; head < heads; ++head) {
+                    iqn_block(parts, packed_h[head], bias_h[head], u_h[head] + b * hp, np, hp, c, acc, NULL);
+                    float *z = z_h[head] + b * t_rows + blk;
+                    for (int r = 0; r < valid; ++r) z[r] = _mm512_reduce_add_ps(_mm512_load_ps(acc + r * 16));
+                }
             }
         _tile_release();
         free(parts);
     }
 }
 
-// The gradients of sum_{b,t} g[b, t] z[b, t] from the forward's saved relu(pre) (phi): grad_u [B, hp] = sum_t g phi,
+// The gradients of sum_{b,t} g[b, t] z[b, t], each block's relu(pre) recomputed (iqn_block, into phi [ROWS, hp]
+// of the thread's, in L1/L2) from packed and bias as the forward made it: grad_u [B, hp] = sum_t g phi,
 // grad_wt [np, hp] (d / d W, transposed) = sum_rows c^T d and grad_bias [hp] = sum_rows d, with d = g u 1{pre > 0},
 // all written. g: [B, t_pad] fp32, zero past each sample's rows. d is split into three bf16 parts laid out as B
 // tiles (consecutive rows' values paired), the cosines' parts transposed (iqn_cosine_columns) are the A tiles, and
 // grad_wt is accumulated by the six part products. Each thread sums into its own grad_wt and grad_bias, added in
 // thread order at the end (the same numbers every run).
 void qt_iqn_backward(const float *taus, int64_t batch, int t_rows, int t_pad, int n, int np, int hp, const float *u,
-                     const float *phi, const float *g, float *grad_u, float *grad_wt, float *grad_bias) {
+                     const uint16_t *packed, const float *bias, const float *g, float *grad_u, float *grad_wt,
+                     float *grad_bias) {
     const __m512 zero = _mm512_setzero_ps();
     const __m512i pairs = _mm512_set_epi16(31, 15, 30, 14, 29, 13, 28, 12, 27, 11, 26, 10, 25, 9, 24, 8, 23, 7, 22, 6,
                                            21, 5, 20, 4, 19, 3, 18, 2, 17, 1, 16, 0);  // a0 b0 a1 b1 ...
@@ -687,6 +695,9 @@ void qt_iqn_backward(const float *taus, int64_t batch, int t_rows, int t_pad, in
     {
         float *gw = partial + part * omp_get_thread_num(), *gb = gw + (size_t)np * hp;
         uint16_t *cols = aligned_alloc(64, sizeof(uint16_t) * 3 * np * ROWS);
+        uint16_t *rows = aligned_alloc(64, sizeof(uint16_t) * 3 * ROWS * np);
+        float *phi = aligned_alloc(64, sizeof(float) * ROWS * hp);
+        __attribute__((aligned(64))) float c[2 * ROWS * 32], acc[ROWS * 16];
         __attribute__((aligned(64))) uint16_t d[3][2 * TILE];  // d's parts for a column pair: 2 B tiles each
         configure_tiles();
 #pragma omp for schedule(static)
@@ -695,7 +706,9 @@ void qt_iqn_backward(const float *taus, int64_t batch, int t_rows, int t_pad, in
             float *gu = grad_u + b * hp;
             memset(gu, 0, sizeof(float) * (size_t)hp);
             for (int blk = 0; blk < t_pad; blk += ROWS) {
-                const float *gr = g + b * t_pad + blk, *ph = phi + (b * t_pad + blk) * hp;
+                const float *gr = g + b * t_pad + blk, *ph = phi;
+                iqn_cosine_rows(taus + b * t_rows, blk, t_rows, n, np, rows);
+                iqn_block(rows, packed, bias, ub, np, hp, c, acc, phi);
                 iqn_cosine_columns(taus + b * t_rows, blk, t_rows, n, np, cols);
                 for (int n0 = 0; n0 < hp; n0 += 32) {
                     const __m512 u0 = _mm512_loadu_ps(ub + n0), u1 = _mm512_loadu_ps(ub + n0 + 16);
@@ -738,7 +751,7 @@ void qt_iqn_backward(const float *taus, int64_t batch, int t_rows, int t_pad, in
             }
         }
         _tile_release();
-        free(cols);
+        free(cols), free(rows), free(phi);
     }
     memcpy(grad_wt, partial, sizeof(float) * (size_t)np * hp);
     memcpy(grad_bias, partial + (size_t)np * hp, sizeof(float) * hp);

@@ -149,8 +149,8 @@ def _library() -> ctypes.CDLL | None:
     lib.qt_pack.restype = None
     lib.qt_pack.argtypes = [pointer, i32, i32, i32, i32, pointer]
     lib.qt_iqn_forward.restype = lib.qt_iqn_backward.restype = None
-    lib.qt_iqn_forward.argtypes = [pointer, i64, i32, i32, i32, i32, i32, i32] + [pointer] * 5
-    lib.qt_iqn_backward.argtypes = [pointer, i64, i32, i32, i32, i32, i32] + [pointer] * 6
+    lib.qt_iqn_forward.argtypes = [pointer, i64, i32, i32, i32, i32, i32, i32] + [pointer] * 4
+    lib.qt_iqn_backward.argtypes = [pointer, i64, i32, i32, i32, i32, i32] + [pointer] * 7
     lib.qt_quantile_huber.restype = None
     lib.qt_quantile_huber.argtypes = [pointer, pointer, pointer, i32, i64, i32, i32, f32, pointer, pointer]
     if lib.qt_request_amx() != 0:  # the kernel refused AMX state (an old kernel, a sandbox)
@@ -388,10 +388,10 @@ def _iqn_packed(lib, weight: torch.Tensor, np_: int, hp: int) -> torch.Tensor:
     return _packed(lib, torch.cat([p.float() for p in _split3(w)], 1))
 
 
-def _iqn_forward(taus: torch.Tensor, heads, save: bool):
+def _iqn_forward(taus: torch.Tensor, heads):
     """The kernel's forward of ``heads`` ``[(features [B, H], weight [H, n], bias [H])]`` at the same fractions
-    ``taus [B, T]`` (the cosines computed once for all): ``([z [B, T] per head], head 0's relu(pre) or None,
-    the padded sizes)``."""
+    ``taus [B, T]`` (the cosines computed once for all): ``([z [B, T] per head], what a backward of head 0 reads:
+    (taus, its features, packed weight and bias, the padded sizes))``."""
     lib = _library()
     batch, t_rows = taus.shape
     h, n = heads[0][1].shape
@@ -402,34 +402,34 @@ def _iqn_forward(taus: torch.Tensor, heads, save: bool):
     biases = [_padded(bias) for _, _, bias in heads]
     features = [F.pad(u.detach().float(), (0, hp - h)).contiguous() for u, _, _ in heads]
     zs = [torch.empty(batch, t_rows) for _ in heads]
-    phi = torch.empty(batch, t_pad, hp) if save else None
     array = lambda ts, kind=ctypes.c_void_p: (kind * len(ts))(*(t.data_ptr() for t in ts))  # noqa: E731
     lib.qt_iqn_forward(taus.data_ptr(), batch, t_rows, t_pad, n, np_, hp, len(heads), array(packed), array(biases),
-                       array(features), array(zs), _pointer(phi))
-    return zs, phi, (taus, features[0], (batch, t_rows, t_pad, n, np_, h, hp))
+                       array(features), array(zs))
+    return zs, (taus, features[0], packed[0], biases[0], (batch, t_rows, t_pad, n, np_, h, hp))
 
 
 class _IQNHead(torch.autograd.Function):
     """``z [B, T] = sum_j u[b, j] relu(cos(pi i taus[b, t]) . weight[j] + bias[j])`` on the kernel (see
-    ``fused_iqn_head``). With a backward to come the forward keeps ``relu(pre)`` ``[B, T, H]`` (one write, where
-    recomputing it cost more); the cosines are recomputed in the kernel, transposed as its products want them."""
+    ``fused_iqn_head``). The forward keeps nothing of the ``[B, T, H]`` embedding: the backward recomputes each
+    32-row block's ``relu(pre)`` in cache (writing and re-reading 8 MB cost more than the recomputation), and the
+    cosines, transposed as its products want them."""
 
     @staticmethod
     def forward(ctx, u, taus, weight, bias):
-        save = any(ctx.needs_input_grad)
-        (z,), phi, (taus, u_p, sizes) = _iqn_forward(taus, [(u, weight, bias)], save)
-        if save:
-            ctx.kernel = (taus, u_p, phi, sizes)
+        (z,), kept = _iqn_forward(taus, [(u, weight, bias)])
+        if any(ctx.needs_input_grad):
+            ctx.kernel = kept
         return z
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad_z):
-        taus, u_p, phi, (batch, t_rows, t_pad, n, np_, h, hp) = ctx.kernel
+        taus, u_p, packed, bias, (batch, t_rows, t_pad, n, np_, h, hp) = ctx.kernel
         g = F.pad(grad_z.float(), (0, t_pad - t_rows)).contiguous()
         grad_u, grad_wt, grad_bias = torch.empty(batch, hp), torch.empty(np_, hp), torch.empty(hp)
-        _library().qt_iqn_backward(taus.data_ptr(), batch, t_rows, t_pad, n, np_, hp, u_p.data_ptr(), phi.data_ptr(),
-                                   g.data_ptr(), grad_u.data_ptr(), grad_wt.data_ptr(), grad_bias.data_ptr())
+        _library().qt_iqn_backward(taus.data_ptr(), batch, t_rows, t_pad, n, np_, hp, u_p.data_ptr(), packed.data_ptr(),
+                                   bias.data_ptr(), g.data_ptr(), grad_u.data_ptr(), grad_wt.data_ptr(),
+                                   grad_bias.data_ptr())
         return grad_u[:, :h], None, grad_wt[:n, :h].t(), grad_bias[:h]
 
 
@@ -447,4 +447,4 @@ def fused_iqn_head(features: torch.Tensor, taus: torch.Tensor, weight: torch.Ten
 def fused_iqn_heads(taus: torch.Tensor, heads) -> list[torch.Tensor]:
     """``fused_iqn_head`` of several heads ``[(features, weight, bias)]`` at the same fractions ``taus [B, T]``
     (no gradient), the cosines computed once for all: the Bellman target's theta1 and theta2."""
-    return _iqn_forward(taus, heads, save=False)[0]
+    return _iqn_forward(taus, heads)[0]
