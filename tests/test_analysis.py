@@ -343,3 +343,19 @@ def test_claims_name_the_curves_they_compare(tmp_path):
                          capture_output=True, text=True, cwd=ROOT)
     assert out.returncode == 0, out.stderr
     assert "a ~ b (final): confirmed" in out.stdout
+
+
+def test_a_subset_of_curves_under_another_figures_title(tmp_path, sweep, monkeypatch):
+    """Fig. 4's Reacher panel is Fig. 5's PER and vanilla runs: --curves keeps those, --title names the figure."""
+    root, _ = sweep
+    out = subprocess.run([sys.executable, "-m", "qtopt_torchrl.analysis", "table", str(root), "--curves", "pal"],
+                         capture_output=True, text=True, cwd=ROOT)
+    assert out.returncode == 0, out.stderr
+    assert "| pal |" in out.stdout and "| vanilla |" not in out.stdout
+    bad = subprocess.run([sys.executable, "-m", "qtopt_torchrl.analysis", "table", str(root), "--curves", "per"],
+                         capture_output=True, text=True, cwd=ROOT)
+    assert bad.returncode != 0 and "no curve 'per'" in bad.stderr and "pal, vanilla" in bad.stderr
+    plot = subprocess.run([sys.executable, "-m", "qtopt_torchrl.analysis", "plot", str(root), "--curves", "vanilla",
+                           "--title", "fig4_per", "--out", str(tmp_path / "figs")], capture_output=True, text=True, cwd=ROOT)
+    assert plot.returncode == 0, plot.stderr
+    assert [p.name for p in (tmp_path / "figs").iterdir()] == ["fig4_per_reacher_38.912k.png"]  # (the fake budget: the last of FRAMES)

@@ -1,11 +1,12 @@
 """Figures and tables of a sweep (or of any directory of runs).
 
-    python -m qtopt_torchrl.analysis plot DIR [--out DIR] [--metric return|reward_per_step]
+    python -m qtopt_torchrl.analysis plot DIR [--out DIR] [--metric return|reward_per_step] [--title FIGURE]
         one PNG per figure and env: <experiment>_<env>[_s<scale>]_<budget>.png
     python -m qtopt_torchrl.analysis table DIR [--threshold R] [--metric ...]
         the sweep's jobs done / partial / missing, then a markdown table per figure and env
     python -m qtopt_torchrl.analysis compare DIR "A > B [final|auc]" ["A ~ B auc" ...]
         each claim about two curves of a figure decided by their seed ranges (``analysis.verdicts``)
+    any of them with --curves 'LABEL,LABEL': only those curves (--title fig4_per: under another figure's name)
 
 Runs are grouped by their resolved configs (``experiment_name``, env and budget into figures, then
 every varying value but the seed into curves); seeds are averaged by frame. Failed, unfinished and
@@ -49,7 +50,9 @@ def main(argv=None) -> None:
     plot = sub.add_parser("plot", help="one PNG per figure and env of the runs under DIR")
     plot.add_argument("dir", type=Path, help="a sweep directory, a run directory, or any directory of runs")
     plot.add_argument("--out", type=Path, default=None, help="directory for the PNGs (default: DIR)")
-    plot.add_argument("--title", default=None, help="title (and file name) for runs without an experiment_name")
+    plot.add_argument("--title", default=None,
+                      help="the figure's name for its title and file name (default: its experiment_name; e.g. fig4_per "
+                      "for Fig. 5's PER and vanilla runs, which are Fig. 4's Reacher panel)")
     tab = sub.add_parser("table", help="a markdown table per figure and env of the runs under DIR")
     tab.add_argument("dir", type=Path)
     tab.add_argument("--threshold", type=float, default=None, help="return for 'frames to threshold' (default: the env's solved threshold)")
@@ -57,6 +60,8 @@ def main(argv=None) -> None:
     compare.add_argument("dir", type=Path)
     compare.add_argument("claims", nargs="+", help="'A > B [final|auc]' or 'A ~ B [final|auc]', A and B curve labels")
     for p in (plot, tab, compare):
+        p.add_argument("--curves", default=None,
+                       help="comma-separated curve labels to keep (default: all; e.g. 'per online,vanilla online')")
         p.add_argument("--metric", choices=tuple(METRICS), default="return",
                        help="the evaluation's episode return (default) or its reward per step (the paper's y-axis)")
         p.add_argument("--unfinished", action="store_true",
@@ -77,10 +82,21 @@ def main(argv=None) -> None:
         for kept, dropped in duplicates:
             print(f"duplicate seed {kept.config.get('seed')} in one curve (counted once, from {kept.path}): "
                   f"{dropped.path}", file=sys.stderr)
+        if args.curves:
+            keep = [label.strip() for label in args.curves.split(",") if label.strip()]
+            known = {label for curves in grouped.values() for label in curves}
+            unknown = [label for label in keep if label not in known]
+            if unknown:
+                raise ConfigError(f"--curves: no curve {', '.join(map(repr, unknown))} under {args.dir}; its curves: "
+                                  f"{', '.join(sorted(known))}")
+            grouped = {f: {k: v for k, v in c.items() if k in keep} for f, c in grouped.items()}
+            grouped = {f: c for f, c in grouped.items() if c}
+        if args.command == "plot" and args.title and len(grouped) > 1:
+            raise ConfigError(f"--title names one figure; {args.dir} holds {len(grouped)}: {', '.join(sorted(grouped))}")
         for figure, curves in sorted(grouped.items()):
             members = [r for rs in curves.values() for r in rs]
             if args.command == "plot":
-                name = args.title if figure == "runs" and args.title else figure
+                name = args.title or figure
                 out = plot_figure(curves, (args.out or args.dir) / figure_filename(name, members, args.metric), name,
                                   args.metric, root=str(args.dir))
                 print(f"wrote {out} ({len(members)} runs, {len(curves)} curves)")
