@@ -108,7 +108,8 @@ def read_manifest(path: str | Path) -> dict[str, Any]:
     if not path.is_dir():
         raise ConfigError(
             f"dataset {path} does not exist (or is not a directory): make it with the README's recipe "
-            f"(\"Offline data\"): python run.py env=<env> data.save_dataset=true data.dataset_path={path}"
+            f"(\"Offline data\"): python run.py env=<env> variant=vanilla data.save_dataset=true "
+            f"data.dataset_path={path} (the paper's vanilla online run, which the figures' mixed runs read)"
         )
     try:
         manifest = json.loads((path / MANIFEST).read_text())
