@@ -1,7 +1,7 @@
 """Evaluate and watch a trained agent.
 
     python -m qtopt_torchrl.evaluate RUN_DIR_OR_CHECKPOINT [--episodes N] [--seed S]
-        [--video PATH.mp4] [--video-episodes K] [--exploration]
+        [--video PATH.mp4] [--video-episodes K] [--exploration] [--cem SAMPLES,ELITES,ITERATIONS]
 
 Loads the checkpoint (the run's config comes from its ``config.yaml``, or the one stored in the
 checkpoint), evaluates ``N`` episodes with the deterministic policy (mean weights of a noisy
@@ -9,6 +9,8 @@ critic; ``--exploration`` turns epsilon or the noise on), prints the statistics 
 ``final_eval.json`` and can record ``K`` episodes to an MP4 with the env's RGB rendering (PyBullet's
 CPU renderer), the camera framed on the robot (``qtopt_torchrl.video``). Without ``--seed`` it plays
 the final evaluation's episodes (seed = the run's seed + 20000) and so reproduces ``final_eval.json``.
+``--cem 256,16,4`` acts with another CEM than the run's (e.g. whether a finer argmax of the same critic scores
+higher; the statistics then carry a ``cem`` entry).
 """
 from __future__ import annotations
 
@@ -26,8 +28,20 @@ from qtopt_torchrl.cli import main_guard, silence_c_stdout
 from qtopt_torchrl.errors import ConfigError
 
 
-def load_agent(path: Path):
-    """``(cfg, trainer)`` rebuilt from a run directory or checkpoint, weights loaded (no data buffer)."""
+def parse_cem(text: str) -> dict[str, int]:
+    """``"256,16,4"`` -> the ``cem`` config's samples, elites and iterations (one-line error otherwise)."""
+    try:
+        samples, elites, iterations = (int(v) for v in text.split(","))
+    except ValueError:
+        raise ConfigError(f"--cem={text!r} must be SAMPLES,ELITES,ITERATIONS, e.g. 256,16,4") from None
+    if not 1 <= elites <= samples or iterations < 1:
+        raise ConfigError(f"--cem={text!r}: need 1 <= elites <= samples and iterations >= 1")
+    return {"num_samples": samples, "num_elites": elites, "num_iterations": iterations}
+
+
+def load_agent(path: Path, cem: dict | None = None):
+    """``(cfg, trainer)`` rebuilt from a run directory or checkpoint, weights loaded (no data buffer); ``cem``
+    (``parse_cem``) replaces the run's CEM settings, the acting policy's and the loss's alike."""
     from qtopt_torchrl.trainer import Trainer
 
     path = Path(path)
@@ -45,6 +59,7 @@ def load_agent(path: Path):
     with open_dict(build):
         build.data.mode, build.data.offline_path, build.data.save_dataset = "online", None, False
         build.data.warmup_frames = 0
+        build.cem.update(cem or {})
     run_dir = checkpoint.parent
     trainer = Trainer(build, run_dir)
     try:
@@ -94,6 +109,7 @@ def main(argv=None) -> None:
     parser.add_argument("--exploration", action="store_true", help="evaluate the exploring policy (epsilon or noise on)")
     parser.add_argument("--env", default=None, help="refuse the checkpoint unless it was trained on this env id")
     parser.add_argument("--json", type=Path, default=None, help="also write the statistics to this JSON file")
+    parser.add_argument("--cem", default=None, help="act with this CEM: SAMPLES,ELITES,ITERATIONS (default: the run's)")
     args = parser.parse_args(argv)
     silence_c_stdout()  # stdout carries the JSON statistics only
     with main_guard():
@@ -102,7 +118,8 @@ def main(argv=None) -> None:
         from qtopt_torchrl.evaluation import evaluate_episodes, summarize
         from qtopt_torchrl.trainer import final_eval_seed, solved_threshold
 
-        cfg, trainer = load_agent(args.path)
+        cem = parse_cem(args.cem) if args.cem else None
+        cfg, trainer = load_agent(args.path, cem)
         check_env(cfg, args.env)
         seed = final_eval_seed(cfg.seed) if args.seed is None else args.seed
         policy = trainer.policy if args.exploration else trainer.actor
@@ -113,7 +130,8 @@ def main(argv=None) -> None:
             returns, lengths, solved_threshold(cfg.env.id), frames=trainer.frames, updates=trainer.updates,
             seed=seed, exploration=args.exploration,
         )
-        text = json.dumps(result.to_dict(), indent=2)
+        stats = result.to_dict() | ({"cem": cem} if cem else {})
+        text = json.dumps(stats, indent=2)
         print(text)
         if args.json:
             args.json.write_text(text + "\n")

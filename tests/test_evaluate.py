@@ -174,3 +174,19 @@ def test_noisy_quantile_checkpoints_evaluate_and_reproduce(tmp_path, agent):
     final = json.loads((run_dir / "final_eval.json").read_text())
     again = json.loads(_evaluate(run_dir, "--episodes", 2).stdout)
     assert again["mean"] == pytest.approx(final["mean"])  # noisy critics evaluate with their mean weights
+
+
+def test_another_cem_acts_and_is_recorded(trained_run):
+    """--cem rebuilds the actor with another CEM (a finer argmax of the same critic); the statistics say which."""
+    from qtopt_torchrl.evaluate import load_agent, parse_cem
+
+    _, trainer = load_agent(trained_run, parse_cem("128,8,3"))
+    config = trainer.actor.config
+    assert (config.num_samples, config.num_elites, config.num_iterations) == (128, 8, 3)
+    cfg, default = load_agent(trained_run)
+    assert default.actor.config.num_samples == cfg.cem.num_samples != 128  # the run's own
+    proc = _evaluate(trained_run, "--episodes", 2, "--cem", "128,8,3")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert json.loads(proc.stdout)["cem"] == {"num_samples": 128, "num_elites": 8, "num_iterations": 3}
+    bad = _evaluate(trained_run, "--cem", "8,16,2")
+    assert bad.returncode != 0 and "elites <= samples" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
