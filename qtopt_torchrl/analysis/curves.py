@@ -54,6 +54,7 @@ class RunCurve:
     wall_time_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
     final: dict | None = None
     reward_per_step: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    updates: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     @property
     def figure(self) -> str:
@@ -128,6 +129,7 @@ def load_run(path: Path) -> RunCurve:
         wall_time_s=np.array([float(r["wall_time_s"]) for r in rows]),
         final=json.loads(final_path.read_text()) if final_path.is_file() else None,
         reward_per_step=np.array([float(r.get("reward_per_step") or "nan") for r in rows]),
+        updates=np.array([int(r.get("updates") or 0) for r in rows]),
     )
 
 
@@ -472,8 +474,9 @@ def table(curves: dict[str, list[RunCurve]], threshold: float | None, metric: st
     if metric != "return":
         threshold = None
     lines = [
-        f"| curve | seeds | final {name} | AUC (mean {name}) | frames to {threshold if threshold is not None else '-'} |",
-        "| --- | --- | --- | --- | --- |",
+        f"| curve | seeds | final {name} | AUC (mean {name}) | frames to {threshold if threshold is not None else '-'} "
+        "| wall time per run | updates/s |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
     ]
     for label, runs in sorted(curves.items()):
         frames, mean, _, _ = aggregate(runs, metric)
@@ -485,12 +488,22 @@ def table(curves: dict[str, list[RunCurve]], threshold: float | None, metric: st
         digits = 2 if metric == "return" else 4
         lines.append(
             f"| {label} | {len(runs)} | {finals.mean():.{digits}f} [{finals.min():.{digits}f}, "
-            f"{finals.max():.{digits}f}] ({source}) | {auc:.{digits}f} | {hit if hit is not None else 'not reached'} |"
+            f"{finals.max():.{digits}f}] ({source}) | {auc:.{digits}f} | {hit if hit is not None else 'not reached'} "
+            f"| {wall_text(runs)} |"
         )
     caveat = reduced_budget_caveat([r for runs in curves.values() for r in runs])
     if caveat:
         lines.append(f"\n{caveat}")
     return "\n".join(lines)
+
+
+def wall_text(runs: list[RunCurve]) -> str:
+    """``12.3 min [10.1, 15.0] | 85.2``: each run's wall time at its last evaluation (acting, updates and
+    evaluations; a resumed run's includes its earlier sessions), and updates per second of wall time over the runs."""
+    walls = np.array([r.wall_time_s[-1] if len(r.wall_time_s) else np.nan for r in runs]) / 60
+    updates = sum(int(r.updates[-1]) if len(r.updates) else 0 for r in runs)
+    rate = updates / (walls.sum() * 60) if np.nansum(walls) > 0 else float("nan")
+    return f"{walls.mean():.1f} min [{walls.min():.1f}, {walls.max():.1f}] | {rate:.1f}"
 
 
 def default_threshold(runs: list[RunCurve]) -> float | None:
