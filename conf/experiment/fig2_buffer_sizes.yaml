@@ -11,7 +11,7 @@ defaults:
 experiment_name: fig2_buffer_sizes  # its own figure beside fig2_batch_sizes (the paper's two panels)
 total_frames: ${scale_frames:${env.paper_frames},${frames_scale}}  # the paper's budget for the env, times frames_scale
 seed: 0                     # the paper's seed for this figure
-batch_size: 256
+batch_size: 256             # the paper's Bellman and gradient batch, against which the training buffer is sized
 hydra:
   sweeper:
     params:
