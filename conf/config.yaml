@@ -49,6 +49,7 @@ target:                     # QT-Opt's lagged targets: theta1 = Polyak(theta), t
 
 optim:
   # lr: Adam learning rate of the critic, set by the recipe (tuned 7.3e-4, paper 3e-4)
+  lr_final: null            # anneal the learning rate linearly in frames from lr to this at total_frames (null: constant lr)
   max_grad_norm: 10.0       # gradient-norm clip (null: no clipping)
 
 training:

@@ -194,6 +194,7 @@ SCHEMA = {
     "target.tau": Float(0.0, 1.0, lo_open=True),
     "target.lag": Int(1),
     "optim.lr": Float(0.0, lo_open=True),
+    "optim.lr_final": Float(0.0, lo_open=True, null=True),
     "optim.max_grad_norm": Float(0.0, lo_open=True, null=True),
     "training.gpb": Int(1),
     "training.buffer_size": Int(1, null=True),

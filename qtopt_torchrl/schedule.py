@@ -8,7 +8,10 @@ distributed trainer alike (``Trainer.train`` runs it; ``DistributedTrainer`` inh
 - Checkpoints every ``checkpoint.interval_frames``, and in between once ``checkpoint.interval_minutes`` of wall
   time have passed since the last one (a kill of a slow run loses minutes, not an interval).
 - What is annealed over the fraction of ``total_frames`` done: prioritized replay's beta (``PERConfig.beta``,
-  0.4 -> 1) and a mixed run's online share of each batch (``OnlineFraction``, 0 -> 0.5 over the first half).
+  0.4 -> 1), a mixed run's online share of each batch (``OnlineFraction``, 0 -> 0.5 over the first half) and,
+  with ``optim.lr_final``, the critic's learning rate (linear from ``optim.lr``). A function of frames rather than
+  a ``torch.optim.lr_scheduler`` stepped per update: a resumed run, a sweep's rerun and the distributed trainer
+  get the same rate at the same frame with no scheduler state to checkpoint.
 
 Its counters (``next_eval``, ``next_checkpoint``) are saved in checkpoints, so a resumed run keeps the schedule.
 """
@@ -58,6 +61,8 @@ class Schedule:
         offline_rollout_frames: the frames a round of updates counts where nothing is collected (offline).
         per: prioritized replay's settings (beta's annealing); ``None`` for uniform replay.
         online_fraction: a mixed run's online share of each batch; ``None`` unless ``data=mixed``.
+        lr, lr_final: the critic's learning rate at frame 0 and at ``total_frames`` (``lr_final`` ``None``:
+            constant, left to the optimizer).
         next_eval, next_checkpoint: the frames the next evaluation and checkpoint are due at.
     """
 
@@ -70,6 +75,8 @@ class Schedule:
     offline_rollout_frames: int = 1000
     per: PERConfig | None = None
     online_fraction: OnlineFraction | None = None
+    lr: float = 3e-4
+    lr_final: float | None = None
     next_eval: int = 0
     next_checkpoint: int | None = None
     last_checkpoint_time: float = 0.0  # (time.perf_counter() of the last checkpoint, or of the run's start)
@@ -92,6 +99,8 @@ class Schedule:
             offline_rollout_frames=int(cfg.data.rollout_frames or episode_cap),
             per=make_per_config(cfg.replay),
             online_fraction=OnlineFraction(**cfg.data.online_fraction) if cfg.data.mode == "mixed" else None,
+            lr=float(cfg.optim.lr),
+            lr_final=None if cfg.optim.get("lr_final") is None else float(cfg.optim.lr_final),
         )
 
     # ------------------------------------------------------------------ annealed quantities
@@ -106,6 +115,13 @@ class Schedule:
     def online_share(self, frames: int) -> float | None:
         """A mixed run's online share of each batch at ``frames`` (``None`` unless ``data=mixed``)."""
         return None if self.online_fraction is None else self.online_fraction(self.progress(frames))
+
+    def learning_rate(self, frames: int) -> float | None:
+        """The critic's learning rate at ``frames``: ``lr`` to ``lr_final`` linearly over the budget, then
+        ``lr_final`` (``None`` when the rate is constant)."""
+        if self.lr_final is None:
+            return None
+        return self.lr + (self.lr_final - self.lr) * min(1.0, self.progress(frames))
 
     # ------------------------------------------------------------------ updates
     def bellman_updates(self, rollouts: int) -> int:

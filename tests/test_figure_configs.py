@@ -23,7 +23,7 @@ ABSENT = "<absent>"  # a key the base config has and a job's config does not
 # lets a finished job's config lack a key: config.config_differences). A new key is listed here or fails.
 ADDED = {
     "diagnose.interval_frames": None, "diagnose.states": 10, "diagnose.actions": 5, "diagnose.episodes": 2,
-    "diagnose.tolerance": 0.001,
+    "diagnose.tolerance": 0.001, "optim.lr_final": None,
 }
 
 

@@ -128,3 +128,32 @@ def test_evaluations_at_each_multiple_and_checkpoints_by_frames_or_minutes():
     restored = _schedule("eval.interval_frames=50", "checkpoint.interval_frames=100", "checkpoint.interval_minutes=null")
     restored.load_state_dict(s.state_dict())
     assert (restored.next_eval, restored.next_checkpoint) == (100, 200) and restored.checkpoint_due(150, 1e9) is None
+
+
+def test_the_learning_rate_anneals_linearly_in_frames_when_lr_final_is_set():
+    assert _schedule("optim.lr=1e-3").learning_rate(500) is None  # (the default: constant, the optimizer's own)
+    s = _schedule("total_frames=1000", "optim.lr=1e-3", "optim.lr_final=1e-4")
+    assert [s.learning_rate(f) for f in (0, 500, 1000, 3000)] == pytest.approx([1e-3, 5.5e-4, 1e-4, 1e-4])
+
+
+def test_every_update_steps_with_the_learning_rate_of_its_frame(tmp_path):
+    """optim.lr_final: each gradient step (the fast path's direct Adam step reads the group's rate) runs at the
+    rate of the frame it follows, from lr down to lr_final at the budget's end; without it the rate stays lr."""
+    seen = {}
+    for name, extra in (("annealed", ["optim.lr_final=1e-4"]), ("constant", [])):
+        cfg = _compose("total_frames=900", "optim.lr=1e-3", "eval.final_episodes=0", *extra)
+        trainer = Trainer(cfg, tmp_path / name)
+        step, rates = trainer.update, []
+
+        def recording_update(trainer=trainer, step=step, rates=rates):
+            rates.append((trainer.frames, trainer.optimizer.param_groups[0]["lr"]))
+            return step()
+
+        trainer.update = recording_update
+        trainer.train()
+        seen[name] = rates
+    annealed = seen["annealed"]
+    assert len(annealed) == 5 * 8  # (8 updates after each episode ending at 300, 450, ..., 900: the warm-up is 300)
+    assert [lr for _, lr in annealed] == pytest.approx([1e-3 - 9e-4 * frames / 900 for frames, _ in annealed])
+    assert annealed[-1] == (900, pytest.approx(1e-4))
+    assert {lr for _, lr in seen["constant"]} == {1e-3}
