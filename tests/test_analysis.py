@@ -361,3 +361,16 @@ def test_a_subset_of_curves_under_another_figures_title(tmp_path, sweep, monkeyp
                            "--title", "fig4_per", "--out", str(tmp_path / "figs")], capture_output=True, text=True, cwd=ROOT)
     assert plot.returncode == 0, plot.stderr
     assert [p.name for p in (tmp_path / "figs").iterdir()] == ["fig4_per_reacher_38.912k.png"]  # (the fake budget: the last of FRAMES)
+
+
+def test_curves_of_a_swept_size_list_in_numeric_order(tmp_path):
+    """Fig. 2's training-buffer sizes: the table lists 256 before 1024 and 16384 last (not as strings sort)."""
+    from qtopt_torchrl.analysis.curves import curve_order
+
+    for size in (1024, 256, 16384, 4096):
+        _fake_run(tmp_path / str(size), "vanilla", 0, np.zeros(len(FRAMES)), training={"buffer_size": size})
+    md = table(group_runs(scan(tmp_path).runs)["figX"], None)
+    rows = [line.split(" | ")[0] for line in md.splitlines()[2:]]
+    assert rows == ["| buffer_size=256", "| buffer_size=1024", "| buffer_size=4096", "| buffer_size=16384"]
+    assert sorted(["sigma=0.05", "sigma=0.005", "sigma=0.01", "sigma=1e-3"], key=curve_order) == \
+        ["sigma=1e-3", "sigma=0.005", "sigma=0.01", "sigma=0.05"]

@@ -416,12 +416,12 @@ def plot_figure(curves: dict[str, list[RunCurve]], out: Path, title: str, metric
         return " ".join(w for w in label.split() if w not in modes) if panels[0][0] is not None else label
 
     palette = plt.rcParams["axes.prop_cycle"].by_key()["color"]
-    colours = {b: palette[i % len(palette)] for i, b in enumerate(sorted({base(k) for k in curves}))}
+    colours = {b: palette[i % len(palette)] for i, b in enumerate(sorted({base(k) for k in curves}, key=curve_order))}
     fig, axes = plt.subplots(len(panels), 1, figsize=(8.5, 4.8 if len(panels) == 1 else 3.6 * len(panels)),
                              dpi=120, sharex=True, sharey=True, squeeze=False)
     for ax, (mode, members) in zip(axes[:, 0], panels):
         handles, labels = [], []
-        for label, runs in sorted(members.items()):
+        for label, runs in sorted(members.items(), key=lambda item: curve_order(item[0])):
             frames, mean, low, high = aggregate(runs, metric)
             seeds = len(runs)
             colour = colours[base(label)]
@@ -457,6 +457,13 @@ def plot_figure(curves: dict[str, list[RunCurve]], out: Path, title: str, metric
     return out
 
 
+def curve_order(label: str) -> tuple:
+    """Sort key of a curve label in natural order: the numbers in it compare as numbers, so a swept size lists
+    ``buffer_size=256`` before ``buffer_size=1024`` and a noise ``sigma=0.005`` before ``sigma=0.05``."""
+    return tuple((0, float(part), "") if re.fullmatch(r"\d+(\.\d+)?(e-?\d+)?", part) else (1, 0.0, part)
+                 for part in re.split(r"(\d+(?:\.\d+)?(?:e-?\d+)?)", label) if part)
+
+
 def frames_to_threshold(frames: np.ndarray, mean: np.ndarray, threshold: float | None) -> int | None:
     """First frame at which the smoothed mean curve reaches ``threshold`` (None if never)."""
     if threshold is None:
@@ -478,7 +485,7 @@ def table(curves: dict[str, list[RunCurve]], threshold: float | None, metric: st
         "| wall time per run | updates/s |",
         "| --- | --- | --- | --- | --- | --- | --- |",
     ]
-    for label, runs in sorted(curves.items()):
+    for label, runs in sorted(curves.items(), key=lambda item: curve_order(item[0])):
         frames, mean, _, _ = aggregate(runs, metric)
         finals = np.array([r.final_value(metric) for r in runs])
         span = frames[-1] - frames[0]
