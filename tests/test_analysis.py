@@ -307,6 +307,9 @@ def _claim_sweep(root: Path, finals_a, finals_b):
         ([1, 5, 7], [2, 3, 4], "a ~ b", "confirmed"),        # about as good: overlapping ranges
         ([5, 6, 7], [1, 2, 3], "a ~ b", "confirmed"),        # ... or better
         ([1, 2, 3], [5, 6, 7], "a ~ b", "refuted"),          # below on every seed
+        ([5], [1], "a > b", "not distinguishable"),         # one seed a side: a separation by chance half the time
+        ([1], [5], "a ~ b", "confirmed"),                   # (so it refutes nothing either)
+        ([5, 6], [1, 2, 3], "a > b", "not distinguishable"),  # 2 against 3: p = 1/10
     ],
 )
 def test_a_claim_is_decided_by_the_seed_ranges(tmp_path, finals_a, finals_b, claim, verdict):
@@ -316,6 +319,7 @@ def test_a_claim_is_decided_by_the_seed_ranges(tmp_path, finals_a, finals_b, cla
     result = judge(parse_claim(claim + " final"), curves)
     assert result.verdict == verdict
     assert np.allclose(sorted(result.values_a), finals_a) and np.allclose(sorted(result.values_b), finals_b)
+    assert ("too few seeds" in str(result)) == (len(finals_a) + len(finals_b) < 6)
 
 
 def test_a_claim_on_the_area_under_the_curve(tmp_path):

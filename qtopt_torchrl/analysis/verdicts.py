@@ -11,10 +11,14 @@ A claim compares two curves of a figure on one measure, each seed counted once:
 
 With three seeds a side, complete separation is what a one-sided Mann-Whitney test at p = 1/20 = 0.05
 asks (one of the 20 ways to split six values into two threes), so "confirmed" and "refuted" are
-decisions at that level and "not distinguishable" is no decision, not evidence of equality.
+decisions at that level and "not distinguishable" is no decision, not evidence of equality. With fewer seeds
+complete separation is likelier by chance (1 / C(n + m, n): 0.1 for 2 against 3, 0.5 for one seed a side, as in
+the paper's Fig. 2), so a separation above ``ALPHA`` decides nothing: the verdict stays "not distinguishable" and
+says that the seeds are too few.
 """
 from __future__ import annotations
 
+import math
 import re
 from dataclasses import dataclass
 
@@ -24,6 +28,7 @@ from qtopt_torchrl.analysis.curves import RunCurve, aggregate
 from qtopt_torchrl.errors import ConfigError
 
 MEASURES = ("final", "auc")
+ALPHA = 0.05  # the largest chance of a complete separation between equal curves that counts as a decision
 _CLAIM = re.compile(r"^\s*(?P<a>.+?)\s+(?P<op>[>~])\s+(?P<b>.+?)(?:\s+(?P<measure>final|auc))?\s*$")
 
 
@@ -45,12 +50,19 @@ class Judgement:
     values_a: list[float]
     values_b: list[float]
 
+    @property
+    def separation_p(self) -> float:
+        """The chance that the seeds separate completely in a given direction when both curves are equal."""
+        return 1.0 / math.comb(len(self.values_a) + len(self.values_b), len(self.values_a))
+
     def __str__(self) -> str:
         def span(values):
             return f"{np.mean(values):.2f} [{min(values):.2f}, {max(values):.2f}]"
 
+        few = (f"; too few seeds to decide: a complete separation has p = {self.separation_p:.2f} > {ALPHA}"
+               if self.separation_p > ALPHA else "")
         return (f"{self.claim}: {self.verdict} ({self.claim.a} {span(self.values_a)} against "
-                f"{self.claim.b} {span(self.values_b)}, {len(self.values_a)} and {len(self.values_b)} seeds)")
+                f"{self.claim.b} {span(self.values_b)}, {len(self.values_a)} and {len(self.values_b)} seeds{few})")
 
 
 def parse_claim(text: str) -> Claim:
@@ -80,7 +92,8 @@ def judge(claim: Claim, curves: dict[str, list[RunCurve]], metric: str = "return
         if label not in curves:
             raise ConfigError(f"no curve {label!r} in this figure; its curves: {', '.join(sorted(curves))}")
     a, b = (seed_values(curves[label], claim.measure, metric) for label in (claim.a, claim.b))
-    above, below = min(a) > max(b), max(a) < min(b)
+    decidable = 1.0 / math.comb(len(a) + len(b), len(a)) <= ALPHA
+    above, below = decidable and min(a) > max(b), decidable and max(a) < min(b)
     if claim.op == ">":
         verdict = "confirmed" if above else "refuted" if below else "not distinguishable"
     else:
