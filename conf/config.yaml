@@ -8,7 +8,7 @@ defaults:
   - agent: qtopt            # critic head: qtopt (scalar MLP), q2r_opt (QR quantiles), q2f_opt (IQN)
   - loss: huber             # element loss of the TD error: huber, mse, pal
   - replay: uniform         # data-buffer sampling: uniform, per
-  - exploration: epsilon    # exploration around the CEM policy: epsilon (-greedy), noisy
+  - exploration: epsilon    # exploration around the CEM policy: epsilon (-greedy), noisy (nets), gaussian (action noise)
   - recipe: tuned           # the update schedule (gamma, lr, tau, updates per rollout, warmup): tuned (issue 20), paper
   - data: online            # where transitions come from: online (collection from scratch), mixed, offline
   - variant: tuned          # a combination of the above under one curve name (experiments sweep it); the paper's

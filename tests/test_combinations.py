@@ -105,3 +105,42 @@ def test_distributional_agents_run_with_the_extensions(tmp_path, agent, extensio
     with open(tmp_path / "eval.csv") as f:
         rows = list(csv.DictReader(f))
     assert int(rows[-1]["updates"]) == 16 and all(math.isfinite(float(r["return_mean"])) for r in rows)
+
+
+def test_gaussian_exploration_adds_noise_of_sigma_half_widths_clipped_to_the_box():
+    """exploration=gaussian: the collector's actions are the CEM's plus N(0, sigma x half-width) per dimension,
+    inside the box; evaluation (DETERMINISTIC) acts with the CEM alone."""
+    from omegaconf import OmegaConf
+    from tensordict import TensorDict
+    from tensordict.nn import TensorDictModule
+    from torchrl.data import Bounded
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from qtopt_torchrl.modules import make_exploration_policy
+
+    spec = Bounded(low=torch.tensor([-1.0, -4.0]), high=torch.tensor([1.0, 4.0]), shape=(2,))
+    greedy = torch.tensor([0.0, 3.9])  # the second dimension next to its upper bound
+    actor = TensorDictModule(lambda obs: greedy.expand(obs.shape[0], 2), in_keys=["observation"], out_keys=["action"])
+    cfg = OmegaConf.create({"name": "gaussian", "sigma": 0.1})
+    policy = make_exploration_policy(actor, spec, cfg)
+    torch.manual_seed(0)
+    td = TensorDict({"observation": torch.zeros(20000, 3)}, [20000])
+    with set_exploration_type(ExplorationType.RANDOM):
+        actions = policy(td.clone())["action"]
+    assert float(actions[:, 0].std()) == pytest.approx(0.1 * 1.0, rel=0.03)  # half-width 1
+    assert float(actions[:, 0].mean()) == pytest.approx(0.0, abs=0.005)
+    assert float(actions[:, 1].max()) <= 4.0 and float((actions[:, 1] == 4.0).float().mean()) == pytest.approx(
+        0.4, abs=0.03)  # half-width 4: std 0.4, so P(3.9 + noise > 4) = P(z > 0.25) = 0.40, projected onto the bound
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        assert torch.equal(policy(td.clone())["action"], greedy.expand(20000, 2))
+
+
+def test_a_gaussian_exploring_run_trains(tmp_path):
+    cfg = _compose(*TINY, "total_frames=450", "logging.tensorboard=false", "exploration=gaussian",
+                   "exploration.sigma=0.2")
+    trainer = Trainer(cfg, tmp_path)
+    trainer.train()
+    assert any(type(m).__name__ == "AdditiveGaussianModule" for m in trainer.policy.modules())
+    with open(tmp_path / "eval.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert int(rows[-1]["updates"]) == 2 * 8 and all(math.isfinite(float(r["return_mean"])) for r in rows)

@@ -4,7 +4,7 @@ from __future__ import annotations
 import torch
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
-from torchrl.modules import EGreedyModule
+from torchrl.modules import AdditiveGaussianModule, EGreedyModule
 
 from qtopt_torchrl.envs import action_bounds
 from qtopt_torchrl.fast import compile_scoring, fused_scoring  # (the switches of the fast scorers, re-exported)
@@ -59,16 +59,27 @@ def make_actor(critic: nn.Module, action_spec, cem: CEMConfig, precision: str) -
 
 
 def make_exploration_policy(actor: CEMActor, action_spec, exploration_cfg) -> nn.Module:
-    """The acting policy: CEM, then epsilon-greedy (TorchRL's ``EGreedyModule``, uniform over the box).
+    """The acting policy: CEM, then epsilon-greedy (TorchRL's ``EGreedyModule``, uniform over the box) or
+    Gaussian noise (``exploration=gaussian``: TorchRL's ``AdditiveGaussianModule``, std ``sigma`` half-widths of
+    the box per dimension, the sum projected back into the box).
 
-    ``EGreedyModule`` (like a noisy critic's noise) only acts under ``ExplorationType.RANDOM`` (the
-    collector's default), so the same policy is greedy under ``DETERMINISTIC`` at evaluation. With
-    noisy nets the exploration is the critic's noise and epsilon is 0 (the paper): the CEM alone.
+    Both modules (like a noisy critic's noise) only act under ``ExplorationType.RANDOM`` (the collector's
+    default), so the same policy is greedy under ``DETERMINISTIC`` at evaluation. With noisy nets the
+    exploration is the critic's noise and epsilon is 0 (the paper): the CEM alone.
     """
     if exploration_cfg.name == "noisy":
         return actor
+    if exploration_cfg.name == "gaussian":
+        sigma = float(exploration_cfg.sigma)
+        if not sigma > 0:
+            raise ValueError(f"exploration.sigma must be > 0, got {sigma}")
+        low, high = action_bounds(action_spec)
+        # (its std argument scales the unit normal per dimension; sigma_end = sigma_init: a constant std)
+        noise = AdditiveGaussianModule(action_spec, sigma_init=sigma, sigma_end=sigma, annealing_num_steps=1,
+                                       std=((high - low) / 2).tolist())
+        return TensorDictSequential(actor, noise)
     if exploration_cfg.name != "epsilon":
-        raise ValueError(f"exploration.name must be epsilon or noisy, got {exploration_cfg.name!r}")
+        raise ValueError(f"exploration.name must be epsilon, noisy or gaussian, got {exploration_cfg.name!r}")
     eps = float(exploration_cfg.epsilon)
     if not 0.0 <= eps <= 1.0:
         raise ValueError(f"exploration.epsilon must be in [0, 1], got {eps}")
