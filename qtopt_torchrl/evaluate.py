@@ -1,7 +1,7 @@
 """Evaluate and watch a trained agent.
 
     python -m qtopt_torchrl.evaluate RUN_DIR_OR_CHECKPOINT [--episodes N] [--seed S]
-        [--video PATH.mp4] [--video-episodes K] [--exploration] [--cem SAMPLES,ELITES,ITERATIONS]
+        [--video PATH.mp4] [--video-episodes K] [--exploration] [--cem SAMPLES,ELITES,ITERATIONS[,INIT_STD]]
 
 Loads the checkpoint (the run's config comes from its ``config.yaml``, or the one stored in the
 checkpoint), evaluates ``N`` episodes with the deterministic policy (mean weights of a noisy
@@ -10,7 +10,8 @@ critic; ``--exploration`` turns epsilon or the noise on), prints the statistics 
 CPU renderer), the camera framed on the robot (``qtopt_torchrl.video``). Without ``--seed`` it plays
 the final evaluation's episodes (seed = the run's seed + 20000) and so reproduces ``final_eval.json``.
 ``--cem 256,16,4`` acts with another CEM than the run's (e.g. whether a finer argmax of the same critic scores
-higher; the statistics then carry a ``cem`` entry).
+higher; the statistics then carry a ``cem`` entry); a fourth value sets its initial std (``cem.init_std``, in
+half-widths of the box: ``64,6,2,0.1`` starts the search narrow around the box's centre).
 """
 from __future__ import annotations
 
@@ -28,15 +29,23 @@ from qtopt_torchrl.cli import main_guard, silence_c_stdout
 from qtopt_torchrl.errors import ConfigError
 
 
-def parse_cem(text: str) -> dict[str, int]:
-    """``"256,16,4"`` -> the ``cem`` config's samples, elites and iterations (one-line error otherwise)."""
+def parse_cem(text: str) -> dict[str, int | float]:
+    """``"256,16,4"`` or ``"64,6,2,0.1"`` -> the ``cem`` config's samples, elites, iterations and, if given, initial
+    std (one-line error otherwise)."""
+    values = text.split(",")
     try:
-        samples, elites, iterations = (int(v) for v in text.split(","))
+        if len(values) not in (3, 4):
+            raise ValueError
+        samples, elites, iterations = (int(v) for v in values[:3])
+        init_std = float(values[3]) if len(values) == 4 else None
     except ValueError:
-        raise ConfigError(f"--cem={text!r} must be SAMPLES,ELITES,ITERATIONS, e.g. 256,16,4") from None
+        raise ConfigError(f"--cem={text!r} must be SAMPLES,ELITES,ITERATIONS[,INIT_STD], e.g. 256,16,4") from None
     if not 1 <= elites <= samples or iterations < 1:
         raise ConfigError(f"--cem={text!r}: need 1 <= elites <= samples and iterations >= 1")
-    return {"num_samples": samples, "num_elites": elites, "num_iterations": iterations}
+    if init_std is not None and not init_std > 0:
+        raise ConfigError(f"--cem={text!r}: INIT_STD must be > 0 (half-widths of the action box)")
+    out = {"num_samples": samples, "num_elites": elites, "num_iterations": iterations}
+    return out | ({"init_std": init_std} if init_std is not None else {})
 
 
 def load_agent(path: Path, cem: dict | None = None):
@@ -109,7 +118,7 @@ def main(argv=None) -> None:
     parser.add_argument("--exploration", action="store_true", help="evaluate the exploring policy (epsilon or noise on)")
     parser.add_argument("--env", default=None, help="refuse the checkpoint unless it was trained on this env id")
     parser.add_argument("--json", type=Path, default=None, help="also write the statistics to this JSON file")
-    parser.add_argument("--cem", default=None, help="act with this CEM: SAMPLES,ELITES,ITERATIONS (default: the run's)")
+    parser.add_argument("--cem", default=None, help="act with this CEM: SAMPLES,ELITES,ITERATIONS[,INIT_STD] (default: the run's)")
     args = parser.parse_args(argv)
     silence_c_stdout()  # stdout carries the JSON statistics only
     with main_guard():
