@@ -278,11 +278,11 @@ class Trainer:
                     self._set_beta(beta)
                 if share is not None:
                     self.data.online_fraction = share
-                lr = schedule.learning_rate(self.frames)
-                if lr is not None:
-                    for group in self.optimizer.param_groups:
-                        group["lr"] = lr
                 if ended and self._ready_to_train():
+                    lr = schedule.learning_rate(self.frames)  # (optim.lr_final: the rate of the frame they follow)
+                    if lr is not None:
+                        for group in self.optimizer.param_groups:
+                            group["lr"] = lr
                     self._train_on_rollouts(ended)
                 # 4. Evaluate, log, checkpoint.
                 if schedule.evaluation_due(self.frames):

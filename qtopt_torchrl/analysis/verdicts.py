@@ -43,6 +43,11 @@ class Claim:
         return f"{self.a} {self.op} {self.b} ({self.measure})"
 
 
+def separation_p(n: int, m: int) -> float:
+    """The chance that n and m seeds of two equal curves separate completely in a given direction."""
+    return 1.0 / math.comb(n + m, n)
+
+
 @dataclass(frozen=True)
 class Judgement:
     claim: Claim
@@ -52,8 +57,7 @@ class Judgement:
 
     @property
     def separation_p(self) -> float:
-        """The chance that the seeds separate completely in a given direction when both curves are equal."""
-        return 1.0 / math.comb(len(self.values_a) + len(self.values_b), len(self.values_a))
+        return separation_p(len(self.values_a), len(self.values_b))
 
     def __str__(self) -> str:
         def span(values):
@@ -92,7 +96,7 @@ def judge(claim: Claim, curves: dict[str, list[RunCurve]], metric: str = "return
         if label not in curves:
             raise ConfigError(f"no curve {label!r} in this figure; its curves: {', '.join(sorted(curves))}")
     a, b = (seed_values(curves[label], claim.measure, metric) for label in (claim.a, claim.b))
-    decidable = 1.0 / math.comb(len(a) + len(b), len(a)) <= ALPHA
+    decidable = separation_p(len(a), len(b)) <= ALPHA
     above, below = decidable and min(a) > max(b), decidable and max(a) < min(b)
     if claim.op == ">":
         verdict = "confirmed" if above else "refuted" if below else "not distinguishable"
