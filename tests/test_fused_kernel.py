@@ -289,17 +289,23 @@ def _iqn_formula(features, taus, weight, bias):
     "batch, taus, cosines, hidden",
     [(256, 32, 64, 256), (7, 5, 10, 40), (3, 33, 64, 48), (2, 70, 33, 96)],  # paper sizes; padding of T, n, H, blocks
 )
-def test_the_iqn_head_kernel_is_the_fp32_formula_values_and_gradients(batch, taus, cosines, hidden):
-    """``fused_iqn_head`` (three-part bf16 splits, six tile products, fp32 accumulation) against the torch formula in
-    fp64: its error is fp32's, as the formula's own in fp32 (the cosines round their argument pi i tau to fp32 as
-    torch does, so both carry the same 1e-5-level error of cos at i = 63; measured: the kernel and the fp32 formula
-    agree to 3e-7 of the values' scale, and their gradients to the fp32 formula's own distance from fp64)."""
+def test_the_iqn_head_kernel_is_the_formula_to_3e_5_values_and_gradients(batch, taus, cosines, hidden):
+    """``fused_iqn_head`` (two-part bf16 splits, three tile products, fp32 accumulation) against the torch formula in
+    fp64: values and gradients within 3e-5 of their scale (measured: 3e-6 to 9e-6; the formula on bf16-rounded inputs,
+    what one bf16 product per fp32 one would give, is 1e-3 to 6e-2 off, and the six-product fp32 kernel was 3e-7).
+    A pre-activation within 1e-4 of its scale from the ReLU's kink may fall either side of it at this precision (as
+    at fp32's, more rarely), so the rows that hold one get no upstream gradient: the weight's and the bias's gradients
+    are then the formula's wherever it is defined without ambiguity (at paper sizes ~800 of 2M pre-activations)."""
     g = torch.Generator().manual_seed(batch + taus)
     features = torch.randn(batch, hidden, generator=g).requires_grad_()
     fractions = torch.rand(batch, taus, generator=g)
     weight = (torch.randn(hidden, cosines, generator=g) / cosines**0.5).requires_grad_()
     bias = (torch.randn(hidden, generator=g) * 0.1).requires_grad_()
     upstream = torch.randn(batch, taus, generator=g)
+    i = torch.arange(cosines, dtype=torch.float64)
+    pre = torch.cos(torch.pi * fractions.double().unsqueeze(-1) * i) @ weight.detach().double().T + bias.detach().double()
+    kink = (pre.abs() < 1e-4 * pre.abs().max()).any(-1)  # [B, T]
+    upstream[kink] = 0.0
     assert fused.fused_iqn_applies(features, fractions, weight)
     assert not fused.fused_iqn_applies(features, fractions.clone().requires_grad_(), weight)
     inputs = (features, weight, bias)
@@ -308,13 +314,9 @@ def test_the_iqn_head_kernel_is_the_fp32_formula_values_and_gradients(batch, tau
     as64 = [t.detach().double().requires_grad_() for t in inputs]
     z64 = _iqn_formula(as64[0], fractions.double(), *as64[1:])
     want = (z64.detach(), *torch.autograd.grad((z64 * upstream.double()).sum(), as64))
-    z32 = _iqn_formula(features, fractions, weight, bias)
-    fp32 = (z32.detach(), *torch.autograd.grad((z32 * upstream).sum(), inputs))
-    for name, kernel, reference, formula in zip(["z", "features", "weight", "bias"], got, want, fp32):
-        scale = reference.abs().max().item()
-        err, own = (kernel.double() - reference).abs().max().item(), (formula.double() - reference).abs().max().item()
-        assert err <= max(3 * own, 1e-6 * scale), f"{name}: kernel error {err:.3g}, the fp32 formula's {own:.3g}"
-        assert torch.allclose(kernel, formula, rtol=0, atol=2e-6 * scale), name
+    for name, kernel, reference in zip(["z", "features", "weight", "bias"], got, want):
+        err = (kernel.double() - reference).abs().max().item() / reference.abs().max().item()
+        assert err <= 3e-5, f"{name}: the kernel is {err:.3g} of the values' scale from the fp64 formula"
 
 
 @needs_kernel

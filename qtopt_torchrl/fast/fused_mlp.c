@@ -532,24 +532,29 @@ void qt_quantile_huber(const float *pred, const float *target, const float *taus
 // h and the head's input as separate tensors (8 MB each at paper sizes, [256, 32, 256]), forward and backward;
 // here a 32-row block's cosines and pre stay in L1 (the forward writes relu(pre) once where a backward follows).
 //
-// fp32 accuracy from bf16 tile products: the cosines and the weight are each split into three bf16 parts,
-// x = x0 + x1 + x2 (8 significand bits each: fp32's 24), and c . W is the six part products with p + q <= 2
-// (c0 W0, c0 W1, c1 W0, c0 W2, c1 W1, c2 W0) accumulated in fp32 by the tile unit; the dropped ones are below
-// 2^-24 of the product, fp32's own rounding. The packed weight holds the parts side by side, K' = 3 np (W0 W1 W2,
-// fused.py: _iqn_packed), and product m reads cosine part IQN_C[m]'s A tiles and weight part IQN_W[m]'s B tiles.
+// Near-fp32 accuracy from bf16 tile products (the "3xbf16" of split-precision GEMMs): the cosines and the weight
+// are each split into two bf16 parts, x = x0 + x1 (8 significand bits each, 16 together: x1 carries x0's rounding
+// error to 2^-17 of x), and c . W is the three part products c0 W0 + c0 W1 + c1 W0 accumulated in fp32 by the tile
+// unit; the dropped c1 W1 and the parts' residues are below about 2^-16 of each product, so the kernel is within
+// about 3e-5 of the fp32 formula's scale (fp32 itself: 6e-8; the CEM's bf16 scores: 4e-3). Three parts and six
+// products would reach fp32's own rounding at twice the tile work: Q2F-Opt's update was 2.3x QT-Opt's with them,
+// and gradient noise, the sampled fractions and the bf16 argmax in the target are all far above 3e-5 (issue 21).
+// The packed weight holds the parts side by side, K' = 2 np (W0 W1, kernel.py: _iqn_packed), and product m reads
+// cosine part IQN_C[m]'s A tiles and weight part IQN_W[m]'s B tiles.
 // Layouts: taus [B, t_rows]; t_pad, np, hp: t_rows, n, H padded to multiples of 32 (zeros: a padded row's
 // cosines are 0 and its gradient 0, a padded unit's u, bias and weights 0); packed [hp, 6 np] as qt_pack's B tiles;
 // bias [hp]; u [B, hp] fp32. Each sample's rows are processed in blocks of 32 of its own (so u is one row per block).
-#define IQN_TERMS 6
-static const int IQN_C[IQN_TERMS] = {0, 0, 1, 0, 1, 2};  // the cosine part of each product
-static const int IQN_W[IQN_TERMS] = {0, 1, 0, 2, 1, 0};  // the weight part it meets (forward)
-static const int IQN_D[IQN_TERMS] = {0, 1, 0, 2, 1, 0};  // the part of d z / d pre it meets (backward)
+#define IQN_PARTS 2
+#define IQN_TERMS 3
+static const int IQN_C[IQN_TERMS] = {0, 0, 1};  // the cosine part of each product
+static const int IQN_W[IQN_TERMS] = {0, 1, 0};  // the weight part it meets (forward)
+static const int IQN_D[IQN_TERMS] = {0, 1, 0};  // the part of d z / d pre it meets (backward)
 
 static inline __m512 bf16_to_ps(__m256i x) { return _mm512_castsi512_ps(_mm512_slli_epi32(_mm512_cvtepu16_epi32(x), 16)); }
 
-// Three bf16 parts of x (x = p[0] + p[1] + p[2] to fp32 precision), 16 bf16 each.
-static inline void split3(__m512 x, __m256i p[3]) {
-    for (int q = 0; q < 3; ++q) {
+// The IQN_PARTS bf16 parts of x (x = p[0] + p[1] to 2^-17 of x), 16 bf16 each.
+static inline void split_parts(__m512 x, __m256i p[IQN_PARTS]) {
+    for (int q = 0; q < IQN_PARTS; ++q) {
         p[q] = (__m256i)_mm512_cvtneps_pbh(x);
         x = _mm512_sub_ps(x, bf16_to_ps(p[q]));
     }
@@ -582,9 +587,9 @@ static void iqn_cosine_rows(const float *tau, int t0, int t_rows, int n, int np,
         for (int i = 0; i < np; i += 16) {
             const __mmask16 live = valid ? (n - i >= 16 ? 0xFFFF : (n - i <= 0 ? 0 : (__mmask16)((1u << (n - i)) - 1))) : 0;
             const __m512 c = _mm512_maskz_mov_ps(live, cos_ps(_mm512_mul_ps(pi_tau, _mm512_add_ps(lanes, _mm512_set1_ps((float)i)))));
-            __m256i p[3];
-            split3(c, p);
-            for (int q = 0; q < 3; ++q) _mm256_store_si256((__m256i *)(parts + q * ROWS * np + r * np + i), p[q]);
+            __m256i p[IQN_PARTS];
+            split_parts(c, p);
+            for (int q = 0; q < IQN_PARTS; ++q) _mm256_store_si256((__m256i *)(parts + q * ROWS * np + r * np + i), p[q]);
         }
     }
 }
@@ -600,9 +605,9 @@ static void iqn_cosine_columns(const float *tau, int t0, int t_rows, int n, int 
             const int left = t_rows - t0 - r;
             const __mmask16 rows = left >= 16 ? 0xFFFF : (left <= 0 ? 0 : (__mmask16)((1u << left) - 1));
             const __m512 c = _mm512_maskz_mov_ps(live & rows, cos_ps(_mm512_mul_ps(_mm512_load_ps(pi_tau + r), _mm512_set1_ps((float)i))));
-            __m256i p[3];
-            split3(c, p);
-            for (int q = 0; q < 3; ++q) _mm256_store_si256((__m256i *)(parts + q * np * ROWS + i * ROWS + r), p[q]);
+            __m256i p[IQN_PARTS];
+            split_parts(c, p);
+            for (int q = 0; q < IQN_PARTS; ++q) _mm256_store_si256((__m256i *)(parts + q * np * ROWS + i * ROWS + r), p[q]);
         }
 }
 
@@ -622,7 +627,7 @@ static inline void iqn_epilogue(const float *c, const float *u, int n0, float *a
 // column pair n0 is spread over pair n0 + 32's tile products; c: two [ROWS, 32] fp32 accumulator stores.
 static void iqn_block(const uint16_t *parts, const uint16_t *packed, const float *bias, const float *ub, int np, int hp,
                       float *c, float *acc, float *saved) {
-    const int64_t k_tiles = 3 * np / 32, steps = IQN_TERMS * np / 32;  // (the packed weight's K tiles; K steps)
+    const int64_t k_tiles = IQN_PARTS * np / 32, steps = IQN_TERMS * np / 32;  // (the packed weight's K tiles; K steps)
     const int per_step = (int)((ROWS + steps - 1) / steps);
     memset(acc, 0, sizeof(float) * ROWS * 16);
     for (int n0 = 0; n0 < hp; n0 += 32) {
@@ -655,7 +660,7 @@ void qt_iqn_forward(const float *taus, int64_t batch, int t_rows, int t_pad, int
                     float *const *z_h) {
 #pragma omp parallel
     {
-        uint16_t *parts = aligned_alloc(64, sizeof(uint16_t) * 3 * ROWS * np);
+        uint16_t *parts = aligned_alloc(64, sizeof(uint16_t) * IQN_PARTS * ROWS * np);
         __attribute__((aligned(64))) float c[2 * ROWS * 32], acc[ROWS * 16];
         configure_tiles();
 #pragma omp for schedule(static)
@@ -677,9 +682,9 @@ void qt_iqn_forward(const float *taus, int64_t batch, int t_rows, int t_pad, int
 // The gradients of sum_{b,t} g[b, t] z[b, t], each block's relu(pre) recomputed (iqn_block, into phi [ROWS, hp]
 // of the thread's, in L1/L2) from packed and bias as the forward made it: grad_u [B, hp] = sum_t g phi,
 // grad_wt [np, hp] (d / d W, transposed) = sum_rows c^T d and grad_bias [hp] = sum_rows d, with d = g u 1{pre > 0},
-// all written. g: [B, t_pad] fp32, zero past each sample's rows. d is split into three bf16 parts laid out as B
+// all written. g: [B, t_pad] fp32, zero past each sample's rows. d is split into IQN_PARTS bf16 parts laid out as B
 // tiles (consecutive rows' values paired), the cosines' parts transposed (iqn_cosine_columns) are the A tiles, and
-// grad_wt is accumulated by the six part products. Each thread sums into its own grad_wt and grad_bias, added in
+// grad_wt is accumulated by the IQN_TERMS part products. Each thread sums into its own grad_wt and grad_bias, added in
 // thread order at the end (the same numbers every run).
 void qt_iqn_backward(const float *taus, int64_t batch, int t_rows, int t_pad, int n, int np, int hp, const float *u,
                      const uint16_t *packed, const float *bias, const float *g, float *grad_u, float *grad_wt,
@@ -694,11 +699,11 @@ void qt_iqn_backward(const float *taus, int64_t batch, int t_rows, int t_pad, in
 #pragma omp parallel num_threads(threads)
     {
         float *gw = partial + part * omp_get_thread_num(), *gb = gw + (size_t)np * hp;
-        uint16_t *cols = aligned_alloc(64, sizeof(uint16_t) * 3 * np * ROWS);
-        uint16_t *rows = aligned_alloc(64, sizeof(uint16_t) * 3 * ROWS * np);
+        uint16_t *cols = aligned_alloc(64, sizeof(uint16_t) * IQN_PARTS * np * ROWS);
+        uint16_t *rows = aligned_alloc(64, sizeof(uint16_t) * IQN_PARTS * ROWS * np);
         float *phi = aligned_alloc(64, sizeof(float) * ROWS * hp);
         __attribute__((aligned(64))) float c[2 * ROWS * 32], acc[ROWS * 16];
-        __attribute__((aligned(64))) uint16_t d[3][2 * TILE];  // d's parts for a column pair: 2 B tiles each
+        __attribute__((aligned(64))) uint16_t d[IQN_PARTS][2 * TILE];  // d's parts for a column pair: 2 B tiles each
         configure_tiles();
 #pragma omp for schedule(static)
         for (int64_t b = 0; b < batch; ++b) {
@@ -715,7 +720,7 @@ void qt_iqn_backward(const float *taus, int64_t batch, int t_rows, int t_pad, in
                     __m512 gu0 = _mm512_loadu_ps(gu + n0), gu1 = _mm512_loadu_ps(gu + n0 + 16);
                     __m512 gb0 = zero, gb1 = zero;  // (the block's sum, then added: a two-level sum over the rows)
                     for (int r = 0; r < ROWS; r += 2) {
-                        __m256i parts[2][2][3];  // [row of the pair][column half][part]
+                        __m256i parts[2][2][IQN_PARTS];  // [row of the pair][column half][part]
                         for (int e = 0; e < 2; ++e) {
                             const __m512 lo = _mm512_loadu_ps(ph + (int64_t)(r + e) * hp + n0);
                             const __m512 hi = _mm512_loadu_ps(ph + (int64_t)(r + e) * hp + n0 + 16);
@@ -726,10 +731,10 @@ void qt_iqn_backward(const float *taus, int64_t batch, int t_rows, int t_pad, in
                             const __m512 d_hi = _mm512_maskz_mul_ps(_mm512_cmp_ps_mask(hi, zero, _CMP_GT_OQ), gs, u1);
                             gb0 = _mm512_add_ps(gb0, d_lo);
                             gb1 = _mm512_add_ps(gb1, d_hi);
-                            split3(d_lo, parts[e][0]);
-                            split3(d_hi, parts[e][1]);
+                            split_parts(d_lo, parts[e][0]);
+                            split_parts(d_hi, parts[e][1]);
                         }
-                        for (int q = 0; q < 3; ++q)
+                        for (int q = 0; q < IQN_PARTS; ++q)
                             for (int h = 0; h < 2; ++h) {  // B tile h, row r / 2: (row r, row r + 1) per column
                                 const __m512i both = _mm512_inserti64x4(_mm512_castsi256_si512(parts[0][h][q]), parts[1][h][q], 1);
                                 _mm512_store_si512((void *)(d[q] + h * TILE + (r / 2) * 32), _mm512_permutexvar_epi16(pairs, both));

@@ -371,21 +371,24 @@ def fused_iqn_applies(features: torch.Tensor, taus: torch.Tensor, weight: torch.
             and _pad(weight.shape[1]) <= _library().qt_max_width())
 
 
-def _split3(x: torch.Tensor) -> list[torch.Tensor]:
-    """Three bf16 parts whose sum is fp32 ``x`` to fp32 precision (8 significand bits each)."""
+IQN_PARTS = 2  # (fused_mlp.c's IQN_PARTS: the bf16 parts of each operand of the IQN head's tile products)
+
+
+def _split_parts(x: torch.Tensor) -> list[torch.Tensor]:
+    """``IQN_PARTS`` bf16 parts whose sum is fp32 ``x`` to 2^-17 of it (8 significand bits each)."""
     parts = []
-    for _ in range(3):
+    for _ in range(IQN_PARTS):
         parts.append(x.to(torch.bfloat16))
         x = x - parts[-1].float()
     return parts
 
 
 def _iqn_packed(lib, weight: torch.Tensor, np_: int, hp: int) -> torch.Tensor:
-    """The embedding's weight ``[H, n]`` as the kernel's B tiles over K' = 3 n: its three bf16 parts side by side
+    """The embedding's weight ``[H, n]`` as the kernel's B tiles over K' = 2 n: its two bf16 parts side by side
     (``fused_mlp.c: qt_iqn_forward``), zero-padded to ``[hp, np]`` each (each part is exact in bf16, so the
     packing's rounding keeps it)."""
     w = F.pad(weight.detach().float(), (0, np_ - weight.shape[1], 0, hp - weight.shape[0]))
-    return _packed(lib, torch.cat([p.float() for p in _split3(w)], 1))
+    return _packed(lib, torch.cat([p.float() for p in _split_parts(w)], 1))
 
 
 def _iqn_forward(taus: torch.Tensor, heads):
@@ -439,7 +442,8 @@ def fused_iqn_head(features: torch.Tensor, taus: torch.Tensor, weight: torch.Ten
     [B, T]``, the cosine embedding's ``weight [H, n]`` and ``bias [H]`` -> ``sum_j features[b, j]
     relu(cos(pi i taus[b, t]) . weight[j] + bias[j])``, ``[B, T]``, differentiable in features, weight and bias.
     The cosines are computed in the kernel (the argument rounded as torch's ``cos(pi * tau * i)`` rounds it);
-    fp32 accuracy: the tile products run on three-part bf16 splits (``fused_mlp.c``)."""
+    Within about 3e-5 of the fp32 formula's scale: the tile products run on two-part bf16 splits, three products
+    per fp32 product (``fused_mlp.c``)."""
     return _IQNHead.apply(features, taus, weight, bias)
 
 

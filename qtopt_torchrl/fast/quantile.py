@@ -6,7 +6,7 @@ run (``IQNCritic.quantiles_at``; ``fused_quantile_huber_loss`` returns ``None``,
 - ``quantiles_at``: with the embedding at the last layer, ``Z = (w * h) . relu(W cos + b) + b_head`` with the cosines
   and the ``[*B, T, H]`` embedding made in the kernel, a block of rows at a time (torch's version writes and
   re-reads the cosines and four ``[256, 32, 256]`` tensors, 8 MB each, forward and backward). The same quantity
-  and gradients, to fp32 precision (``tests/test_fused_kernel.py``).
+  and gradients, within about 3e-5 of the fp32 formula's scale (two-part bf16 splits, ``tests/test_fused_kernel.py``).
 - ``lagged_quantiles``: the target's theta1 and theta2 heads in one kernel pass, their fractions' cosines once.
 - ``fused_quantile_huber_loss``: one pass over the pairs that also computes the gradient (Q2R-Opt's 256 x 100 x 100
   pairs: 0.3 ms against 11.6 for the formula, ``benchmarks/bench_cem.py``).
