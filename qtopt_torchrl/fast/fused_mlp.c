@@ -577,38 +577,42 @@ static inline __m512 cos_ps(__m512 a) {
     return _mm512_mask_sub_ps(v, negative, _mm512_setzero_ps(), v);
 }
 
-// The cosine parts of block rows [row0, row0 + 32) of sample b (rows t of the sample from t0), as the forward's
-// A tiles: parts[p] [32, np] bf16. The argument is rounded as torch's cos(pi * tau * i) rounds it.
-static void iqn_cosine_rows(const float *tau, int t0, int t_rows, int n, int np, uint16_t *parts) {
+// The cosines of block rows [t0, t0 + 32) of a sample (its t_rows fractions tau), fp32 cos [ROWS, np]: zero past
+// the sample's rows and past n. The argument is rounded as torch's cos(pi * tau * i) rounds it.
+static void iqn_cosines(const float *tau, int t0, int t_rows, int n, int np, float *cos) {
     const __m512 lanes = _mm512_set_ps(15, 14, 13, 12, 11, 10, 9, 8, 7, 6, 5, 4, 3, 2, 1, 0);
     for (int r = 0; r < ROWS; ++r) {
         const int valid = t0 + r < t_rows;
         const __m512 pi_tau = _mm512_set1_ps(valid ? (float)M_PI * tau[t0 + r] : 0.0f);
         for (int i = 0; i < np; i += 16) {
             const __mmask16 live = valid ? (n - i >= 16 ? 0xFFFF : (n - i <= 0 ? 0 : (__mmask16)((1u << (n - i)) - 1))) : 0;
-            const __m512 c = _mm512_maskz_mov_ps(live, cos_ps(_mm512_mul_ps(pi_tau, _mm512_add_ps(lanes, _mm512_set1_ps((float)i)))));
-            __m256i p[IQN_PARTS];
-            split_parts(c, p);
-            for (int q = 0; q < IQN_PARTS; ++q) _mm256_store_si256((__m256i *)(parts + q * ROWS * np + r * np + i), p[q]);
+            _mm512_store_ps(cos + r * np + i, _mm512_maskz_mov_ps(live, cos_ps(_mm512_mul_ps(pi_tau, _mm512_add_ps(lanes, _mm512_set1_ps((float)i))))));
         }
     }
 }
 
-// The same cosine parts transposed, as the backward's A tiles (rows: the cosine index i, K: the block's rows):
-// parts[p] [np, 32] bf16.
-static void iqn_cosine_columns(const float *tau, int t0, int t_rows, int n, int np, uint16_t *parts) {
-    __attribute__((aligned(64))) float pi_tau[ROWS];
-    for (int r = 0; r < ROWS; ++r) pi_tau[r] = t0 + r < t_rows ? (float)M_PI * tau[t0 + r] : 0.0f;
-    for (int i = 0; i < np; ++i)
-        for (int r = 0; r < ROWS; r += 16) {
-            const __mmask16 live = i < n ? (__mmask16)0xFFFF : 0;  // (padded rows: tau 0, masked below)
-            const int left = t_rows - t0 - r;
-            const __mmask16 rows = left >= 16 ? 0xFFFF : (left <= 0 ? 0 : (__mmask16)((1u << left) - 1));
-            const __m512 c = _mm512_maskz_mov_ps(live & rows, cos_ps(_mm512_mul_ps(_mm512_load_ps(pi_tau + r), _mm512_set1_ps((float)i))));
+// The forward's A tiles from a block's cosines: parts[p] [32, np] bf16.
+static void iqn_row_parts(const float *cos, int np, uint16_t *parts) {
+    for (int r = 0; r < ROWS; ++r)
+        for (int i = 0; i < np; i += 16) {
             __m256i p[IQN_PARTS];
-            split_parts(c, p);
+            split_parts(_mm512_load_ps(cos + r * np + i), p);
+            for (int q = 0; q < IQN_PARTS; ++q) _mm256_store_si256((__m256i *)(parts + q * ROWS * np + r * np + i), p[q]);
+        }
+}
+
+// The backward's A tiles from a block's cosines, each row scaled by its upstream gradient g[r] and transposed (rows:
+// the cosine index i, K: the block's rows): parts[p] [np, 32] bf16 of c[r, i] g[r] (gathered from cos [ROWS, np]).
+static void iqn_column_parts(const float *cos, const float *g, int np, uint16_t *parts) {
+    const __m512i rows = _mm512_mullo_epi32(_mm512_set_epi32(15, 14, 13, 12, 11, 10, 9, 8, 7, 6, 5, 4, 3, 2, 1, 0), _mm512_set1_epi32(np));
+    for (int r = 0; r < ROWS; r += 16) {
+        const __m512 gs = _mm512_loadu_ps(g + r);
+        for (int i = 0; i < np; ++i) {
+            __m256i p[IQN_PARTS];
+            split_parts(_mm512_mul_ps(gs, _mm512_i32gather_ps(rows, cos + r * np + i, 4)), p);
             for (int q = 0; q < IQN_PARTS; ++q) _mm256_store_si256((__m256i *)(parts + q * np * ROWS + i * ROWS + r), p[q]);
         }
+    }
 }
 
 // Epilogue rows [r0, r1) of column pair n0 of a forward block, from its pre in c [ROWS, 32]: acc[r] += relu(pre) u
@@ -661,12 +665,14 @@ void qt_iqn_forward(const float *taus, int64_t batch, int t_rows, int t_pad, int
 #pragma omp parallel
     {
         uint16_t *parts = aligned_alloc(64, sizeof(uint16_t) * IQN_PARTS * ROWS * np);
+        float *cos = aligned_alloc(64, sizeof(float) * ROWS * np);
         __attribute__((aligned(64))) float c[2 * ROWS * 32], acc[ROWS * 16];
         configure_tiles();
 #pragma omp for schedule(static)
         for (int64_t b = 0; b < batch; ++b)
             for (int blk = 0; blk < t_pad; blk += ROWS) {
-                iqn_cosine_rows(taus + b * t_rows, blk, t_rows, n, np, parts);
+                iqn_cosines(taus + b * t_rows, blk, t_rows, n, np, cos);
+                iqn_row_parts(cos, np, parts);
                 const int valid = t_rows - blk < ROWS ? t_rows - blk : ROWS;
                 for (int head = 0; head < heads; ++head) {
                     iqn_block(parts, packed_h[head], bias_h[head], u_h[head] + b * hp, np, hp, c, acc, NULL);
@@ -675,17 +681,19 @@ void qt_iqn_forward(const float *taus, int64_t batch, int t_rows, int t_pad, int
                 }
             }
         _tile_release();
-        free(parts);
+        free(parts), free(cos);
     }
 }
 
 // The gradients of sum_{b,t} g[b, t] z[b, t], each block's relu(pre) recomputed (iqn_block, into phi [ROWS, hp]
 // of the thread's, in L1/L2) from packed and bias as the forward made it: grad_u [B, hp] = sum_t g phi,
 // grad_wt [np, hp] (d / d W, transposed) = sum_rows c^T d and grad_bias [hp] = sum_rows d, with d = g u 1{pre > 0},
-// all written. g: [B, t_pad] fp32, zero past each sample's rows. d is split into IQN_PARTS bf16 parts laid out as B
-// tiles (consecutive rows' values paired), the cosines' parts transposed (iqn_cosine_columns) are the A tiles, and
-// grad_wt is accumulated by the IQN_TERMS part products. Each thread sums into its own grad_wt and grad_bias, added in
-// thread order at the end (the same numbers every run).
+// all written. g: [B, t_pad] fp32, zero past each sample's rows. The products factor d's row and column scales:
+// c^T d = (c g)^T (u 1{pre > 0}), so the A tiles are the block's cosines times g, split into parts and transposed
+// (iqn_column_parts), and the B tiles are u's parts masked by the ReLU's 1{pre > 0} (consecutive rows' values
+// paired): a mask and a permutation per tile row, no fp32 product or split per element. grad_wt is accumulated by
+// the IQN_TERMS part products. Each thread sums into its own grad_wt and grad_bias, added in thread order at the end
+// (the same numbers every run).
 void qt_iqn_backward(const float *taus, int64_t batch, int t_rows, int t_pad, int n, int np, int hp, const float *u,
                      const uint16_t *packed, const float *bias, const float *g, float *grad_u, float *grad_wt,
                      float *grad_bias) {
@@ -701,7 +709,8 @@ void qt_iqn_backward(const float *taus, int64_t batch, int t_rows, int t_pad, in
         float *gw = partial + part * omp_get_thread_num(), *gb = gw + (size_t)np * hp;
         uint16_t *cols = aligned_alloc(64, sizeof(uint16_t) * IQN_PARTS * np * ROWS);
         uint16_t *rows = aligned_alloc(64, sizeof(uint16_t) * IQN_PARTS * ROWS * np);
-        float *phi = aligned_alloc(64, sizeof(float) * ROWS * hp);
+        float *phi = aligned_alloc(64, sizeof(float) * ROWS * hp), *cos = aligned_alloc(64, sizeof(float) * ROWS * np);
+        __m512i *u_parts = aligned_alloc(64, sizeof(__m512i) * IQN_PARTS * (hp / 16));  // u's parts, each twice (two rows)
         __attribute__((aligned(64))) float c[2 * ROWS * 32], acc[ROWS * 16];
         __attribute__((aligned(64))) uint16_t d[IQN_PARTS][2 * TILE];  // d's parts for a column pair: 2 B tiles each
         configure_tiles();
@@ -710,40 +719,46 @@ void qt_iqn_backward(const float *taus, int64_t batch, int t_rows, int t_pad, in
             const float *ub = u + b * hp;
             float *gu = grad_u + b * hp;
             memset(gu, 0, sizeof(float) * (size_t)hp);
+            for (int j = 0; j < hp; j += 16) {
+                __m256i p[IQN_PARTS];
+                split_parts(_mm512_loadu_ps(ub + j), p);
+                for (int q = 0; q < IQN_PARTS; ++q)
+                    u_parts[q * (hp / 16) + j / 16] = _mm512_inserti64x4(_mm512_castsi256_si512(p[q]), p[q], 1);
+            }
             for (int blk = 0; blk < t_pad; blk += ROWS) {
                 const float *gr = g + b * t_pad + blk, *ph = phi;
-                iqn_cosine_rows(taus + b * t_rows, blk, t_rows, n, np, rows);
+                iqn_cosines(taus + b * t_rows, blk, t_rows, n, np, cos);
+                iqn_row_parts(cos, np, rows);
                 iqn_block(rows, packed, bias, ub, np, hp, c, acc, phi);
-                iqn_cosine_columns(taus + b * t_rows, blk, t_rows, n, np, cols);
+                iqn_column_parts(cos, gr, np, cols);
                 for (int n0 = 0; n0 < hp; n0 += 32) {
-                    const __m512 u0 = _mm512_loadu_ps(ub + n0), u1 = _mm512_loadu_ps(ub + n0 + 16);
                     __m512 gu0 = _mm512_loadu_ps(gu + n0), gu1 = _mm512_loadu_ps(gu + n0 + 16);
-                    __m512 gb0 = zero, gb1 = zero;  // (the block's sum, then added: a two-level sum over the rows)
+                    __m512 gm0 = zero, gm1 = zero;  // sum_rows g 1{pre > 0} of the block (times u: its bias gradient)
                     for (int r = 0; r < ROWS; r += 2) {
-                        __m256i parts[2][2][IQN_PARTS];  // [row of the pair][column half][part]
+                        __mmask16 live[2][2];  // [row of the pair][column half]: 1{pre > 0}
                         for (int e = 0; e < 2; ++e) {
                             const __m512 lo = _mm512_loadu_ps(ph + (int64_t)(r + e) * hp + n0);
                             const __m512 hi = _mm512_loadu_ps(ph + (int64_t)(r + e) * hp + n0 + 16);
                             const __m512 gs = _mm512_set1_ps(gr[r + e]);
                             gu0 = _mm512_fmadd_ps(gs, lo, gu0);
                             gu1 = _mm512_fmadd_ps(gs, hi, gu1);
-                            const __m512 d_lo = _mm512_maskz_mul_ps(_mm512_cmp_ps_mask(lo, zero, _CMP_GT_OQ), gs, u0);
-                            const __m512 d_hi = _mm512_maskz_mul_ps(_mm512_cmp_ps_mask(hi, zero, _CMP_GT_OQ), gs, u1);
-                            gb0 = _mm512_add_ps(gb0, d_lo);
-                            gb1 = _mm512_add_ps(gb1, d_hi);
-                            split_parts(d_lo, parts[e][0]);
-                            split_parts(d_hi, parts[e][1]);
+                            live[e][0] = _mm512_cmp_ps_mask(lo, zero, _CMP_GT_OQ);
+                            live[e][1] = _mm512_cmp_ps_mask(hi, zero, _CMP_GT_OQ);
+                            gm0 = _mm512_mask_add_ps(gm0, live[e][0], gm0, gs);
+                            gm1 = _mm512_mask_add_ps(gm1, live[e][1], gm1, gs);
                         }
-                        for (int q = 0; q < IQN_PARTS; ++q)
-                            for (int h = 0; h < 2; ++h) {  // B tile h, row r / 2: (row r, row r + 1) per column
-                                const __m512i both = _mm512_inserti64x4(_mm512_castsi256_si512(parts[0][h][q]), parts[1][h][q], 1);
-                                _mm512_store_si512((void *)(d[q] + h * TILE + (r / 2) * 32), _mm512_permutexvar_epi16(pairs, both));
+                        for (int h = 0; h < 2; ++h) {  // B tile h, row r / 2: (row r, row r + 1) per column
+                            const __mmask32 both = (__mmask32)live[0][h] | ((__mmask32)live[1][h] << 16);
+                            for (int q = 0; q < IQN_PARTS; ++q) {
+                                const __m512i masked = _mm512_maskz_mov_epi16(both, u_parts[q * (hp / 16) + n0 / 16 + h]);
+                                _mm512_store_si512((void *)(d[q] + h * TILE + (r / 2) * 32), _mm512_permutexvar_epi16(pairs, masked));
                             }
+                        }
                     }
                     _mm512_storeu_ps(gu + n0, gu0), _mm512_storeu_ps(gu + n0 + 16, gu1);
-                    _mm512_storeu_ps(gb + n0, _mm512_add_ps(_mm512_loadu_ps(gb + n0), gb0));
-                    _mm512_storeu_ps(gb + n0 + 16, _mm512_add_ps(_mm512_loadu_ps(gb + n0 + 16), gb1));
-                    for (int i0 = 0; i0 < np; i0 += 32) {  // grad_wt[i0.., n0..] += c^T d, 2 x 2 tiles
+                    _mm512_storeu_ps(gb + n0, _mm512_fmadd_ps(gm0, _mm512_loadu_ps(ub + n0), _mm512_loadu_ps(gb + n0)));
+                    _mm512_storeu_ps(gb + n0 + 16, _mm512_fmadd_ps(gm1, _mm512_loadu_ps(ub + n0 + 16), _mm512_loadu_ps(gb + n0 + 16)));
+                    for (int i0 = 0; i0 < np; i0 += 32) {  // grad_wt[i0.., n0..] += (c g)^T (u 1{pre > 0}), 2 x 2 tiles
                         float *acc = gw + (int64_t)i0 * hp + n0;
                         tiles_load(acc, hp);
                         for (int m = 0; m < IQN_TERMS; ++m) {
@@ -756,7 +771,7 @@ void qt_iqn_backward(const float *taus, int64_t batch, int t_rows, int t_pad, in
             }
         }
         _tile_release();
-        free(cols), free(rows), free(phi);
+        free(cols), free(rows), free(phi), free(cos), free(u_parts);
     }
     memcpy(grad_wt, partial, sizeof(float) * (size_t)np * hp);
     memcpy(grad_bias, partial + (size_t)np * hp, sizeof(float) * hp);

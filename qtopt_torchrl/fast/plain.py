@@ -14,21 +14,22 @@ import torch
 from torch import nn
 
 
-def plain_layers(critic: nn.Module, params=None) -> list[torch.Tensor]:
+def plain_layers(critic: nn.Module, params=None, head: bool = True) -> list[torch.Tensor]:
     """A ReLU critic's tensors in ``plain_forward``'s order: the state layer's weight and bias,
-    the action layer's weight, each torso layer's weight and bias, the head's weight and bias; from
-    ``params`` (a TensorDict of the critic's parameters, or of its ``critic_module``'s: theta, theta1, theta2 of
-    a loss) where given, else the module's own."""
+    the action layer's weight, each torso layer's weight and bias, the head's weight and bias (not with
+    ``head=False``: ``plain_features``'s); from ``params`` (a TensorDict of the critic's parameters, or of its
+    ``critic_module``'s: theta, theta1, theta2 of a loss) where given, else the module's own."""
     if params is None:
         layers = [m for m in critic.torso if type(m) is nn.Linear]
-        return [critic.state_layer.weight, critic.state_layer.bias, critic.action_layer.weight,
-                *(t for m in layers for t in (m.weight, m.bias)), critic.head.weight, critic.head.bias]
+        body = [critic.state_layer.weight, critic.state_layer.bias, critic.action_layer.weight,
+                *(t for m in layers for t in (m.weight, m.bias))]
+        return [*body, critic.head.weight, critic.head.bias] if head else body
     if "module" in params.keys() and "state_layer" not in params.keys():  # (a TensorDictModule's: critic_module)
         params = params.get("module")
     names = [str(i) for i, m in enumerate(critic.torso) if type(m) is nn.Linear]
     keys = [("state_layer", "weight"), ("state_layer", "bias"), ("action_layer", "weight"),
             *((("torso", n, w) for n in names for w in ("weight", "bias"))), ("head", "weight"), ("head", "bias")]
-    return [params[key] for key in keys]
+    return [params[key] for key in (keys if head else keys[:-2])]
 
 
 def plain_forward(layers: Sequence[torch.Tensor], observation: torch.Tensor, action: torch.Tensor):
@@ -37,13 +38,29 @@ def plain_forward(layers: Sequence[torch.Tensor], observation: torch.Tensor, act
     ReLUs in place. The module chain's dozen calls and separate adds cost as much as its matmuls at the 256
     states a target re-scores (0.208 against 0.188 ms); the arithmetic is the same but for the order of
     one add."""
-    state_weight, state_bias, action_weight, *torso, head_weight, head_bias = layers
+    *body, head_weight, head_bias = layers
+    hidden = plain_features(body, observation, action)
+    return torch.addmm(head_bias, hidden[-1], head_weight.t()), hidden
+
+
+def plain_features(layers: Sequence[torch.Tensor], observation: torch.Tensor, action: torch.Tensor) -> list[torch.Tensor]:
+    """Each hidden layer's output ``[B, H]`` of a plain ReLU torso (``plain_layers(..., head=False)``) over ``[B, obs]``,
+    ``[B, A]``; the last is what a critic's head reads (an IQN critic's embedding multiplies it)."""
+    state_weight, state_bias, action_weight, *torso = layers
     x = torch.addmm(state_bias, observation, state_weight.t()).addmm_(action, action_weight.t()).relu_()
     hidden = [x]
     for weight, bias in zip(torso[::2], torso[1::2]):
         x = torch.addmm(bias, x, weight.t()).relu_()
         hidden.append(x)
-    return torch.addmm(head_bias, x, head_weight.t()), hidden
+    return hidden
+
+
+def has_plain_torso(critic: nn.Module) -> bool:
+    """Whether ``critic`` has ``modules.critic.MLPCritic``'s layout with a ReLU torso (any head): its hidden features are
+    ``plain_features``'s."""
+    return (all(hasattr(critic, name) for name in ("state_layer", "action_layer", "torso"))
+            and type(critic.state_layer) is nn.Linear and type(critic.action_layer) is nn.Linear
+            and all(type(m) in (nn.Linear, nn.ReLU) for m in critic.torso))
 
 
 

@@ -18,11 +18,21 @@ import torch
 from qtopt_torchrl.fast.kernel import (
     fused_iqn_applies, fused_iqn_head, fused_iqn_heads, fused_quantile_applies, fused_quantile_huber,
 )
+from qtopt_torchrl.fast.plain import has_plain_torso, plain_features, plain_layers
 from qtopt_torchrl.modules.critic import network_of
 
 
 def _last_layer_iqn(critic) -> bool:
     return getattr(critic, "embedding_layer", None) == "last"
+
+
+def _hidden(critic, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+    """``critic.hidden(observation, action)`` of an IQN critic with the embedding at the last layer, on
+    ``plain_features`` (an addmm a layer, the ReLUs in place) for a flat batch and a ReLU torso: the module chain's
+    calls cost a fifth of its matmuls at the 256 states of a batch (0.5 against 0.4 ms a pass here)."""
+    if observation.dim() == 2 and action.dim() == 2 and has_plain_torso(critic):
+        return plain_features(plain_layers(critic, head=False), observation, action)[-1]
+    return critic.hidden(observation, action)
 
 
 def quantiles_at(critic, hidden: torch.Tensor, taus: torch.Tensor) -> torch.Tensor:
@@ -42,7 +52,7 @@ def quantiles(critic, observation: torch.Tensor, action: torch.Tensor, taus=None
     kernel where ``quantiles_at`` takes it (the fractions drawn as ``IQNCritic.quantiles`` draws them)."""
     if not _last_layer_iqn(critic):
         return critic.quantiles(observation, action, taus=taus, num_taus=num_taus)
-    hidden = critic.hidden(observation, action)
+    hidden = _hidden(critic, observation, action)
     if taus is None:
         taus = torch.rand(*hidden.shape[:-1], num_taus, device=hidden.device)
     return quantiles_at(critic, hidden, taus), taus
@@ -54,7 +64,7 @@ def _head_inputs(critic, observation: torch.Tensor, action: torch.Tensor):
     this critic there (``quantiles_at``'s conditions)."""
     if not _last_layer_iqn(critic):
         return None
-    hidden = critic.hidden(observation, action)
+    hidden = _hidden(critic, observation, action)
     # (the fractions are drawn after this: fp32 on hidden's device without gradient, what hidden stands for)
     if hidden.dim() != 2 or not fused_iqn_applies(hidden, hidden.detach(), critic.cosine.weight):
         return None
