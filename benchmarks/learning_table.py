@@ -135,7 +135,7 @@ def main(argv=None) -> None:
     parser.add_argument("--threshold", type=float, default=18.0)
     parser.add_argument("--window", type=int, default=10)
     parser.add_argument("--plot", type=Path, default=None)
-    parser.add_argument("--title", default="ReacherBulletEnv-v0, seed 133156", help="the plot's title")
+    parser.add_argument("--title", default="ReacherBulletEnv-v0, 300k frames", help="the plot's title (name the seeds where they differ from the legend's counts)")
     parser.add_argument("--ymin", type=float, default=None, help="the plot's lowest return shown")
     args = parser.parse_args(argv)
     runs: dict[str, list[Path]] = {}

@@ -28,7 +28,7 @@ def test_default_is_qtopt_with_the_tuned_schedule_on_reacher():
     cfg = _compose()
     assert cfg.env.id == "ReacherBulletEnv-v0" and cfg.agent.name == "qtopt" and cfg.variant_name == "tuned"
     assert cfg.total_frames == 300_000 and cfg.seed == 133156
-    assert (cfg.cem.num_samples, cfg.cem.num_elites, cfg.cem.num_iterations) == (64, 6, 2)
+    assert (cfg.cem.num_samples, cfg.cem.num_elites, cfg.cem.num_iterations, cfg.cem.init_std) == (64, 6, 3, 0.1)
     assert cfg.exploration.epsilon == 0.02 and cfg.replay.name == "uniform" and cfg.loss.name == "huber"
     assert _schedule(cfg) == (0.98, 7.3e-4, 0.02, 150, 10000)
     validate(cfg)

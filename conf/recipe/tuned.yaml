@@ -11,3 +11,6 @@ training:
 data:
   warmup_frames: 10000      # random frames before the CEM policy acts (data=mixed and offline set 0 after this)
   rollout_frames: 150       # rollouts of 150 frames of each env (Reacher: its episodes, as the paper's rollouts there)
+cem:                        # a CEM that starts narrow (docs/learning.md 7e: 16.10 -> 17.89 over the 3 seeds at 300k)
+  num_iterations: 3         # sample-score-refit rounds (the paper's 2 reach no further from the narrow start)
+  init_std: 0.1             # initial std in half-widths of the box around its centre (the paper's 1.0 samples all of it)

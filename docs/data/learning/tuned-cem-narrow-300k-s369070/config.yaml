@@ -5,7 +5,7 @@ seed: 369070
 total_frames: 300000
 batch_size: 256
 device: auto
-resume: false
+resume: true
 threads: 1
 cem:
   num_samples: 64
@@ -52,7 +52,7 @@ diagnose:
   tolerance: 0.001
 logging:
   tensorboard: true
-  progress: true
+  progress: false
 env:
   name: reacher
   id: ReacherBulletEnv-v0
