@@ -542,7 +542,7 @@ void qt_quantile_huber(const float *pred, const float *target, const float *taus
 // The packed weight holds the parts side by side, K' = 2 np (W0 W1, kernel.py: _iqn_packed), and product m reads
 // cosine part IQN_C[m]'s A tiles and weight part IQN_W[m]'s B tiles.
 // Layouts: taus [B, t_rows]; t_pad, np, hp: t_rows, n, H padded to multiples of 32 (zeros: a padded row's
-// cosines are 0 and its gradient 0, a padded unit's u, bias and weights 0); packed [hp, 6 np] as qt_pack's B tiles;
+// cosines are 0 and its gradient 0, a padded unit's u, bias and weights 0); packed [hp, IQN_PARTS np] as qt_pack's B tiles;
 // bias [hp]; u [B, hp] fp32. Each sample's rows are processed in blocks of 32 of its own (so u is one row per block).
 #define IQN_PARTS 2
 #define IQN_TERMS 3
