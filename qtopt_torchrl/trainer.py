@@ -332,9 +332,13 @@ class Trainer:
         print(text, flush=True)
 
     def _ready_to_train(self) -> bool:
+        """Whether the rollouts that just ended are followed by updates: once ``data.warmup_frames`` frames are
+        counted (without offline data) and the data buffer holds a batch. The warm-up is the frames this loop has
+        counted, not the online buffer's size: a distributed run's collectors write into the buffer before their
+        rollouts are counted here, so its size depends on their timing (a run whose evaluation took longer trained
+        one rollout more)."""
         cfg = self.cfg
-        online = len(self.data.online) if self.data.online is not None else 0
-        if self.data.offline is None and online < cfg.data.warmup_frames:
+        if self.data.offline is None and self.frames < cfg.data.warmup_frames:
             return False
         return len(self.data) >= cfg.batch_size
 

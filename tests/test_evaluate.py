@@ -192,8 +192,8 @@ def test_another_cem_acts_and_is_recorded(trained_run):
     assert json.loads(proc.stdout)["cem"] == {"num_samples": 128, "num_elites": 8, "num_iterations": 3}
     bad = _evaluate(trained_run, "--cem", "8,16,2")
     assert bad.returncode != 0 and "elites <= samples" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
-    _, narrow = load_agent(trained_run, parse_cem("64,6,2,0.1"))  # a fourth value: the initial std
-    assert narrow.actor.config.init_std == 0.1 and default.actor.config.init_std == cfg.cem.init_std != 0.1
+    _, narrow = load_agent(trained_run, parse_cem("64,6,2,0.3"))  # a fourth value: the initial std
+    assert narrow.actor.config.init_std == 0.3 and default.actor.config.init_std == cfg.cem.init_std != 0.3
     for text in ("64,6,2,0", "64,6", "64,6,2,0.1,5"):
         with pytest.raises(ConfigError, match="INIT_STD"):
             parse_cem(text)
