@@ -296,3 +296,27 @@ def test_bellman_targets_reuse_freed_memory():
         pytest.skip("not glibc: its allocator is left alone")
     faults = float(out.split()[-1])
     assert faults < 200, f"{faults:.0f} page faults per Bellman target batch"
+
+
+@pytest.mark.parametrize("noisy", [None, 0.5], ids=["plain", "noisy"])
+def test_an_iqn_critics_hidden_features_on_plain_tensors_are_its_modules(noisy):
+    """``fast.quantile._hidden`` (the IQN torso on ``plain_features``, in the loss and the targets) gives
+    ``IQNCritic.hidden``'s features and the same gradients of every torso parameter; the CEM's ``[B, S, A]`` layout
+    keeps the modules."""
+    from qtopt_torchrl.fast.quantile import _hidden
+
+    torch.manual_seed(4)
+    critic = IQNCritic(9, 2, [32, 24], noisy_sigma=noisy)
+    obs, act = torch.randn(16, 9), torch.rand(16, 2) * 2 - 1
+    weights = torch.randn(16, 24)
+    results = []
+    for hidden in (_hidden, lambda c, o, a: c.hidden(o, a)):
+        critic.zero_grad()
+        h = hidden(critic, obs, act)
+        (h * weights).sum().backward()
+        results.append([h.detach(), *(p.grad.clone() for p in (critic.state_layer.weight, critic.state_layer.bias,
+                                                               critic.action_layer.weight, critic.torso[1].weight))])
+    for got, want in zip(*results):
+        assert torch.allclose(got, want, rtol=1e-5, atol=1e-6)
+    sampled = act.unsqueeze(1).expand(-1, 3, -1)
+    assert torch.equal(_hidden(critic, obs, sampled), critic.hidden(obs, sampled))
