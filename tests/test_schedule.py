@@ -9,6 +9,7 @@ import torch
 from hydra import compose, initialize_config_dir
 from tensordict import TensorDict
 
+from qtopt_torchrl.envs import env_dims
 from qtopt_torchrl.schedule import rollouts_ended
 from qtopt_torchrl.trainer import Trainer
 
@@ -157,3 +158,24 @@ def test_every_update_steps_with_the_learning_rate_of_its_frame(tmp_path):
     assert [lr for _, lr in annealed] == pytest.approx([1e-3 - 9e-4 * frames / 900 for frames, _ in annealed])
     assert annealed[-1] == (900, pytest.approx(1e-4))
     assert {lr for _, lr in seen["constant"]} == {1e-3}
+
+
+def test_the_warm_up_counts_the_loops_frames_not_the_buffers_size(tmp_path):
+    """A distributed run's collectors fill the online buffer before the trainer counts their rollouts: the
+    warm-up gate reads the counted frames, so a buffer already past data.warmup_frames trains no earlier."""
+    trainer = Trainer(_compose("data.warmup_frames=300"), tmp_path)
+    obs_dim, act_dim = env_dims(trainer.env)
+    n = 400
+    flags = torch.zeros(n, 1, dtype=torch.bool)
+    trainer.data.extend(TensorDict({
+        "observation": torch.randn(n, obs_dim), "action": torch.rand(n, act_dim) * 2 - 1,
+        "next": {"observation": torch.randn(n, obs_dim), "reward": torch.randn(n, 1),
+                 "terminated": flags, "truncated": flags, "done": flags},
+    }, [n]))
+    assert len(trainer.data) == n > trainer.cfg.data.warmup_frames
+    trainer.frames = 0
+    assert not trainer._ready_to_train()  # 400 stored, none counted: still warming up
+    trainer.frames = 299
+    assert not trainer._ready_to_train()
+    trainer.frames = 300
+    assert trainer._ready_to_train()
