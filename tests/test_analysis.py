@@ -378,3 +378,24 @@ def test_curves_of_a_swept_size_list_in_numeric_order(tmp_path):
     assert rows == ["| buffer_size=256", "| buffer_size=1024", "| buffer_size=4096", "| buffer_size=16384"]
     assert sorted(["sigma=0.05", "sigma=0.005", "sigma=0.01", "sigma=1e-3"], key=curve_order) == \
         ["sigma=1e-3", "sigma=0.005", "sigma=0.01", "sigma=0.05"]
+
+
+def test_runs_of_several_directories_as_one_figure(tmp_path):
+    """Fig. 6's vanilla curves are Fig. 5's runs: two directories under --title are one figure, whose claims
+    compare curves of both; without --title two directories are refused (which figure would they be?)."""
+    for s, seed in enumerate([1, 2, 3]):
+        _fake_run(tmp_path / "fig6" / str(s), "q2r", seed, np.linspace(0, 10, len(FRAMES)) + s, experiment="fig6")
+        _fake_run(tmp_path / "fig5" / str(s), "vanilla", seed, np.linspace(-5, 5, len(FRAMES)) + s, experiment="fig5")
+        _fake_run(tmp_path / "fig5" / str(3 + s), "pal", seed, np.zeros(len(FRAMES)), experiment="fig5")
+    dirs = [str(tmp_path / "fig6"), str(tmp_path / "fig5")]
+    cli = [sys.executable, "-m", "qtopt_torchrl.analysis"]
+    compare = subprocess.run([*cli, "compare", *dirs, "--title", "fig6", "q2r > vanilla auc", "vanilla > q2r final"],
+                             capture_output=True, text=True, cwd=ROOT)
+    assert compare.returncode == 0, compare.stderr
+    assert "q2r > vanilla (auc): confirmed" in compare.stdout and "vanilla > q2r (final): refuted" in compare.stdout
+    plot = subprocess.run([*cli, "plot", *dirs, "--title", "fig6", "--curves", "q2r,vanilla", "--out", str(tmp_path / "figs")],
+                          capture_output=True, text=True, cwd=ROOT)
+    assert plot.returncode == 0, plot.stderr
+    assert "(6 runs, 2 curves)" in plot.stdout and [p.name for p in (tmp_path / "figs").iterdir()] == ["fig6_reacher_38.912k.png"]
+    alone = subprocess.run([*cli, "table", *dirs], capture_output=True, text=True, cwd=ROOT)
+    assert alone.returncode != 0 and "--title" in alone.stderr

@@ -7,6 +7,8 @@
     python -m qtopt_torchrl.analysis compare DIR "A > B [final|auc]" ["A ~ B auc" ...]
         each claim about two curves of a figure decided by their seed ranges (``analysis.verdicts``)
     any of them with --curves 'LABEL,LABEL': only those curves (--title fig4_per: under another figure's name)
+    any of them with several DIRs and --title FIGURE: their runs as one figure (Fig. 6's vanilla curves are
+        Fig. 5's runs: plot docs/data/fig6_integrated docs/data/fig5_pal --title fig6_integrated --curves ...)
 
 Runs are grouped by their resolved configs (``experiment_name``, env and budget into figures, then
 every varying value but the seed into curves); seeds are averaged by frame. Failed, unfinished and
@@ -20,6 +22,7 @@ from pathlib import Path
 
 from qtopt_torchrl.analysis.curves import (
     METRICS,
+    SweepScan,
     default_threshold,
     figure_filename,
     group_runs,
@@ -44,21 +47,27 @@ def _report(found, include_unfinished: bool) -> None:
               f"{run.path}", file=sys.stderr)
 
 
+def _is_claim(text: str) -> bool:
+    return " > " in text or " ~ " in text
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(prog="python -m qtopt_torchrl.analysis", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     plot = sub.add_parser("plot", help="one PNG per figure and env of the runs under DIR")
-    plot.add_argument("dir", type=Path, help="a sweep directory, a run directory, or any directory of runs")
-    plot.add_argument("--out", type=Path, default=None, help="directory for the PNGs (default: DIR)")
+    plot.add_argument("dirs", type=Path, nargs="+", metavar="dir",
+                      help="a sweep directory, a run directory, or any directory of runs (several: with --title)")
+    plot.add_argument("--out", type=Path, default=None, help="directory for the PNGs (default: the first DIR)")
     plot.add_argument("--title", default=None,
                       help="the figure's name for its title and file name (default: its experiment_name; e.g. fig4_per "
                       "for Fig. 5's PER and vanilla runs, which are Fig. 4's Reacher panel)")
     tab = sub.add_parser("table", help="a markdown table per figure and env of the runs under DIR")
-    tab.add_argument("dir", type=Path)
+    tab.add_argument("dirs", type=Path, nargs="+", metavar="dir")
     tab.add_argument("--threshold", type=float, default=None, help="return for 'frames to threshold' (default: the env's solved threshold)")
     compare = sub.add_parser("compare", help="decide claims about two curves by their seed ranges")
-    compare.add_argument("dir", type=Path)
-    compare.add_argument("claims", nargs="+", help="'A > B [final|auc]' or 'A ~ B [final|auc]', A and B curve labels")
+    compare.add_argument("items", nargs="+", metavar="DIR... CLAIM",
+                         help="one or more directories (several: with --title), then the claims: 'A > B [final|auc]' "
+                         "or 'A ~ B [final|auc]', A and B curve labels")
     for p in (plot, tab, compare):
         p.add_argument("--curves", default=None,
                        help="comma-separated curve labels to keep (default: all; e.g. 'per online,vanilla online')")
@@ -66,17 +75,36 @@ def main(argv=None) -> None:
                        help="the evaluation's episode return (default) or its reward per step (the paper's y-axis)")
         p.add_argument("--unfinished", action="store_true",
                        help="also show unfinished runs, as curves of their own (never averaged with finished ones)")
-    args = parser.parse_args(argv)
+    for p in (tab, compare):
+        p.add_argument("--title", default=None, help="all runs under DIRs as one figure of this name (see plot)")
+    args, extra = parser.parse_known_args(argv)  # (positionals after an option come back as extra)
+    if extra and (args.command != "compare" or any(e.startswith("-") for e in extra)):
+        parser.error(f"unrecognized arguments: {' '.join(extra)}")
+    if args.command == "compare":  # (a claim has ' > ' or ' ~ ' in it; a directory does not)
+        args.items += extra
+        args.dirs = [Path(i) for i in args.items if not _is_claim(i)]
+        args.claims = [i for i in args.items if _is_claim(i)]
     with main_guard():
+        if args.command == "compare" and not (args.dirs and args.claims):
+            raise ConfigError("compare takes a directory, then claims such as 'per mixed > vanilla mixed auc'")
         claims = [parse_claim(text) for text in args.claims] if args.command == "compare" else []
         judged = set()
+        dirs = args.dirs
+        where = " ".join(map(str, dirs))
+        if len(dirs) > 1 and not args.title:
+            raise ConfigError(f"several directories ({where}) make one figure: name it with --title FIGURE")
         if args.command == "table":  # which of the sweep's jobs are done, partial or missing
-            print(format_status(sweep_status(args.dir), args.dir) + "\n")
-        found = scan(args.dir)
+            for d in dirs:
+                print(format_status(sweep_status(d), d) + "\n")
+        scans = [scan(d) for d in dirs]
+        found = SweepScan(*(sum((getattr(f, name) for f in scans), []) for name in ("runs", "failed", "missing", "unfinished")))
         _report(found, args.unfinished)
         runs = found.runs + (found.unfinished if args.unfinished else [])
         if not runs:
-            raise ConfigError(f"no finished run under {args.dir} ({len(found.unfinished)} unfinished: pass --unfinished)")
+            raise ConfigError(f"no finished run under {where} ({len(found.unfinished)} unfinished: pass --unfinished)")
+        if len(dirs) > 1:  # one figure: the runs' own experiments are the directories' business, not the figure's
+            for run in runs:
+                run.config["experiment_name"] = args.title
         duplicates = []
         grouped = group_runs(runs, duplicates)
         for kept, dropped in duplicates:
@@ -87,18 +115,18 @@ def main(argv=None) -> None:
             known = {label for curves in grouped.values() for label in curves}
             unknown = [label for label in keep if label not in known]
             if unknown:
-                raise ConfigError(f"--curves: no curve {', '.join(map(repr, unknown))} under {args.dir}; its curves: "
+                raise ConfigError(f"--curves: no curve {', '.join(map(repr, unknown))} under {where}; its curves: "
                                   f"{', '.join(sorted(known))}")
             grouped = {f: {k: v for k, v in c.items() if k in keep} for f, c in grouped.items()}
             grouped = {f: c for f, c in grouped.items() if c}
         if args.command == "plot" and args.title and len(grouped) > 1:
-            raise ConfigError(f"--title names one figure; {args.dir} holds {len(grouped)}: {', '.join(sorted(grouped))}")
+            raise ConfigError(f"--title names one figure; {where} holds {len(grouped)}: {', '.join(sorted(grouped))}")
         for figure, curves in sorted(grouped.items()):
             members = [r for rs in curves.values() for r in rs]
             if args.command == "plot":
                 name = args.title or figure
-                out = plot_figure(curves, (args.out or args.dir) / figure_filename(name, members, args.metric), name,
-                                  args.metric, root=str(args.dir))
+                out = plot_figure(curves, (args.out or dirs[0]) / figure_filename(name, members, args.metric), name,
+                                  args.metric, root=where)
                 print(f"wrote {out} ({len(members)} runs, {len(curves)} curves)")
             elif args.command == "compare":  # each claim in the figures that have both of its curves
                 here = [c for c in claims if {c.a, c.b} <= set(curves)] if len(grouped) > 1 else claims
@@ -112,8 +140,8 @@ def main(argv=None) -> None:
                 print(f"### {figure}\n\n{table(curves, threshold, args.metric)}\n")
         for claim in claims:
             if claim not in judged:
-                raise ConfigError(f"no figure under {args.dir} has both curves of '{claim}': see "
-                                  f"'python -m qtopt_torchrl.analysis table {args.dir}' for the curve labels")
+                raise ConfigError(f"no figure under {where} has both curves of '{claim}': see "
+                                  f"'python -m qtopt_torchrl.analysis table {where}' for the curve labels")
 
 
 if __name__ == "__main__":

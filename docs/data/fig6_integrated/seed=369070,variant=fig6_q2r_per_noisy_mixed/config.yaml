@@ -5,7 +5,7 @@ seed: 369070
 total_frames: 300000
 batch_size: 256
 device: auto
-resume: false
+resume: true
 threads: 1
 cem:
   num_samples: 64
