@@ -92,3 +92,19 @@ def test_scoring_dtype_choices(monkeypatch):
                             ({"avx2", "avx512f"}, None), (set(), None)):
         monkeypatch.setattr(scorers, "cpu_flags", lambda flags=flags: frozenset(flags))
         assert scoring_dtype("auto", cpu) is expected, flags
+
+
+def test_cem_starts_at_each_states_initial_mean():
+    """init_mean [B, A] (a proposal's action, box units) is the first round's centre, per state: a narrow search
+    from it finds an optimum that the same search from the box centre cannot reach; in a box [low, high] that is not
+    [-1, 1] the mean is in half-widths around the box's centre."""
+    critic = QuadraticCritic(action_dim=2)
+    low, high = torch.tensor([0.0, -4.0]), torch.tensor([2.0, 0.0])  # centre (1, -2), half-widths (1, 2)
+    optimum = torch.tensor([[1.8, -3.6], [0.3, -0.5]])  # u = (0.8, -0.8) and (-0.7, 0.75)
+    config = CEMConfig(num_samples=64, num_elites=6, num_iterations=1, init_std=0.02)
+    score = critic.scorer(optimum)
+    from_centre, _ = cem_maximize(score, low, high, 2, config)
+    assert ((from_centre - torch.tensor([1.0, -2.0])).abs() < 0.2).all()  # stuck near the centre
+    u = torch.tensor([[0.8, -0.8], [-0.7, 0.75]])
+    from_mean, best = cem_maximize(score, low, high, 2, config, init_mean=u)
+    assert (from_mean - optimum).abs().max() < 0.15 and (best > -0.02).all()

@@ -69,6 +69,7 @@ def cem_maximize(
     batch_size: int,
     config: CEMConfig,
     noise: torch.Tensor | None = None,
+    init_mean: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Maximise ``score`` over the box ``[low, high]`` for ``batch_size`` independent states.
 
@@ -80,6 +81,8 @@ def cem_maximize(
         noise: the standard-normal draws of every round ``[num_iterations, B, S, A]``; drawn round by
             round when ``None``. (``compiled_target_cem`` draws them eagerly: Inductor's own CPU random
             numbers take 9x as long.)
+        init_mean: each state's initial mean ``[B, A]`` in box units (a proposal's action); the box centre
+            when ``None``. The search is still the CEM over ``score``.
 
     Returns:
         ``(best_action [B, A], best_score [B])``: the best candidate scored in any iteration.
@@ -88,7 +91,7 @@ def cem_maximize(
     own, seeded from torch's generator (the kernel draws them in parallel, where ``torch.randn`` took 0.17 ms of
     a target on one thread).
     """
-    if isinstance(score, SearchingScorer):
+    if isinstance(score, SearchingScorer) and init_mean is None:  # (the kernel's search starts at the centre)
         return score.maximize(low, high, config.num_elites, config.init_std, config.std_floor, noise,
                               config.num_iterations, config.num_samples)
     centre, half = (high + low) / 2, (high - low) / 2
@@ -100,8 +103,10 @@ def cem_maximize(
             draws = torch.randn(batch_size, config.num_samples, action_dim, device=low.device, dtype=low.dtype)
         else:
             draws = noise[it]
-        if it == 0:  # the initial Gaussian: mean 0 (the box centre), std init_std
+        if it == 0 and init_mean is None:  # the initial Gaussian: mean 0 (the box centre), std init_std
             u = (draws * config.init_std).clamp_(-1.0, 1.0)  # [B, S, A], in box units
+        elif it == 0:  # mean init_mean, std init_std
+            u = torch.add(init_mean.unsqueeze(1), draws, alpha=config.init_std).clamp_(-1.0, 1.0)
         else:
             u = torch.addcmul(mean, std, draws).clamp_(-1.0, 1.0)
         scores = score(torch.addcmul(centre, half, u)).float()  # [B, S]
