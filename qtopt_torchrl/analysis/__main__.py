@@ -76,7 +76,7 @@ def main(argv=None) -> None:
         p.add_argument("--unfinished", action="store_true",
                        help="also show unfinished runs, as curves of their own (never averaged with finished ones)")
     for p in (tab, compare):
-        p.add_argument("--title", default=None, help="all runs under DIRs as one figure of this name (see plot)")
+        p.add_argument("--title", default=None, help="with several DIRs: all their runs as one figure of this name (see plot)")
     args, extra = parser.parse_known_args(argv)  # (positionals after an option come back as extra)
     if extra and (args.command != "compare" or any(e.startswith("-") for e in extra)):
         parser.error(f"unrecognized arguments: {' '.join(extra)}")
