@@ -67,7 +67,7 @@ checkpoint:
   interval_frames: 50000    # frames between checkpoints (one is also written at the end)
   interval_minutes: 5       # also checkpoint when this much wall time passed since the last one (null: frames only)
 
-stabilizers:                # issue 20's candidates against the critic's failure to rank actions (docs/learning.md); all off: vanilla QT-Opt
+stabilizers:                # issue 20's candidates against the critic's failure to rank actions (docs/learning.md); all off here (vanilla QT-Opt), recipe=tuned sets target_noise 0.2
   target_noise: 0.0         # TD3 target smoothing: std of the Gaussian added to the target's a*, in half-widths of the box (TD3: 0.2)
   target_noise_clip: 0.5    # that noise is clipped to +-this many half-widths (TD3: 0.5)
   twin: false               # an independent twin critic; the target's minimum over both critics' Polyak targets replaces the lagged copy

@@ -29,6 +29,7 @@ def test_default_is_qtopt_with_the_tuned_schedule_on_reacher():
     assert cfg.env.id == "ReacherBulletEnv-v0" and cfg.agent.name == "qtopt" and cfg.variant_name == "tuned"
     assert cfg.total_frames == 300_000 and cfg.seed == 133156
     assert (cfg.cem.num_samples, cfg.cem.num_elites, cfg.cem.num_iterations, cfg.cem.init_std) == (64, 6, 3, 0.1)
+    assert (cfg.stabilizers.target_noise, cfg.stabilizers.target_noise_clip, cfg.stabilizers.twin) == (0.2, 0.5, False)
     assert cfg.exploration.epsilon == 0.02 and cfg.replay.name == "uniform" and cfg.loss.name == "huber"
     assert _schedule(cfg) == (0.98, 7.3e-4, 0.02, 150, 10000)
     validate(cfg)
@@ -37,6 +38,7 @@ def test_default_is_qtopt_with_the_tuned_schedule_on_reacher():
 @pytest.mark.parametrize("variant", ["vanilla", "pal", "per", "noisy", "per_noisy"])
 def test_paper_variants_train_with_the_paper_schedule(variant):
     assert _schedule(_compose(f"variant={variant}")) == (0.9, 3.0e-4, 0.005, 32, 1500)
+    assert _compose(f"variant={variant}").stabilizers.target_noise == 0.0  # the paper's target: no smoothing
     # the command line still wins: a paper variant on the tuned schedule, and one key of it changed
     assert _schedule(_compose(f"variant={variant}", "recipe=tuned", "gamma=0.95")) == (0.95, 7.3e-4, 0.02, 150, 10000)
 
