@@ -20,6 +20,17 @@ if not OmegaConf.has_resolver("scale_frames"):
     OmegaConf.register_new_resolver("scale_frames", scale_frames)
 
 
+def scalar_critic_only(critic, value):
+    """``${scalar_critic_only:${agent.critic},V}``: ``V`` for QT-Opt's scalar critic (``mlp``), 0 for the others.
+    ``recipe=tuned``'s target smoothing: the distributional losses (Q2R-Opt, Q2F-Opt) do not smooth their
+    targets, so under that recipe they train without it (and an explicit ``stabilizers.target_noise`` is refused)."""
+    return float(value) if critic == "mlp" else 0.0
+
+
+if not OmegaConf.has_resolver("scalar_critic_only"):
+    OmegaConf.register_new_resolver("scalar_critic_only", scalar_critic_only)
+
+
 def run_name(env, agent, variant, replay, prioritize, exploration, loss, data, distributed) -> str:
     """``${run_name:...}`` (``hydra.run.dir``): a run folder that says what it holds, e.g.
     ``reacher-qtopt-per-noisy-mixed-ray``: the env, the agent, then the variant and every choice that

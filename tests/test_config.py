@@ -30,6 +30,8 @@ def test_default_is_qtopt_with_the_tuned_schedule_on_reacher():
     assert cfg.total_frames == 300_000 and cfg.seed == 133156
     assert (cfg.cem.num_samples, cfg.cem.num_elites, cfg.cem.num_iterations, cfg.cem.init_std) == (64, 6, 3, 0.1)
     assert (cfg.stabilizers.target_noise, cfg.stabilizers.target_noise_clip, cfg.stabilizers.twin) == (0.2, 0.5, False)
+    for agent in ("q2r_opt", "q2f_opt"):  # the distributional losses do not smooth: the tuned recipe leaves it off
+        assert _compose(f"agent={agent}").stabilizers.target_noise == 0.0
     assert cfg.exploration.epsilon == 0.02 and cfg.replay.name == "uniform" and cfg.loss.name == "huber"
     assert _schedule(cfg) == (0.98, 7.3e-4, 0.02, 150, 10000)
     validate(cfg)

@@ -178,9 +178,10 @@ def test_smoothing_and_the_twin_run_on_the_fast_path_n_step_and_layer_norm_do_no
     assert not PlainUpdate.applies(*_parts(critic=LayerNormCritic(OBS, ACT, [64, 48])), gpb=1)
 
 
-def test_settings_default_off_and_bad_values_are_one_line_errors():
-    cfg = _compose()
+def test_settings_off_in_the_paper_recipe_and_bad_values_are_one_line_errors():
+    cfg = _compose("recipe=paper")
     assert Stabilizers.of(cfg) == Stabilizers() and not Stabilizers.of(cfg).in_loss
+    assert Stabilizers.of(_compose()) == Stabilizers(target_noise=0.2)  # the default (recipe=tuned) smooths its target
     assert Stabilizers.of(OmegaConf.create({})) == Stabilizers()  # configs that predate the block
     assert Stabilizers.of(_compose("stabilizers.n_step=3")).in_loss
     for override, message in (("stabilizers.n_step=0", "stabilizers.n_step=0 must be an integer >= 1"),

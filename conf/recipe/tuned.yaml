@@ -16,4 +16,4 @@ cem:                        # a CEM that starts narrow (docs/learning.md 7e: 16.
   num_iterations: 3         # sample-score-refit rounds (the paper's 2 reach no further from the narrow start)
   init_std: 0.1             # initial std in half-widths of the box around its centre (the paper's 1.0 samples all of it)
 stabilizers:                # TD3's target smoothing (docs/learning.md 7h: 17.89 -> 18.72 over the 3 seeds at 300k)
-  target_noise: 0.2         # std of the Gaussian on the target's a*, in half-widths of the box (TD3's 0.2, clip 0.5)
+  target_noise: ${scalar_critic_only:${agent.critic},0.2}  # std of the Gaussian on the target's a* in half-widths of the box (TD3's 0.2, clip 0.5); 0 for Q2R-/Q2F-Opt, whose losses do not smooth
