@@ -21,10 +21,18 @@ if not OmegaConf.has_resolver("scale_frames"):
 
 
 def scalar_critic_only(critic, value):
-    """``${scalar_critic_only:${agent.critic},V}``: ``V`` for QT-Opt's scalar critic (``mlp``), 0 for the others.
-    ``recipe=tuned``'s target smoothing: the distributional losses (Q2R-Opt, Q2F-Opt) do not smooth their
-    targets, so under that recipe they train without it (and an explicit ``stabilizers.target_noise`` is refused)."""
-    return float(value) if critic == "mlp" else 0.0
+    """``${scalar_critic_only:${agent.critic},V}``: ``V`` for a registered scalar critic, 0 for a distributional
+    one (the class's ``distributional``, the flag ``objectives.make_loss`` picks the loss by) or an unknown name
+    (refused by ``validate``). ``recipe=tuned``'s target smoothing: the quantile losses (Q2R-Opt, Q2F-Opt) do not
+    smooth their targets, so under that recipe they train without it (an explicit ``stabilizers.target_noise`` is
+    refused)."""
+    from qtopt_torchrl.modules.registry import critic_class
+
+    try:
+        distributional = getattr(critic_class(str(critic)), "distributional", False)
+    except ValueError:
+        return 0.0
+    return 0.0 if distributional else float(value)
 
 
 if not OmegaConf.has_resolver("scalar_critic_only"):
