@@ -399,3 +399,38 @@ def test_runs_of_several_directories_as_one_figure(tmp_path):
     assert "(6 runs, 2 curves)" in plot.stdout and [p.name for p in (tmp_path / "figs").iterdir()] == ["fig6_reacher_38.912k.png"]
     alone = subprocess.run([*cli, "table", *dirs], capture_output=True, text=True, cwd=ROOT)
     assert alone.returncode != 0 and "--title" in alone.stderr
+
+
+def test_runs_of_a_longer_budget_cut_at_the_frames_of_a_shorter_one(tmp_path):
+    """Fig. 3's noisy runs train 200k frames, the vanilla runs they are measured against (Fig. 5) 300k:
+    ``--frames 200000`` judges both on the first 200k (the vanilla runs' curve there, not their later gains
+    or their final evaluation at 300k); without it the two budgets are two figures and the claim is refused."""
+    longer = np.arange(0, 2048 * 30, 2048)
+    cut = FRAMES[-1]
+    for s, seed in enumerate([1, 2, 3]):
+        _fake_run(tmp_path / "fig3" / str(s), "noisy", seed, np.full(len(FRAMES), 1.0 + 0.1 * s), experiment="fig3")
+        late = np.where(longer <= cut, 0.1 * s, 100.0)  # below noisy up to the cut, far above after it
+        _fake_run(tmp_path / "fig5" / str(s), "vanilla", seed, late, frames=longer, budget=longer[-1], experiment="fig5")
+        (tmp_path / "fig5" / str(s) / "final_eval.json").write_text('{"mean": 100.0, "mean_episode_length": 150}')
+    dirs = [str(tmp_path / "fig3"), str(tmp_path / "fig5")]
+    cli = [sys.executable, "-m", "qtopt_torchrl.analysis"]
+    claims = ["vanilla > noisy auc", "noisy > vanilla final"]
+    whole = subprocess.run([*cli, "compare", *dirs, "--title", "fig3", *claims], capture_output=True, text=True, cwd=ROOT)
+    assert whole.returncode != 0 and "has both curves" in whole.stderr
+    cut_run = subprocess.run([*cli, "compare", *dirs, "--title", "fig3", "--frames", str(cut), *claims],
+                             capture_output=True, text=True, cwd=ROOT)
+    assert cut_run.returncode == 0, cut_run.stderr
+    assert "vanilla > noisy (auc): refuted" in cut_run.stdout and "noisy > vanilla (final): confirmed" in cut_run.stdout
+    md = subprocess.run([*cli, "table", *dirs, "--title", "fig3", "--frames", str(cut)], capture_output=True, text=True, cwd=ROOT)
+    assert md.returncode == 0, md.stderr
+    vanilla = next(line for line in md.stdout.splitlines() if line.startswith("| vanilla |"))
+    assert "0.10 [0.00, 0.20] (last eval)" in vanilla  # the curve at the cut, not final_eval.json's 100
+
+
+def test_an_option_a_curve_does_not_set_stays_out_of_its_label(tmp_path):
+    """Fig. 3's noisy runs beside Fig. 5's vanilla ones: the vanilla curve has no noise sigma (None), so its
+    label is "vanilla", not "vanilla sigma_init=None"; the noisy curves still name theirs."""
+    for s, sigma in enumerate([0.01, 0.05, None]):
+        _fake_run(tmp_path / str(s), "vanilla" if sigma is None else "noisy", 1, np.zeros(len(FRAMES)),
+                  exploration={"sigma_init": sigma})
+    assert sorted(group_runs(scan(tmp_path).runs)["figX"]) == ["noisy sigma_init=0.01", "noisy sigma_init=0.05", "vanilla"]

@@ -9,6 +9,8 @@
     any of them with --curves 'LABEL,LABEL': only those curves (--title fig4_per: under another figure's name)
     any of them with several DIRs and --title FIGURE: their runs as one figure (Fig. 6's vanilla curves are
         Fig. 5's runs: plot docs/data/fig6_integrated docs/data/fig5_pal --title fig6_integrated --curves ...)
+    any of them with --frames N: runs of a larger budget cut at N frames, judged on their curve there (Fig. 3's
+        200k-frame noisy runs against Fig. 5's 300k-frame vanilla ones)
 
 Runs are grouped by their resolved configs (``experiment_name``, env and budget into figures, then
 every varying value but the seed into curves); seeds are averaged by frame. Failed, unfinished and
@@ -23,6 +25,7 @@ from pathlib import Path
 from qtopt_torchrl.analysis.curves import (
     METRICS,
     SweepScan,
+    cut_at,
     default_threshold,
     figure_filename,
     group_runs,
@@ -73,6 +76,8 @@ def main(argv=None) -> None:
                        help="comma-separated curve labels to keep (default: all; e.g. 'per online,vanilla online')")
         p.add_argument("--metric", choices=tuple(METRICS), default="return",
                        help="the evaluation's episode return (default) or its reward per step (the paper's y-axis)")
+        p.add_argument("--frames", type=int, default=None,
+                       help="cut runs of a larger budget at this many frames (their 'final': the curve's last value there)")
         p.add_argument("--unfinished", action="store_true",
                        help="also show unfinished runs, as curves of their own (never averaged with finished ones)")
     for p in (tab, compare):
@@ -102,6 +107,10 @@ def main(argv=None) -> None:
         runs = found.runs + (found.unfinished if args.unfinished else [])
         if not runs:
             raise ConfigError(f"no finished run under {where} ({len(found.unfinished)} unfinished: pass --unfinished)")
+        if args.frames is not None:
+            if args.frames <= 0:
+                raise ConfigError(f"--frames={args.frames}: give a positive number of frames (e.g. --frames 200000)")
+            runs = [cut_at(run, args.frames) for run in runs]
         if len(dirs) > 1:  # one figure: the runs' own experiments are the directories' business, not the figure's
             for run in runs:
                 run.config["experiment_name"] = args.title

@@ -17,7 +17,7 @@ import math
 import re
 import textwrap
 from collections import defaultdict
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -55,6 +55,7 @@ class RunCurve:
     final: dict | None = None
     reward_per_step: np.ndarray = field(default_factory=lambda: np.zeros(0))
     updates: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    cut: bool = False  # cut short of its budget (``cut_at``): finished there
 
     @property
     def figure(self) -> str:
@@ -72,7 +73,7 @@ class RunCurve:
     @property
     def finished(self) -> bool:
         """It wrote its final evaluation, or (``eval.final_episodes=0``) evaluated at its frame budget."""
-        return self.final is not None or (len(self.frames) > 0 and self.frames[-1] >= self.budget > 0)
+        return self.cut or self.final is not None or (len(self.frames) > 0 and self.frames[-1] >= self.budget > 0)
 
     def metric(self, name: str) -> np.ndarray:
         """The curve of ``name`` (``return`` or ``reward_per_step``) at ``self.frames``."""
@@ -130,6 +131,23 @@ def load_run(path: Path) -> RunCurve:
         final=json.loads(final_path.read_text()) if final_path.is_file() else None,
         reward_per_step=np.array([float(r.get("reward_per_step") or "nan") for r in rows]),
         updates=np.array([int(r.get("updates") or 0) for r in rows]),
+    )
+
+
+def cut_at(run: RunCurve, frames: int) -> RunCurve:
+    """``run`` as if it had been trained for ``frames`` (``--frames``, to compare runs of different budgets,
+    e.g. Fig. 3's 200k-frame noisy runs with Fig. 5's 300k-frame vanilla ones): its evaluations up to
+    ``frames``, and no final evaluation (``final_eval.json`` judged its policy at its own budget), so its
+    "final" is its curve's last value there. A run whose budget is at most ``frames`` is returned whole."""
+    if run.budget <= frames:
+        return run
+    keep = run.frames <= frames
+    if not keep.any():
+        raise ConfigError(f"--frames={frames}: run {run.path} has no evaluation at or before frame {frames}")
+    return replace(
+        run, config={**run.config, "total_frames": int(frames)}, final=None, cut=True,
+        **{name: getattr(run, name)[keep] for name in ("frames", "returns", "wall_time_s", "reward_per_step", "updates")
+           if len(getattr(run, name)) == len(keep)},
     )
 
 
@@ -259,6 +277,8 @@ def _label(flat: dict, keys: list[str]) -> str:
     parts = []
     for key in keys:
         value = flat.get(key)
+        if value is None and key not in BARE_KEYS:  # unset here (no noisy layer has a sigma): the rest names it
+            continue
         parts.append(str(value) if key in BARE_KEYS else f"{key.rsplit('.', 1)[-1]}={value}")
     # one curve alone: name it by what it is (agent and variant)
     return " ".join(parts) or " ".join(str(flat[k]) for k in ("agent.name", "variant_name") if flat.get(k)) or "run"
