@@ -83,8 +83,9 @@ def test_plot_and_table(sweep, tmp_path):
     assert out.stat().st_size > 10_000
     md = table(grouped["figX"], threshold=5.0)
     pal = next(line for line in md.splitlines() if line.startswith("| pal"))
-    # final returns 15, 16, 17 -> mean 16 [15, 17]; AUC of a line = its midpoint: (-20 + 15) / 2 + 1 = -1.5
-    assert "16.00 [15.00, 17.00]" in pal and "| -1.50 |" in pal
+    # final returns 15, 16, 17 -> mean 16 [15, 17]; AUC of a line = its midpoint: (-20 + 15) / 2 + 1 = -1.5,
+    # each seed's -2.5, -1.5, -0.5 (the range the verdicts compare)
+    assert "16.00 [15.00, 17.00]" in pal and "| -1.50 [-2.50, -0.50] |" in pal
     # wall time at the last evaluation (frame / 100 s: 389.12 s) and updates (frame // 5) per second of it
     assert "| 6.5 min [6.5, 6.5] | 20.0 |" in pal
 

@@ -309,6 +309,18 @@ def aggregate(runs: list[RunCurve], metric: str = "return") -> tuple[np.ndarray,
     return frames, stacked.mean(0), stacked.min(0), stacked.max(0)
 
 
+def seed_aucs(runs: list[RunCurve], metric: str = "return") -> list[float]:
+    """Each seed's area under its curve of ``metric`` per frame (the mean over training: the paper's "learning
+    efficiency"), over the frames every seed of the curve covers (``aggregate``'s)."""
+    frames = aggregate(runs, metric)[0]
+    span = frames[-1] - frames[0]
+    values = []
+    for run in runs:
+        curve = np.interp(frames, run.frames, run.metric(metric))
+        values.append(float(np.trapezoid(curve, frames) / span) if span > 0 else float(curve[-1]))
+    return values
+
+
 def frames_text(frames: int) -> str:
     """``30k``, ``839.68k``, ``1M``: a frame budget for titles and file names."""
     if frames >= 1_000_000 and frames % 100_000 == 0:
@@ -493,8 +505,8 @@ def frames_to_threshold(frames: np.ndarray, mean: np.ndarray, threshold: float |
 
 
 def table(curves: dict[str, list[RunCurve]], threshold: float | None, metric: str = "return") -> str:
-    """A markdown table: the final value of ``metric`` (mean, [min, max] over seeds), the area under the
-    curve (its mean over training), frames to reach ``threshold`` (returns only); a scaled-down
+    """A markdown table: the final value of ``metric`` and the area under the curve (its mean over training),
+    each as mean [min, max] over seeds, frames to reach ``threshold`` (returns only); a scaled-down
     figure's table ends with the reduced-budget caveat."""
     check_metric(metric)
     name = "return" if metric == "return" else "reward per step"
@@ -508,14 +520,14 @@ def table(curves: dict[str, list[RunCurve]], threshold: float | None, metric: st
     for label, runs in sorted(curves.items(), key=lambda item: curve_order(item[0])):
         frames, mean, _, _ = aggregate(runs, metric)
         finals = np.array([r.final_value(metric) for r in runs])
-        span = frames[-1] - frames[0]
-        auc = float(np.trapezoid(mean, frames) / span) if span > 0 else float(mean[-1])
+        aucs = np.array(seed_aucs(runs, metric))  # (their mean is the mean curve's area)
         hit = frames_to_threshold(frames, mean, threshold)
         source = "final_eval" if all(r.final for r in runs) else "last eval"
         digits = 2 if metric == "return" else 4
         lines.append(
             f"| {label} | {len(runs)} | {finals.mean():.{digits}f} [{finals.min():.{digits}f}, "
-            f"{finals.max():.{digits}f}] ({source}) | {auc:.{digits}f} | {hit if hit is not None else 'not reached'} "
+            f"{finals.max():.{digits}f}] ({source}) | {aucs.mean():.{digits}f} [{aucs.min():.{digits}f}, "
+            f"{aucs.max():.{digits}f}] | {hit if hit is not None else 'not reached'} "
             f"| {wall_text(runs)} |"
         )
     caveat = reduced_budget_caveat([r for runs in curves.values() for r in runs])

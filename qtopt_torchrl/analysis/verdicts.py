@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from qtopt_torchrl.analysis.curves import RunCurve, aggregate
+from qtopt_torchrl.analysis.curves import RunCurve, seed_aucs
 from qtopt_torchrl.errors import ConfigError
 
 MEASURES = ("final", "auc")
@@ -81,13 +81,7 @@ def seed_values(runs: list[RunCurve], measure: str, metric: str = "return") -> l
     """Each seed's final evaluation, or its area under the curve over the frames every seed of the curve covers."""
     if measure == "final":
         return [r.final_value(metric) for r in runs]
-    frames = aggregate(runs, metric)[0]
-    span = frames[-1] - frames[0]
-    values = []
-    for run in runs:
-        curve = np.interp(frames, run.frames, run.metric(metric))
-        values.append(float(np.trapezoid(curve, frames) / span) if span > 0 else float(curve[-1]))
-    return values
+    return seed_aucs(runs, metric)
 
 
 def judge(claim: Claim, curves: dict[str, list[RunCurve]], metric: str = "return") -> Judgement:
