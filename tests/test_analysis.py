@@ -435,3 +435,13 @@ def test_an_option_a_curve_does_not_set_stays_out_of_its_label(tmp_path):
         _fake_run(tmp_path / str(s), "vanilla" if sigma is None else "noisy", 1, np.zeros(len(FRAMES)),
                   exploration={"sigma_init": sigma})
     assert sorted(group_runs(scan(tmp_path).runs)["figX"]) == ["noisy sigma_init=0.01", "noisy sigma_init=0.05", "vanilla"]
+
+
+def test_a_cut_leaves_a_run_that_stopped_before_it_unfinished(tmp_path):
+    """``--frames`` with ``--unfinished``: a longer run still short of the cut is not counted as finished there."""
+    from qtopt_torchrl.analysis.curves import cut_at, load_run
+
+    _fake_run(tmp_path / "short", "vanilla", 1, np.zeros(5), frames=FRAMES[:5], budget=10 * FRAMES[-1])
+    _fake_run(tmp_path / "past", "vanilla", 2, np.zeros(len(FRAMES)), budget=10 * FRAMES[-1])
+    short, past = (cut_at(load_run(tmp_path / name), int(FRAMES[10])) for name in ("short", "past"))
+    assert not short.finished and past.finished and len(past.frames) == 11 and past.final is None

@@ -138,14 +138,16 @@ def cut_at(run: RunCurve, frames: int) -> RunCurve:
     """``run`` as if it had been trained for ``frames`` (``--frames``, to compare runs of different budgets,
     e.g. Fig. 3's 200k-frame noisy runs with Fig. 5's 300k-frame vanilla ones): its evaluations up to
     ``frames``, and no final evaluation (``final_eval.json`` judged its policy at its own budget), so its
-    "final" is its curve's last value there. A run whose budget is at most ``frames`` is returned whole."""
+    "final" is its curve's last value there. A run whose budget is at most ``frames`` is returned whole; an
+    unfinished one that stopped before ``frames`` stays unfinished."""
     if run.budget <= frames:
         return run
     keep = run.frames <= frames
     if not keep.any():
         raise ConfigError(f"--frames={frames}: run {run.path} has no evaluation at or before frame {frames}")
+    reached = run.finished or run.frames[-1] >= frames  # (an unfinished run that stopped short of it stays unfinished)
     return replace(
-        run, config={**run.config, "total_frames": int(frames)}, final=None, cut=True,
+        run, config={**run.config, "total_frames": int(frames)}, final=None, cut=reached,
         **{name: getattr(run, name)[keep] for name in ("frames", "returns", "wall_time_s", "reward_per_step", "updates")
            if len(getattr(run, name)) == len(keep)},
     )
