@@ -445,3 +445,92 @@ def test_a_cut_leaves_a_run_that_stopped_before_it_unfinished(tmp_path):
     _fake_run(tmp_path / "past", "vanilla", 2, np.zeros(len(FRAMES)), budget=10 * FRAMES[-1])
     short, past = (cut_at(load_run(tmp_path / name), int(FRAMES[10])) for name in ("short", "past"))
     assert not short.finished and past.finished and len(past.frames) == 11 and past.final is None
+
+
+def _lines(root: Path, name: str, curves, frames=FRAMES, seeds=(1, 2, 3)):
+    for seed, returns in zip(seeds, curves):
+        _fake_run(root / f"{name}{seed}", name, seed, returns, frames=frames)
+
+
+def test_a_claim_on_how_early_a_curve_reaches_a_value(tmp_path):
+    """Fig. 7's "PER starts the climb earlier": ``reach=0`` is the frame at which each seed's smoothed curve first
+    reaches 0, fewer frames being ahead; a seed that never reaches it is behind every seed that does."""
+    from qtopt_torchrl.analysis.verdicts import judge, parse_claim
+
+    ramp = lambda start: np.arange(len(FRAMES)) - start + 0.5  # a line (smoothing keeps it) past 0 at eval `start`
+    _lines(tmp_path, "a", [ramp(4), ramp(5), ramp(6)])
+    _lines(tmp_path, "b", [ramp(8), ramp(9), np.full(len(FRAMES), -5.0)])  # the third never reaches 0
+    curves = group_runs(scan(tmp_path).runs)["figX"]
+    result = judge(parse_claim("a > b reach=0"), curves)
+    assert result.verdict == "confirmed"
+    assert sorted(result.values_a) == [FRAMES[4], FRAMES[5], FRAMES[6]]
+    assert sorted(result.values_b) == [FRAMES[8], FRAMES[9], np.inf]
+    assert judge(parse_claim("b > a reach=0"), curves).verdict == "refuted"
+    assert "10.24k [8.192k, 12.288k]" in str(result) and "16.384k, 18.432k, never" in str(result)
+
+
+def test_a_claim_on_how_steeply_a_curve_rises(tmp_path):
+    """Fig. 7's "steeper" climb: ``rise=0:10`` is each seed's frames from its smoothed curve's first 0 to its
+    first 10 (fewer: steeper), whenever it starts."""
+    from qtopt_torchrl.analysis.verdicts import judge, parse_claim
+
+    step, i = FRAMES[1], np.arange(len(FRAMES))
+    steep = [5 * (i - s) + 0.5 for s in (8, 9, 10)]  # 0 to 10 in 2 evaluations
+    slow = [2 * (i - s) + 0.5 for s in (2, 3, 4)]  # 0 to 10 in 5, but earlier
+    _lines(tmp_path, "steep", steep)
+    _lines(tmp_path, "slow", slow)
+    curves = group_runs(scan(tmp_path).runs)["figX"]
+    assert judge(parse_claim("slow > steep reach=0"), curves).verdict == "confirmed"
+    rise = judge(parse_claim("steep > slow rise=0:10"), curves)
+    assert rise.verdict == "confirmed" and rise.values_a == [2 * step] * 3 and rise.values_b == [5 * step] * 3
+
+
+def test_a_claim_on_how_steady_a_curve_is(tmp_path):
+    """Fig. 7's "noisy nets add instability": ``steady@F`` is each seed's mean change between consecutive
+    evaluations from frame F on; the curve whose evaluations change less is ahead. Before F nothing counts."""
+    from qtopt_torchrl.analysis.verdicts import judge, parse_claim
+
+    zigzag = lambda amplitude: np.where(np.arange(len(FRAMES)) % 2 == 0, amplitude, -amplitude).astype(float)
+    start = int(FRAMES[10])
+    wild_early = lambda amplitude: np.where(FRAMES < start, 50 * zigzag(1.0), zigzag(amplitude))
+    _lines(tmp_path, "calm", [wild_early(1.0), wild_early(1.5), wild_early(2.0)])
+    _lines(tmp_path, "wild", [zigzag(3.0), zigzag(3.5), zigzag(4.0)])
+    curves = group_runs(scan(tmp_path).runs)["figX"]
+    result = judge(parse_claim(f"calm > wild steady@{start}"), curves)
+    assert result.verdict == "confirmed"
+    assert np.allclose(sorted(result.values_a), [2.0, 3.0, 4.0]) and np.allclose(sorted(result.values_b), [6.0, 7.0, 8.0])
+    assert judge(parse_claim("calm > wild steady@0"), curves).verdict == "refuted"  # the early 100s count from 0
+
+
+def test_a_claim_on_the_gain_of_one_pair_of_curves_over_another(tmp_path):
+    """Fig. 7's "PER gives Q2R-Opt a bigger gain than QT-Opt": ``A - B > C - D auc`` compares each seed's gain of
+    A over B (the same seed's runs) with each seed's gain of C over D. Paired by seed, the gains separate
+    although the four curves' own ranges overlap."""
+    from qtopt_torchrl.analysis.verdicts import judge, parse_claim
+
+    level = {1: 0.0, 2: 5.0, 3: 10.0}  # seeds far apart: every curve's range overlaps every other's
+    for name, gain in (("q2r_per", 1.0), ("q2r", 0.0), ("qtopt_per", 3.0), ("qtopt", 0.0)):
+        _lines(tmp_path, name, [np.full(len(FRAMES), level[s] + gain + 0.1 * s) for s in (1, 2, 3)])
+    curves = group_runs(scan(tmp_path).runs)["figX"]
+    assert judge(parse_claim("qtopt_per > q2r_per auc"), curves).verdict == "not distinguishable"
+    result = judge(parse_claim("q2r_per - q2r > qtopt_per - qtopt auc"), curves)
+    assert result.verdict == "refuted"
+    assert np.allclose(result.values_a, [1.0] * 3) and np.allclose(result.values_b, [3.0] * 3)
+    assert judge(parse_claim("qtopt_per - qtopt > q2r_per - q2r final"), curves).verdict == "confirmed"
+    out = subprocess.run([sys.executable, "-m", "qtopt_torchrl.analysis", "compare", str(tmp_path),
+                          "q2r_per - q2r > qtopt_per - qtopt auc", "q2r > qtopt_per reach=5"],
+                         capture_output=True, text=True, cwd=ROOT)
+    assert out.returncode == 0, out.stderr
+    assert "q2r_per - q2r > qtopt_per - qtopt (auc): refuted" in out.stdout
+    assert "q2r > qtopt_per (reach=5): not distinguishable" in out.stdout
+
+
+def test_a_claim_names_a_measure_it_knows(tmp_path):
+    from qtopt_torchrl.analysis.verdicts import judge, parse_claim
+
+    for text in ("a > b reach=x", "a > b rise=10", "a > b rise=10:0", "a > b steady@", "a > b median"):
+        with pytest.raises(ConfigError, match="final|auc|reach"):
+            judge(parse_claim(text), _claim_sweep(tmp_path / text.replace(" ", "_"), [1, 2, 3], [1, 2, 3]))
+    curves = _claim_sweep(tmp_path / "unpaired", [1, 2, 3], [1, 2, 3])
+    with pytest.raises(ConfigError, match="no curve 'c'"):
+        judge(parse_claim("a - c > a - b auc"), curves)

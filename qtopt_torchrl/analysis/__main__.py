@@ -4,8 +4,9 @@
         one PNG per figure and env: <experiment>_<env>[_s<scale>]_<budget>.png
     python -m qtopt_torchrl.analysis table DIR [--threshold R] [--metric ...]
         the sweep's jobs done / partial / missing, then a markdown table per figure and env
-    python -m qtopt_torchrl.analysis compare DIR "A > B [final|auc]" ["A ~ B auc" ...]
-        each claim about two curves of a figure decided by their seed ranges (``analysis.verdicts``)
+    python -m qtopt_torchrl.analysis compare DIR "A > B [MEASURE]" ["A ~ B auc" ...] ["A - B > C - D auc" ...]
+        each claim about two curves (or two gains) of a figure decided by their seed ranges (``analysis.verdicts``);
+        MEASURE: final (default), auc, reach=V, rise=V0:V1, steady@FRAMES
     any of them with --curves 'LABEL,LABEL': only those curves (--title fig4_per: under another figure's name)
     any of them with several DIRs and --title FIGURE: their runs as one figure (Fig. 6's vanilla curves are
         Fig. 5's runs: plot docs/data/fig6_integrated docs/data/fig5_pal --title fig6_integrated --curves ...)
@@ -69,8 +70,9 @@ def main(argv=None) -> None:
     tab.add_argument("--threshold", type=float, default=None, help="return for 'frames to threshold' (default: the env's solved threshold)")
     compare = sub.add_parser("compare", help="decide claims about two curves by their seed ranges")
     compare.add_argument("items", nargs="+", metavar="DIR... CLAIM",
-                         help="one or more directories (several: with --title), then the claims: 'A > B [final|auc]' "
-                         "or 'A ~ B [final|auc]', A and B curve labels")
+                         help="one or more directories (several: with --title), then the claims: 'A > B [MEASURE]' "
+                         "or 'A ~ B [MEASURE]', A and B curve labels or gains 'X - Y'; MEASURE: final (default), auc, "
+                         "reach=V, rise=V0:V1 (frames; fewer is ahead), steady@FRAMES (mean change between evaluations)")
     for p in (plot, tab, compare):
         p.add_argument("--curves", default=None,
                        help="comma-separated curve labels to keep (default: all; e.g. 'per online,vanilla online')")
@@ -138,7 +140,7 @@ def main(argv=None) -> None:
                                   args.metric, root=where)
                 print(f"wrote {out} ({len(members)} runs, {len(curves)} curves)")
             elif args.command == "compare":  # each claim in the figures that have both of its curves
-                here = [c for c in claims if {c.a, c.b} <= set(curves)] if len(grouped) > 1 else claims
+                here = [c for c in claims if c.labels <= set(curves)] if len(grouped) > 1 else claims
                 if here:
                     print(f"### {figure}")
                 for claim in here:
