@@ -534,3 +534,18 @@ def test_a_claim_names_a_measure_it_knows(tmp_path):
     curves = _claim_sweep(tmp_path / "unpaired", [1, 2, 3], [1, 2, 3])
     with pytest.raises(ConfigError, match="no curve 'c'"):
         judge(parse_claim("a - c > a - b auc"), curves)
+
+
+def test_a_gain_on_a_measure_where_fewer_frames_are_ahead(tmp_path):
+    """``A - B > C - D reach=0``: the gain is the frames A saves over B (ahead: positive), so a pair whose first
+    curve climbs 4 evaluations before its second has the bigger gain than a pair 1 evaluation apart."""
+    from qtopt_torchrl.analysis.verdicts import judge, parse_claim
+
+    line = lambda start: np.arange(len(FRAMES)) - start + 0.5  # past 0 at evaluation `start`
+    for name, start in (("a", 4), ("b", 8), ("c", 6), ("d", 7)):
+        _lines(tmp_path, name, [line(start + s) for s in (0, 1, 2)])
+    curves = group_runs(scan(tmp_path).runs)["figX"]
+    result = judge(parse_claim("a - b > c - d reach=0"), curves)
+    assert result.verdict == "confirmed"
+    assert result.values_a == [4 * FRAMES[1]] * 3 and result.values_b == [FRAMES[1]] * 3
+    assert "lower is ahead" not in str(result)

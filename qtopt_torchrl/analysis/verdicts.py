@@ -114,6 +114,15 @@ class Claim:
         return f"{self.a} {self.op} {self.b} ({self.measure})"
 
     @property
+    def of_gains(self) -> bool:
+        """Whether the claim compares gains ``X - Y`` (ahead: positive, whatever the measure)."""
+        return len(_side(self.a)) == 2
+
+    @property
+    def higher_is_ahead(self) -> bool:
+        return self.of_gains or Measure.parse(self.measure).higher_is_ahead
+
+    @property
     def labels(self) -> set[str]:
         """The curves the claim reads."""
         return {label for side in (self.a, self.b) for label in _side(side)}
@@ -152,7 +161,7 @@ class Judgement:
                if self.separation_p > ALPHA else "")
         return (f"{self.claim}: {self.verdict} ({self.claim.a} {span(self.values_a)} against "
                 f"{self.claim.b} {span(self.values_b)}, {len(self.values_a)} and {len(self.values_b)} seeds"
-                f"{'' if measure.higher_is_ahead else ', lower is ahead'}{few})")
+                f"{'' if self.claim.higher_is_ahead else ', lower is ahead'}{few})")
 
 
 def parse_claim(text: str) -> Claim:
@@ -196,7 +205,7 @@ def judge(claim: Claim, curves: dict[str, list[RunCurve]], metric: str = "return
             raise ConfigError(f"no curve {label!r} in this figure{hint}; its curves: {', '.join(sorted(curves))}")
     measure = Measure.parse(claim.measure)
     a, b = (_gains(side, curves, measure, metric) for side in (claim.a, claim.b))
-    ahead_a, ahead_b = ([v if measure.higher_is_ahead else -v for v in values] for values in (a, b))
+    ahead_a, ahead_b = ([v if claim.higher_is_ahead else -v for v in values] for values in (a, b))
     decidable = separation_p(len(a), len(b)) <= ALPHA
     above, below = decidable and min(ahead_a) > max(ahead_b), decidable and max(ahead_a) < min(ahead_b)
     if claim.op == ">":
