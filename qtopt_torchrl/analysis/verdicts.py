@@ -32,7 +32,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from qtopt_torchrl.analysis.curves import RunCurve, frames_text, seed_aucs, smooth
+from qtopt_torchrl.analysis.curves import RunCurve, frames_text, frames_to_threshold, seed_aucs
 from qtopt_torchrl.errors import ConfigError
 
 ALPHA = 0.05  # the largest chance of a complete separation between equal curves that counts as a decision
@@ -91,8 +91,9 @@ class Measure:
 
 
 def _first_reach(run: RunCurve, value: float, metric: str) -> float:
-    hits = np.nonzero(smooth(run.metric(metric)) >= value)[0]
-    return float(run.frames[hits[0]]) if len(hits) else math.inf
+    """The table's "frames to threshold", on one seed's curve (``inf``: never)."""
+    frames = frames_to_threshold(run.frames, run.metric(metric), value)
+    return math.inf if frames is None else float(frames)
 
 
 def _mean_change(run: RunCurve, start: int, metric: str) -> float:
