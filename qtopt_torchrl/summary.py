@@ -65,6 +65,7 @@ def run_summary(cfg, run_dir: Path, frames: int, updates: int, wall_time_s: floa
         ("eval.csv", "one row per evaluation (frames, updates, return, reward per step)"),
         ("final_eval.json", "the final evaluation: judge the agent on this"),
         ("config.yaml", "the resolved config"),
+        ("machine.json", "the CEM's precision, CPU and torch it ran with (its numbers depend on them)"),
         ("checkpoint", "weights and buffers: resume=true hydra.run.dir=" + shown),
         ("tensorboard", f"tensorboard --logdir {shown}/tensorboard"),
         ("run.log", "this run's log"),

@@ -51,6 +51,7 @@ from qtopt_torchrl.data.mixing import MixedReplay
 from qtopt_torchrl.envs import check_env_id, env_dims, episode_recorders, make_batched_env, make_env
 from qtopt_torchrl.errors import ConfigError, RunStopped
 from qtopt_torchrl.evaluation import EvalResult, evaluate, evaluate_episodes, make_eval_env, summarize
+from qtopt_torchrl.machine import describe as describe_machine, record_machine
 from qtopt_torchrl.modules import CEMConfig, compile_scoring, fused_scoring, make_actor, make_critic, make_exploration_policy, resolve_device
 from qtopt_torchrl.objectives import make_loss, make_optimizer, make_target_updater
 from qtopt_torchrl.objectives.stabilized import DISCOUNT_KEY, Stabilizers
@@ -247,6 +248,10 @@ class Trainer:
             (self.run_dir / "eval.csv").unlink(missing_ok=True)
         # (after a resume too: config.yaml says the budget this run now has)
         write_atomically(self.run_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
+        machine = describe_machine(self.device, cfg.precision.cem, cfg.precision.get("fused", True))
+        other_numerics = record_machine(self.run_dir, machine, self.frames)  # (machine.json)
+        if other_numerics:
+            logging.getLogger(__name__).warning(other_numerics)
         self.schedule.checkpointed(time.perf_counter())  # (time-based checkpoints count from the start)
         logging.getLogger(__name__).info(
             "%s %s on %s, seed %d: %d frames into %s", cfg.get("variant_name"), cfg.agent.name, cfg.env.id,

@@ -1,5 +1,6 @@
 """Analysis on synthetic runs with known curves; experiments compose; a tiny multirun through the launcher."""
 import csv
+import json
 import re
 import subprocess
 import sys
@@ -269,6 +270,33 @@ def test_table_carries_the_reduced_budget_caveat(tmp_path):
     assert "Reduced budget (frames_scale=0.1" in md and "not the paper's" in md
     _fake_run(tmp_path / "full" / "b", "vanilla", 1, np.zeros(len(FRAMES)))
     assert "Reduced budget" not in table(group_runs(scan(tmp_path / "full").runs)["figX"], None)
+
+
+def _machine(path: Path, *segments):
+    (path / "machine.json").write_text(json.dumps({"segments": [
+        {"from_frame": frame, "cem_scoring": scoring, "fused_kernel": scoring == "bf16", "cpu_capability": simd,
+         "torch": "2.14.1"} for frame, scoring, simd in segments]}))
+
+
+def test_a_table_says_when_its_runs_scored_the_cem_in_different_precisions(tmp_path):
+    for seed in (1, 2):
+        _fake_run(tmp_path / f"v{seed}", "vanilla", seed, np.zeros(len(FRAMES)))
+        _fake_run(tmp_path / f"p{seed}", "pal", seed, np.zeros(len(FRAMES)))
+        _machine(tmp_path / f"v{seed}", (0, "bf16", "AVX512"))
+    _machine(tmp_path / "p1", (0, "bf16", "AVX512"))
+    _machine(tmp_path / "p2", (0, "bf16", "AVX512"))
+    assert "Mixed numerics" not in table(group_runs(scan(tmp_path).runs)["figX"], None)
+    _machine(tmp_path / "p2", (0, "fp32", "AVX2"))  # one seed of one curve on the other machine
+    md = table(group_runs(scan(tmp_path).runs)["figX"], None)
+    assert "Mixed numerics" in md
+    note = md.split("Mixed numerics")[1]
+    assert "bf16+AMX (AVX512): pal seed 1, vanilla seed 1, vanilla seed 2; fp32 (AVX2): pal seed 2" in note
+    _machine(tmp_path / "p2", (0, "bf16", "AVX512"), (6144, "fp32", "AVX2"))  # resumed on the other machine
+    note = table(group_runs(scan(tmp_path).runs)["figX"], None).split("Mixed numerics")[1]
+    assert "bf16+AMX (AVX512) then fp32 (AVX2): pal seed 2" in note
+    (tmp_path / "p2" / "machine.json").unlink()  # a run from before machine.json: unknown, not assumed alike
+    note = table(group_runs(scan(tmp_path).runs)["figX"], None).split("Mixed numerics")[1]
+    assert "not recorded (machine.json missing): pal seed 2" in note
 
 
 def test_unfinished_runs_stand_apart_and_a_seed_counts_once(tmp_path, sweep):

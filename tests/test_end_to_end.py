@@ -52,7 +52,7 @@ def test_smoke_run_writes_outputs_and_resumes(tmp_path):
     summary = proc.stdout[proc.stdout.index("Done: tuned qtopt on ReacherBulletEnv-v0, seed 133156"):]
     assert "600 frames, 4 training rollouts of 150 frames, 24 updates in " in summary  # (recipe=tuned)
     assert f"final evaluation (3 deterministic episodes, seed 153156): {final['mean']:.2f} +- {final['stderr']:.2f}" in summary
-    for name in ("eval.csv", "final_eval.json", "config.yaml", "checkpoint/", "tensorboard/", "run.log"):
+    for name in ("eval.csv", "final_eval.json", "config.yaml", "machine.json", "checkpoint/", "tensorboard/", "run.log"):
         assert f"    {name}" in summary, name
     assert f"results in {run_dir}/" in summary
     log = (run_dir / "run.log").read_text()

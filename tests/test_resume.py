@@ -232,6 +232,36 @@ def _trainer(tmp_path, *overrides):
     return Trainer(cfg, tmp_path / "run")
 
 
+def test_machine_json_records_the_numerics_and_a_resume_on_other_ones(tmp_path, monkeypatch, caplog):
+    import logging
+
+    import qtopt_torchrl.trainer as trainer_module
+    from qtopt_torchrl.fast.scorers import scoring_dtype
+    from qtopt_torchrl.machine import run_numerics
+
+    def segments():
+        return json.loads((tmp_path / "run" / "machine.json").read_text())["segments"]
+
+    _trainer(tmp_path, "total_frames=300").train()
+    here = "bf16" if scoring_dtype("auto", torch.device("cpu")) is torch.bfloat16 else "fp32"
+    (first,) = segments()
+    assert first["from_frame"] == 0 and first["cem_scoring"] == here and first["torch"] == torch.__version__
+    assert first["cpu_capability"] == torch.backends.cpu.get_cpu_capability()
+    _trainer(tmp_path, "total_frames=600", "resume=true").train()  # the same machine: still one segment
+    assert segments() == [first]
+    other = "fp32" if here == "bf16" else "bf16"
+    real = trainer_module.describe_machine
+    monkeypatch.setattr(trainer_module, "describe_machine", lambda *a: {**real(*a), "cem_scoring": other})
+    with caplog.at_level(logging.WARNING):
+        _trainer(tmp_path, "total_frames=900", "resume=true").train()
+    assert f"resumes at frame 600 on a machine of other numerics (cem_scoring {here} -> {other})" in caplog.text
+    assert [(s["from_frame"], s["cem_scoring"]) for s in segments()] == [(0, here), (600, other)]
+    assert run_numerics(tmp_path / "run").startswith(here) and f" then {other}" in run_numerics(tmp_path / "run")
+    monkeypatch.setattr(trainer_module, "describe_machine", real)
+    _trainer(tmp_path / "again", "total_frames=300").train()  # a run from frame 0 starts its record afresh
+    assert len(json.loads((tmp_path / "again" / "run" / "machine.json").read_text())["segments"]) == 1
+
+
 def test_a_diverged_state_is_never_checkpointed(tmp_path):
     from qtopt_torchrl.trainer import TrainingDiverged
 

@@ -25,6 +25,7 @@ import yaml
 from scipy.signal import savgol_filter
 
 from qtopt_torchrl.errors import ConfigError
+from qtopt_torchrl.machine import run_numerics
 
 # Keys that name a curve when they vary (a variant stands for the group choices it makes).
 NAME_KEYS = ("variant_name", "agent.name", "data.mode", "exploration.sigma_init", "batch_size",
@@ -56,6 +57,7 @@ class RunCurve:
     reward_per_step: np.ndarray = field(default_factory=lambda: np.zeros(0))
     updates: np.ndarray = field(default_factory=lambda: np.zeros(0))
     cut: bool = False  # cut short of its budget (``cut_at``): finished there
+    numerics: str | None = None  # the CEM's scoring precision it ran with (``machine.json``; None: not recorded)
 
     @property
     def figure(self) -> str:
@@ -131,6 +133,7 @@ def load_run(path: Path) -> RunCurve:
         final=json.loads(final_path.read_text()) if final_path.is_file() else None,
         reward_per_step=np.array([float(r.get("reward_per_step") or "nan") for r in rows]),
         updates=np.array([int(r.get("updates") or 0) for r in rows]),
+        numerics=run_numerics(path),
     )
 
 
@@ -532,10 +535,27 @@ def table(curves: dict[str, list[RunCurve]], threshold: float | None, metric: st
             f"{aucs.max():.{digits}f}] | {hit if hit is not None else 'not reached'} "
             f"| {wall_text(runs)} |"
         )
-    caveat = reduced_budget_caveat([r for runs in curves.values() for r in runs])
-    if caveat:
-        lines.append(f"\n{caveat}")
+    members = [r for runs in curves.values() for r in runs]
+    for note in (reduced_budget_caveat(members), numerics_caveat(curves)):
+        if note:
+            lines.append(f"\n{note}")
     return "\n".join(lines)
+
+
+def numerics_caveat(curves: dict[str, list[RunCurve]]) -> str | None:
+    """The warning a table carries when its runs did not all run with the same numerics (``machine.json``): which
+    curves ran with which, so that a difference between curves is not read as the variants' alone."""
+    seen: dict[str, list[str]] = {}
+    for label, runs in sorted(curves.items(), key=lambda item: curve_order(item[0])):
+        for run in runs:
+            names = seen.setdefault(run.numerics or "not recorded (machine.json missing)", [])
+            seed = f"{label} seed {run.config.get('seed')}" if len(runs) > 1 else label
+            names.append(seed)
+    if len(seen) < 2:
+        return None
+    parts = "; ".join(f"{numerics}: {', '.join(names)}" for numerics, names in seen.items())
+    return (f"Mixed numerics: these runs scored the CEM on machines of different precision ({parts}); the same "
+            f"seed and config give other numbers in the other, so a gap between curves is not the variants' alone.")
 
 
 def wall_text(runs: list[RunCurve]) -> str:
