@@ -101,3 +101,15 @@ def run_numerics(run_dir: Path) -> str | None:
         if not parts or parts[-1] != text:
             parts.append(text)
     return " then ".join(parts) if parts else None
+
+
+def main() -> None:
+    """``python -m qtopt_torchrl.machine``: this machine's record as a run here would write it (``precision.cem=auto``),
+    to check before continuing a figure whose runs' ``machine.json`` say otherwise."""
+    import torch
+
+    print(json.dumps(describe(torch.device("cpu"), "auto", True), indent=2))
+
+
+if __name__ == "__main__":
+    main()

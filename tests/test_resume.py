@@ -237,7 +237,7 @@ def test_machine_json_records_the_numerics_and_a_resume_on_other_ones(tmp_path, 
 
     import qtopt_torchrl.trainer as trainer_module
     from qtopt_torchrl.fast.scorers import scoring_dtype
-    from qtopt_torchrl.machine import run_numerics
+    from qtopt_torchrl.machine import numerics, run_numerics
 
     def segments():
         return json.loads((tmp_path / "run" / "machine.json").read_text())["segments"]
@@ -260,6 +260,9 @@ def test_machine_json_records_the_numerics_and_a_resume_on_other_ones(tmp_path, 
     monkeypatch.setattr(trainer_module, "describe_machine", real)
     _trainer(tmp_path / "again", "total_frames=300").train()  # a run from frame 0 starts its record afresh
     assert len(json.loads((tmp_path / "again" / "run" / "machine.json").read_text())["segments"]) == 1
+    probe = subprocess.run([sys.executable, "-m", "qtopt_torchrl.machine"], capture_output=True, text=True, cwd=ROOT)
+    assert probe.returncode == 0, probe.stderr[-2000:]
+    assert numerics(json.loads(probe.stdout)) == numerics(first)  # `python -m qtopt_torchrl.machine`: what a run here records
 
 
 def test_a_diverged_state_is_never_checkpointed(tmp_path):
