@@ -21,7 +21,8 @@ TINY = [
 def _run(run_dir, *overrides):
     cmd = [sys.executable, str(ROOT / "run.py"), f"hydra.run.dir={run_dir}", *TINY, *overrides]
     env = {**os.environ, "OMP_NUM_THREADS": "1", "OMP_WAIT_POLICY": "PASSIVE"}
-    return subprocess.run(cmd, capture_output=True, text=True, cwd="/", env=env, timeout=300)
+    return subprocess.run(cmd, capture_output=True, text=True, cwd="/", env=env, timeout=900)  # (a hang guard: a tiny
+    # Ray run took over 300 s on a loaded AVX2 machine)
 
 
 def _rows(run_dir):
