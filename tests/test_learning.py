@@ -1,16 +1,19 @@
 """An agent that learns: QT-Opt balances InvertedPendulumBulletEnv-v0 within a small budget.
 
-A random or untrained CEM policy keeps the pole up for ~10-40 steps (return = steps, cap 1000). The paper's schedule (32 updates per episode) gives few updates per
-frame once episodes get long, so this check collects fixed 50-frame rollouts (0.64 updates per
-frame) from one env (``collector.num_envs=1``: with the default 8, the policy would change only every
-400 frames of this 10k budget) to stay within a CI budget of about a minute. The threshold is 100 steps, 2.5x the most an untrained
-policy keeps the pole up: how fast seed 0 learns depends on the machine's numerics (``machine.json``). On an AMX
-machine (the CEM scored in bf16) it reached 1000 at 7000 frames; on an AVX2 one (fp32, session 18) its
-evaluations were 9, 62, 55, 110, 275 at 0-4000 frames and 94-181 from then to 11k (seed 1: 31-147).
+A random or untrained CEM policy keeps the pole up for ~10-40 steps (return = steps, cap 1000). The paper's
+schedule (32 updates per episode) gives few updates per frame once episodes get long, so this check collects
+fixed 50-frame rollouts (0.64 updates per frame) from one env (``collector.num_envs=1``: with the default 8, the
+policy would change only every 400 frames of this 10k budget) to stay within a CI budget of about a minute.
+How fast seed 0 learns depends on the machine's numerics (``machine.json``), so the threshold does too, each
+where it was measured: with the CEM scored in bf16 (AMX machines) seed 0 reached 1000 at 7000 frames, and the
+threshold is half the cap; in fp32 (an AVX2 machine, session 18) its evaluations were 9, 62, 55, 110, 275 at
+0-4000 frames and 94-181 from then to 11k (seed 1: 31-147), and the threshold is 100, 2.5x the most an untrained
+policy keeps the pole up.
 The discount is 0.99 rather than the default 0.9: the reward is survival (1 per step), and at 0.9 a
 fall 20 steps ahead is barely visible in Q (seed 0 peaked at 386 within this budget on the AMX machine).
 """
 import csv
+import json
 
 import pytest
 from hydra import compose, initialize_config_dir
@@ -19,7 +22,7 @@ from qtopt_torchrl.trainer import Trainer
 
 from test_end_to_end import ROOT
 
-THRESHOLD = 100.0
+THRESHOLD = {"bf16": 500.0, "fp32": 100.0}  # by the CEM's scoring precision here (see above)
 
 
 @pytest.mark.slow
@@ -33,7 +36,8 @@ def test_qtopt_learns_inverted_pendulum(tmp_path):
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
         cfg = compose(config_name="config", overrides=overrides)
     Trainer(cfg, tmp_path).train()
+    threshold = THRESHOLD[json.loads((tmp_path / "machine.json").read_text())["segments"][0]["cem_scoring"]]
     with open(tmp_path / "eval.csv") as f:
         returns = [float(r["return_mean"]) for r in csv.DictReader(f)]
     assert returns[0] < 60, f"the untrained policy should fall quickly, got {returns[0]}"
-    assert max(returns) >= THRESHOLD, f"eval returns {returns} never reached {THRESHOLD}"
+    assert max(returns) >= threshold, f"eval returns {returns} never reached {threshold}"
