@@ -331,9 +331,25 @@ def _check_device(value) -> None:
             )
 
 
-def check_types(cfg: DictConfig) -> None:
-    """Every key of ``SCHEMA`` present in ``cfg`` has its type and range; no value anywhere is NaN or inf."""
+def _reads_registry(cfg: DictConfig, key: str, rule) -> bool:
+    """Whether checking ``key`` imports the parts (torch): its options are a registry's (``CHOICES``' callables),
+    or its value is an interpolation (a resolver such as ``scalar_critic_only`` may read a registry)."""
+    if isinstance(rule, Choice) and len(rule.allowed) == 1 and callable(rule.allowed[0]):
+        return True
+    parent, _, leaf = key.rpartition(".")
+    node = OmegaConf.select(cfg, parent) if parent else cfg
+    return isinstance(node, DictConfig) and leaf in node and OmegaConf.is_interpolation(node, leaf)
+
+
+def check_types(cfg: DictConfig, light: bool | None = None) -> None:
+    """Every key of ``SCHEMA`` present in ``cfg`` has its type and range; no value anywhere is NaN or inf.
+
+    ``light=True`` checks only what needs no import of the parts (most keys: a typo is refused in about a
+    second, before torch loads); ``light=False`` the rest (registry options, interpolated values, the resolved
+    config's non-finite values); ``None`` both."""
     for key, rule in SCHEMA.items():
+        if light is not None and _reads_registry(cfg, key, rule) == light:
+            continue
         present, value = _value(cfg, key)
         if not present:
             continue
@@ -342,15 +358,18 @@ def check_types(cfg: DictConfig) -> None:
         problem = rule.problem(value)
         if problem:
             raise ConfigError(f"{key}={value!r} {problem}")
-    found = _non_finite(OmegaConf.to_container(cfg, resolve=True))
+    # (unresolved, an interpolation is a string, not a non-finite float: light=True sees the written values)
+    found = _non_finite(OmegaConf.to_container(cfg, resolve=light is not True))
     if found:
         raise ConfigError(f"{found[0]}={found[1]} must be a finite number")
-    _check_device(cfg.get("device", "auto"))
+    if light is not False:
+        _check_device(cfg.get("device", "auto"))
 
 
 def validate(cfg: DictConfig) -> None:
     """Raise ``ConfigError`` naming the first bad or inconsistent key of ``cfg``: each key's type and
-    range (``SCHEMA``), then the relations between keys."""
+    range (``SCHEMA``), then the relations between keys. What needs no torch comes first (a bad value through
+    ``run.py`` is refused in about a second); the registries' options and the parts' own checks last."""
     if cfg.data.mode in ("mixed", "offline") and (
         OmegaConf.is_missing(cfg.data, "offline_path") or not cfg.data.offline_path
     ):
@@ -358,7 +377,7 @@ def validate(cfg: DictConfig) -> None:
             f"data={cfg.data.mode} needs a dataset: pass data.offline_path=<dataset dir> (make one with "
             f"data.save_dataset=true or `python -m qtopt_torchrl.datasets from-checkpoint RUN_DIR OUT`)"
         )
-    check_types(cfg)
+    check_types(cfg, light=True)
     if float(cfg.frames_scale) != 1 and not cfg.get("experiment_name"):
         # only an experiment's budget is frames_scale x the paper's: elsewhere it would be silently ignored
         raise ConfigError(
@@ -374,12 +393,6 @@ def validate(cfg: DictConfig) -> None:
         raise ConfigError(
             f"training.buffer_size ({cfg.training.buffer_size}) must be >= batch_size ({cfg.batch_size})"
         )
-    if OmegaConf.select(cfg, "diagnose.interval_frames", default=None) is not None:
-        from qtopt_torchrl.diagnosis import is_pybullet
-
-        if not is_pybullet(cfg.env.id):
-            raise ConfigError(f"diagnose.interval_frames needs a PyBullet env (the probe restores its simulator "
-                              f"states), not {cfg.env.id!r}: set diagnose.interval_frames=null")
     if cfg.training.updates_per_rollout % cfg.training.gpb:
         raise ConfigError(
             f"training.updates_per_rollout ({cfg.training.updates_per_rollout}) must be a multiple of "
@@ -388,12 +401,21 @@ def validate(cfg: DictConfig) -> None:
     if cfg.replay.capacity < cfg.batch_size:
         raise ConfigError(f"replay.capacity ({cfg.replay.capacity}) must be >= batch_size ({cfg.batch_size})")
     _validate_extensions(cfg)
+    _validate_data(cfg)
+    _validate_distributed(cfg)
+    # (from here on the checks import the parts: torch, TensorDict)
+    check_types(cfg, light=False)
+    if OmegaConf.select(cfg, "diagnose.interval_frames", default=None) is not None:
+        from qtopt_torchrl.diagnosis import is_pybullet
+
+        if not is_pybullet(cfg.env.id):
+            raise ConfigError(f"diagnose.interval_frames needs a PyBullet env (the probe restores its simulator "
+                              f"states), not {cfg.env.id!r}: set diagnose.interval_frames=null")
+    _validate_loss(cfg)
     from qtopt_torchrl.objectives.stabilized import Stabilizers
 
     Stabilizers.of(cfg)
-    _validate_data(cfg)
     _validate_parts(cfg)
-    _validate_distributed(cfg)
 
 
 # Keys a resume may change (the rest must equal the run's config.yaml): the budget, and what only
@@ -602,7 +624,7 @@ def _validate_data(cfg: DictConfig) -> None:
 
 
 def _validate_extensions(cfg: DictConfig) -> None:
-    """The Rainbow-style options: prioritized replay, PAL, noisy nets."""
+    """The Rainbow-style options: prioritized replay's training buffer, noisy nets (PAL with PER: ``_validate_loss``)."""
     # (each key's type and range, replay.alpha's, kappa's, sigma_init's..., are SCHEMA's: these are relations)
     if cfg.replay.name == "per":
         if cfg.replay.prioritize in ("training", "both"):
@@ -619,20 +641,26 @@ def _validate_extensions(cfg: DictConfig) -> None:
                     f"training buffer of one batch samples uniformly; set it above batch_size ({cfg.batch_size}) "
                     f"or null (replay.training_buffer_batches x batch_size)"
                 )
-        from qtopt_torchrl.objectives.elements import ELEMENT_LOSSES, element_loss
-
-        if element_loss(cfg.loss.name).corrects_sampling:
-            others = "|".join(name for name, form in ELEMENT_LOSSES.items() if not form.corrects_sampling)
-            raise ConfigError(
-                f"loss={cfg.loss.name} with replay=per corrects for prioritization twice: use loss={cfg.loss.name} "
-                f"with replay=uniform (PAL is the paper's alternative to PER), or PER with loss={others}"
-            )
     if cfg.exploration.name == "noisy":
         if float(cfg.exploration.epsilon) != 0.0:
             raise ConfigError(
                 f"exploration.epsilon={cfg.exploration.epsilon} with exploration=noisy: noisy nets replace "
                 f"epsilon-greedy (the paper sets it to 0); use exploration=epsilon for epsilon-greedy"
             )
+
+
+def _validate_loss(cfg: DictConfig) -> None:
+    """The element loss with the replay: a loss that corrects for prioritized sampling itself (PAL) with PER."""
+    if cfg.replay.name != "per":
+        return
+    from qtopt_torchrl.objectives.elements import ELEMENT_LOSSES, element_loss
+
+    if element_loss(cfg.loss.name).corrects_sampling:
+        others = "|".join(name for name, form in ELEMENT_LOSSES.items() if not form.corrects_sampling)
+        raise ConfigError(
+            f"loss={cfg.loss.name} with replay=per corrects for prioritization twice: use loss={cfg.loss.name} "
+            f"with replay=uniform (PAL is the paper's alternative to PER), or PER with loss={others}"
+        )
 
 
 def _validate_distributed(cfg: DictConfig) -> None:

@@ -234,6 +234,41 @@ def test_override_keys_are_checked_against_every_config_file():
             check_override_keys(["run.py", "-m", arg], CONF)
 
 
+# Rows of BAD_VALUES that ``validate`` refuses (the rest are the command line's key check, the env's or the run dir's).
+VALIDATED = [(o, k) for o, k in BAD_VALUES if not o.startswith(("env.id=", "data=mixed data.offline_path=/", "progress=",
+                                                                "cem.num_sample=", "agent=q3"))]
+
+
+def test_a_bad_value_is_refused_before_torch_loads():
+    """A typo'd value costs a second, not the torch import (about 5 s here, 15 s beside two runs): ``validate``
+    checks what needs no registry first. Run in a fresh interpreter, where nothing has imported torch yet."""
+    import json
+    import subprocess
+    import sys
+
+    script = f"""
+import json, sys
+from hydra import compose, initialize_config_dir
+from qtopt_torchrl.config import validate
+from qtopt_torchrl.errors import ConfigError
+refused = {{}}
+with initialize_config_dir(config_dir={str(CONF)!r}, version_base="1.3"):
+    for override in {[o for o, _ in VALIDATED]!r}:
+        try:
+            validate(compose(config_name="config", overrides=override.split()))
+            refused[override] = None
+        except ConfigError as err:
+            refused[override] = str(err)
+print(json.dumps({{"refused": refused, "torch": "torch" in sys.modules}}))
+"""
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    wrong = {o: out["refused"][o] for o, key in VALIDATED if out["refused"][o] is None or key not in out["refused"][o]}
+    assert not wrong, wrong
+    assert not out["torch"], "validate imported torch to refuse a bad value"
+
+
 def _bad_value_lines(tmp_path, table):
     """Run every row of ``table`` through run.py (three at a time); returns ``{override: (proc, dir)}``."""
     import os
