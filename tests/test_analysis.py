@@ -337,7 +337,9 @@ def _claim_sweep(root: Path, finals_a, finals_b):
         ([5, 6, 7], [1, 2, 3], "a ~ b", "confirmed"),        # ... or better
         ([1, 2, 3], [5, 6, 7], "a ~ b", "refuted"),          # below on every seed
         ([5], [1], "a > b", "not distinguishable"),         # one seed a side: a separation by chance half the time
-        ([1], [5], "a ~ b", "confirmed"),                   # (so it refutes nothing either)
+        ([1], [5], "a ~ b", "not distinguishable"),         # (so it can refute nothing: nor confirm)
+        ([5], [1], "a ~ b", "not distinguishable"),
+        ([1, 2], [5, 6, 7], "a ~ b", "not distinguishable"),  # below on every seed, but p = 1/10
         ([5, 6], [1, 2, 3], "a > b", "not distinguishable"),  # 2 against 3: p = 1/10
     ],
 )

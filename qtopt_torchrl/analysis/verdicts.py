@@ -7,7 +7,7 @@ A claim compares two curves of a figure on one measure, each seed counted once:
   Confirmed when every seed of A is ahead of every seed of B, refuted when every seed of A is behind every
   seed of B, not distinguishable when the ranges overlap.
 - ``A ~ B final``: A is about as good as B (or better). Refuted only when every seed of A is behind every
-  seed of B; confirmed otherwise.
+  seed of B; confirmed otherwise, where the seeds are enough for that refutation to be a decision (below).
 - The other measures, for the paper's claims about the shape of a curve (fewer, or less, is ahead):
   ``reach=V``, the frame at which a seed's smoothed curve (the plots' Savitzky-Golay filter) first reaches V
   ("starts the climb earlier": ``reach=0``; a seed that never does is behind every seed that does);
@@ -22,7 +22,7 @@ asks (one of the 20 ways to split six values into two threes), so "confirmed" an
 decisions at that level and "not distinguishable" is no decision, not evidence of equality. With fewer seeds
 complete separation is likelier by chance (1 / C(n + m, n): 0.1 for 2 against 3, 0.5 for one seed a side, as in
 the paper's Fig. 2), so a separation above ``ALPHA`` decides nothing: the verdict stays "not distinguishable" and
-says that the seeds are too few.
+says that the seeds are too few. That holds for ``~`` too: where no refutation is possible, no confirmation is.
 """
 from __future__ import annotations
 
@@ -212,5 +212,6 @@ def judge(claim: Claim, curves: dict[str, list[RunCurve]], metric: str = "return
     if claim.op == ">":
         verdict = "confirmed" if above else "refuted" if below else "not distinguishable"
     else:
-        verdict = "refuted" if below else "confirmed"
+        # (too few seeds for a refutation to decide anything: then "about as good" is not confirmed either)
+        verdict = "refuted" if below else "confirmed" if decidable else "not distinguishable"
     return Judgement(claim, verdict, a, b)
