@@ -240,7 +240,7 @@ VALIDATED = [(o, k) for o, k in BAD_VALUES if not o.startswith(("env.id=", "data
 
 
 def test_a_bad_value_is_refused_before_torch_loads():
-    """A typo'd value costs a second, not the torch import (about 5 s here, 15 s beside two runs): ``validate``
+    """A typo'd value costs a second, not the torch import (several seconds; ~14 s beside two runs): ``validate``
     checks what needs no registry first. Run in a fresh interpreter, where nothing has imported torch yet."""
     import json
     import subprocess
