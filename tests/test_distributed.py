@@ -23,6 +23,10 @@ RAY = [
     "distributed.bellman_resources.num_cpus=0.5",
     "data.rollout_frames=null",  # (a collector's task is one episode: the update counts below are per episode)
 ]
+# The failure tests resume that run with one collector and one Bellman updater: the run's schedule is per
+# episode, so its counts are the same, and each actor process costs ~5 s of CPU to start (torch, TorchRL).
+# With one updater, the killed one is the only one: the run can go on only through its restart.
+ONE_EACH = ["distributed.collectors=1", "distributed.bellman_updaters=1"]
 
 
 def _run(run_dir, *overrides):
@@ -84,8 +88,8 @@ def test_killing_a_bellman_updater_mid_run_does_not_stop_a_resumed_distributed_r
 
     copy = tmp_path / "run"
     shutil.copytree(distributed_run, copy)
-    cfg = _compose(*TINY, *RAY, "replay=per", "total_frames=900", "resume=true", "logging.tensorboard=false",
-                   "eval.final_episodes=0")
+    cfg = _compose(*TINY, *RAY, *ONE_EACH, "replay=per", "total_frames=900", "resume=true",
+                   "logging.tensorboard=false", "eval.final_episodes=0")
     trainer = DistributedTrainer(cfg, copy)
     original, calls = trainer._bellman_update, []
 
@@ -116,8 +120,9 @@ def test_a_dead_buffer_actor_stops_the_run_with_its_name_and_the_checkpoint_inta
     copy = tmp_path / "run"
     shutil.copytree(distributed_run, copy)
     checkpoint = {p: p.read_bytes() for p in sorted((copy / "checkpoint").rglob("*")) if p.is_file()}
-    cfg = _compose(*TINY, *RAY, "replay=per", "total_frames=900", "resume=true", "logging.tensorboard=false",
-                   "eval.final_episodes=0", "checkpoint.interval_frames=100000", "checkpoint.interval_minutes=null")
+    cfg = _compose(*TINY, *RAY, *ONE_EACH, "replay=per", "total_frames=900", "resume=true",
+                   "logging.tensorboard=false", "eval.final_episodes=0", "checkpoint.interval_frames=100000",
+                   "checkpoint.interval_minutes=null")
     trainer = DistributedTrainer(cfg, copy)
     original, calls = trainer._bellman_update, []
 
