@@ -1,7 +1,9 @@
 """Distributed QT-Opt on a local Ray instance (2 CPUs): a run through run.py, priority routing to the
 right buffer actor, a Bellman updater killed mid-run, and resuming across modes."""
+import collections
 import importlib.util
 import shutil
+from types import SimpleNamespace
 
 import pytest
 import torch
@@ -209,3 +211,46 @@ def test_default_resources_fit_the_machine(monkeypatch, cpus, share):
     cfg = _compose("distributed=ray", "distributed.bellman_resources.num_cpus=0.5", "distributed.collectors=2")
     dtrainer.fit_worker_cpus(cfg)
     assert cfg.distributed.collector_resources.num_cpus == min(1.0, (cpus - 1) / 2)
+
+
+def test_a_restarting_worker_is_waited_for_with_backoff_and_given_up_on_after_the_patience(monkeypatch):
+    """One Bellman updater restarting for a while (its start-up imports torch and TorchRL) fails every task sent
+    to it: the driver backs off instead of resubmitting at once, and gives up only after RESTART_PATIENCE_S
+    without a finished task. (The driver once resubmitted at once and stopped the run after 100 failed tasks,
+    which one updater restarting on a busy machine reached in well under a second.)"""
+    from ray.exceptions import ActorUnavailableError
+
+    from qtopt_torchrl.distributed import trainer as module
+    from qtopt_torchrl.errors import RunStopped
+
+    clock = [0.0]
+    monkeypatch.setattr(module.time, "monotonic", lambda: clock[0])
+    monkeypatch.setattr(module.time, "sleep", lambda s: clock.__setitem__(0, clock[0] + s))
+    trainer = module.DistributedTrainer.__new__(module.DistributedTrainer)
+    trainer.dist = SimpleNamespace(max_restarts=-1)
+    trainer._check_buffers = lambda: None
+    trainer._count_restart = lambda *args, **kwargs: None
+    trainer._failures = {kind: collections.Counter() for kind in module.KINDS}
+    trainer._failing_since = {kind: {} for kind in module.KINDS}
+    trainer._cooldown = {kind: collections.defaultdict(float) for kind in module.KINDS}
+    trainer._incarnations = {kind: {} for kind in module.KINDS}
+    trainer._dead = {}
+
+    def fail_once():
+        trainer._note_failure("bellman_updaters", 0, ActorUnavailableError("restarting", None))
+        trainer._wait_cooldown("bellman_updaters", 0)
+
+    waits = []
+    for _ in range(200):  # the old driver stopped at the 101st, 0 s in
+        before = clock[0]
+        fail_once()
+        waits.append(clock[0] - before)
+        if clock[0] > 60:
+            break
+    assert waits[:4] == [0.5, 1.0, 2.0, 4.0] and max(waits) == module.RETRY_MAX_S
+    trainer._note_result("bellman_updaters", 0, "a new incarnation")  # it came back: the count starts again
+    assert trainer._failures["bellman_updaters"][0] == 0
+    with pytest.raises(RunStopped, match=r"^bellman_updater 0 kept failing \(ActorUnavailableError\) for 30\d s"):
+        for _ in range(1000):
+            fail_once()
+    assert clock[0] - 60 > module.RESTART_PATIENCE_S

@@ -43,6 +43,8 @@ from qtopt_torchrl.trainer import Trainer
 
 log = logging.getLogger(__name__)
 WORKER_ERRORS = (RayActorError, ActorUnavailableError)
+RETRY_MAX_S = 5.0  # the longest wait before resubmitting work to a worker whose tasks fail
+RESTART_PATIENCE_S = 300.0  # a worker failing every task this long (no finished one) stops the run
 KINDS = ("collectors", "bellman_updaters")
 
 
@@ -116,7 +118,8 @@ class DistributedTrainer(Trainer):
         self.training_buffer = None
         self.restarts = {kind: 0 for kind in KINDS}
         self._incarnations = {kind: {} for kind in KINDS}
-        self._failures = {kind: collections.Counter() for kind in KINDS}
+        self._failures = {kind: collections.Counter() for kind in KINDS}  # failed tasks since the last finished one
+        self._failing_since: dict[str, dict[int, float]] = {kind: {} for kind in KINDS}
         self._bellman_inflight: collections.deque = collections.deque()
         self._published = {"policy": None, "loss": None}
         self._cooldown = {kind: collections.defaultdict(float) for kind in KINDS}
@@ -222,6 +225,7 @@ class DistributedTrainer(Trainer):
         """A worker answered: a new incarnation not yet counted is a restart Ray did transparently;
         the incarnation a failure was counted against answering again was only unreachable."""
         self._failures[kind][slot] = 0
+        self._failing_since[kind].pop(slot, None)
         known = self._incarnations[kind].get(slot)
         self._incarnations[kind][slot] = incarnation
         if self._dead.get((kind, slot)) == incarnation:  # counted as dead, but it was not restarted
@@ -235,18 +239,36 @@ class DistributedTrainer(Trainer):
         A buffer actor's death fails the tasks of the workers that call it: it is named, not blamed on them."""
         self._check_buffers()
         self._failures[kind][slot] += 1
-        self._cooldown[kind][slot] = time.monotonic() + 1.0  # while Ray restarts it, queue work elsewhere
+        now = time.monotonic()
+        since = self._failing_since[kind].setdefault(slot, now)
+        # While Ray restarts it, queue work elsewhere; where there is no elsewhere (one updater, or the collector of
+        # this slot), wait before resubmitting, backing off, so that a restart that takes a while (an actor's
+        # start-up imports torch and TorchRL: seconds, more on a busy machine) is not met by a stream of
+        # immediate failures.
+        self._cooldown[kind][slot] = now + min(0.5 * 2 ** (self._failures[kind][slot] - 1), RETRY_MAX_S)
         limit = int(self.dist.max_restarts)
-        if limit >= 0 and self._failures[kind][slot] > limit + 1 or self._failures[kind][slot] > 100:
+        if limit >= 0 and self._failures[kind][slot] > limit + 1:
             raise RunStopped(
                 f"{kind[:-1]} {slot} kept failing ({type(err).__name__}) after distributed.max_restarts="
                 f"{limit} restarts; see the Ray worker logs (distributed.worker_logs=true)"
+            ) from err
+        if now - since > RESTART_PATIENCE_S:
+            raise RunStopped(
+                f"{kind[:-1]} {slot} kept failing ({type(err).__name__}) for {now - since:.0f} s without one "
+                f"finished task (distributed.max_restarts={limit}); see the Ray worker logs "
+                f"(distributed.worker_logs=true)"
             ) from err
         if (kind, slot) not in self._dead:  # one count per incarnation, however many tasks it had
             self._dead[(kind, slot)] = self._incarnations[kind].get(slot)
             log.warning("%s %d died or is unreachable (%s); Ray restarts it and its work is resubmitted",
                         kind[:-1], slot, type(err).__name__)
             self._count_restart(kind, +1, slot)
+
+    def _wait_cooldown(self, kind: str, slot: int) -> None:
+        """Sleep until the worker in ``slot``, whose last task failed, may be given work again."""
+        delay = self._cooldown[kind][slot] - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
 
     def _check_buffers(self) -> None:
         """Stop with one line if a buffer actor died: buffers are not restarted (their transitions went
@@ -286,6 +308,7 @@ class DistributedTrainer(Trainer):
                     result = ray.get(ref)
                 except WORKER_ERRORS as err:
                     self._note_failure("collectors", slot, err)
+                    self._wait_cooldown("collectors", slot)
                     inflight[self._submit_collect(slot)] = slot
                     continue
                 self._note_result("collectors", slot, result["incarnation"])
@@ -329,6 +352,7 @@ class DistributedTrainer(Trainer):
                     key=lambda s: (self._cooldown["bellman_updaters"][s] > now,
                                    sum(1 for _, q in self._bellman_inflight if q == s)),
                 )
+                self._wait_cooldown("bellman_updaters", slot)  # (only when every updater is cooling down)
                 ref = workers[slot].update.remote(self.data.online_fraction)
                 self._bellman_inflight.append((ref, slot))
             ref, slot = self._bellman_inflight.popleft()
