@@ -213,44 +213,109 @@ def test_default_resources_fit_the_machine(monkeypatch, cpus, share):
     assert cfg.distributed.collector_resources.num_cpus == min(1.0, (cpus - 1) / 2)
 
 
-def test_a_restarting_worker_is_waited_for_with_backoff_and_given_up_on_after_the_patience(monkeypatch):
-    """One Bellman updater restarting for a while (its start-up imports torch and TorchRL) fails every task sent
-    to it: the driver backs off instead of resubmitting at once, and gives up only after RESTART_PATIENCE_S
-    without a finished task. (The driver once resubmitted at once and stopped the run after 100 failed tasks,
-    which one updater restarting on a busy machine reached in well under a second.)"""
+def _fake_clock(monkeypatch, module) -> list[float]:
+    """``time.monotonic`` and ``time.sleep`` on a clock that moves only when slept on (or set)."""
+    clock = [0.0]
+    monkeypatch.setattr(module.time, "monotonic", lambda: clock[0])
+    monkeypatch.setattr(module.time, "sleep", lambda s: clock.__setitem__(0, clock[0] + max(s, 0.0)))
+    return clock
+
+
+def _bare_trainer(module):
+    """A ``DistributedTrainer`` with only its failure bookkeeping: no Ray, no workers, no buffers."""
+    trainer = module.DistributedTrainer.__new__(module.DistributedTrainer)
+    trainer.dist = SimpleNamespace(max_restarts=-1, bellman_inflight=1)
+    trainer.health = module.WorkerHealth(max_restarts=-1)
+    trainer._check_buffers = lambda: None
+    trainer._count_restart = lambda *args, **kwargs: None
+    trainer._incarnations = {kind: {} for kind in module.KINDS}
+    trainer._dead = {}
+    trainer._bellman_inflight = collections.deque()
+    trainer._start_workers = trainer._stop_workers = trainer._maybe_publish = lambda: None
+    return trainer
+
+
+def test_a_restarting_bellman_updater_is_waited_for_with_backoff_and_given_up_on_after_the_patience(monkeypatch):
+    """The only Bellman updater, restarting for a while (its start-up imports torch and TorchRL), fails every
+    task sent to it: the driver backs off (0.5 s, doubling, at most RETRY_MAX_S) instead of resubmitting at
+    once, and gives up only after RESTART_PATIENCE_S without a finished task. (The driver once resubmitted at
+    once and stopped the run after 100 failed tasks, which one updater restarting on a busy machine reached
+    in well under a second.)"""
     from ray.exceptions import ActorUnavailableError
 
+    from qtopt_torchrl.distributed import health
     from qtopt_torchrl.distributed import trainer as module
     from qtopt_torchrl.errors import RunStopped
 
-    clock = [0.0]
-    monkeypatch.setattr(module.time, "monotonic", lambda: clock[0])
-    monkeypatch.setattr(module.time, "sleep", lambda s: clock.__setitem__(0, clock[0] + s))
-    trainer = module.DistributedTrainer.__new__(module.DistributedTrainer)
-    trainer.dist = SimpleNamespace(max_restarts=-1)
-    trainer._check_buffers = lambda: None
-    trainer._count_restart = lambda *args, **kwargs: None
-    trainer._failures = {kind: collections.Counter() for kind in module.KINDS}
-    trainer._failing_since = {kind: {} for kind in module.KINDS}
-    trainer._cooldown = {kind: collections.defaultdict(float) for kind in module.KINDS}
-    trainer._incarnations = {kind: {} for kind in module.KINDS}
-    trainer._dead = {}
+    clock = _fake_clock(monkeypatch, module)
+    submitted, back_at = [], [60.0]
 
-    def fail_once():
-        trainer._note_failure("bellman_updaters", 0, ActorUnavailableError("restarting", None))
-        trainer._wait_cooldown("bellman_updaters", 0)
+    class Updater:  # its tasks fail until the clock reaches back_at
+        class update:  # noqa: N801 - (an actor method's .remote)
+            @staticmethod
+            def remote(online_fraction):
+                submitted.append(clock[0])
+                return "a task"
 
-    waits = []
-    for _ in range(200):  # the old driver stopped at the 101st, 0 s in
-        before = clock[0]
-        fail_once()
-        waits.append(clock[0] - before)
-        if clock[0] > 60:
-            break
-    assert waits[:4] == [0.5, 1.0, 2.0, 4.0] and max(waits) == module.RETRY_MAX_S
-    trainer._note_result("bellman_updaters", 0, "a new incarnation")  # it came back: the count starts again
-    assert trainer._failures["bellman_updaters"][0] == 0
+    def get(ref):
+        if clock[0] < back_at[0]:
+            raise ActorUnavailableError("restarting", None)
+        return {"incarnation": "the second"}
+
+    monkeypatch.setattr(module, "ray", SimpleNamespace(get=get))
+    trainer = _bare_trainer(module)
+    trainer._workers = {"collectors": [], "bellman_updaters": [Updater()]}
+    trainer.data = SimpleNamespace(online_fraction=1.0)
+    trainer._bellman_update()  # returns with the first update of the restarted updater
+    waits = [b - a for a, b in zip(submitted, submitted[1:])]
+    assert waits[:4] == [0.5, 1.0, 2.0, 4.0] and max(waits) == health.RETRY_MAX_S, waits
+    assert 60 <= submitted[-1] < 60 + health.RETRY_MAX_S and len(submitted) < 20  # (the old driver: 101 tasks in 0 s)
+    assert trainer.health.failures("bellman_updaters", 0) == 0  # it answered: the count starts again
+    back_at[0] = float("inf")  # it never comes back
     with pytest.raises(RunStopped, match=r"^bellman_updater 0 kept failing \(ActorUnavailableError\) for 30\d s"):
-        for _ in range(1000):
-            fail_once()
-    assert clock[0] - 60 > module.RESTART_PATIENCE_S
+        trainer._bellman_update()
+    assert clock[0] - 60 > health.RESTART_PATIENCE_S
+
+
+def test_a_collector_backing_off_after_failures_does_not_hold_up_the_others(monkeypatch):
+    """Collector 0, restarting, fails every task; collector 1 finishes an episode a second. Its rollouts reach the
+    trainer at that rate while collector 0 backs off: the driver waits for whichever comes first, a result or the
+    end of a backoff. (It once slept through each backoff, up to RETRY_MAX_S, holding collector 1's rollouts back:
+    30 of them took 146 s.)"""
+    from ray.exceptions import ActorUnavailableError
+
+    from qtopt_torchrl.distributed import trainer as module
+
+    clock = _fake_clock(monkeypatch, module)
+    resubmitted = collections.Counter()
+
+    class Task:  # one collect task, done at ``ready``: collector 0's fail after 0.1 s, collector 1's succeed after 1 s
+        def __init__(self, slot):
+            self.slot, self.ready = slot, clock[0] + (0.1 if slot == 0 else 1.0)
+            resubmitted[slot] += 1
+
+    def wait(refs, num_returns=1, timeout=None):  # ray.wait on the fake clock
+        first = min(task.ready for task in refs)
+        if timeout is not None and first > clock[0] + timeout:
+            clock[0] += timeout
+            return [], list(refs)
+        clock[0] = max(clock[0], first)
+        done = [task for task in refs if task.ready <= clock[0]][:num_returns]
+        return done, [task for task in refs if task not in done]
+
+    def get(task):
+        if task.slot == 0:
+            raise ActorUnavailableError("restarting", None)
+        return {"incarnation": "the first", "frames": 150, "returns": []}
+
+    monkeypatch.setattr(module, "ray", SimpleNamespace(wait=wait, get=get))
+    trainer = _bare_trainer(module)
+    trainer.cfg = SimpleNamespace(data=SimpleNamespace(mode="online"))
+    trainer._workers = {"collectors": [None, None], "bellman_updaters": []}
+    trainer._submit_collect = Task
+    rollouts = trainer._rollouts()
+    for _ in range(30):
+        next(rollouts)
+    assert 30 <= clock[0] < 31, f"30 of collector 1's rollouts took {clock[0]:.1f} s"
+    # Collector 0 kept failing, backing off to RETRY_MAX_S: 0.5 + 1 + 2 + 4 s, then one task every 5 s.
+    assert trainer.health.failures("collectors", 0) == resubmitted[0] and 8 <= resubmitted[0] <= 10

@@ -37,14 +37,13 @@ from qtopt_torchrl.data.datasets import load_dataset
 from qtopt_torchrl.data.mixing import MixedReplay
 from qtopt_torchrl.distributed.actors import BellmanWorker, CollectorWorker, WeightStore
 from qtopt_torchrl.distributed.buffers import driver_node_strategy, make_ray_buffer
+from qtopt_torchrl.distributed.health import WorkerHealth
 from qtopt_torchrl.envs import env_dims
 from qtopt_torchrl.errors import ConfigError, RunStopped
 from qtopt_torchrl.trainer import Trainer
 
 log = logging.getLogger(__name__)
 WORKER_ERRORS = (RayActorError, ActorUnavailableError)
-RETRY_MAX_S = 5.0  # the longest wait before resubmitting work to a worker whose tasks fail
-RESTART_PATIENCE_S = 300.0  # a worker failing every task this long (no finished one) stops the run
 KINDS = ("collectors", "bellman_updaters")
 
 
@@ -118,11 +117,9 @@ class DistributedTrainer(Trainer):
         self.training_buffer = None
         self.restarts = {kind: 0 for kind in KINDS}
         self._incarnations = {kind: {} for kind in KINDS}
-        self._failures = {kind: collections.Counter() for kind in KINDS}  # failed tasks since the last finished one
-        self._failing_since: dict[str, dict[int, float]] = {kind: {} for kind in KINDS}
+        self.health = WorkerHealth(int(self.dist.max_restarts))  # failed tasks, backoffs
         self._bellman_inflight: collections.deque = collections.deque()
         self._published = {"policy": None, "loss": None}
-        self._cooldown = {kind: collections.defaultdict(float) for kind in KINDS}
         self._dead: dict[tuple[str, int], str | None] = {}  # (kind, slot) -> the incarnation that failed
         try:
             check_resources(cfg)
@@ -224,8 +221,7 @@ class DistributedTrainer(Trainer):
     def _note_result(self, kind: str, slot: int, incarnation: str) -> None:
         """A worker answered: a new incarnation not yet counted is a restart Ray did transparently;
         the incarnation a failure was counted against answering again was only unreachable."""
-        self._failures[kind][slot] = 0
-        self._failing_since[kind].pop(slot, None)
+        self.health.answered(kind, slot)
         known = self._incarnations[kind].get(slot)
         self._incarnations[kind][slot] = incarnation
         if self._dead.get((kind, slot)) == incarnation:  # counted as dead, but it was not restarted
@@ -235,40 +231,16 @@ class DistributedTrainer(Trainer):
         self._dead.pop((kind, slot), None)
 
     def _note_failure(self, kind: str, slot: int, err: Exception) -> None:
-        """A worker's task failed: it died (Ray restarts it) or is unreachable; its work is resubmitted.
-        A buffer actor's death fails the tasks of the workers that call it: it is named, not blamed on them."""
+        """A worker's task failed: it died (Ray restarts it) or is unreachable; its work is resubmitted after
+        its backoff (``health``), elsewhere meanwhile where there is an elsewhere. A buffer actor's death
+        fails the tasks of the workers that call it: it is named, not blamed on them."""
         self._check_buffers()
-        self._failures[kind][slot] += 1
-        now = time.monotonic()
-        since = self._failing_since[kind].setdefault(slot, now)
-        # While Ray restarts it, queue work elsewhere; where there is no elsewhere (one updater, or the collector of
-        # this slot), wait before resubmitting, backing off, so that a restart that takes a while (an actor's
-        # start-up imports torch and TorchRL: seconds, more on a busy machine) is not met by a stream of
-        # immediate failures.
-        self._cooldown[kind][slot] = now + min(0.5 * 2 ** (self._failures[kind][slot] - 1), RETRY_MAX_S)
-        limit = int(self.dist.max_restarts)
-        if limit >= 0 and self._failures[kind][slot] > limit + 1:
-            raise RunStopped(
-                f"{kind[:-1]} {slot} kept failing ({type(err).__name__}) after distributed.max_restarts="
-                f"{limit} restarts; see the Ray worker logs (distributed.worker_logs=true)"
-            ) from err
-        if now - since > RESTART_PATIENCE_S:
-            raise RunStopped(
-                f"{kind[:-1]} {slot} kept failing ({type(err).__name__}) for {now - since:.0f} s without one "
-                f"finished task (distributed.max_restarts={limit}); see the Ray worker logs "
-                f"(distributed.worker_logs=true)"
-            ) from err
+        self.health.failed(kind, slot, err)  # (raises RunStopped past the limits)
         if (kind, slot) not in self._dead:  # one count per incarnation, however many tasks it had
             self._dead[(kind, slot)] = self._incarnations[kind].get(slot)
             log.warning("%s %d died or is unreachable (%s); Ray restarts it and its work is resubmitted",
                         kind[:-1], slot, type(err).__name__)
             self._count_restart(kind, +1, slot)
-
-    def _wait_cooldown(self, kind: str, slot: int) -> None:
-        """Sleep until the worker in ``slot``, whose last task failed, may be given work again."""
-        delay = self._cooldown[kind][slot] - time.monotonic()
-        if delay > 0:
-            time.sleep(delay)
 
     def _check_buffers(self) -> None:
         """Stop with one line if a buffer actor died: buffers are not restarted (their transitions went
@@ -301,15 +273,27 @@ class DistributedTrainer(Trainer):
                 while True:
                     yield None
             inflight = {self._submit_collect(slot): slot for slot in range(len(self._workers["collectors"]))}
+            backing_off: set[int] = set()  # slots whose last task failed, resubmitted when their backoff ends
             while True:
-                (ref,), _ = ray.wait(list(inflight), num_returns=1)
-                slot = inflight.pop(ref)
+                now = time.monotonic()
+                for slot in sorted(s for s in backing_off if self.health.ready_at("collectors", s) <= now):
+                    backing_off.discard(slot)
+                    inflight[self._submit_collect(slot)] = slot
+                next_ready = min((self.health.ready_at("collectors", s) for s in backing_off), default=None)
+                if not inflight:  # every collector is backing off
+                    time.sleep(next_ready - now)
+                    continue
+                # The first result, or the end of the first backoff: the others' rollouts are not held up.
+                done, _ = ray.wait(list(inflight), num_returns=1,
+                                   timeout=None if next_ready is None else max(next_ready - now, 0.0))
+                if not done:
+                    continue
+                slot = inflight.pop(done[0])
                 try:
-                    result = ray.get(ref)
+                    result = ray.get(done[0])
                 except WORKER_ERRORS as err:
                     self._note_failure("collectors", slot, err)
-                    self._wait_cooldown("collectors", slot)
-                    inflight[self._submit_collect(slot)] = slot
+                    backing_off.add(slot)
                     continue
                 self._note_result("collectors", slot, result["incarnation"])
                 inflight[self._submit_collect(slot)] = slot  # collects while the driver trains
@@ -349,10 +333,13 @@ class DistributedTrainer(Trainer):
                 now = time.monotonic()
                 slot = min(
                     range(len(workers)),
-                    key=lambda s: (self._cooldown["bellman_updaters"][s] > now,
+                    key=lambda s: (self.health.ready_at("bellman_updaters", s) > now,
                                    sum(1 for _, q in self._bellman_inflight if q == s)),
                 )
-                self._wait_cooldown("bellman_updaters", slot)  # (only when every updater is cooling down)
+                # Only when every updater is backing off: the driver has nothing else to wait for.
+                delay = self.health.ready_at("bellman_updaters", slot) - now
+                if delay > 0:
+                    time.sleep(delay)
                 ref = workers[slot].update.remote(self.data.online_fraction)
                 self._bellman_inflight.append((ref, slot))
             ref, slot = self._bellman_inflight.popleft()
