@@ -224,7 +224,7 @@ def _fake_clock(monkeypatch, module) -> list[float]:
 def _bare_trainer(module):
     """A ``DistributedTrainer`` with only its failure bookkeeping: no Ray, no workers, no buffers."""
     trainer = module.DistributedTrainer.__new__(module.DistributedTrainer)
-    trainer.dist = SimpleNamespace(max_restarts=-1, bellman_inflight=1)
+    trainer.dist = SimpleNamespace(bellman_inflight=1)  # (the limits are WorkerHealth's)
     trainer.health = module.WorkerHealth(max_restarts=-1)
     trainer._check_buffers = lambda: None
     trainer._count_restart = lambda *args, **kwargs: None

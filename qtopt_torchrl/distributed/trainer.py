@@ -272,12 +272,14 @@ class DistributedTrainer(Trainer):
             if self.cfg.data.mode == "offline":
                 while True:
                     yield None
-            inflight = {self._submit_collect(slot): slot for slot in range(len(self._workers["collectors"]))}
-            backing_off: set[int] = set()  # slots whose last task failed, resubmitted when their backoff ends
+            slots = range(len(self._workers["collectors"]))
+            inflight = {self._submit_collect(slot): slot for slot in slots}
             while True:
+                # A slot without a task in flight is backing off after a failure: resubmitted when that ends.
                 now = time.monotonic()
-                for slot in sorted(s for s in backing_off if self.health.ready_at("collectors", s) <= now):
-                    backing_off.discard(slot)
+                backing_off = [s for s in slots if s not in inflight.values()]
+                for slot in [s for s in backing_off if self.health.ready_at("collectors", s) <= now]:
+                    backing_off.remove(slot)
                     inflight[self._submit_collect(slot)] = slot
                 next_ready = min((self.health.ready_at("collectors", s) for s in backing_off), default=None)
                 if not inflight:  # every collector is backing off
@@ -293,7 +295,6 @@ class DistributedTrainer(Trainer):
                     result = ray.get(done[0])
                 except WORKER_ERRORS as err:
                     self._note_failure("collectors", slot, err)
-                    backing_off.add(slot)
                     continue
                 self._note_result("collectors", slot, result["incarnation"])
                 inflight[self._submit_collect(slot)] = slot  # collects while the driver trains
