@@ -15,6 +15,7 @@ defaults:
                             # variants (vanilla, pal, per, noisy, ...) and figures pin recipe=paper
   - distributed: none       # placement: none (one process), ray (Ray actors; pip install -e ".[distributed]")
   - optional experiment: null  # a paper figure: conf/experiment/*.yaml (run with -m)
+  - optional tune: null     # a tuning study: conf/tune/*.yaml (run with -m; Hydra's Optuna sweeper, pip install -e ".[tune]")
 
 experiment_name: null       # the paper figure a run belongs to (set by conf/experiment/*.yaml)
 variant_name: tuned         # the curve a run draws in its figure (set by conf/variant/*.yaml)
@@ -33,6 +34,13 @@ cem:                        # the CEM maximiser of Q over actions (QT-Opt: 64 / 
   num_iterations: 2         # sample-score-refit rounds
   init_std: 1.0             # initial std in action-box units (1 = half the box width; mean starts at the centre)
   std_floor: 0.01           # lower bound of the refit std in box units (no collapse, no NaN with one elite)
+  refit: clipped            # what the Gaussian is refit to: clipped (the elites' actions, QT-Opt) or raw (their draws before the clip: its mean may leave the box, so the search reaches the box's faces and corners)
+
+search:                     # the Bellman target's max over actions (acting always runs the CEM above)
+  kind: cem                 # cem: a fresh CEM (cem.*) for every target; memory: around the best action remembered for each transition from its last target, plus uniform draws (qtopt_torchrl/modules/search.py)
+  local_samples: 8          # memory: candidates drawn around the remembered action
+  local_std: 0.1            # memory: their std in half-widths of the box
+  uniform_samples: 4        # memory: candidates drawn uniformly over the box (the start where nothing is remembered)
 
 collector:                  # acting: the CEM policy over a batch of envs stepped together (or over one env)
   num_envs: 8               # envs stepped together, one CEM call per step for all (updates follow each ended episode)

@@ -99,6 +99,8 @@ CHOICES = {  # (a callable: the options a registry holds, read when a config is 
     "collector.kind": ("vector", "serial", "parallel"),
     "replay.prioritize": ("data", "training", "both"),
     "agent.embedding_layer": ("first", "last"),
+    "cem.refit": ("clipped", "raw"),
+    "search.kind": ("cem", "memory"),
 }
 
 
@@ -206,6 +208,9 @@ SCHEMA = {
     "cem.num_iterations": Int(1),
     "cem.init_std": Float(0.0, lo_open=True),
     "cem.std_floor": Float(0.0, lo_open=True),
+    "search.local_samples": Int(0),
+    "search.local_std": Float(0.0, 2.0, lo_open=True),
+    "search.uniform_samples": Int(1),
     "collector.num_envs": Int(1),
     **{key: Choice(*allowed) if isinstance(allowed, tuple) else Choice(allowed) for key, allowed in CHOICES.items()},
     "precision.fused": Bool(),
@@ -600,8 +605,11 @@ def _validate_parts(cfg: DictConfig) -> None:
     from qtopt_torchrl.modules.registry import build_critic, critic_class
     from qtopt_torchrl.objectives.elements import element_loss
 
+    from qtopt_torchrl.objectives import search_config
+
     try:
         CEMConfig(**cfg.cem)
+        search_config(cfg)
     except (TypeError, ValueError) as err:
         raise ConfigError(str(err)) from None
     agent = OmegaConf.to_container(cfg.agent, resolve=True)
@@ -679,6 +687,11 @@ def _validate_distributed(cfg: DictConfig) -> None:
             if isinstance(value, bool) or not isinstance(value, (int, float)) or value < 0:
                 raise ConfigError(f"distributed.{group}.{key}={value!r} must be a number >= 0"
                                   + (" or auto" if key == "num_cpus" and group != "buffer_resources" else ""))
+    if OmegaConf.select(cfg, "search.kind", default="cem") != "cem":
+        raise ConfigError(
+            f"search.kind={cfg.search.kind} remembers each transition's argmax in the process that computes its "
+            f"targets: with distributed=ray (several Bellman updaters, remote buffers) use search.kind=cem"
+        )
     if cfg.data.save_dataset:
         raise ConfigError(
             "data.save_dataset=true is not supported with distributed=ray: make the dataset from the run's "

@@ -47,7 +47,7 @@ from qtopt_torchrl.data import (
     training_buffer_size,
 )
 from qtopt_torchrl.data.datasets import load_dataset, save_dataset
-from qtopt_torchrl.data.mixing import MixedReplay
+from qtopt_torchrl.data.mixing import ONLINE, MixedReplay
 from qtopt_torchrl.envs import check_env_id, env_dims, episode_recorders, make_batched_env, make_env
 from qtopt_torchrl.errors import ConfigError, RunStopped
 from qtopt_torchrl.evaluation import EvalResult, evaluate, evaluate_episodes, make_eval_env, summarize
@@ -84,6 +84,15 @@ def final_eval_seed(seed: int) -> int:
 def solved_threshold(env_id: str) -> float | None:
     """The env's registered ``reward_threshold`` ("solved"), if it defines one."""
     return check_env_id(env_id).reward_threshold
+
+
+def numerics_line(machine: dict, device: torch.device) -> str:
+    """One line at the start of a run: where it runs, in what precision its CEM scores, on how many threads."""
+    where = machine["cpu_capability"] if device.type == "cuda" else f"{machine['cpu']} ({machine['cpu_capability']})"
+    scorer = "the fused AMX kernel" if machine["fused_kernel"] else (
+        "oneDNN" if machine["cem_scoring"] == "bf16" and device.type == "cpu" else "torch")
+    return (f"running on {where}: the CEM scores in {machine['cem_scoring']} ({scorer}), "
+            f"{machine['threads']} torch thread(s) of {machine['cpu_count']} cores")
 
 
 def collector_envs(cfg: DictConfig) -> int:
@@ -252,6 +261,8 @@ class Trainer:
         other_numerics = record_machine(self.run_dir, machine, self.frames)  # (machine.json)
         if other_numerics:
             logging.getLogger(__name__).warning(other_numerics)
+        if cfg.logging.progress:  # what the numbers and the speed of this run depend on, once, before the bar
+            print(numerics_line(machine, self.device), file=sys.stderr, flush=True)
         self.schedule.checkpointed(time.perf_counter())  # (time-based checkpoints count from the start)
         logging.getLogger(__name__).info(
             "%s %s on %s, seed %d: %d frames into %s", cfg.get("variant_name"), cfg.agent.name, cfg.env.id,
@@ -268,6 +279,7 @@ class Trainer:
             total=cfg.total_frames, initial=self.frames, unit="frame", dynamic_ncols=True, desc=job_label(cfg),
             disable=not cfg.logging.progress, mininterval=1.0 if sys.stderr.isatty() else 30.0,
         )
+        progress.set_postfix(threads=torch.get_num_threads(), refresh=False)
         start, update_clock, updates_at_clock = time.perf_counter(), time.perf_counter(), self.updates
         try:
             if schedule.evaluation_due(self.frames):
@@ -297,7 +309,7 @@ class Trainer:
                     update_clock, updates_at_clock = now, self.updates
                     progress.set_postfix(
                         eval_return=f"{self.last_eval.return_mean:.1f}", updates=self.updates,
-                        updates_per_s=f"{ups:.1f}", refresh=False,
+                        updates_per_s=f"{ups:.1f}", threads=torch.get_num_threads(), refresh=False,
                     )
                 if self.probe is not None and self.probe.due(self.frames):
                     self._probe()
@@ -372,7 +384,9 @@ class Trainer:
             ended = rollouts_ended(rollout, self.cfg.data.rollout_frames, (self.frames + frames) // frames)
             transitions = self._transitions(rollout)
             if transitions is not None:
-                self.data.extend(transitions.to(self.device))
+                slots = self.data.extend(transitions.to(self.device))
+                if self.loss.search is not None:  # (what the target's search remembers of the slots' old transitions)
+                    self.loss.search.forget(ONLINE, slots)
             self.reward_max = max(self.reward_max, rollout["next", "reward"].abs().max().item())  # (q_bound)
         self.frames += frames
         self.train_episodes += ended

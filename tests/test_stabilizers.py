@@ -87,7 +87,7 @@ def test_off_it_is_qtopts_target():
 
 
 def _known_action(loss, monkeypatch, action):
-    monkeypatch.setattr(loss, "target_action", lambda next_obs: (action.expand(next_obs.shape[0], -1), None))
+    monkeypatch.setattr(loss, "target_action", lambda next_obs, tensordict=None: (action.expand(next_obs.shape[0], -1), None))
 
 
 def _q(loss, params, obs, action):

@@ -83,6 +83,7 @@ class PlainUpdate:
         stabilized = type(loss) is StabilizedQTOptLoss and loss.n_step == 1
         if not (
             (type(loss) is QTOptLoss or stabilized) and loss.loss_function in ("huber", "mse") and is_plain(network)
+            and loss.search is None and loss.cem.refit == "clipped"
             and isinstance(optimizer, ClippedAdam) and len(optimizer.param_groups) == 1
             and isinstance(target_updater, PolyakLagUpdate) and gpb == 1
             and bellman.holds_one_batch and not is_prioritized(bellman.training_buffer)

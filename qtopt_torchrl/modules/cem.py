@@ -32,6 +32,9 @@ class SearchingScorer(Protocol):
                  noise: torch.Tensor | None, iterations: int, samples: int) -> tuple[torch.Tensor, torch.Tensor]: ...
 
 
+REFITS = ("clipped", "raw")
+
+
 @dataclass(frozen=True)
 class CEMConfig:
     """CEM hyper-parameters.
@@ -42,6 +45,11 @@ class CEMConfig:
         num_iterations: sample-score-refit rounds.
         init_std: initial std in action-box units (1 = half the box width).
         std_floor: lower bound of the refit std (box units): no collapse, no NaN with one elite.
+        refit: what the Gaussian is refit to: ``clipped``, the elites' actions (QT-Opt), or ``raw``, the elites'
+            draws before the clip to the box. A raw mean may leave the box, so that most of the next round's
+            draws land on the faces the critic favours: the search reaches a corner of an 8-D box (mean
+            coordinate 0.96 at 64 / 8 / 4 against 0.85 clipped, ``tests/test_cem.py``), where the clipped refit's
+            std shrinks before its mean gets there. Inside the box the two are the same search.
     """
 
     num_samples: int = 64
@@ -49,6 +57,7 @@ class CEMConfig:
     num_iterations: int = 2
     init_std: float = 1.0
     std_floor: float = 1e-2
+    refit: str = "clipped"
 
     def __post_init__(self):
         for name in ("num_samples", "num_elites", "num_iterations"):
@@ -60,6 +69,8 @@ class CEMConfig:
             )
         if not self.init_std > 0 or not self.std_floor > 0:
             raise ValueError("cem.init_std and cem.std_floor must be > 0")
+        if self.refit not in REFITS:
+            raise ValueError(f"cem.refit={self.refit!r} is not one of {', '.join(REFITS)}")
 
 
 def cem_maximize(
@@ -91,11 +102,13 @@ def cem_maximize(
     own, seeded from torch's generator (the kernel draws them in parallel, where ``torch.randn`` took 0.17 ms of
     a target on one thread).
     """
-    if isinstance(score, SearchingScorer) and init_mean is None:  # (the kernel's search starts at the centre)
+    if isinstance(score, SearchingScorer) and init_mean is None and config.refit == "clipped":
+        # (the kernel's search starts at the centre and refits to the clipped elites)
         return score.maximize(low, high, config.num_elites, config.init_std, config.std_floor, noise,
                               config.num_iterations, config.num_samples)
     centre, half = (high + low) / 2, (high - low) / 2
     action_dim = low.shape[-1]
+    raw = config.refit == "raw"
     # (addcmul, the explicit std, no refit after the last round and no comparison in the first: at these
     # sizes each op is mostly dispatch overhead, and these are fewer)
     for it in range(config.num_iterations):
@@ -104,20 +117,24 @@ def cem_maximize(
         else:
             draws = noise[it]
         if it == 0 and init_mean is None:  # the initial Gaussian: mean 0 (the box centre), std init_std
-            u = (draws * config.init_std).clamp_(-1.0, 1.0)  # [B, S, A], in box units
+            drawn = draws * config.init_std  # [B, S, A], in box units
         elif it == 0:  # mean init_mean, std init_std
-            u = torch.add(init_mean.unsqueeze(1), draws, alpha=config.init_std).clamp_(-1.0, 1.0)
+            drawn = torch.add(init_mean.unsqueeze(1), draws, alpha=config.init_std)
         else:
-            u = torch.addcmul(mean, std, draws).clamp_(-1.0, 1.0)
+            drawn = torch.addcmul(mean, std, draws)
+        u = drawn.clamp(-1.0, 1.0) if raw else drawn.clamp_(-1.0, 1.0)
         scores = score(torch.addcmul(centre, half, u)).float()  # [B, S]
         elite_scores, elite_idx = scores.topk(config.num_elites, dim=-1)  # [B, E], best first
-        elites = u.gather(1, elite_idx.unsqueeze(-1).expand(-1, -1, action_dim))  # [B, E, A]
+        index = elite_idx.unsqueeze(-1).expand(-1, -1, action_dim)
+        elites = u.gather(1, index)  # [B, E, A]
         if it == 0:
             best_u, best_score = elites[:, 0], elite_scores[:, 0]
         else:
             improved = elite_scores[:, 0] > best_score
             best_u = torch.where(improved.unsqueeze(-1), elites[:, 0], best_u)
             best_score = torch.where(improved, elite_scores[:, 0], best_score)
+        if raw:  # (the Gaussian of the draws before their clip: see CEMConfig.refit)
+            elites = drawn.gather(1, index)
         if it + 1 < config.num_iterations:
             mean = elites.mean(dim=1, keepdim=True)
             std = (elites - mean).square_().mean(dim=1, keepdim=True).sqrt_().clamp_min_(config.std_floor)

@@ -6,6 +6,7 @@ import torch
 from qtopt_torchrl.envs import action_bounds
 from qtopt_torchrl.errors import ConfigError
 from qtopt_torchrl.modules.critic import network_of
+from qtopt_torchrl.modules.search import MemorySearch, SearchConfig
 from qtopt_torchrl.objectives.optim import ClippedAdam
 from qtopt_torchrl.objectives.qtopt import PolyakLagUpdate, QTOptLoss
 from qtopt_torchrl.objectives.quantile import QuantileQTOptLoss
@@ -17,9 +18,11 @@ __all__ = ["ClippedAdam", "PolyakLagUpdate", "QTOptLoss", "QuantileQTOptLoss", "
 def make_loss(cfg, critic, action_spec, cem, precision: str) -> QTOptLoss:
     """The critic loss for ``cfg.loss`` over ``critic`` (``QuantileQTOptLoss`` for distributional critics)."""
     low, high = action_bounds(action_spec)
+    search = search_config(cfg)
     common = dict(
         cem=cem, gamma=cfg.gamma, loss_function=cfg.loss.name, precision=precision,
         kappa=cfg.loss.get("kappa", 1.0), pal_alpha=cfg.loss.get("alpha", 0.4),
+        search=MemorySearch(search, low.numel()) if search.kind == "memory" else None,
     )
     stabilizers = Stabilizers.of(cfg)
     if getattr(network_of(critic), "distributional", False):
@@ -37,6 +40,14 @@ def make_loss(cfg, critic, action_spec, cem, precision: str) -> QTOptLoss:
             n_step=stabilizers.n_step, **common,
         )
     return QTOptLoss(critic, low, high, **common)
+
+
+def search_config(cfg) -> SearchConfig:
+    """The target's maximiser of ``cfg`` (``search``; the CEM in configs that predate it)."""
+    from omegaconf import OmegaConf
+
+    given = OmegaConf.select(cfg, "search", default=None)
+    return SearchConfig(**OmegaConf.to_container(given, resolve=True)) if given else SearchConfig()
 
 
 def make_target_updater(cfg, loss: QTOptLoss) -> PolyakLagUpdate:

@@ -33,6 +33,7 @@ from qtopt_torchrl.fast.plain import q_value
 from qtopt_torchrl.fast.scorers import compiled_target_cem
 from qtopt_torchrl.modules.critic import is_plain, network_of
 from qtopt_torchrl.modules.cem import CEMConfig, cem_maximize, critic_scorer, scoring_dtype
+from qtopt_torchrl.modules.search import MemorySearch
 from qtopt_torchrl.objectives.elements import element_loss
 from qtopt_torchrl.objectives.functional import clipped_double_q_target
 
@@ -50,6 +51,8 @@ class QTOptLoss(LossModule):
         pal_alpha: PAL's exponent (Fujimoto et al.: 0.4; the paper: 0.5).
         precision: ``auto|fp32|bf16``, dtype the target CEM scores candidates in; the chosen
             action is always re-scored in fp32 by both target critics.
+        search: the target's maximiser where it is not a fresh CEM (``modules.search.MemorySearch``: around the
+            best action remembered for each transition); ``None``: the CEM of ``cem``.
     """
 
     @dataclass
@@ -88,6 +91,7 @@ class QTOptLoss(LossModule):
         precision: str = "fp32",
         kappa: float = 1.0,
         pal_alpha: float = 0.4,
+        search: MemorySearch | None = None,
     ):
         super().__init__()
         element_loss(loss_function)  # (a ValueError naming the registered ones)
@@ -108,6 +112,7 @@ class QTOptLoss(LossModule):
         self.precision = precision
         self.kappa = kappa
         self.pal_alpha = pal_alpha
+        self.search = search
 
     def _set_in_keys(self):
         k = self.tensor_keys
@@ -162,13 +167,22 @@ class QTOptLoss(LossModule):
         reward = tensordict.get(k.reward).reshape(-1)
         return tensordict.get(k.next_observation), reward, tensordict.get(k.terminated).reshape(-1).float()
 
-    def target_action(self, next_obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+    def target_action(self, next_obs: torch.Tensor, tensordict: TensorDictBase | None = None
+                      ) -> tuple[torch.Tensor, torch.Tensor | None]:
         """``a* = CEM argmax_a score_theta1(s', a)`` ``[B, A]`` and, where the compiled target CEM ran
         (``fast.scorers.compiled_target_cem``), theta1's fp32 ``Q(s', a*)`` ``[B]`` with it (else ``None``). Call
-        it with theta1 in the network (``params_in``), under ``ExplorationType.RANDOM``."""
+        it with theta1 in the network (``params_in``), under ``ExplorationType.RANDOM``. With a ``search``, its
+        argmax instead, around what it remembers of the transitions of ``tensordict`` (by ``data_source`` and
+        ``data_index``)."""
         network = network_of(self.value_network)
         dtype = scoring_dtype(self.precision, next_obs.device)
         low, high = self.action_low, self.action_high
+        if self.search is not None:
+            k = self.tensor_keys
+            source = None if tensordict is None else tensordict.get(k.data_source, None)
+            index = None if tensordict is None else tensordict.get(k.data_index, None)
+            scorer = critic_scorer(network, next_obs, dtype)
+            return self.search.maximize(scorer, low, high, next_obs.shape[0], source, index), None
         compiled = compiled_target_cem(network, next_obs, dtype, low, high, self.cem, cem_maximize)
         if compiled is not None:
             return compiled
@@ -180,7 +194,7 @@ class QTOptLoss(LossModule):
         next_obs, reward, terminated = self.target_inputs(tensordict)
         network = network_of(self.value_network)
         with set_exploration_type(ExplorationType.RANDOM), self.params_in(self.target_value_network_params):
-            a_star, q1 = self.target_action(next_obs)
+            a_star, q1 = self.target_action(next_obs, tensordict)
             if q1 is None:
                 q1 = self.q(network, next_obs, a_star)  # fp32 re-score of the chosen action
         with set_exploration_type(ExplorationType.RANDOM), self.params_in(self.lagged_value_network_params):

@@ -48,7 +48,7 @@ class QuantileQTOptLoss(QTOptLoss):
         network = network_of(self.value_network)
         with set_exploration_type(ExplorationType.RANDOM):
             with self.params_in(self.target_value_network_params):
-                a_star, _ = self.target_action(next_obs)
+                a_star, _ = self.target_action(next_obs, tensordict)
             both = lagged_quantiles(self, next_obs, a_star, self.num_target_taus)  # (the IQN kernel, one pass)
             if both is not None:
                 z1, z2 = both

@@ -96,7 +96,7 @@ class StabilizedQTOptLoss(QTOptLoss):
         next_obs, reward, terminated = self.target_inputs(tensordict)
         network = network_of(self.value_network)
         with set_exploration_type(ExplorationType.RANDOM), self.params_in(self.target_value_network_params):
-            action = self.smooth(self.target_action(next_obs)[0])  # (theta1's Q at a* would be of the unsmoothed a*)
+            action = self.smooth(self.target_action(next_obs, tensordict)[0])  # (theta1's Q at a* would be of the unsmoothed a*)
             q1 = self.q(network, next_obs, action)
         if self.twin:
             q2 = self.twin_q(next_obs, action, self.target_twin_value_network_params)

@@ -1,0 +1,151 @@
+"""The Bellman target's max over actions, remembered per transition (``search.kind=memory``).
+
+QT-Opt runs a fresh CEM for every transition of every Bellman batch: 64 samples x 2-3 rounds per next state,
+more than 99% of the critic evaluations of a run at one update per frame. Yet a transition is sampled again and
+again over a run (a 300k buffer at batch 256 and one update per frame: a few hundred times), and its next state's
+argmax moves little between two of its samples, because the critic moves little. ``MemorySearch`` keeps, for
+every transition of the data buffers, the best action its last target found, and each new target searches
+around it:
+
+    candidates of next state s' (box units, u in [-1, 1]^A):
+        u_mem                                    the remembered best (where there is one)
+        clip(u_mem + local_std * N(0, I)), x local_samples    a local search around it
+        U[-1, 1]^A, x uniform_samples            coverage of the whole box (and the start where none is remembered)
+    a* = the best candidate under theta1, remembered for the next time this transition is sampled
+
+so the search is a stochastic hill climb spread over the transition's samples (a CEM whose rounds are its
+visits), plus a global random search. With 1 + 8 + 4 candidates it scores 13 actions per next state against the
+tuned CEM's 192. The memory is indexed like the priorities, by ``data_source`` and ``data_index`` (it grows to the
+largest slot seen: 4 bytes an action dimension a transition); a slot the online buffer overwrites is forgotten
+(``forget``); a batch without those keys (a loss called on a bare batch)
+searches without memory. The memory is part of the loss's state (checkpoints, exact resume).
+
+Whether the remembered argmax is as good a target as a fresh CEM is the study of ``docs/learning.md``; the
+paper's recipe keeps the CEM (``search.kind=cem``).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+KINDS = ("cem", "memory")
+
+
+@dataclass(frozen=True)
+class SearchConfig:
+    """The target's maximiser (``search`` in ``conf/config.yaml``).
+
+    Args:
+        kind: ``cem`` (a fresh CEM, ``cem.*``, for every target) or ``memory`` (``MemorySearch``).
+        local_samples: candidates drawn around the remembered action.
+        local_std: their std, in half-widths of the box.
+        uniform_samples: candidates drawn uniformly over the box.
+    """
+
+    kind: str = "cem"
+    local_samples: int = 8
+    local_std: float = 0.1
+    uniform_samples: int = 4
+
+    def __post_init__(self):
+        if self.kind not in KINDS:
+            raise ValueError(f"search.kind={self.kind!r} is not one of {', '.join(KINDS)}")
+        for name in ("local_samples", "uniform_samples"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                raise ValueError(f"search.{name}={value!r} must be an integer >= 0")
+        if self.uniform_samples < 1:
+            raise ValueError(f"search.uniform_samples={self.uniform_samples} must be >= 1: the uniform candidates "
+                             f"start the search of a transition with no remembered action")
+        if not 0 < float(self.local_std) <= 2:
+            raise ValueError(f"search.local_std={self.local_std} must be in (0, 2] half-widths of the box")
+
+    @property
+    def candidates(self) -> int:
+        """Critic evaluations per next state: the remembered action, the local and the uniform samples."""
+        return 1 + self.local_samples + self.uniform_samples
+
+
+class MemorySearch(nn.Module):
+    """The target's argmax, searched around the best action remembered for each transition.
+
+    Args:
+        config: the search's sizes (``SearchConfig``).
+        action_dim: A.
+    """
+
+    def __init__(self, config: SearchConfig, action_dim: int):
+        super().__init__()
+        self.config = config
+        self.action_dim = action_dim
+        # by data_source, the remembered best action of each slot (box units; NaN: none yet), grown as slots are seen
+        self.memory = [torch.empty(0, action_dim), torch.empty(0, action_dim)]
+
+    def forget(self, source: int, index: torch.Tensor) -> None:
+        """Slots ``index`` of buffer ``source`` hold new transitions: nothing is remembered for them."""
+        index = index.reshape(-1).cpu()
+        memory = self.memory[source]
+        index = index[index < memory.shape[0]]
+        memory[index] = float("nan")
+
+    def _rows(self, source: int, size: int) -> torch.Tensor:
+        """The memory of ``source``, at least ``size`` rows (new rows NaN; doubling, so growth is amortised)."""
+        memory = self.memory[source]
+        if memory.shape[0] < size:
+            grown = torch.full((max(size, 2 * memory.shape[0]), self.action_dim), float("nan"))
+            grown[: memory.shape[0]] = memory
+            self.memory[source] = memory = grown
+        return memory
+
+    def _parts(self, source, index):
+        """``(data_source, rows of the batch, their slots)`` for each source present in the batch."""
+        source, index = source.reshape(-1).cpu(), index.reshape(-1).cpu()
+        for s in source.unique().tolist():
+            rows = (source == s).nonzero().squeeze(-1)
+            yield s, rows, index[rows]
+
+    def remembered(self, source: torch.Tensor | None, index: torch.Tensor | None, batch_size: int) -> torch.Tensor:
+        """The remembered actions ``[B, A]`` of a batch's transitions (NaN rows: none)."""
+        out = torch.full((batch_size, self.action_dim), float("nan"))
+        if source is not None and index is not None:
+            for s, rows, slots in self._parts(source, index):
+                out[rows] = self._rows(s, int(slots.max()) + 1)[slots]
+        return out
+
+    def remember(self, source: torch.Tensor | None, index: torch.Tensor | None, u: torch.Tensor) -> None:
+        """Remember ``u [B, A]`` (box units) for the batch's transitions."""
+        if source is None or index is None:
+            return
+        u = u.detach().float().cpu()
+        for s, rows, slots in self._parts(source, index):
+            self._rows(s, int(slots.max()) + 1)[slots] = u[rows]
+
+    @torch.no_grad()
+    def maximize(self, score, low: torch.Tensor, high: torch.Tensor, batch_size: int,
+                 source: torch.Tensor | None = None, index: torch.Tensor | None = None) -> torch.Tensor:
+        """``a* [B, A]``: the best of the candidates (module docstring) under ``score`` (``[B, S, A] -> [B, S]``),
+        remembered for the transitions ``(source, index)`` (``None``: a search without memory)."""
+        c, device, dtype = self.config, low.device, low.dtype
+        remembered = self.remembered(source, index, batch_size).to(device=device, dtype=dtype)  # [B, A]
+        known = ~remembered.isnan().any(-1, keepdim=True)  # [B, 1]
+        uniform = torch.rand(batch_size, c.uniform_samples, self.action_dim, device=device, dtype=dtype) * 2 - 1
+        # (where nothing is remembered, the first uniform draw stands in for the memory)
+        centre = torch.where(known, remembered, uniform[:, 0])  # [B, A]
+        local = torch.randn(batch_size, c.local_samples, self.action_dim, device=device, dtype=dtype)
+        local = torch.add(centre.unsqueeze(1), local, alpha=c.local_std).clamp_(-1.0, 1.0)
+        u = torch.cat([centre.unsqueeze(1), local, uniform], dim=1)  # [B, S, A]
+        mid, half = (high + low) / 2, (high - low) / 2
+        scores = score(torch.addcmul(mid, half, u)).float()  # [B, S]
+        best = scores.argmax(dim=-1)
+        best_u = u.gather(1, best.view(-1, 1, 1).expand(-1, 1, self.action_dim)).squeeze(1)  # [B, A]
+        self.remember(source, index, best_u)
+        return torch.addcmul(mid, half, best_u)
+
+    # the memory goes with the loss's state_dict (checkpoints): its rows, by source
+    def get_extra_state(self):
+        return {"memory": [m.clone() for m in self.memory]}
+
+    def set_extra_state(self, state):
+        self.memory = [m.clone() for m in state["memory"]]
