@@ -1,5 +1,5 @@
 # Two commands: `make run` trains the default agent, `make test` runs the test suite.
-# Both create .venv if missing and install the package with its test and distributed (Ray) extras, torch
+# Both create .venv if missing and install the package with its test, distributed (Ray) and tune (Optuna) extras, torch
 # pinned by constraints.txt.
 VENV ?= .venv
 PY := $(VENV)/bin/python
@@ -10,7 +10,7 @@ PYTEST_ARGS ?=
 
 $(VENV)/.installed: pyproject.toml constraints.txt
 	test -x $(PY) || python3 -m venv $(VENV)
-	$(PY) -m pip install -q -e ".[test,distributed]" -c constraints.txt
+	$(PY) -m pip install -q -e ".[test,distributed,tune]" -c constraints.txt
 	touch $@
 
 run: $(VENV)/.installed

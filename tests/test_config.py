@@ -318,3 +318,23 @@ def test_keys_added_since_a_run_started_do_not_block_its_resume_or_its_sweep():
     assert list(map(str, config_differences(changed, old))) == ["optim.lr=<absent> (the run: 0.1)", "seed=2 (the run: 1)"]
     # a sweep's rerun may change less than a resume: the budget is part of what a job computes
     assert [d.key for d in config_differences(changed, old, IGNORED_KEYS)] == ["optim.lr", "seed", "total_frames"]
+
+
+def test_tuning_recipe_searches_schema_keys_with_optunas_sweeper():
+    # conf/tune/lean.yaml: each searched key is a key of the config with a checked range, and a value at either
+    # end of its interval is a valid run.
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    from qtopt_torchrl.config import SCHEMA
+
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        cfg = compose(config_name="config", overrides=["tune=lean"], return_hydra_config=True)
+    assert "OptunaSweeper" in cfg.hydra.sweeper._target_ and cfg.hydra.sweeper.direction == "maximize"
+    assert cfg.search.kind == "memory"  # the lean recipe's knobs
+    parser = OverridesParser.create()
+    for key, spec in cfg.hydra.sweeper.params.items():
+        assert key in SCHEMA, key
+        bounds = parser.parse_override(f"{key}={spec}").value()  # an interval or a range sweep
+        ends = (bounds.start, bounds.stop - 1) if hasattr(bounds, "stop") else (bounds.start, bounds.end)
+        for end in ends:
+            validate(_compose("recipe=lean", f"{key}={end}"))
