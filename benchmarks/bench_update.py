@@ -19,10 +19,15 @@ Compared in the same process, on the same data:
 - ``per_state``: a naive QT-Opt update whose target CEM loops over the states of the batch,
   each scored by a full concat(s, a) MLP pass (the shape of public per-state implementations).
 
+Then the default configuration's update (``conf/config.yaml`` as ``make run`` trains it, built by the real
+``Trainer`` on Reacher), its FLOPs counted (``bench_frame.FlopCount``), against the machine's matmul peak measured
+in the same run: fp32, and bf16 where the CPU has bf16 arithmetic (a 1024^3 matmul on the same threads).
+
 Usage: python benchmarks/bench_update.py [--seconds S] [--threads T] [--envs reacher,halfcheetah]
        [--agents q2r_opt,q2f_opt,q2f_opt_first]   (the distributional agents' cost relative to qtopt's update
        and to its general update)
-The last line is ``updates_per_s=<x> ratio_vs_fp32=<y> ratio_vs_per_state=<z>`` for Reacher sizes.
+The last line is ``updates_per_s=<x> ratio_vs_fp32=<y> ratio_vs_per_state=<z> peak_fraction=<f>`` for Reacher
+sizes: ``f`` is the default update's FLOP rate over the measured peak of the precision its search scores in.
 """
 from __future__ import annotations
 
@@ -266,7 +271,57 @@ def main() -> None:
             print(f"{agent}: {r[agent]:.1f} updates/s, {r['qtopt'] / r[agent]:.2f}x the cost of qtopt ({r['qtopt']:.1f} "
                   f"updates/s), {r['qtopt_general'] / r[agent]:.2f}x its general update ({r['qtopt_general']:.1f})")
     project, fp32, per_state = last
-    print(f"updates_per_s={project:.1f} ratio_vs_fp32={project / fp32:.2f} ratio_vs_per_state={project / per_state:.1f}")
+    fraction = default_update_against_peak(args.seconds, args.rounds)
+    print(f"updates_per_s={project:.1f} ratio_vs_fp32={project / fp32:.2f} ratio_vs_per_state={project / per_state:.1f} "
+          f"peak_fraction={fraction:.3f}")
+
+
+def matmul_peak(dtype: torch.dtype, n: int = 1024, seconds: float = 1.0) -> float:
+    """FLOP/s of an ``n x n`` by ``n x n`` matmul in ``dtype`` on the current threads (best of a few windows)."""
+    a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
+    for _ in range(3):
+        a @ b
+    best = 0.0
+    for _ in range(5):
+        count, start = 0, time.perf_counter()
+        while time.perf_counter() - start < seconds / 5 or count == 0:
+            a @ b
+            count += 1
+        best = max(best, 2 * n**3 * count / (time.perf_counter() - start))
+    return best
+
+
+def default_update_against_peak(seconds: float, rounds: int) -> float:
+    """Time and count the default configuration's update; print it beside the measured matmul peaks; return the
+    fraction of the peak of the precision its search scores in."""
+    import tempfile
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from bench_frame import FlopCount, compose_run  # noqa: E402
+
+    from qtopt_torchrl.trainer import Trainer  # noqa: E402
+
+    cfg = compose_run(None, "reacher", [f"threads={torch.get_num_threads()}", "total_frames=100000"])
+    with tempfile.TemporaryDirectory() as run_dir:
+        trainer = Trainer(cfg, run_dir)
+        rollouts = trainer._rollouts()
+        while len(trainer.data) < 4096:  # random frames: the warm-up's data
+            trainer._ingest(next(rollouts), 0)
+        rollouts.close()
+        rate = compare({"default": (trainer.update, "fused")}, seconds, rounds)["default"]
+        with FlopCount() as flops:
+            trainer.update()
+    scoring = scoring_dtype(cfg.precision.cem, torch.device("cpu")) or torch.float32
+    peaks = {"fp32": matmul_peak(torch.float32)}
+    if scoring == torch.bfloat16:
+        peaks["bf16"] = matmul_peak(torch.bfloat16)
+    name = "bf16" if scoring == torch.bfloat16 else "fp32"
+    achieved = flops.total * rate
+    print(f"default update (search {cfg.search.kind}, Reacher): "
+          f"{rate:.1f} updates/s x {flops.total / 1e9:.3f} GFLOP = {achieved / 1e9:.1f} GFLOP/s; matmul peak "
+          + ", ".join(f"{k} {v / 1e9:.1f} GFLOP/s" for k, v in peaks.items())
+          + f"; {achieved / peaks[name]:.1%} of the {name} peak (its search scores in {name})")
+    return achieved / peaks[name]
 
 
 if __name__ == "__main__":
