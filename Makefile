@@ -5,6 +5,14 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 ARGS ?=
 PYTEST_ARGS ?=
+# A variable given on make's command line that is none of these is a run.py override meant for ARGS:
+# refuse it rather than silently train the default (`make run total_frames=1000`).
+TAKEN := ARGS PYTEST_ARGS VENV
+GIVEN := $(foreach v,$(MAKEOVERRIDES),$(firstword $(subst =, ,$(v))))
+STRAY := $(filter-out $(TAKEN),$(GIVEN))
+ifneq ($(STRAY),)
+$(error make takes run.py overrides in ARGS, not as make variables ($(STRAY)): make run ARGS="$(filter-out $(foreach t,$(TAKEN),$(t)=%),$(MAKEOVERRIDES))")
+endif
 
 .PHONY: run test bench clean
 

@@ -6,6 +6,7 @@ new user need not guess where the outputs went or which number to read.
 from __future__ import annotations
 
 import os
+import sys
 from pathlib import Path
 
 from omegaconf import OmegaConf
@@ -17,6 +18,12 @@ def _duration(seconds: float) -> str:
     if hours:
         return f"{hours} h {minutes} min {secs} s"
     return f"{minutes} min {secs} s" if minutes else f"{secs} s"
+
+
+def python_command() -> str:
+    """The interpreter that runs this process, as a pasted command would need it: ``.venv/bin/python`` (relative
+    where it is below the working directory), so that a printed command works outside the activated venv too."""
+    return _shown(Path(sys.executable)) if sys.executable else "python"
 
 
 def _shown(path: Path) -> str:
@@ -40,7 +47,7 @@ def run_summary(cfg, run_dir: Path, frames: int, updates: int, wall_time_s: floa
         train_episodes: training episodes (rollouts) that ended, if counted.
     """
     run_dir = Path(run_dir)
-    shown = _shown(run_dir)
+    shown, python = _shown(run_dir), python_command()
     variant = cfg.get("variant_name") or "run"
     block = OmegaConf.select(cfg, "data.rollout_frames", default=None)  # (fixed rollouts: what the count counts)
     rollouts = "training episodes" if not block else f"training rollouts of {block} frames"
@@ -67,12 +74,17 @@ def run_summary(cfg, run_dir: Path, frames: int, updates: int, wall_time_s: floa
         ("config.yaml", "the resolved config"),
         ("machine.json", "the CEM's precision, CPU and torch it ran with (its numbers depend on them)"),
         ("checkpoint", "weights and buffers: resume=true hydra.run.dir=" + shown),
-        ("tensorboard", f"tensorboard --logdir {shown}/tensorboard"),
+        ("dataset", "the online buffer saved as an offline dataset (data=mixed data.offline_path=...)"),
+        ("tensorboard", f"{python} -m tensorboard.main --logdir {shown}/tensorboard"),
         ("run.log", "this run's log"),
     ]
     for name, what in items:
         if (run_dir / name).exists():
             lines.append(f"    {name + ('/' if (run_dir / name).is_dir() else ''):<17}{what}")
-    lines.append(f"  watch it:  python -m qtopt_torchrl.evaluate {shown} --video {shown}/agent.mp4")
-    lines.append(f"  its curve: python -m qtopt_torchrl.analysis plot {shown}")
+    saved = OmegaConf.select(cfg, "data.dataset_path", default=None) if OmegaConf.select(
+        cfg, "data.save_dataset", default=False) else None
+    if saved and Path(saved).resolve() != (run_dir / "dataset").resolve():
+        lines.append(f"  its dataset: {_shown(Path(saved))} (data=mixed data.offline_path={_shown(Path(saved))})")
+    lines.append(f"  watch it:  {python} -m qtopt_torchrl.evaluate {shown} --video {shown}/agent.mp4")
+    lines.append(f"  its curve: {python} -m qtopt_torchrl.analysis plot {shown}")
     return "\n".join(lines)

@@ -36,20 +36,50 @@ def record_failure(error: BaseException) -> Path:
     return run_dir
 
 
+ASIDE = "interrupted"  # where a restarted job's earlier attempt's files go (prepare_job)
+
+
+def failed_jobs(root: Path) -> list[tuple[Path, str]]:
+    """The jobs under ``root`` whose latest attempt failed, with the error's first line: a ``FAILED.txt`` in the
+    job's own directory (not one set aside in ``interrupted/`` by a rerun) of a job that has not finished since."""
+    found = []
+    for path in sorted(Path(root).rglob(FAILED)):
+        job = path.parent
+        if job.name == ASIDE or ASIDE in job.relative_to(root).parts or job_status(job) == "done":
+            continue
+        lines = path.read_text(errors="replace").splitlines()
+        found.append((job, lines[0] if lines else "(empty FAILED.txt)"))
+    return found
+
+
 class SweepReport(Callback):
-    """At the end of a multirun: the jobs run and the failed ones, from their ``FAILED.txt``."""
+    """Before a multirun: the datasets its jobs read exist (``missing_datasets``). At its end: the jobs run and
+    the failed ones (``failed_jobs``)."""
+
+    def on_multirun_start(self, config, **kwargs) -> None:
+        missing = missing_datasets(config)
+        if missing:
+            shown = "; ".join(f"{path} ({n} job{'s' if n > 1 else ''}): make it with {make}"
+                              for path, (n, make) in missing.items())
+            print(f"the sweep's mixed or offline jobs read datasets that do not exist, so no job was started: {shown} "
+                  f"(the paper's vanilla online run at the env's full budget; README, \"Offline data\")",
+                  file=sys.stderr)
+            sys.exit(1)
 
     def on_multirun_end(self, config, **kwargs) -> None:
         sweep_dir = Path(config.hydra.sweep.dir)
         jobs = sorted(p.parent for p in sweep_dir.rglob(".hydra/config.yaml") if p.parent.parent != sweep_dir.parent)
-        failed = sorted(sweep_dir.rglob(FAILED))
+        failed = failed_jobs(sweep_dir)
         print(f"sweep {sweep_dir}: {len(jobs)} jobs, {len(failed)} failed", file=sys.stderr)
-        for path in failed:
-            print(f"  FAILED {path.parent}: {path.read_text().splitlines()[0]}", file=sys.stderr)
+        for job, first in failed:
+            print(f"  FAILED {job}: {first}", file=sys.stderr)
         global SWEEP_FAILED
         SWEEP_FAILED = len(failed)
-        print(f"its figures and tables:\n  python -m qtopt_torchrl.analysis plot {sweep_dir}\n"
-              f"  python -m qtopt_torchrl.analysis table {sweep_dir}", file=sys.stderr)
+        from qtopt_torchrl.summary import python_command
+
+        python = python_command()
+        print(f"its figures and tables:\n  {python} -m qtopt_torchrl.analysis plot {sweep_dir}\n"
+              f"  {python} -m qtopt_torchrl.analysis table {sweep_dir}", file=sys.stderr)
 
 
 SWEEP_FAILED = 0  # failed jobs of the multirun that just ended: run.py exits 1 when there were any
@@ -181,7 +211,6 @@ def expected_jobs(sweep_dir: Path) -> list[Path] | None:
     product of its swept values), or ``None`` where there is no ``multirun.yaml`` or its jobs do not live in
     ``job_dir`` directories."""
     from hydra._internal.config_loader_impl import get_overrides_dirname
-    from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
     from hydra.core.override_parser.overrides_parser import OverridesParser
 
     path = Path(sweep_dir) / "multirun.yaml"
@@ -191,15 +220,50 @@ def expected_jobs(sweep_dir: Path) -> list[Path] | None:
     if "job_dir:" not in str(hydra.get("sweep", {}).get("subdir", "")):
         return None
     naming = hydra["job"]["config"]["override_dirname"]
-    params = [f"{key}={value}" for key, value in (hydra.get("sweeper", {}).get("params") or {}).items()]
     parser = OverridesParser.create()
     jobs = []
-    for batch in BasicSweeper.split_arguments(parser.parse_overrides(params + list(hydra["overrides"]["task"])), None):
-        for job in batch:
-            name = get_overrides_dirname(parser.parse_overrides(job), list(naming["exclude_keys"]),
-                                         naming["item_sep"], naming["kv_sep"])
-            jobs.append(Path(sweep_dir) / job_dirname(name, hydra.get("sweeper", {}).get("params") or {}))
+    for job in job_overrides(hydra) or ():
+        name = get_overrides_dirname(parser.parse_overrides(job), list(naming["exclude_keys"]),
+                                     naming["item_sep"], naming["kv_sep"])
+        jobs.append(Path(sweep_dir) / job_dirname(name, hydra.get("sweeper", {}).get("params") or {}))
     return jobs
+
+
+def job_overrides(hydra: dict) -> list[list[str]] | None:
+    """Each job's overrides (the sweep's task overrides, then its swept values) of a basic-sweeper multirun, from
+    its ``hydra`` config (a dict); ``None`` for another sweeper (Optuna's trials are drawn as it goes)."""
+    from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    sweeper = hydra.get("sweeper", {}) or {}
+    if "BasicSweeper" not in str(sweeper.get("_target_", "BasicSweeper")):
+        return None
+    params = [f"{key}={value}" for key, value in (sweeper.get("params") or {}).items()]
+    parser = OverridesParser.create()
+    overrides = parser.parse_overrides(params + list(hydra["overrides"]["task"]))
+    return [job for batch in BasicSweeper.split_arguments(overrides, None) for job in batch]
+
+
+def missing_datasets(config) -> dict[str, tuple[int, str]]:
+    """The datasets a multirun's mixed and offline jobs read that are not there: path -> (jobs that read it, the
+    command that makes it). Each job's config is composed as Hydra will compose it."""
+    from hydra import compose
+
+    hydra = OmegaConf.to_container(config.hydra, resolve=False)
+    jobs = job_overrides(hydra)
+    missing: dict[str, tuple[int, str]] = {}
+    for job in jobs or ():
+        try:
+            cfg = compose(config_name="config", overrides=[o for o in job if not o.startswith("hydra")])
+        except Exception:  # noqa: BLE001  (the job itself will say what is wrong with its overrides)
+            continue
+        path = OmegaConf.select(cfg, "data.offline_path", default=None)
+        if cfg.data.mode in ("mixed", "offline") and path and not (Path(path) / "manifest.json").is_file():
+            make = (f"python run.py env={cfg.env.name} variant=vanilla total_frames={cfg.env.paper_frames} "
+                    f"data.save_dataset=true data.dataset_path={path}")
+            n, make = missing.get(str(path), (0, make))
+            missing[str(path)] = (n + 1, make)
+    return missing
 
 
 def sweep_status(root: Path) -> dict[str, list[Path]]:
@@ -208,7 +272,7 @@ def sweep_status(root: Path) -> dict[str, list[Path]]:
     root = Path(root)
     jobs = set(expected_jobs(root) or [])
     jobs |= {p.parent.parent for p in root.rglob(".hydra/config.yaml")} | {p.parent for p in root.rglob("eval.csv")}
-    jobs = {j for j in jobs if j.name != "interrupted"}
+    jobs = {j for j in jobs if j.name != ASIDE}
     found: dict[str, list[Path]] = {"done": [], "partial": [], "missing": []}
     for job in sorted(jobs):
         found[job_status(job)].append(job)

@@ -132,3 +132,39 @@ def test_an_interrupted_sweep_run_again_skips_resumes_and_starts_its_jobs(tmp_pa
     proc = _sweep(sweep_dir)
     out, err = proc.communicate(timeout=300)
     assert proc.returncode == 0 and err.count("done (final_eval.json), skipped") == 3, err[-3000:]
+
+
+def test_only_the_latest_failure_of_an_unfinished_job_counts(tmp_path):
+    # A rerun sets an earlier attempt's FAILED.txt aside (interrupted/) or the job finishes since: neither is a
+    # failure any more, for the sweep's report and for analysis table / plot / compare alike.
+    from qtopt_torchrl.analysis.curves import scan
+    from qtopt_torchrl.sweeps import failed_jobs
+
+    rows = "frames,updates,wall_time_s,return_mean,return_std,reward_per_step,episode_length,train_return,train_episodes\n"
+    rows += "0,0,1,-10,1,-0.1,150,-10,0\n2048,100,2,-5,1,-0.05,150,-6,8\n"
+    set_aside = _job(tmp_path / "set_aside", done=True, evals=True)
+    (set_aside / "eval.csv").write_text(rows)
+    (set_aside / "interrupted").mkdir()
+    (set_aside / "interrupted" / "FAILED.txt").write_text("ConfigError: dataset datasets/reacher-online does not exist\n")
+    (set_aside / "interrupted" / "eval.csv").write_text(rows)
+    finished_since = _job(tmp_path / "finished_since", done=True, evals=True)
+    (finished_since / "eval.csv").write_text(rows)
+    (finished_since / "FAILED.txt").write_text("RuntimeError: stale\n")
+    failing = _job(tmp_path / "failing")
+    (failing / "FAILED.txt").write_text("ConfigError: still wrong\n\nTraceback ...\n")
+    assert failed_jobs(tmp_path) == [(failing, "ConfigError: still wrong")]
+    assert scan(tmp_path).failed == [(failing, "ConfigError: still wrong")]
+
+
+def test_a_sweep_whose_datasets_are_missing_stops_before_its_first_job(tmp_path):
+    # Without this check the on-policy jobs ran for hours before every mixed job failed on its dataset.
+    sweep_dir = tmp_path / "sweep"
+    overrides = [o if o != "hydra.sweeper.params.data=online" else 'hydra.sweeper.params.data="online,mixed"' for o in TINY]
+    cmd = [sys.executable, str(ROOT / "run.py"), "-m", *overrides, f"data.offline_path={tmp_path / 'no-dataset'}",
+           f"hydra.sweep.dir={sweep_dir}"]
+    done = subprocess.run(cmd, cwd="/", capture_output=True, text=True, timeout=300)
+    assert done.returncode == 1
+    assert "datasets that do not exist, so no job was started" in done.stderr and "Traceback" not in done.stderr
+    assert (f"{tmp_path / 'no-dataset'} (3 jobs): make it with python run.py env=reacher variant=vanilla "
+            f"total_frames=300000 data.save_dataset=true data.dataset_path={tmp_path / 'no-dataset'}") in done.stderr
+    assert not any(p.name == "eval.csv" for p in sweep_dir.rglob("*")) if sweep_dir.exists() else True

@@ -172,9 +172,12 @@ def scan(root: Path) -> SweepScan:
     root = Path(root)
     if not root.exists():
         raise ConfigError(f"{root} does not exist")
-    failed = [(p.parent, p.read_text().splitlines()[0]) for p in sorted(root.rglob("FAILED.txt"))]
+    from qtopt_torchrl.sweeps import ASIDE, failed_jobs
+
+    failed = failed_jobs(root)  # (a failure a rerun has since set aside, or a job finished since, is no failure)
     failed_dirs = {f for f, _ in failed}
-    loaded = [load_run(p.parent) for p in sorted(root.rglob("eval.csv")) if p.parent not in failed_dirs]
+    loaded = [load_run(p.parent) for p in sorted(root.rglob("eval.csv"))
+              if p.parent not in failed_dirs and ASIDE not in p.relative_to(root).parts[:-1]]
     runs = [r for r in loaded if r.finished]
     unfinished = [r for r in loaded if not r.finished]
     done = {r.path for r in loaded}
