@@ -77,15 +77,20 @@ def test_smoke_run_writes_outputs_and_resumes(tmp_path):
     assert "total_frames: 900" in (run_dir / "config.yaml").read_text()  # the budget the run now has
 
 
-@pytest.mark.parametrize("num_envs, kill_after", [(2, 0.0), (1, 1.5)])
-def test_a_run_killed_at_any_moment_and_resumed_is_the_uninterrupted_run(tmp_path, num_envs, kill_after):
+@pytest.mark.parametrize("num_envs, kill_after, extra", [
+    (2, 0.0, ()), (1, 1.5, ()),
+    # the lean recipe's target search remembers an action per transition: the checkpoint holds that too (its first
+    # checkpoint comes after the first updates, at 460 frames: 2 envs' rollouts of 150 frames end at 300)
+    (2, 0.0, ("recipe=lean", "training.updates_per_rollout=8", "checkpoint.interval_frames=460")),
+], ids=["2envs", "1env-later", "lean"])
+def test_a_run_killed_at_any_moment_and_resumed_is_the_uninterrupted_run(tmp_path, num_envs, kill_after, extra):
     """SIGKILL once the first checkpoint exists (mid-episode: episodes are 150 frames, checkpoints every 230),
     at once or a little later, then ``resume=true``: the same ``eval.csv`` (but wall time) and ``final_eval.json``."""
     import signal
     import time
 
     common = [f"collector.num_envs={num_envs}", "total_frames=900", "eval.interval_frames=100",
-              "checkpoint.interval_frames=230", "data.warmup_frames=100", "logging.tensorboard=false"]
+              "checkpoint.interval_frames=230", "data.warmup_frames=100", "logging.tensorboard=false", *extra]
     assert _run(tmp_path / "full", *common).returncode == 0
     cmd = [sys.executable, str(ROOT / "run.py"), f"hydra.run.dir={tmp_path / 'killed'}", *TINY, *common]
     env = {**os.environ, "OMP_NUM_THREADS": "1", "OMP_WAIT_POLICY": "PASSIVE"}
