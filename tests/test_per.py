@@ -250,3 +250,35 @@ def test_mixed_per_weights_keep_the_scheduled_online_share():
     # priorities: the online share of the weight is the online fraction in expectation.
     online, offline = torch.rand(200) * 5 + 0.1, torch.rand(300) ** 3 * 20 + 1e-3
     assert _share_of_online_weight(online, offline, beta=1.0, draws=1500) == pytest.approx(0.5, abs=0.02)
+
+
+def test_the_training_loop_trains_on_the_product_of_both_samplings_weights(tmp_path):
+    # Through the update the trainer calls (not a hand-written round): the weight the loss receives under
+    # prioritize=both is the training buffer's times the data buffer's. (The test above calls combine_weights
+    # itself, so a loop that skipped it would pass there.)
+    from qtopt_torchrl.data.buffers import DATA_WEIGHT_KEY
+    from qtopt_torchrl.update import GeneralUpdate
+
+    trainer = _trainer(tmp_path, "replay.prioritize=both")
+    assert isinstance(trainer.update, GeneralUpdate)
+    trainer.data.online.update_priority(torch.arange(400), torch.rand(400) * 10 + 0.01)
+    for _ in range(4):
+        trainer.update()  # (training-buffer priorities written back: its weights differ from 1)
+    sampled, received = {}, {}
+    sample, forward = trainer.training_buffer.sample, trainer.loss.forward
+
+    def spy_sample(*args, **kwargs):
+        batch = sample(*args, **kwargs)
+        sampled["training"], sampled["data"] = batch["priority_weight"].clone(), batch[DATA_WEIGHT_KEY].clone()
+        return batch
+
+    def spy_forward(batch):
+        received["weight"] = batch["priority_weight"].clone()
+        return forward(batch)
+
+    trainer.training_buffer.sample = spy_sample
+    trainer.loss.forward = spy_forward
+    trainer.update()
+    training, data = sampled["training"].reshape(-1), sampled["data"].reshape(-1)
+    assert training.min() < 0.99 and data.min() < 0.99
+    torch.testing.assert_close(received["weight"].reshape(-1), training * data)

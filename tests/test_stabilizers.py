@@ -212,3 +212,19 @@ def test_the_trainer_stores_n_step_transitions(tmp_path):
     assert torch.allclose(stored["discount"].reshape(-1), torch.full((18,), cfg.gamma**3))
     assert not isinstance(trainer.update, PlainUpdate)  # (the general path runs the n-step loss)
     trainer.eval_env.close()
+
+
+def test_target_smoothing_noise_is_in_half_widths_of_a_box_that_is_not_symmetric():
+    # TD3's noise std 0.2 and clip 0.5 are in half-widths of the box: on [-2, 0.5] (half-width 1.25) the noise on
+    # an action at the centre has std 0.2 x 1.25 (clipped at 0.5 x 1.25), not 0.2.
+    from qtopt_torchrl.objectives.stabilized import StabilizedQTOptLoss
+    from qtopt_torchrl.modules import MLPCritic
+
+    low, high = torch.tensor([-2.0, -2.0]), torch.tensor([0.5, 0.5])
+    loss = StabilizedQTOptLoss(MLPCritic(3, 2, [8]), low, high, target_noise=0.2, target_noise_clip=0.5)
+    torch.manual_seed(0)
+    centre = ((low + high) / 2).expand(40_000, 2)
+    noise = loss.smooth(centre) - centre
+    # a N(0, 0.2) clipped to +-0.5 has std 0.1978 (in half-widths)
+    torch.testing.assert_close(noise.std(0), torch.full((2,), 0.1978 * 1.25), atol=0.004, rtol=0)
+    assert noise.abs().max() <= 0.5 * 1.25 + 1e-6 and noise.mean(0).abs().max() < 0.005
