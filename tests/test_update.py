@@ -34,6 +34,7 @@ SETTINGS = [
     ("precision.cem=fp32",), ("precision.cem=bf16",), ("precision.fused=false",), ("precision.compile=true",),
     ("agent=q2r_opt",), ("agent=q2f_opt",), ("agent.hidden_sizes=[48]",),
     ("data=mixed",),
+    ("search.kind=memory",), ("cem.refit=raw",), ("recipe=lean",),
 ]
 
 
@@ -67,6 +68,11 @@ def test_every_setting_works_on_the_fast_update_or_turns_it_off(overrides, tmp_p
     fast.eval_env.close()
     if not isinstance(fast.update, PlainUpdate):
         assert isinstance(fast.update, GeneralUpdate)
+        from qtopt_torchrl.fast.kernel import _library
+
+        if _library() is None:  # (then no setting takes it: nothing was compared)
+            pytest.skip("the fast update needs the fused AMX kernel, which this CPU cannot run: the setting built "
+                        "the general update, and nothing was compared")
         return  # the setting turns the fast update off
     general = _trainer(GeneralTrainer, overrides, tmp_path)
     general.eval_env.close()
