@@ -1,5 +1,5 @@
 # qtopt-torchrl: one training run. The defaults list is the table of contents: one group per
-# ablation axis of the paper. `python run.py` trains QT-Opt with issue 20's schedule (recipe=tuned) on
+# ablation axis of the paper. `python run.py` trains QT-Opt with the tuned schedule (recipe=tuned) on
 # ReacherBulletEnv-v0 for 300k frames with seed 133156; `variant=vanilla` is the paper's vanilla QT-Opt.
 # Override anything on the command line: `python run.py env=hopper loss=mse`.
 defaults:
@@ -9,7 +9,7 @@ defaults:
   - loss: huber             # element loss of the TD error: huber, mse, pal
   - replay: uniform         # data-buffer sampling: uniform, per
   - exploration: epsilon    # exploration around the CEM policy: epsilon (-greedy), noisy (nets), gaussian (action noise)
-  - recipe: tuned           # the update schedule (gamma, lr, tau, updates per rollout, warmup): tuned (issue 20), paper
+  - recipe: tuned           # the update schedule (gamma, lr, tau, updates per rollout, warmup): tuned (= tuned_v1), tuned_v1, lean, paper
   - data: online            # where transitions come from: online (collection from scratch), mixed, offline
   - variant: tuned          # a combination of the above under one curve name (experiments sweep it); the paper's
                             # variants (vanilla, pal, per, noisy, ...) and figures pin recipe=paper
@@ -75,7 +75,7 @@ checkpoint:
   interval_frames: 50000    # frames between checkpoints (one is also written at the end)
   interval_minutes: 5       # also checkpoint when this much wall time passed since the last one (null: frames only)
 
-stabilizers:                # issue 20's candidates against the critic's failure to rank actions (docs/learning.md); all off here (vanilla QT-Opt), recipe=tuned sets target_noise 0.2
+stabilizers:                # candidates against the critic's failure to rank actions (docs/learning.md); all off here (vanilla QT-Opt), recipe=tuned sets target_noise 0.2
   target_noise: 0.0         # TD3 target smoothing: std of the Gaussian added to the target's a*, in half-widths of the box (TD3: 0.2)
   target_noise_clip: 0.5    # that noise is clipped to +-this many half-widths (TD3: 0.5)
   twin: false               # an independent twin critic; the target's minimum over both critics' Polyak targets replaces the lagged copy

@@ -1,5 +1,5 @@
 # @package _global_
-# The paper's QT-Opt schedule, as the project ran it before issue 20: every figure (conf/experiment/*.yaml) and
+# The paper's QT-Opt schedule, as the project ran it before the tuned schedule: every figure (conf/experiment/*.yaml) and
 # every paper variant (vanilla, pal, per, noisy, ...) trains with it, whatever conf/config.yaml's defaults say.
 # tests/test_figure_configs.py checks that the figures' resolved configs stay as recorded.
 gamma: 0.9                  # QT-Opt's discount

@@ -1,5 +1,5 @@
 # @package _global_
-# tuned_v1: issue 20's schedule (docs/learning.md), the default until December 2026, kept by this name so that
+# tuned_v1: the tuned schedule (docs/learning.md), the default until December 2026, kept by this name so that
 # every comparison with it can be run again: SAC's update ratio, learning rate, Polyak step and warmup
 # on QT-Opt's critic and CEM, with a longer horizon (it breaks the paper schedule's plateau on Reacher: section 6),
 # a CEM that starts narrow (7e) and TD3's target smoothing (7h).
