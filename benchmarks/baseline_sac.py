@@ -29,8 +29,8 @@ continues from it (a run with no checkpoint yet starts again from frame 0, so on
 eval.csv rows written after the checkpoint are dropped and written again, and the resumed run's curve is the
 uninterrupted run's, wall time apart (``tests/test_baseline_sac.py`` kills one mid-episode).
 
-Usage: python benchmarks/baseline_sac.py [--seed 133156] [--frames 300000] [--out runs/sac] [--threads 1]
-       [--resume] [--checkpoint-minutes 5]
+Usage: .venv/bin/python benchmarks/baseline_sac.py [--seed 133156] [--frames 300000] [--out runs/sac-reacher]
+       [--threads 1] [--env ReacherBulletEnv-v0] [--resume] [--checkpoint-minutes 5]
 """
 from __future__ import annotations
 
@@ -236,9 +236,10 @@ def run(seed: int, frames: int, out: Path, threads: int | None, env_id: str = "R
 
     bar = tqdm(total=frames, initial=done_frames, unit="frame", dynamic_ncols=True, disable=not progress,
                mininterval=1.0 if sys.stderr.isatty() else 30.0)
+    last = None
     try:
         if checkpoint is None:
-            evaluate_now()
+            last = evaluate_now()
             next_eval = eval_interval
         while done_frames < frames:
             batch = collect_batch()
@@ -259,8 +260,10 @@ def run(seed: int, frames: int, out: Path, threads: int | None, env_id: str = "R
                 write_checkpoint()
                 last_checkpoint = time.perf_counter()
         if last_frames != done_frames:  # the curve ends at the last frame, as the trainer's does
-            evaluate_now()
+            last = evaluate_now()
             last_frames = done_frames
+        if last is not None:  # (the bar's last values are the curve's last row)
+            bar.set_postfix(eval_return=f"{last.return_mean:.1f}", updates=updates, refresh=False)
         write_checkpoint()
         if not final_episodes:
             return {}
@@ -278,11 +281,13 @@ def run(seed: int, frames: int, out: Path, threads: int | None, env_id: str = "R
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seed", type=int, default=133156)
-    parser.add_argument("--frames", type=int, default=300_000)
-    parser.add_argument("--out", type=Path, default=Path("runs/sac-reacher"))
-    parser.add_argument("--threads", type=int, default=None)
-    parser.add_argument("--env", default="ReacherBulletEnv-v0")
+    parser.add_argument("--seed", type=int, default=133156, help="seeds torch, NumPy and the env (the paper's seeds: "
+                        "133156, 254306, 369070)")
+    parser.add_argument("--frames", type=int, default=300_000, help="env frames to train for (the paper's Reacher budget)")
+    parser.add_argument("--out", type=Path, default=Path("runs/sac-reacher"),
+                        help="the run's directory: eval.csv, final_eval.json, checkpoint/")
+    parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's, every core)")
+    parser.add_argument("--env", default="ReacherBulletEnv-v0", help="a Gymnasium id with Box actions")
     parser.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
     parser.add_argument("--checkpoint-minutes", type=float, default=5.0, help="wall minutes between checkpoints")
     args = parser.parse_args(argv)

@@ -240,23 +240,25 @@ def main() -> None:
     last = None
     for env in args.envs.split(","):
         obs_dim, act_dim = SIZES[env]
-        r = compare(
-            {
-                "project": (project_update(obs_dim, act_dim, "auto"), "fused"),
-                "general": (project_update(obs_dim, act_dim, "auto", plain=False), "fused"),
+        bf16 = dtype == torch.bfloat16  # (without bf16 arithmetic the oneDNN and bf16 scorers do not run)
+        variants = {
+            "project": (project_update(obs_dim, act_dim, "auto"), "fused"),
+            "general": (project_update(obs_dim, act_dim, "auto", plain=False), "fused"),
+            "fp32": (project_update(obs_dim, act_dim, "fp32"), "fused"),
+            "per_state": (per_state_update(obs_dim, act_dim), "fused"),
+        }
+        if bf16:
+            variants.update({
                 "onednn": (project_update(obs_dim, act_dim, "auto", plain=False), "onednn"),
                 "generic": (project_update(obs_dim, act_dim, "auto", plain=False), "generic"),
                 "generic+compile": (project_update(obs_dim, act_dim, "auto", plain=False), "generic+compile"),
-                "fp32": (project_update(obs_dim, act_dim, "fp32"), "fused"),
-                "per_state": (per_state_update(obs_dim, act_dim), "fused"),
-            },
-            args.seconds,
-            args.rounds,
-        )
+            })
+        r = compare(variants, args.seconds, args.rounds)
+        scorers = (f"oneDNN scorer {r['onednn']:.1f}; generic bf16 scorer {r['generic']:.1f}, with precision.compile "
+                   f"{r['generic+compile']:.1f}; " if bf16 else "(no bf16 arithmetic here: the project's update is fp32) ")
         print(
             f"{env} (obs {obs_dim}, act {act_dim}): project {r['project']:.1f} updates/s, its general update "
-            f"{r['general']:.1f}; oneDNN scorer {r['onednn']:.1f}; generic bf16 scorer {r['generic']:.1f}, "
-            f"with precision.compile {r['generic+compile']:.1f}; fp32 {r['fp32']:.1f}; per-state loop {r['per_state']:.2f}"
+            f"{r['general']:.1f}; {scorers}fp32 {r['fp32']:.1f}; per-state loop {r['per_state']:.2f}"
         )
         if env == "reacher" or last is None:
             last = (r["project"], r["fp32"], r["per_state"])
