@@ -134,17 +134,21 @@ def test_every_experiment_composes(experiment):
 
 def test_tiny_multirun_through_the_joblib_launcher(tmp_path):
     sweep_dir = tmp_path / "sweep"
+    # a dataset whose manifest is damaged: the sweep's check up front sees a dataset, each mixed job fails reading it
+    broken = tmp_path / "broken-dataset"
+    broken.mkdir()
+    (broken / "manifest.json").write_text("{not json")
     cmd = [
         sys.executable, str(ROOT / "run.py"), "-m", "experiment=fig5_pal", "hydra/launcher=joblib",
         "hydra.launcher.n_jobs=2", "hydra.sweeper.params.seed=1", 'hydra.sweeper.params.data="online,mixed"',
-        'hydra.sweeper.params.variant="pal,vanilla"', f"data.offline_path={tmp_path / 'no-such-dataset'}",
+        'hydra.sweeper.params.variant="pal,vanilla"', f"data.offline_path={broken}",
         "frames_scale=0.001", "batch_size=32", "agent.hidden_sizes=[32,32]", "cem.num_samples=16", "cem.num_elites=4",
         "data.warmup_frames=150", "eval.interval_frames=150", "eval.episodes=2", "eval.final_episodes=2",
         "checkpoint.interval_frames=1000", "replay.capacity=5000", "training.updates_per_rollout=8",
         "threads=1", f"hydra.sweep.dir={sweep_dir}",
     ]
     proc = subprocess.run(cmd, capture_output=True, text=True, cwd="/", timeout=600)
-    # The two mixed jobs fail (no dataset) without stopping the two online ones; the report lists them,
+    # The two mixed jobs fail (a damaged dataset) without stopping the two online ones; the report lists them,
     # and the sweep's exit status says that some failed.
     assert proc.returncode == 1, proc.stderr[-3000:]
     assert "4 jobs, 2 failed" in proc.stderr and proc.stderr.count("FAILED") == 2
@@ -155,7 +159,7 @@ def test_tiny_multirun_through_the_joblib_launcher(tmp_path):
     assert {label.split(": ")[1] for label in labels} == {"reacher-qtopt-pal seed 1", "reacher-qtopt-vanilla seed 1"}, labels
     found = scan(sweep_dir)
     assert len(found.runs) == 2 and len(found.failed) == 2
-    assert all("does not exist" in error and "README's recipe" in error for _, error in found.failed)
+    assert all(str(broken) in error and "manifest.json" in error for _, error in found.failed), found.failed
     assert set(group_runs(found.runs)["fig5_pal"]) == {"pal", "vanilla"}
 
 
@@ -333,8 +337,8 @@ def _claim_sweep(root: Path, finals_a, finals_b):
         ([5, 6, 7], [1, 2, 3], "a > b", "confirmed"),        # every seed of a above every seed of b
         ([1, 2, 3], [5, 6, 7], "a > b", "refuted"),          # every seed of a below
         ([1, 5, 7], [2, 3, 4], "a > b", "not distinguishable"),  # the ranges overlap
-        ([1, 5, 7], [2, 3, 4], "a ~ b", "confirmed"),        # about as good: overlapping ranges
-        ([5, 6, 7], [1, 2, 3], "a ~ b", "confirmed"),        # ... or better
+        ([1, 5, 7], [2, 3, 4], "a ~ b", "not refuted"),      # overlapping ranges: no refutation, no evidence of equality
+        ([5, 6, 7], [1, 2, 3], "a ~ b", "not refuted"),      # ... nor where a is better
         ([1, 2, 3], [5, 6, 7], "a ~ b", "refuted"),          # below on every seed
         ([5], [1], "a > b", "not distinguishable"),         # one seed a side: a separation by chance half the time
         ([1], [5], "a ~ b", "not distinguishable"),         # (so it can refute nothing: nor confirm)
@@ -379,7 +383,7 @@ def test_claims_name_the_curves_they_compare(tmp_path):
     out = subprocess.run([sys.executable, "-m", "qtopt_torchrl.analysis", "compare", str(tmp_path), "a ~ b final"],
                          capture_output=True, text=True, cwd=ROOT)
     assert out.returncode == 0, out.stderr
-    assert "a ~ b (final): confirmed" in out.stdout
+    assert "a ~ b (final): not refuted" in out.stdout
 
 
 def test_a_subset_of_curves_under_another_figures_title(tmp_path, sweep, monkeypatch):
@@ -405,7 +409,7 @@ def test_curves_of_a_swept_size_list_in_numeric_order(tmp_path):
     for size in (1024, 256, 16384, 4096):
         _fake_run(tmp_path / str(size), "vanilla", 0, np.zeros(len(FRAMES)), training={"buffer_size": size})
     md = table(group_runs(scan(tmp_path).runs)["figX"], None)
-    rows = [line.split(" | ")[0] for line in md.splitlines()[2:]]
+    rows = [line.split(" | ")[0] for line in md.splitlines()[2:] if line.startswith("| ")]  # (not the notes below)
     assert rows == ["| buffer_size=256", "| buffer_size=1024", "| buffer_size=4096", "| buffer_size=16384"]
     assert sorted(["sigma=0.05", "sigma=0.005", "sigma=0.01", "sigma=1e-3"], key=curve_order) == \
         ["sigma=1e-3", "sigma=0.005", "sigma=0.01", "sigma=0.05"]

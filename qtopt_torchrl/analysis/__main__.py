@@ -3,10 +3,16 @@
     python -m qtopt_torchrl.analysis plot DIR [--out DIR] [--metric return|reward_per_step] [--title FIGURE]
         one PNG per figure and env: <experiment>_<env>[_s<scale>]_<budget>.png
     python -m qtopt_torchrl.analysis table DIR [--threshold R] [--metric ...]
-        the sweep's jobs done / partial / missing, then a markdown table per figure and env
-    python -m qtopt_torchrl.analysis compare DIR "A > B [MEASURE]" ["A ~ B auc" ...] ["A - B > C - D auc" ...]
-        each claim about two curves (or two gains) of a figure decided by their seed ranges (``analysis.verdicts``);
-        MEASURE: final (default), auc, reach=V, rise=V0:V1, steady@FRAMES
+        the sweep's jobs done / partial / missing, then a markdown table per figure and env, and its rliable
+        aggregates (IQM over seeds with bootstrap intervals, ``analysis.statistics``)
+    python -m qtopt_torchrl.analysis compare DIR "A > B [MEASURE]" ["A ~ B auc [within M]" ...] ["A - B > C - D auc" ...]
+        each claim about two curves (or two gains) of a figure decided by their seed ranges (``analysis.verdicts``),
+        with the interval of the difference; MEASURE: final (default), auc, reach=V, rise=V0:V1, steady@FRAMES;
+        --family FILE appends the claims' one-sided tests to FILE
+    python -m qtopt_torchrl.analysis family FILE
+        what the claims gathered in FILE (by one or more compare commands) decide beyond chance: their tests,
+        decisions, the decisions chance alone would give, and those that survive Holm's and Benjamini-Hochberg's
+        corrections
     any of them with --curves 'LABEL,LABEL': only those curves (--title fig4_per: under another figure's name)
     any of them with several DIRs and --title FIGURE: their runs as one figure (Fig. 6's vanilla curves are
         Fig. 5's runs: plot docs/data/fig6_integrated docs/data/fig5_pal --title fig6_integrated --curves ...)
@@ -29,12 +35,14 @@ from qtopt_torchrl.analysis.curves import (
     cut_at,
     default_threshold,
     figure_filename,
+    frames_text,
     group_runs,
     plot_figure,
     scan,
     table,
 )
-from qtopt_torchrl.analysis.verdicts import judge, parse_claim
+from qtopt_torchrl.analysis.statistics import Family, scores_table
+from qtopt_torchrl.analysis.verdicts import ALPHA, judge, parse_claim
 from qtopt_torchrl.cli import main_guard
 from qtopt_torchrl.errors import ConfigError
 from qtopt_torchrl.sweeps import format_status, sweep_status
@@ -73,6 +81,10 @@ def main(argv=None) -> None:
                          help="one or more directories (several: with --title), then the claims: 'A > B [MEASURE]' "
                          "or 'A ~ B [MEASURE]', A and B curve labels or gains 'X - Y'; MEASURE: final (default), auc, "
                          "reach=V, rise=V0:V1 (frames; fewer is ahead), steady@FRAMES (mean change between evaluations)")
+    compare.add_argument("--family", type=Path, default=None, metavar="FILE",
+                         help="append each claim's one-sided tests to FILE, for 'analysis family FILE'")
+    family = sub.add_parser("family", help="what the claims gathered by compare --family decide beyond chance")
+    family.add_argument("file", type=Path)
     for p in (plot, tab, compare):
         p.add_argument("--curves", default=None,
                        help="comma-separated curve labels to keep (default: all; e.g. 'per online,vanilla online')")
@@ -92,6 +104,9 @@ def main(argv=None) -> None:
         args.dirs = [Path(i) for i in args.items if not _is_claim(i)]
         args.claims = [i for i in args.items if _is_claim(i)]
     with main_guard():
+        if args.command == "family":
+            print(Family.read(args.file, ALPHA).summary())
+            return
         if args.command == "compare" and not (args.dirs and args.claims):
             raise ConfigError("compare takes a directory, then claims such as 'per mixed > vanilla mixed auc'")
         claims = [parse_claim(text) for text in args.claims] if args.command == "compare" else []
@@ -144,11 +159,16 @@ def main(argv=None) -> None:
                 if here:
                     print(f"### {figure}")
                 for claim in here:
-                    print(judge(claim, curves, args.metric))
+                    judgement = judge(claim, curves, args.metric)
+                    print(judgement)
+                    if args.family:
+                        # (a claim judged on a cut is another test than on the whole runs)
+                        cut = f" at {frames_text(args.frames)}" if args.frames is not None else ""
+                        Family.append(args.family, judgement.tests(f"{args.title or figure}{cut}"))
                     judged.add(claim)
             else:
                 threshold = args.threshold if args.threshold is not None else default_threshold(members)
-                print(f"### {figure}\n\n{table(curves, threshold, args.metric)}\n")
+                print(f"### {figure}\n\n{table(curves, threshold, args.metric)}\n\n{scores_table(curves, args.metric)}\n")
         for claim in claims:
             if claim not in judged:
                 raise ConfigError(f"no figure under {where} has both curves of '{claim}': see "

@@ -25,7 +25,7 @@ import yaml
 from scipy.signal import savgol_filter
 
 from qtopt_torchrl.errors import ConfigError
-from qtopt_torchrl.machine import run_numerics
+from qtopt_torchrl.machine import run_code, run_numerics
 
 # Keys that name a curve when they vary (a variant stands for the group choices it makes).
 NAME_KEYS = ("variant_name", "agent.name", "data.mode", "exploration.sigma_init", "batch_size",
@@ -58,6 +58,8 @@ class RunCurve:
     updates: np.ndarray = field(default_factory=lambda: np.zeros(0))
     cut: bool = False  # cut short of its budget (``cut_at``): finished there
     numerics: str | None = None  # the CEM's scoring precision it ran with (``machine.json``; None: not recorded)
+    commits: tuple[str, ...] = ()  # the code's git commit(s) it ran (``machine.json``; (): not recorded)
+    tree_clean: bool | None = None  # whether they were clean checkouts (None: not recorded)
 
     @property
     def figure(self) -> str:
@@ -134,6 +136,7 @@ def load_run(path: Path) -> RunCurve:
         reward_per_step=np.array([float(r.get("reward_per_step") or "nan") for r in rows]),
         updates=np.array([int(r.get("updates") or 0) for r in rows]),
         numerics=run_numerics(path),
+        **dict(zip(("commits", "tree_clean"), run_code(path))),
     )
 
 
@@ -539,7 +542,7 @@ def table(curves: dict[str, list[RunCurve]], threshold: float | None, metric: st
             f"| {wall_text(runs)} |"
         )
     members = [r for runs in curves.values() for r in runs]
-    for note in (reduced_budget_caveat(members), numerics_caveat(curves)):
+    for note in (reduced_budget_caveat(members), numerics_caveat(curves), provenance_caveat(curves)):
         if note:
             lines.append(f"\n{note}")
     return "\n".join(lines)
@@ -559,6 +562,37 @@ def numerics_caveat(curves: dict[str, list[RunCurve]]) -> str | None:
     parts = "; ".join(f"{numerics}: {', '.join(names)}" for numerics, names in seen.items())
     return (f"Mixed numerics: these runs scored the CEM on machines of different precision ({parts}); the same "
             f"seed and config give other numbers in the other, so a gap between curves is not the variants' alone.")
+
+
+def provenance_caveat(curves: dict[str, list[RunCurve]]) -> str | None:
+    """The warning a table carries where a matching config does not prove matching code (``machine.json``'s commit):
+    runs that record no commit or no clean-tree flag, runs made from a tree with uncommitted changes, and curves
+    whose seeds ran different commits (a difference between seeds could be the code's)."""
+    lacking, dirty, mixed = [], [], []
+    members = 0
+    for label, runs in sorted(curves.items(), key=lambda item: curve_order(item[0])):
+        for run in runs:
+            members += 1
+            name = f"{label} seed {run.config.get('seed')}" if len(runs) > 1 else label
+            if not run.commits or run.tree_clean is None:
+                lacking.append(name)
+            elif not run.tree_clean:
+                dirty.append(name)
+        commits = {c for run in runs for c in run.commits}
+        if len(commits) > 1:
+            mixed.append(f"{label} ({', '.join(sorted(c[:10] for c in commits))})")
+    notes = []
+    if lacking:
+        what = (f"none of these {members} runs records its code commit and whether its tree was clean (machine.json"
+                if len(lacking) == members else f"{', '.join(lacking)}: no code commit or clean-tree flag (machine.json")
+        notes.append(f"{what}; made before they were recorded, or outside a git checkout), so a matching config does "
+                     f"not prove matching code")
+    if dirty:
+        notes.append(f"{', '.join(dirty)}: made from a checkout with uncommitted changes (the commit does not hold "
+                     f"all of its code)")
+    if mixed:
+        notes.append(f"different commits inside one curve: {'; '.join(mixed)}")
+    return f"Provenance: {'; '.join(notes)}." if notes else None
 
 
 def wall_text(runs: list[RunCurve]) -> str:

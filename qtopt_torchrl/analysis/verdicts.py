@@ -1,4 +1,5 @@
-"""A paper's finding, decided by the seed ranges: "confirmed", "refuted" or "not distinguishable".
+"""A paper's finding, decided by the seed ranges: "confirmed", "refuted", "not distinguishable", or for a claim of
+equality "not refuted" or "equivalent within m".
 
 A claim compares two curves of a figure on one measure, each seed counted once:
 
@@ -6,8 +7,12 @@ A claim compares two curves of a figure on one measure, each seed counted once:
   evaluation curve (its mean over training, the table's "AUC"), the paper's "learning efficiency".
   Confirmed when every seed of A is ahead of every seed of B, refuted when every seed of A is behind every
   seed of B, not distinguishable when the ranges overlap.
-- ``A ~ B final``: A is about as good as B (or better). Refuted only when every seed of A is behind every
-  seed of B; confirmed otherwise, where the seeds are enough for that refutation to be a decision (below).
+- ``A ~ B final``: A is about as good as B (or better). Refuted when every seed of A is behind every seed of B;
+  otherwise "not refuted", which is the absence of a refutation, not evidence of equality. Evidence of
+  equality needs a margin, stated in the claim: ``A ~ B final within 1.0`` is "equivalent within 1" when the
+  interval of the difference (``statistics.difference_interval``: IQM(A) - IQM(B), 95% bootstrap) lies inside
+  (-1, +1), in the measure's units (frames for ``reach``/``rise``). Both need seeds enough for the refutation to
+  be a decision (below). (A claim that A is better by more than the margin is ``A > B``, not ``~``.)
 - The other measures, for the paper's claims about the shape of a curve (fewer, or less, is ahead):
   ``reach=V``, the frame at which a seed's smoothed curve (the plots' Savitzky-Golay filter) first reaches V
   ("starts the climb earlier": ``reach=0``; a seed that never does is behind every seed that does);
@@ -22,7 +27,10 @@ asks (one of the 20 ways to split six values into two threes), so "confirmed" an
 decisions at that level and "not distinguishable" is no decision, not evidence of equality. With fewer seeds
 complete separation is likelier by chance (1 / C(n + m, n): 0.1 for 2 against 3, 0.5 for one seed a side, as in
 the paper's Fig. 2), so a separation above ``ALPHA`` decides nothing: the verdict stays "not distinguishable" and
-says that the seeds are too few. That holds for ``~`` too: where no refutation is possible, no confirmation is.
+says that the seeds are too few. That holds for ``~`` too: where no refutation is possible, no equivalence is.
+Each verdict also prints the interval of the difference, the probability of improvement and the exact one-sided
+Mann-Whitney p-values (``statistics``), and ``Judgement.tests`` gives its one-sided tests to a ``Family``, which
+says what a set of claims decides beyond chance (Holm, Benjamini-Hochberg).
 """
 from __future__ import annotations
 
@@ -33,11 +41,20 @@ from dataclasses import dataclass
 import numpy as np
 
 from qtopt_torchrl.analysis.curves import RunCurve, frames_text, frames_to_threshold, seed_aucs
+from qtopt_torchrl.analysis.statistics import (
+    CONFIDENCE,
+    Interval,
+    OneSidedTest,
+    difference_interval,
+    mann_whitney_p,
+    probability_of_improvement,
+)
 from qtopt_torchrl.errors import ConfigError
 
 ALPHA = 0.05  # the largest chance of a complete separation between equal curves that counts as a decision
 _MEASURE = r"final|auc|(?:reach|rise)=\S*|steady@\S*"
-_CLAIM = re.compile(rf"^\s*(?P<a>.+?)\s+(?P<op>[>~])\s+(?P<b>.+?)(?:\s+(?P<measure>{_MEASURE}))?\s*$")
+_CLAIM = re.compile(rf"^\s*(?P<a>.+?)\s+(?P<op>[>~])\s+(?P<b>.+?)(?:\s+(?P<measure>{_MEASURE}))?"
+                    r"(?:\s+within\s+(?P<margin>\S+))?\s*$")
 _NUMBER = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:e[-+]?\d+)?"
 MEASURES = "final, auc, reach=V, rise=V0:V1, steady@FRAMES"
 
@@ -89,6 +106,10 @@ class Measure:
             return "never"
         return frames_text(int(round(value))) if self.in_frames else f"{value:.2f}"
 
+    def show_signed(self, value: float) -> str:
+        """A difference: ``+1.23``, ``-2.048k``."""
+        return ("-" if value < 0 else "+") + self.show(abs(value))
+
 
 def _first_reach(run: RunCurve, value: float, metric: str) -> float:
     """The table's "frames to threshold", on one seed's curve (``inf``: never)."""
@@ -110,9 +131,11 @@ class Claim:
     op: str  # ">" (A ahead) or "~" (A about as good as B, or better)
     b: str
     measure: str = "final"
+    margin: float | None = None  # "~" only: the equivalence margin the claim states, in the measure's units
 
     def __str__(self) -> str:
-        return f"{self.a} {self.op} {self.b} ({self.measure})"
+        within = f", within {self.margin:g}" if self.margin is not None else ""
+        return f"{self.a} {self.op} {self.b} ({self.measure}{within})"
 
     @property
     def of_gains(self) -> bool:
@@ -145,10 +168,26 @@ class Judgement:
     verdict: str
     values_a: list[float]
     values_b: list[float]
+    difference: Interval | None = None  # IQM(A) - IQM(B) in the measure's units (None: a seed never got there)
+    improvement: float = math.nan  # P(a seed of A is ahead of a seed of B)
+    p_ahead: float = math.nan  # exact one-sided Mann-Whitney p-values: A ahead of B, A behind B
+    p_behind: float = math.nan
 
     @property
     def separation_p(self) -> float:
         return separation_p(len(self.values_a), len(self.values_b))
+
+    def tests(self, figure: str) -> list[OneSidedTest]:
+        """The claim's one-sided tests for a ``Family`` (none where the seeds are too few to decide anything):
+        ``>`` tests both directions, ``~`` only its refutation."""
+        if self.separation_p > ALPHA:
+            return []
+        name = str(self.claim)
+        tests = [OneSidedTest(figure, name, "refuted", self.p_behind, self.separation_p, self.verdict == "refuted")]
+        if self.claim.op == ">":
+            tests.insert(0, OneSidedTest(figure, name, "confirmed", self.p_ahead, self.separation_p,
+                                 self.verdict == "confirmed"))
+        return tests
 
     def __str__(self) -> str:
         measure = Measure.parse(self.claim.measure)
@@ -160,19 +199,32 @@ class Judgement:
 
         few = (f"; too few seeds to decide: a complete separation has p = {self.separation_p:.2f} > {ALPHA}"
                if self.separation_p > ALPHA else "")
+        difference = ("no interval: a seed never got there" if self.difference is None else
+                      f"{self.difference.show(fmt=measure.show_signed)} ({CONFIDENCE:.0%} bootstrap)")
         return (f"{self.claim}: {self.verdict} ({self.claim.a} {span(self.values_a)} against "
                 f"{self.claim.b} {span(self.values_b)}, {len(self.values_a)} and {len(self.values_b)} seeds"
-                f"{'' if self.claim.higher_is_ahead else ', lower is ahead'}{few})")
+                f"{'' if self.claim.higher_is_ahead else ', lower is ahead'}{few}; IQM difference {difference}, "
+                f"P(A ahead) = {self.improvement:.2f}, one-sided Mann-Whitney p = {self.p_ahead:.3g} for A ahead, "
+                f"{self.p_behind:.3g} for A behind)")
 
 
 def parse_claim(text: str) -> Claim:
-    """``"A > B [measure]"`` or ``"A ~ B [measure]"``, A and B curve labels as the figure's legend and table name
-    them, or ``"X - Y"`` gains; the measure (``MEASURES``) defaults to ``final``."""
+    """``"A > B [measure]"`` or ``"A ~ B [measure] [within M]"``, A and B curve labels as the figure's legend and
+    table name them, or ``"X - Y"`` gains; the measure (``MEASURES``) defaults to ``final``; ``within M``, an
+    equivalence margin in the measure's units."""
     match = _CLAIM.match(text)
     if not match:
-        raise ConfigError(f"claim {text!r} is not 'A > B [measure]' or 'A ~ B [measure]' (A, B: curve labels; "
-                          f"measures: {MEASURES})")
-    claim = Claim(match["a"], match["op"], match["b"], match["measure"] or "final")
+        raise ConfigError(f"claim {text!r} is not 'A > B [measure]' or 'A ~ B [measure] [within M]' (A, B: curve "
+                          f"labels; measures: {MEASURES})")
+    margin = None
+    if match["margin"] is not None:
+        if match["op"] != "~":
+            raise ConfigError(f"claim {text!r}: a margin ('within M') belongs to a claim of equality, 'A ~ B'")
+        if not re.fullmatch(_NUMBER, match["margin"]) or float(match["margin"]) <= 0:
+            raise ConfigError(f"claim {text!r}: the margin {match['margin']!r} is not a positive number "
+                              f"(e.g. 'a ~ b final within 1.0')")
+        margin = float(match["margin"])
+    claim = Claim(match["a"], match["op"], match["b"], match["measure"] or "final", margin)
     Measure.parse(claim.measure)
     if len(_side(claim.a)) != len(_side(claim.b)) or any(len(_side(s)) > 2 for s in (claim.a, claim.b)):
         raise ConfigError(f"claim {text!r}: a gain 'X - Y' is compared with another gain ('X - Y > Z - W auc')")
@@ -209,9 +261,17 @@ def judge(claim: Claim, curves: dict[str, list[RunCurve]], metric: str = "return
     ahead_a, ahead_b = ([v if claim.higher_is_ahead else -v for v in values] for values in (a, b))
     decidable = separation_p(len(a), len(b)) <= ALPHA
     above, below = decidable and min(ahead_a) > max(ahead_b), decidable and max(ahead_a) < min(ahead_b)
+    difference = difference_interval(a, b) if np.isfinite(a + b).all() else None
     if claim.op == ">":
         verdict = "confirmed" if above else "refuted" if below else "not distinguishable"
+    elif below:
+        verdict = "refuted"
+    elif not decidable:  # (too few seeds for a refutation to decide anything: nor an equivalence, then)
+        verdict = "not distinguishable"
+    elif claim.margin is not None and difference is not None and -claim.margin < difference.low \
+            and difference.high < claim.margin:
+        verdict = f"equivalent within {claim.margin:g}"
     else:
-        # (too few seeds for a refutation to decide anything: then "about as good" is not confirmed either)
-        verdict = "refuted" if below else "confirmed" if decidable else "not distinguishable"
-    return Judgement(claim, verdict, a, b)
+        verdict = "not refuted"  # (no refutation is no evidence of equality: that needs a margin the interval is in)
+    return Judgement(claim, verdict, a, b, difference, probability_of_improvement(ahead_a, ahead_b),
+                     mann_whitney_p(ahead_a, ahead_b), mann_whitney_p(ahead_b, ahead_a))
