@@ -40,7 +40,8 @@ search:                     # the Bellman target's max over actions (acting alwa
   kind: cem                 # cem: a fresh CEM (cem.*) for every target; memory: around the best action remembered for each transition from its last target, plus uniform draws (qtopt_torchrl/modules/search.py)
   local_samples: 8          # memory: candidates drawn around the remembered action
   local_std: 0.1            # memory: their std in half-widths of the box
-  uniform_samples: 4        # memory: candidates drawn uniformly over the box (the start where nothing is remembered)
+  uniform_samples: 4        # memory: candidates drawn uniformly over the box (one starts the search where nothing is remembered)
+  start: uniform            # memory: where a transition's search starts before anything is remembered: uniform (a draw) or action (the transition's own action, inside the data's support)
 
 collector:                  # acting: the CEM policy over a batch of envs stepped together (or over one env)
   num_envs: 8               # envs stepped together, one CEM call per step for all (updates follow each ended episode)

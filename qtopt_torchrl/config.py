@@ -101,6 +101,7 @@ CHOICES = {  # (a callable: the options a registry holds, read when a config is 
     "agent.embedding_layer": ("first", "last"),
     "cem.refit": ("clipped", "raw"),
     "search.kind": ("cem", "memory"),
+    "search.start": ("uniform", "action"),
 }
 
 
@@ -210,7 +211,7 @@ SCHEMA = {
     "cem.std_floor": Float(0.0, lo_open=True),
     "search.local_samples": Int(0),
     "search.local_std": Float(0.0, 2.0, lo_open=True),
-    "search.uniform_samples": Int(1),
+    "search.uniform_samples": Int(0),
     "collector.num_envs": Int(1),
     **{key: Choice(*allowed) if isinstance(allowed, tuple) else Choice(allowed) for key, allowed in CHOICES.items()},
     "precision.fused": Bool(),

@@ -25,7 +25,7 @@ ADDED = {
     "diagnose.interval_frames": None, "diagnose.states": 10, "diagnose.actions": 5, "diagnose.episodes": 2,
     "diagnose.tolerance": 0.001, "optim.lr_final": None,
     "cem.refit": "clipped", "search.kind": "cem", "search.local_samples": 8, "search.local_std": 0.1,
-    "search.uniform_samples": 4,
+    "search.uniform_samples": 4, "search.start": "uniform",
 }
 
 

@@ -153,3 +153,26 @@ def test_memory_search_state_survives_a_state_dict_round_trip():
 def test_search_config_refuses_bad_values(bad):
     with pytest.raises(ValueError, match="search."):
         SearchConfig(**bad)
+
+
+def test_a_search_started_at_the_transitions_action_climbs_from_it():
+    # search.start=action: a transition with nothing remembered starts at its own action (an action the data holds),
+    # and with no uniform candidates every candidate stays within a few local steps of it on the first visit.
+    low, high = _box(2)
+    search = MemorySearch(SearchConfig(kind="memory", local_samples=6, local_std=0.05, uniform_samples=0,
+                                       start="action"), 2)
+    calls = []
+
+    def score(a):
+        calls.append(a.clone())
+        return -(a - high).square().sum(-1)
+
+    action = torch.tensor([[-1.5, 0.0], [0.25, -1.0]])
+    source, index = torch.zeros(2, dtype=torch.long), torch.tensor([0, 1])
+    search.maximize(score, low, high, 2, source, index, action)
+    first = calls[0]
+    assert first.shape == (2, 7, 2)
+    torch.testing.assert_close(first[:, 0], action)
+    assert ((first - action.unsqueeze(1)).abs() <= 4 * 0.05 * (high - low) / 2 + 1e-6).all()
+    with pytest.raises(ValueError, match="search.uniform_samples=0 must be >= 1 with search.start=uniform"):
+        SearchConfig(kind="memory", uniform_samples=0)

@@ -31,6 +31,7 @@ import torch
 from torch import nn
 
 KINDS = ("cem", "memory")
+STARTS = ("uniform", "action")
 
 
 @dataclass(frozen=True)
@@ -42,12 +43,16 @@ class SearchConfig:
         local_samples: candidates drawn around the remembered action.
         local_std: their std, in half-widths of the box.
         uniform_samples: candidates drawn uniformly over the box.
+        start: where the search of a transition starts before anything is remembered: ``uniform`` (a uniform draw)
+            or ``action`` (the transition's own action: an action the data holds near ``s'``, so the search climbs
+            from the data's support instead of from wherever the critic extrapolates).
     """
 
     kind: str = "cem"
     local_samples: int = 8
     local_std: float = 0.1
     uniform_samples: int = 4
+    start: str = "uniform"
 
     def __post_init__(self):
         if self.kind not in KINDS:
@@ -56,9 +61,11 @@ class SearchConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 0:
                 raise ValueError(f"search.{name}={value!r} must be an integer >= 0")
-        if self.uniform_samples < 1:
-            raise ValueError(f"search.uniform_samples={self.uniform_samples} must be >= 1: the uniform candidates "
-                             f"start the search of a transition with no remembered action")
+        if self.start not in STARTS:
+            raise ValueError(f"search.start={self.start!r} is not one of {', '.join(STARTS)}")
+        if self.uniform_samples < 1 and self.start == "uniform":
+            raise ValueError(f"search.uniform_samples={self.uniform_samples} must be >= 1 with search.start=uniform: "
+                             f"a uniform draw starts the search of a transition with no remembered action")
         if not 0 < float(self.local_std) <= 2:
             raise ValueError(f"search.local_std={self.local_std} must be in (0, 2] half-widths of the box")
 
@@ -124,19 +131,26 @@ class MemorySearch(nn.Module):
 
     @torch.no_grad()
     def maximize(self, score, low: torch.Tensor, high: torch.Tensor, batch_size: int,
-                 source: torch.Tensor | None = None, index: torch.Tensor | None = None) -> torch.Tensor:
+                 source: torch.Tensor | None = None, index: torch.Tensor | None = None,
+                 action: torch.Tensor | None = None) -> torch.Tensor:
         """``a* [B, A]``: the best of the candidates (module docstring) under ``score`` (``[B, S, A] -> [B, S]``),
-        remembered for the transitions ``(source, index)`` (``None``: a search without memory)."""
+        remembered for the transitions ``(source, index)`` (``None``: a search without memory); ``action``
+        ``[B, A]``, the transitions' own actions, is where ``start=action`` starts."""
         c, device, dtype = self.config, low.device, low.dtype
+        mid, half = (high + low) / 2, (high - low) / 2
         remembered = self.remembered(source, index, batch_size).to(device=device, dtype=dtype)  # [B, A]
         known = ~remembered.isnan().any(-1, keepdim=True)  # [B, 1]
         uniform = torch.rand(batch_size, c.uniform_samples, self.action_dim, device=device, dtype=dtype) * 2 - 1
-        # (where nothing is remembered, the first uniform draw stands in for the memory)
-        centre = torch.where(known, remembered, uniform[:, 0])  # [B, A]
+        if c.start == "action" and action is not None:
+            start = ((action.reshape(batch_size, -1).to(dtype) - mid) / half).clamp_(-1.0, 1.0)
+        elif c.uniform_samples:  # (the first uniform draw stands in for the memory)
+            start = uniform[:, 0]
+        else:  # (start=action called without the actions: a draw of its own)
+            start = torch.rand(batch_size, self.action_dim, device=device, dtype=dtype) * 2 - 1
+        centre = torch.where(known, remembered, start)  # [B, A]
         local = torch.randn(batch_size, c.local_samples, self.action_dim, device=device, dtype=dtype)
         local = torch.add(centre.unsqueeze(1), local, alpha=c.local_std).clamp_(-1.0, 1.0)
         u = torch.cat([centre.unsqueeze(1), local, uniform], dim=1)  # [B, S, A]
-        mid, half = (high + low) / 2, (high - low) / 2
         scores = score(torch.addcmul(mid, half, u)).float()  # [B, S]
         best = scores.argmax(dim=-1)
         best_u = u.gather(1, best.view(-1, 1, 1).expand(-1, 1, self.action_dim)).squeeze(1)  # [B, A]

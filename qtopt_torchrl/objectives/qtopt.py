@@ -181,8 +181,9 @@ class QTOptLoss(LossModule):
             k = self.tensor_keys
             source = None if tensordict is None else tensordict.get(k.data_source, None)
             index = None if tensordict is None else tensordict.get(k.data_index, None)
+            action = None if tensordict is None else tensordict.get(k.action, None)
             scorer = critic_scorer(network, next_obs, dtype)
-            return self.search.maximize(scorer, low, high, next_obs.shape[0], source, index), None
+            return self.search.maximize(scorer, low, high, next_obs.shape[0], source, index, action), None
         compiled = compiled_target_cem(network, next_obs, dtype, low, high, self.cem, cem_maximize)
         if compiled is not None:
             return compiled
