@@ -5,10 +5,15 @@ buffer (TorchRL's ``ReplayBuffer.dumps`` format, filled rows only) and ``manifes
 version, frames and updates, and each file's byte size and SHA-256, as datasets have). It is written
 to ``checkpoint.tmp`` first and swapped in by renames, so a crash mid-write leaves the previous
 checkpoint intact; resume and ``evaluate`` verify every file against the manifest before reading it.
+A write that fails (a full disk, whatever raises) removes ``checkpoint.tmp`` and stops the run with one line;
+a kill between the swap's two renames leaves the complete new ``checkpoint.tmp`` beside ``checkpoint.old``,
+and resume takes the new one (``find_checkpoint``, ``settle_checkpoint``).
 """
 from __future__ import annotations
 
+import contextlib
 import json
+import os
 import random
 import shutil
 from pathlib import Path
@@ -83,8 +88,9 @@ def save_checkpoint(run_dir: Path, state: dict[str, Any], buffers: dict[str, Any
         )
     try:
         tmp.mkdir(parents=True)
-        for name, buffer in buffers.items():
-            buffer.dumps(tmp / name)
+        with allocated_memmaps():  # (a disk that fills up now raises ENOSPC, not SIGBUS)
+            for name, buffer in buffers.items():
+                buffer.dumps(tmp / name)
         torch.save({"format_version": FORMAT_VERSION, **state}, tmp / "state.pt")
         files = list_files(tmp)
         counters = state.get("counters", {})
@@ -94,18 +100,47 @@ def save_checkpoint(run_dir: Path, state: dict[str, Any], buffers: dict[str, Any
             "buffers": sorted(buffers), "config": state.get("config"), "files": files,
         }
         (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
-    except OSError as err:  # ENOSPC and kin mid-write: leave no half checkpoint behind
-        shutil.rmtree(tmp, ignore_errors=True)
+    except Exception as err:  # noqa: BLE001  (ENOSPC as OSError, or as torch's and tensordict's RuntimeErrors)
+        shutil.rmtree(tmp, ignore_errors=True)  # leave no half checkpoint behind
+        reason = err.strerror if isinstance(err, OSError) and err.strerror else f"{type(err).__name__}: {err}"
         raise ConfigError(
-            f"writing the checkpoint in {run_dir} failed ({err.strerror or err}); {describe_disk(run_dir)}: "
-            f"fix it, then resume=true"
+            f"writing the checkpoint in {run_dir} failed ({' '.join(str(reason).split())}); {describe_disk(run_dir)}: "
+            f"fix it (free some space if the disk is full), then resume=true"
         ) from None
+    except BaseException:  # (an interrupt mid-write: the same, and it goes on)
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
     if final.exists():
         shutil.rmtree(old, ignore_errors=True)
         final.rename(old)
     tmp.rename(final)
     shutil.rmtree(old, ignore_errors=True)
     return final
+
+
+@contextlib.contextmanager
+def allocated_memmaps():
+    """While inside: every file ``torch.from_file`` maps for writing (TorchRL's and tensordict's memmaps, which a
+    buffer's ``dumps`` writes) has its blocks allocated first (``os.posix_fallocate``), so that a disk that fills
+    up raises ``OSError`` (ENOSPC) there. Mapped over a sparse file, the first write to a page no block backs
+    kills the process with SIGBUS, which nothing can catch; the space check before the write cannot exclude that
+    (another process may fill the disk after it)."""
+    real = torch.from_file
+
+    def from_file(filename, shared=None, size=0, *args, dtype=None, **kwargs):
+        if shared and size:
+            fd = os.open(filename, os.O_RDWR | os.O_CREAT, 0o666)
+            try:
+                os.posix_fallocate(fd, 0, size * (dtype or torch.get_default_dtype()).itemsize)
+            finally:
+                os.close(fd)
+        return real(filename, shared, size, *args, dtype=dtype, **kwargs)
+
+    torch.from_file = from_file
+    try:
+        yield
+    finally:
+        torch.from_file = real
 
 
 def describe_disk(run_dir: Path) -> str:
@@ -118,12 +153,43 @@ def describe_disk(run_dir: Path) -> str:
 
 
 def find_checkpoint(run_dir: Path) -> Path | None:
-    """The run's last complete checkpoint (``checkpoint``, else ``checkpoint.old`` after a crash)."""
-    for name in ("checkpoint", "checkpoint.old"):
-        path = Path(run_dir) / name
-        if (path / MANIFEST).is_file() or (path / "state.pt").is_file():
-            return path
+    """The run's last complete checkpoint: ``checkpoint``; else, after a kill before the last rename of
+    ``save_checkpoint``, ``checkpoint.tmp`` where it is complete (its manifest written last, every file it lists
+    there at its size), the newer one; else ``checkpoint.old``."""
+    run_dir = Path(run_dir)
+    final, tmp = run_dir / "checkpoint", run_dir / "checkpoint.tmp"
+    if (final / MANIFEST).is_file() or (final / "state.pt").is_file():
+        return final
+    if _complete(tmp):  # (killed before the swap's second rename: newer than checkpoint.old, where there is one)
+        return tmp
+    old = run_dir / "checkpoint.old"
+    if (old / MANIFEST).is_file() or (old / "state.pt").is_file():
+        return old
     return None
+
+
+def _complete(path: Path) -> bool:
+    """Whether the checkpoint written to ``path`` got as far as its manifest, with every file it lists at its size."""
+    manifest = read_manifest(path, quiet=True)
+    if not valid_file_list(manifest.get("files")) or manifest.get("format_version") != FORMAT_VERSION:
+        return False
+    try:
+        verify_files(path, manifest["files"], "checkpoint", checksums=False)
+    except ConfigError:
+        return False
+    return True
+
+
+def settle_checkpoint(run_dir: Path) -> Path | None:
+    """The checkpoint to resume from (``find_checkpoint``), a swap a kill interrupted completed first: a complete
+    ``checkpoint.tmp`` becomes ``checkpoint`` (the next save would otherwise remove it), ``checkpoint.old`` goes."""
+    path = find_checkpoint(run_dir)
+    if path is not None and path.name == "checkpoint.tmp":
+        final = path.with_name("checkpoint")
+        path.rename(final)
+        shutil.rmtree(path.with_name("checkpoint.old"), ignore_errors=True)
+        return final
+    return path
 
 
 def read_manifest(path: Path, quiet: bool = False) -> dict[str, Any]:

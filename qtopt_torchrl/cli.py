@@ -84,7 +84,7 @@ class StartupCheck(Callback):
         from hydra.core.hydra_config import HydraConfig
         from omegaconf import open_dict, read_write
 
-        from qtopt_torchrl.config import check_run, finished_message, validate
+        from qtopt_torchrl.config import check_memory, check_run, finished_message, validate
 
         try:
             HydraConfig.instance().set_config(config)  # (so that hydra: interpolations resolve)
@@ -94,9 +94,11 @@ class StartupCheck(Callback):
                 del cfg["hydra"]
             validate(cfg)
             distributed(cfg)  # (Ray installed, where the run needs it)
-            from qtopt_torchrl.envs import check_env_id  # (imports TorchRL: after the cheap checks)
+            from qtopt_torchrl.envs import check_env_id, check_spaces  # (imports TorchRL: after the cheap checks)
 
             check_env_id(cfg.env.id)
+            spaces = check_spaces(cfg.env.id)  # (made once: its dependencies are installed, its spaces are Boxes)
+            check_memory(cfg, spaces.observation_dim, spaces.action_dim)
             state = check_run(cfg, run_dir)
         except ConfigError as err:
             print(f"error: {err}", file=sys.stderr)

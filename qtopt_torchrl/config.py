@@ -1,6 +1,7 @@
 """Checks of a composed config, run before anything is built: one line per problem, naming the key."""
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 from pathlib import Path
@@ -207,8 +208,10 @@ SCHEMA = {
     "cem.num_samples": Int(1),
     "cem.num_elites": Int(1),
     "cem.num_iterations": Int(1),
-    "cem.init_std": Float(0.0, lo_open=True),
-    "cem.std_floor": Float(0.0, lo_open=True),
+    # (half-widths of the box: beyond 10 nearly every draw is clipped onto the box's faces, a search of its corners)
+    "cem.init_std": Float(0.0, 10.0, lo_open=True),
+    # (a floor of a half-width or more keeps every round's Gaussian as wide as the box: the CEM never narrows)
+    "cem.std_floor": Float(0.0, 1.0, lo_open=True, hi_open=True),
     "search.local_samples": Int(0),
     "search.local_std": Float(0.0, 2.0, lo_open=True),
     "search.uniform_samples": Int(0),
@@ -406,6 +409,11 @@ def validate(cfg: DictConfig) -> None:
         )
     if cfg.replay.capacity < cfg.batch_size:
         raise ConfigError(f"replay.capacity ({cfg.replay.capacity}) must be >= batch_size ({cfg.batch_size})")
+    if cfg.cem.std_floor >= cfg.cem.init_std:
+        raise ConfigError(
+            f"cem.std_floor={cfg.cem.std_floor} must be below cem.init_std={cfg.cem.init_std}: a floor at or above the "
+            f"initial std keeps the CEM from narrowing its search; lower cem.std_floor (default 0.01)"
+        )
     _validate_extensions(cfg)
     _validate_data(cfg)
     _validate_distributed(cfg)
@@ -517,6 +525,10 @@ def check_run(cfg: DictConfig, run_dir) -> str:
     Reads only small files (``config.yaml``, the checkpoint's manifest), before anything is built.
     """
     run_dir = Path(run_dir)
+    for path in (run_dir, run_dir / "checkpoint", run_dir / "checkpoint.old"):
+        if path.exists() and not path.is_dir():  # (a checkpoint path that is a file would be skipped, then fail)
+            raise ConfigError(f"{path} is a file, not a {'run' if path == run_dir else 'checkpoint'} directory: move "
+                              f"it away or choose another hydra.run.dir (nothing was changed)")
     state = _run_state(cfg, run_dir)
     if state != "finished":
         _check_dataset_paths(cfg, run_dir, resumed=state in ("resume", "restart"))
@@ -550,6 +562,14 @@ def _run_state(cfg: DictConfig, run_dir: Path) -> str:
     if checkpoint is None:
         return "restart"
     frames = verify_checkpoint(checkpoint).get("frames")  # (a damaged checkpoint is refused before any build)
+    # Lowered below the checkpoint (not merely overshot by a batched step or an offline round): config.yaml would
+    # then say a budget the results are past.
+    lowered = isinstance(saved.get("total_frames"), int) and cfg.total_frames < saved["total_frames"]
+    if lowered and isinstance(frames, int) and frames > cfg.total_frames:
+        raise ConfigError(
+            f"resume=true with total_frames={cfg.total_frames}, below the checkpoint's {frames} frames in {run_dir}: "
+            f"a resume may raise the budget, not lower it; pass total_frames >= {frames} (nothing was changed)"
+        )
     final_written = (run_dir / "final_eval.json").is_file() or cfg.eval.final_episodes == 0
     if isinstance(frames, int) and frames >= cfg.total_frames and final_written:
         return "finished"
@@ -571,11 +591,16 @@ def saved_dataset_is_own(cfg: DictConfig, target: Path) -> bool:
 def _check_dataset_paths(cfg: DictConfig, run_dir: Path, resumed: bool = False) -> None:
     """The dataset a run reads exists and can train; the one it will save can be written (a resumed run
     may find there the dataset it saved before: it replaces that one)."""
-    from qtopt_torchrl.data.datasets import read_manifest
+    from qtopt_torchrl.data.datasets import check_serves, read_manifest
 
     if cfg.data.mode in ("mixed", "offline"):
         try:
             manifest = read_manifest(cfg.data.offline_path)
+        except ConfigError as err:
+            raise ConfigError(f"data.offline_path: {err}") from None
+        n_step = OmegaConf.select(cfg, "stabilizers.n_step", default=1)
+        try:
+            check_serves(cfg.data.offline_path, manifest, n_step, float(cfg.gamma))
         except ConfigError as err:
             raise ConfigError(f"data.offline_path: {err}") from None
         size = manifest.get("num_transitions")
@@ -590,12 +615,74 @@ def _check_dataset_paths(cfg: DictConfig, run_dir: Path, resumed: bool = False) 
         if target.exists() and not (resumed and saved_dataset_is_own(cfg, target)):
             raise ConfigError(f"{key}: {target} already exists (not saved by this run), and the run would end "
                               f"by failing to save there: choose another data.dataset_path or delete it first")
-        parent = target.parent
-        while not parent.exists() and parent != parent.parent:
-            parent = parent.parent
-        if not (parent.is_dir() and os.access(parent, os.W_OK | os.X_OK)):
-            raise ConfigError(f"{key}: {target} cannot be written ({parent} is not a writable directory): "
-                              f"choose another data.dataset_path")
+        problem = _cannot_create(target.parent)
+        if problem:
+            raise ConfigError(f"{key}: {target} cannot be written: {problem}; the run would end by failing to "
+                              f"save there: choose another data.dataset_path")
+
+
+def _cannot_create(directory: Path) -> str | None:
+    """Why a file cannot be created in ``directory``, or ``None``: tried, not guessed (``os.access`` says yes to
+    root under ``/proc``), by creating the missing folders and a probe file, then removing all of them."""
+    import tempfile
+
+    missing = [p for p in (directory, *directory.parents) if not p.exists()]
+    parent = missing[-1].parent if missing else directory
+    if not parent.is_dir():
+        return f"{parent} is not a writable directory (it is a file)"
+    made = []
+    try:
+        for folder in reversed(missing):
+            folder.mkdir()
+            made.append(folder)
+        with tempfile.NamedTemporaryFile(dir=directory, prefix=".qtopt-probe-"):
+            pass
+        return None
+    except OSError as err:
+        return f"{parent} is not a writable directory (creating {err.filename or directory}: {err.strerror or err})"
+    finally:
+        for folder in reversed(made):
+            with contextlib.suppress(OSError):
+                folder.rmdir()
+
+
+def available_memory() -> int:
+    """Bytes of memory this machine can give a new allocation: ``MemAvailable`` of ``/proc/meminfo``, else its
+    physical memory (``os.sysconf``)."""
+    with contextlib.suppress(OSError, ValueError, IndexError):
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+
+
+def transition_bytes(cfg: DictConfig, observation_dim: int, action_dim: int) -> int:
+    """Bytes a data buffer's slot takes: float32 observation, next observation, action and reward, three bool flags,
+    the float32 discount of n-step returns, and a prioritized buffer's two float64 trees."""
+    n_step = OmegaConf.select(cfg, "stabilizers.n_step", default=1)
+    return (4 * (2 * observation_dim + action_dim + 1) + 3 + (4 if n_step > 1 else 0)
+            + (16 if cfg.replay.name == "per" else 0))
+
+
+def check_memory(cfg: DictConfig, observation_dim: int, action_dim: int, available: int | None = None) -> None:
+    """Refuse (one line) data buffers that cannot fit in memory: ``replay.capacity`` slots (allocated whole at the
+    first write, where a run that does not fit is killed or ends in a traceback) plus a mixed or offline run's
+    dataset, against ``available`` bytes (default: ``available_memory()``)."""
+    per_slot = transition_bytes(cfg, observation_dim, action_dim)
+    slots = cfg.replay.capacity if cfg.data.mode != "offline" else 0
+    if cfg.data.mode in ("mixed", "offline"):
+        from qtopt_torchrl.data.datasets import read_manifest
+
+        with contextlib.suppress(ConfigError):  # (a dataset that cannot be read is check_run's refusal)
+            slots += int(read_manifest(cfg.data.offline_path).get("num_transitions", 0))
+    needed, available = slots * per_slot, available_memory() if available is None else available
+    if needed > available:
+        fits = max(cfg.batch_size, available // per_slot // 2)
+        raise ConfigError(
+            f"replay.capacity={cfg.replay.capacity}: the data buffers would take about {needed / 2**30:.1f} GiB "
+            f"({per_slot} bytes a transition of {cfg.env.id}), more than the {available / 2**30:.1f} GiB of memory "
+            f"available: use replay.capacity <= {fits} (the paper's is 500000)"
+        )
 
 
 def _validate_parts(cfg: DictConfig) -> None:

@@ -21,6 +21,7 @@ def dataset_from_checkpoint(run_dir: Path, out: Path) -> dict:
     from qtopt_torchrl.checkpoint import find_checkpoint, read_state, verify_checkpoint
     from qtopt_torchrl.data import make_data_buffer
     from qtopt_torchrl.data.datasets import save_dataset
+    from qtopt_torchrl.envs import check_spaces
 
     checkpoint = find_checkpoint(Path(run_dir)) if not (Path(run_dir) / "state.pt").is_file() else Path(run_dir)
     if checkpoint is None:
@@ -34,8 +35,11 @@ def dataset_from_checkpoint(run_dir: Path, out: Path) -> dict:
     buffer.loads(checkpoint / "data_buffer")
     # Uniform or prioritized, the storage is the same; priorities are not kept (the paper saves none).
     transitions = buffer.storage[: len(buffer)]
+    spaces = check_spaces(state["env_id"])  # (the action box the dataset's manifest keeps)
+    n_step = (config.get("stabilizers") or {}).get("n_step", 1)
     return save_dataset(
-        transitions, out, env_id=state["env_id"], frames_collected=state["counters"]["frames"], config=config
+        transitions, out, env_id=state["env_id"], frames_collected=state["counters"]["frames"], config=config,
+        n_step=n_step, gamma=config.get("gamma"), action_low=spaces.action_low, action_high=spaces.action_high,
     )
 
 

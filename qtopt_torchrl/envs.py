@@ -13,6 +13,7 @@ import functools
 import os
 import sys
 import warnings
+from typing import NamedTuple
 
 import gymnasium as gym
 import numpy as np
@@ -46,27 +47,32 @@ def _register_pybullet() -> None:
 
 
 @contextlib.contextmanager
-def quiet_stdout():
-    """Send C-level stdout to /dev/null for the duration (pybullet prints ``argv[0]=`` per client).
+def quiet_stdout(stderr: bool = False):
+    """Send C-level stdout (and with ``stderr``, stderr) to /dev/null for the duration (pybullet prints
+    ``argv[0]=`` per client, and its build time to stderr when it is first imported).
 
     The C stdio buffer is flushed on both sides, so nothing printed inside leaks out later.
     """
+    fds = (1, 2) if stderr else (1,)
     try:
         libc = ctypes.CDLL("libc.so.6")
-        saved = os.dup(1)
+        saved = [os.dup(fd) for fd in fds]
     except OSError:  # not glibc, or no file descriptor 1: leave stdout alone
         yield
         return
     sys.stdout.flush()
+    sys.stderr.flush()
     libc.fflush(None)
     devnull = os.open(os.devnull, os.O_WRONLY)
-    os.dup2(devnull, 1)
+    for fd in fds:
+        os.dup2(devnull, fd)
     try:
         yield
     finally:
         libc.fflush(None)
-        os.dup2(saved, 1)
-        os.close(saved)
+        for fd, copy in zip(fds, saved):
+            os.dup2(copy, fd)
+            os.close(copy)
         os.close(devnull)
 
 
@@ -83,16 +89,43 @@ def check_env_id(env_id: str) -> gym.envs.registration.EnvSpec:
         ) from None
 
 
+class Spaces(NamedTuple):
+    """What the config checks need of an env: its dimensions and action box (``check_spaces``)."""
+
+    observation_dim: int
+    action_dim: int
+    action_low: tuple[float, ...]
+    action_high: tuple[float, ...]
+
+
+def _missing_dependency(env_id: str, err: gym.error.DependencyNotInstalled) -> ConfigError:
+    """The one line for an env whose extra is not installed: the Gymnasium extra its entry point lives in
+    (``gymnasium.envs.box2d...`` -> ``gymnasium[box2d]``), else Gymnasium's own words."""
+    entry = str(gym.spec(env_id).entry_point)
+    parts = entry.split(":")[0].split(".")
+    extra = parts[2] if len(parts) > 3 and parts[:2] == ["gymnasium", "envs"] else None
+    how = f'pip install "gymnasium[{extra}]"' if extra else str(err).splitlines()[0]
+    return ConfigError(f"env {env_id!r} needs a package that is not installed ({type(err).__name__}): {how} "
+                       f"into this environment, or pick another env")
+
+
 @functools.lru_cache(maxsize=None)
-def check_spaces(env_id: str) -> None:
-    """One-line ``ConfigError`` unless ``env_id`` has Box actions with finite bounds and a flat Box
-    observation; checked once per id, before any env of it is built (single, batched or eval)."""
+def check_spaces(env_id: str) -> Spaces:
+    """One-line ``ConfigError`` unless ``env_id`` can be made (its dependencies installed) and has Box actions with
+    finite bounds and a flat Box observation; checked once per id, before any env of it is built (single, batched or
+    eval). Returns its ``Spaces``."""
     check_env_id(env_id)
-    with warnings.catch_warnings(), quiet_stdout():
-        warnings.simplefilter("ignore")
-        env = gym.make(env_id)
+    try:  # (stderr too: a refusal after this check is one line, without pybullet's build-time banner above it)
+        with warnings.catch_warnings(), quiet_stdout(stderr=True):
+            warnings.simplefilter("ignore")
+            env = gym.make(env_id)
+    except gym.error.DependencyNotInstalled as err:
+        raise _missing_dependency(env_id, err) from None
     try:
         _check_spaces(env_id, env)
+        obs, act = env.observation_space, env.action_space
+        return Spaces(int(obs.shape[0]), int(np.prod(act.shape)), tuple(map(float, np.ravel(act.low))),
+                      tuple(map(float, np.ravel(act.high))))
     finally:
         env.close()
 

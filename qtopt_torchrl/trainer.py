@@ -34,8 +34,12 @@ from tqdm import tqdm
 
 from qtopt_torchrl.allocator import keep_freed_memory
 from qtopt_torchrl.bellman import BellmanUpdater
-from qtopt_torchrl.checkpoint import describe_disk, find_checkpoint, load_checkpoint, rng_state, save_checkpoint, set_rng_state
-from qtopt_torchrl.config import check_run, finished_message, saved_dataset_is_own, validate, write_atomically
+from qtopt_torchrl.checkpoint import (
+    describe_disk, load_checkpoint, rng_state, save_checkpoint, set_rng_state, settle_checkpoint,
+)
+from qtopt_torchrl.config import (
+    RESUMABLE, check_memory, check_run, finished_message, saved_dataset_is_own, validate, write_atomically,
+)
 from qtopt_torchrl.data import (
     PERConfig,
     is_prioritized,
@@ -48,7 +52,7 @@ from qtopt_torchrl.data import (
 )
 from qtopt_torchrl.data.datasets import load_dataset, save_dataset
 from qtopt_torchrl.data.mixing import ONLINE, MixedReplay
-from qtopt_torchrl.envs import check_env_id, env_dims, episode_recorders, make_batched_env, make_env
+from qtopt_torchrl.envs import action_bounds, check_env_id, env_dims, episode_recorders, make_batched_env, make_env
 from qtopt_torchrl.errors import ConfigError, RunStopped
 from qtopt_torchrl.evaluation import EvalResult, evaluate, evaluate_episodes, make_eval_env, summarize
 from qtopt_torchrl.machine import describe as describe_machine, record_machine
@@ -73,7 +77,7 @@ class TrainingDiverged(RunStopped):
     that state is saved, and the message says what is on disk."""
 
 
-Q_BOUND_FACTOR = 100.0  # |Q| beyond 100 x max|r| / (1 - gamma) is divergence (README: "Divergence")
+Q_BOUND_FACTOR = 100.0  # |Q| beyond 100 x max|r| x horizon is divergence (README: "Divergence")
 
 
 def final_eval_seed(seed: int) -> int:
@@ -136,6 +140,7 @@ class Trainer:
         else:  # one CEM call per step for the whole batch of states
             self.env = make_batched_env(cfg.env.id, self.num_envs, cfg.seed, self.episode_cap, cfg.collector.kind)
         observation_dim, action_dim = env_dims(self.env)
+        check_memory(cfg, observation_dim, action_dim)  # (before the buffers: a storage is allocated whole)
         cem = CEMConfig(**cfg.cem)
         self.stabilizers = Stabilizers.of(cfg)  # (issue 20's candidates; all off in vanilla QT-Opt)
         critic = make_critic(
@@ -199,9 +204,13 @@ class Trainer:
         if cfg.data.mode != "offline":
             online = make_data_buffer(cfg.replay.capacity, cfg.batch_size, self.device, per)
         if cfg.data.mode in ("mixed", "offline"):
-            transitions, _ = load_dataset(
-                cfg.data.offline_path, env_id=cfg.env.id, observation_dim=observation_dim, action_dim=action_dim
+            low, high = action_bounds(self.env.action_spec)
+            transitions, _ = load_dataset(  # (its n-step horizon and gamma must be this run's: check_serves)
+                cfg.data.offline_path, env_id=cfg.env.id, observation_dim=observation_dim, action_dim=action_dim,
+                n_step=self.stabilizers.n_step, gamma=float(cfg.gamma), action_low=low, action_high=high,
             )
+            # The keys of the online buffer's transitions, so that a mixed batch's two halves concatenate.
+            transitions = self._stored(transitions)
             # Offline priorities start fresh (the paper saves none): every transition at priority 1.
             offline = make_data_buffer(transitions.numel(), cfg.batch_size, self.device, per)
             offline.extend(transitions.to(self.device))
@@ -315,9 +324,9 @@ class Trainer:
                     self._probe()
                 due = schedule.checkpoint_due(self.frames, time.perf_counter())
                 if due is not None:  # (by frames, or by wall time: a kill of a slow run loses minutes)
-                    self._checkpoint(start)
-                    if due == "frames":
+                    if due == "frames":  # (before the state is saved: a run resumed from it must not find it due again)
                         schedule.passed_checkpoint_interval()
+                    self._checkpoint(start)
                 if self.frames >= cfg.total_frames:
                     break
             if self._last_eval_frames != self.frames:
@@ -405,13 +414,28 @@ class Trainer:
         if len(self._pending) < n:
             return None
         window = n_step_rollout(torch.stack(self._pending, dim=-1), n, self.cfg.gamma)[..., 0]
-        transitions = select_transitions(window)
-        transitions.set(DISCOUNT_KEY, window.get(DISCOUNT_KEY).reshape(-1, 1))
-        return transitions
+        return self._stored(window)
+
+    def _stored(self, transitions: TensorDictBase) -> TensorDictBase:
+        """Flat transitions with the keys every data buffer of this run holds: ``TRANSITION_KEYS``, and with
+        n-step returns (``stabilizers.n_step`` > 1) each one's ``discount`` (``gamma^m``), which its target
+        bootstraps with wherever it goes (online, offline, a mixed batch, a saved dataset)."""
+        stored = select_transitions(transitions)
+        if self.stabilizers.n_step > 1:
+            stored.set(DISCOUNT_KEY, transitions.get(DISCOUNT_KEY).reshape(-1, 1))
+        return stored
+
+    def horizon(self) -> tuple[float, str]:
+        """The steps a return sums, in the bound's words: ``1 / (1 - gamma)``, or at gamma = 1 the episode cap (an
+        undiscounted return sums at most an episode)."""
+        gamma = float(self.cfg.gamma)
+        if gamma < 1:
+            return 1 / (1 - gamma), "/ (1 - gamma)"
+        return float(self.episode_cap), f"x the episode cap {self.episode_cap} (gamma = 1)"
 
     def q_bound(self) -> float:
-        """The largest ``|Q|`` (and Bellman target) a sane critic reaches: ``Q_BOUND_FACTOR`` times the
-        discounted sum of the largest reward, ``max(1, max |r| seen) / (1 - gamma)`` (inf at gamma = 1)."""
+        """The largest ``|Q|`` (and Bellman target) a sane critic reaches: ``Q_BOUND_FACTOR`` times the largest
+        reward summed over the horizon, ``max(1, max |r| seen) x horizon()``."""
         if self.data.offline is not None and not getattr(self, "_offline_rewards_seen", False):
             self._offline_rewards_seen = True
             try:  # a local offline buffer: its rewards count from the start (a Ray actor's do not)
@@ -419,8 +443,7 @@ class Trainer:
                 self.reward_max = max(self.reward_max, rewards.abs().max().item())
             except Exception:  # noqa: BLE001
                 pass
-        gamma = float(self.cfg.gamma)
-        return math.inf if gamma >= 1 else Q_BOUND_FACTOR * max(1.0, self.reward_max) / (1 - gamma)
+        return Q_BOUND_FACTOR * max(1.0, self.reward_max) * self.horizon()[0]
 
     def _check_finite(self, values: torch.Tensor, first_update: int) -> None:
         """Stop when a rollout's losses, mean Q estimates or mean targets (``values`` ``[3, U]``, one
@@ -435,7 +458,7 @@ class Trainer:
             what = ("the loss", "the mean Q estimate", "the mean Bellman target")[row]
             beyond = "" if not math.isfinite(value) or row == 0 else (
                 f", beyond the bound |Q| <= {bound:.4g} = {Q_BOUND_FACTOR:g} x max(1, max|r| = "
-                f"{self.reward_max:.3g}) / (1 - gamma)"
+                f"{self.reward_max:.3g}) {self.horizon()[1]}"
             )
             self._diverged(f"{what} became {value:.4g}{beyond}", first_update + column + 1)
         self._check_parameters()
@@ -450,10 +473,15 @@ class Trainer:
 
     def _diverged(self, what: str, update: int) -> None:
         saved = describe_disk(self.run_dir)
+        optim = self.cfg.optim
+        clip = " and optim.max_grad_norm=10" if optim.max_grad_norm is None else ""
+        resumable = ", ".join(k.rstrip(".") + (".*" if k.endswith(".") else "") for k in RESUMABLE)
+        # (resume=true is no remedy: it may not change optim.*, and the same rate diverges again)
         raise TrainingDiverged(
             f"training diverged: {what} at update {update} (frame {self.frames}); nothing of this state was "
-            f"saved, {saved}: lower optim.lr or set optim.max_grad_norm, then rerun"
-            + (" (or resume=true)" if find_checkpoint(self.run_dir) is not None else "")
+            f"saved, {saved}: start a fresh run in a new hydra.run.dir with a lower optim.lr (this run's is "
+            f"{optim.lr:g}: try {optim.lr / 10:g}){clip}; resume=true would diverge again (it may change only "
+            f"{resumable})"
         )
 
     def _bellman_update(self) -> TensorDictBase | None:
@@ -554,9 +582,11 @@ class Trainer:
         ``RUN_DIR/dataset``)."""
         path = Path(path or self.cfg.data.dataset_path or self.run_dir / "dataset")
         transitions = self.data.online.storage[: len(self.data.online)]
+        low, high = action_bounds(self.env.action_spec)
         save_dataset(  # (one this run saved before it was resumed is replaced; any other is refused)
             transitions, path, env_id=self.cfg.env.id, frames_collected=self.frames,
             config=OmegaConf.to_container(self.cfg, resolve=True), replace=saved_dataset_is_own(self.cfg, path),
+            n_step=self.stabilizers.n_step, gamma=float(self.cfg.gamma), action_low=low, action_high=high,
         )
         logging.getLogger(__name__).info("saved %d transitions as a dataset in %s", len(self.data.online), path)
         return path
@@ -615,7 +645,7 @@ class Trainer:
         self.schedule.checkpointed(time.perf_counter())
 
     def _resume(self) -> None:
-        path = find_checkpoint(self.run_dir)
+        path = settle_checkpoint(self.run_dir)  # (a complete checkpoint.tmp a kill left unrenamed is the newest)
         state = load_checkpoint(path, self._buffers_to_checkpoint())  # (verified against its manifest)
         if state["env_id"] != self.cfg.env.id:
             raise ConfigError(

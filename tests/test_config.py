@@ -216,6 +216,13 @@ BAD_VALUES = [
     ("progress=false", "progress: no such config key; did you mean logging.progress?"),
     ("cem.num_sample=3", "cem.num_sample: no such config key; did you mean cem.num_samples?"),
     ("agent=q3_opt", "agent=q3_opt: no such option; choose one of q2f_opt, q2r_opt, qtopt"),
+    ("threads=-1", "threads"),
+    ("cem.std_floor=10", "cem.std_floor"),
+    ("cem.std_floor=0.5", "cem.std_floor=0.5 must be below cem.init_std=0.1"),
+    ("cem.init_std=1e30", "cem.init_std"),
+    ("env.id=CarRacing-v3", 'pip install "gymnasium[box2d]"'),
+    ("replay.capacity=1000000000000", "replay.capacity=1000000000000: the data buffers would take about"),
+    ("data.save_dataset=true data.dataset_path=/proc/nope/ds", "data.dataset_path: /proc/nope/ds cannot be written"),
 ]
 
 
@@ -236,7 +243,8 @@ def test_override_keys_are_checked_against_every_config_file():
 
 # Rows of BAD_VALUES that ``validate`` refuses (the rest are the command line's key check, the env's or the run dir's).
 VALIDATED = [(o, k) for o, k in BAD_VALUES if not o.startswith(("env.id=", "data=mixed data.offline_path=/", "progress=",
-                                                                "cem.num_sample=", "agent=q3"))]
+                                                                "cem.num_sample=", "agent=q3", "replay.capacity=1",
+                                                                "data.save_dataset=true data.dataset_path="))]
 
 
 def test_a_bad_value_is_refused_before_torch_loads():
