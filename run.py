@@ -17,6 +17,7 @@ from qtopt_torchrl.cli import check_override_keys, main_guard, remove_unstarted_
 @hydra.main(version_base="1.3", config_path="conf", config_name="config")
 def main(cfg: DictConfig) -> float | None:
     from qtopt_torchrl import train
+    from qtopt_torchrl.errors import RunInterrupted
     from qtopt_torchrl.sweeps import in_multirun, prepare_job, record_failure
 
     if in_multirun():  # one failed job must not stop the sweep: record it and go on
@@ -25,6 +26,9 @@ def main(cfg: DictConfig) -> float | None:
             if plan.cfg is None:
                 return plan.final_return
             result = train(plan.cfg)
+        except (RunInterrupted, KeyboardInterrupt) as err:  # Ctrl-C stops the sweep, not just this job
+            print(f"{err or 'stopped (Ctrl-C)'}; the same command run again resumes the sweep", file=sys.stderr)
+            sys.exit(130)
         except Exception as err:  # noqa: BLE001
             record_failure(err)
             return None

@@ -12,7 +12,7 @@ from pathlib import Path
 from hydra.experimental.callback import Callback
 from omegaconf import OmegaConf
 
-from qtopt_torchrl.errors import ConfigError, RunStopped
+from qtopt_torchrl.errors import ConfigError, RunInterrupted, RunStopped
 
 _created_run_dir: Path | None = None  # the run dir Hydra is about to create for this process (StartupCheck)
 
@@ -52,13 +52,22 @@ def train(cfg, run_dir: str | Path | None = None):
 @contextlib.contextmanager
 def main_guard(on_config_error=None):
     """Turn ``ConfigError`` and ``RunStopped`` (``TrainingDiverged`` among them) into ``error: <one line>`` and
-    exit 2. (It imports nothing heavy: a refusal before training costs no torch import.)
+    exit 2, and Ctrl-C into one line and exit 130. (It imports nothing heavy: a refusal before training costs no
+    torch import.)
 
     Args:
         on_config_error: called before exiting on a ``ConfigError`` (``run.py``: ``remove_unstarted_run``).
     """
     try:
         yield
+    except RunInterrupted as err:  # (Ctrl-C in training: the trainer's line says where it stopped and how to resume)
+        print(err, file=sys.stderr)
+        sys.exit(130)
+    except KeyboardInterrupt:  # (Ctrl-C before training: nothing of the run was written)
+        if on_config_error is not None:
+            on_config_error()
+        print("stopped (Ctrl-C) before training started: nothing was written", file=sys.stderr)
+        sys.exit(130)
     except (ConfigError, RunStopped) as err:
         if on_config_error is not None and isinstance(err, ConfigError):
             on_config_error()

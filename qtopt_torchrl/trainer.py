@@ -21,6 +21,7 @@ import json
 import logging
 import math
 import random
+import shlex
 import sys
 import time
 from pathlib import Path
@@ -35,7 +36,7 @@ from tqdm import tqdm
 from qtopt_torchrl.allocator import keep_freed_memory
 from qtopt_torchrl.bellman import BellmanUpdater
 from qtopt_torchrl.checkpoint import (
-    describe_disk, load_checkpoint, rng_state, save_checkpoint, set_rng_state, settle_checkpoint,
+    describe_disk, find_checkpoint, load_checkpoint, rng_state, save_checkpoint, set_rng_state, settle_checkpoint,
 )
 from qtopt_torchrl.config import (
     RESUMABLE, check_memory, check_run, finished_message, saved_dataset_is_own, validate, write_atomically,
@@ -53,7 +54,7 @@ from qtopt_torchrl.data import (
 from qtopt_torchrl.data.datasets import load_dataset, save_dataset
 from qtopt_torchrl.data.mixing import ONLINE, MixedReplay
 from qtopt_torchrl.envs import action_bounds, check_env_id, env_dims, episode_recorders, make_batched_env, make_env
-from qtopt_torchrl.errors import ConfigError, RunStopped
+from qtopt_torchrl.errors import ConfigError, RunInterrupted, RunStopped
 from qtopt_torchrl.evaluation import EvalResult, evaluate, evaluate_episodes, make_eval_env, summarize
 from qtopt_torchrl.machine import describe as describe_machine, record_machine
 from qtopt_torchrl.modules import CEMConfig, compile_scoring, fused_scoring, make_actor, make_critic, make_exploration_policy, resolve_device
@@ -97,6 +98,27 @@ def numerics_line(machine: dict, device: torch.device) -> str:
         "oneDNN" if machine["cem_scoring"] == "bf16" and device.type == "cpu" else "torch")
     return (f"running on {where}: the CEM scores in {machine['cem_scoring']} ({scorer}), "
             f"{machine['threads']} torch thread(s) of {machine['cpu_count']} cores")
+
+
+def interrupted_message(cfg: DictConfig, run_dir: Path, frames: int) -> str:
+    """What a run stopped by Ctrl-C says: the frame it stopped at, the checkpoint that is intact, and the command
+    that resumes it (this command's overrides, with ``resume=true`` and its run dir)."""
+    from hydra.core.hydra_config import HydraConfig
+
+    from qtopt_torchrl.summary import _shown, python_command
+
+    overrides = []
+    if HydraConfig.initialized():
+        overrides = [o for o in HydraConfig.get().overrides.task
+                     if not o.startswith(("hydra.run.dir=", "resume=", "hydra.sweep"))]
+    shown = _shown(Path(run_dir))
+    script = _shown(Path(sys.argv[0]).absolute()) if sys.argv and sys.argv[0].endswith("run.py") else "run.py"
+    command = " ".join([python_command(), script, *(shlex.quote(o) for o in overrides), "resume=true",
+                        f"hydra.run.dir={shlex.quote(shown)}"])
+    if find_checkpoint(Path(run_dir)) is None:
+        return (f"stopped (Ctrl-C) at frame {frames:,}, before the first checkpoint: {command} starts it again "
+                f"from frame 0")
+    return f"stopped (Ctrl-C) at frame {frames:,}; {describe_disk(Path(run_dir))}: resume with {command}"
 
 
 def collector_envs(cfg: DictConfig) -> int:
@@ -340,6 +362,11 @@ class Trainer:
                 progress.set_postfix(eval_return=f"{self.last_eval.return_mean:.1f}", updates=self.updates)
             progress.close()
             self._say_done(final, self.wall_time + time.perf_counter() - start)
+        except KeyboardInterrupt:  # Ctrl-C: one line (where it stopped, what is intact, how to resume), in run.log too
+            progress.close()
+            message = interrupted_message(self.cfg, self.run_dir, self.frames)
+            logging.getLogger(__name__).warning(message)
+            raise RunInterrupted(message) from None
         finally:
             progress.close()
             rollouts.close()

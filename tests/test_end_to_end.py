@@ -189,3 +189,33 @@ def test_the_tuned_recipes_fixed_rollouts_are_reachers_episodes(tmp_path):
         assert proc.returncode == 0, proc.stderr[-2000:]
         rows[frames] = [(r["frames"], r["updates"], r["return_mean"]) for r in _rows(run_dir)]
     assert rows["150"] == rows["null"] and rows["150"][-1][:2] == ("900", str(8 * 2 * 3))  # 3 rollouts of 2 envs
+
+
+def test_ctrl_c_stops_with_one_line_that_resumes(tmp_path):
+    """SIGINT (Ctrl-C) once the first checkpoint exists: exit 130, no traceback, one line naming the frame, the intact
+    checkpoint and the resume command, recorded in run.log; the printed command then finishes the run."""
+    import shlex
+    import signal
+    import time
+
+    run_dir = tmp_path / "run"
+    common = ["collector.num_envs=2", "total_frames=1500", "checkpoint.interval_frames=300", "logging.tensorboard=false"]
+    cmd = [sys.executable, str(ROOT / "run.py"), f"hydra.run.dir={run_dir}", *TINY, *common]
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "OMP_WAIT_POLICY": "PASSIVE"}
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd="/", env=env)
+    deadline = time.monotonic() + 300
+    while not (run_dir / "checkpoint" / "state.pt").exists() and proc.poll() is None:
+        assert time.monotonic() < deadline
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err[-2000:]
+    assert "Traceback" not in err
+    last = err.strip().splitlines()[-1]
+    assert last.startswith("stopped (Ctrl-C) at frame ") and "is intact: resume with " in last, last
+    assert "stopped (Ctrl-C) at frame" in (run_dir / "run.log").read_text()
+    resume = shlex.split(last.split("resume with ", 1)[1])
+    assert "resume=true" in resume and f"hydra.run.dir={run_dir}" in resume and "total_frames=1500" in resume
+    done = subprocess.run(resume, capture_output=True, text=True, cwd="/", env=env, timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert json.loads((run_dir / "final_eval.json").read_text())["frames"] == 1500
