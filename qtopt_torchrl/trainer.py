@@ -299,6 +299,11 @@ class Trainer:
             "%s %s on %s, seed %d: %d frames into %s", cfg.get("variant_name"), cfg.agent.name, cfg.env.id,
             cfg.seed, cfg.total_frames, self.run_dir,
         )
+        if self.data.offline is None and cfg.total_frames <= cfg.data.warmup_frames:
+            logging.getLogger(__name__).warning(
+                "total_frames=%d ends inside the warm-up (data.warmup_frames=%d random frames): the run will make 0 "
+                "updates, and its evaluations are of an untrained critic; give total_frames > %d or lower "
+                "data.warmup_frames", cfg.total_frames, cfg.data.warmup_frames, cfg.data.warmup_frames)
         self.logger = self._make_logger()
         rollouts = self._rollouts()
         # Offline mode collects nothing: each round of updates_per_rollout updates counts one rollout's

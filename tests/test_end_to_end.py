@@ -219,3 +219,11 @@ def test_ctrl_c_stops_with_one_line_that_resumes(tmp_path):
     done = subprocess.run(resume, capture_output=True, text=True, cwd="/", env=env, timeout=600)
     assert done.returncode == 0, done.stderr[-2000:]
     assert json.loads((run_dir / "final_eval.json").read_text())["frames"] == 1500
+
+
+def test_a_budget_inside_the_warm_up_warns_that_nothing_will_be_trained(tmp_path):
+    proc = _run(tmp_path / "run", "total_frames=300", "data.warmup_frames=600", "eval.final_episodes=0")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "total_frames=300 ends inside the warm-up (data.warmup_frames=600 random frames): the run will make 0 " \
+           "updates" in proc.stdout + proc.stderr  # (Hydra's console handler writes to stdout)
+    assert "0 updates" in proc.stdout  # (the summary agrees)
