@@ -10,6 +10,7 @@ import contextlib
 import copy
 import ctypes
 import functools
+import importlib
 import os
 import sys
 import warnings
@@ -77,10 +78,21 @@ def quiet_stdout(stderr: bool = False):
 
 
 def check_env_id(env_id: str) -> gym.envs.registration.EnvSpec:
-    """The Gymnasium spec of ``env_id``, or a one-line ``ConfigError`` naming what is accepted."""
+    """The Gymnasium spec of ``env_id``, or a one-line ``ConfigError`` naming what is accepted. ``module:Id`` is
+    Gymnasium's form for an env a user's module registers: the module is imported first, as ``gym.make`` does."""
     _register_pybullet()
+    module, _, name = env_id.rpartition(":")
+    if module:
+        try:
+            importlib.import_module(module)
+        except ImportError as err:
+            raise ConfigError(
+                f"env.id={env_id!r}: module {module!r} cannot be imported ({err}); it must be importable from "
+                f"here (run from its folder with PYTHONPATH=., or pip install it) and register {name!r} with "
+                f"gymnasium.register"
+            ) from None
     try:
-        return gym.spec(env_id)
+        return gym.spec(name)
     except gym.error.Error as err:
         raise ConfigError(
             f"unknown env id {env_id!r} ({err}); use one of the env/ configs "
@@ -101,7 +113,7 @@ class Spaces(NamedTuple):
 def _missing_dependency(env_id: str, err: gym.error.DependencyNotInstalled) -> ConfigError:
     """The one line for an env whose extra is not installed: the Gymnasium extra its entry point lives in
     (``gymnasium.envs.box2d...`` -> ``gymnasium[box2d]``), else Gymnasium's own words."""
-    entry = str(gym.spec(env_id).entry_point)
+    entry = str(check_env_id(env_id).entry_point)
     parts = entry.split(":")[0].split(".")
     extra = parts[2] if len(parts) > 3 and parts[:2] == ["gymnasium", "envs"] else None
     how = f'pip install "gymnasium[{extra}]"' if extra else str(err).splitlines()[0]

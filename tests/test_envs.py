@@ -1,3 +1,5 @@
+from pathlib import Path
+
 import pytest
 import torch
 
@@ -82,3 +84,26 @@ def test_vector_env_transitions_equal_single_gymnasium_envs_across_the_autoreset
             if terminated or truncated:  # TorchRL resets the done copy (Gymnasium's autoreset is off)
                 with quiet_stdout():
                     ref.reset()
+
+
+def test_an_env_of_a_users_module_trains_by_its_module_id(tmp_path):
+    # env.id=<module>:<Id>, as gym.make takes it: the module is imported before the config checks.
+    import json
+    import os
+    import subprocess
+    import sys
+
+    from test_end_to_end import ROOT, TINY
+
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).parent), "OMP_NUM_THREADS": "1"}
+    cmd = [sys.executable, str(ROOT / "run.py"), f"hydra.run.dir={tmp_path / 'run'}", *TINY,
+           "env.id=user_envs:PointToTarget-v0", "env.max_episode_steps=null", "total_frames=600",
+           "logging.tensorboard=false"]
+    done = subprocess.run(cmd, capture_output=True, text=True, cwd="/", env=env, timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    final = json.loads((tmp_path / "run" / "final_eval.json").read_text())
+    assert final["frames"] == 600 and final["mean_episode_length"] <= 50
+    missing = subprocess.run([*cmd[:2], f"hydra.run.dir={tmp_path / 'other'}", "env.id=no_such_module:Env-v0"],
+                             capture_output=True, text=True, cwd="/", env=env, timeout=120)
+    assert missing.returncode == 2 and "module 'no_such_module' cannot be imported" in missing.stderr
+    assert not (tmp_path / "other").exists()
