@@ -158,6 +158,9 @@ def main(argv=None) -> None:
     parser.add_argument("--env", default="reacher", help="env config (conf/env/<name>.yaml)")
     parser.add_argument("--recipes", default="lean,tuned_v1,paper",
                         help="comma-separated; the first is the one the last line reports (paper: variant=vanilla)")
+    parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+                        help="overrides of the first recipe (a candidate: --set stabilizers.twin=true)")
+    parser.add_argument("--count-only", action="store_true", help="count the compute, time nothing")
     args = parser.parse_args(argv)
     threads = args.threads or os.cpu_count()
     torch.set_num_threads(threads)
@@ -166,9 +169,10 @@ def main(argv=None) -> None:
     print(f"machine: {platform.processor() or machine.get('cpu')}, SIMD {machine.get('cpu_capability')}, CEM scoring "
           f"{machine.get('cem_scoring')}, torch {torch.__version__}, {threads} thread(s), env {args.env}")
     results = {}
-    for recipe in args.recipes.split(","):
-        c = counted(recipe, args.env, common)
-        fps = timed(recipe, args.env, common, args.frames)
+    for i, recipe in enumerate(args.recipes.split(",")):
+        overrides = [*common, *args.set] if i == 0 else common
+        c = counted(recipe, args.env, overrides)
+        fps = float("nan") if args.count_only else timed(recipe, args.env, overrides, args.frames)
         results[recipe] = (c, fps)
         print(f"{recipe}: {c['gflop_per_frame']:.3f} GFLOP/frame ({c['pairs_per_frame']:,.0f} critic evaluations: "
               f"{c['updates_per_frame']:.3g} updates of {c['update_pairs']:,} and {c['acting_pairs_per_state']:,.0f} "
