@@ -31,7 +31,6 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
-from tqdm import tqdm
 
 from qtopt_torchrl.allocator import keep_freed_memory
 from qtopt_torchrl.bellman import BellmanUpdater
@@ -60,6 +59,7 @@ from qtopt_torchrl.machine import describe as describe_machine, record_machine
 from qtopt_torchrl.modules import CEMConfig, compile_scoring, fused_scoring, make_actor, make_critic, make_exploration_policy, resolve_device
 from qtopt_torchrl.objectives import make_loss, make_optimizer, make_target_updater
 from qtopt_torchrl.objectives.stabilized import DISCOUNT_KEY, Stabilizers
+from qtopt_torchrl.progress import Progress
 from qtopt_torchrl.data.nstep import n_step_rollout
 from qtopt_torchrl.schedule import Schedule, rollouts_ended
 from qtopt_torchrl.update import bellman_step, make_update
@@ -311,20 +311,22 @@ class Trainer:
         offline_frames, schedule = self.schedule.offline_rollout_frames, self.schedule
         from qtopt_torchrl.sweeps import job_label
 
-        progress = tqdm(
-            total=cfg.total_frames, initial=self.frames, unit="frame", dynamic_ncols=True, desc=job_label(cfg),
-            disable=not cfg.logging.progress, mininterval=1.0 if sys.stderr.isatty() else 30.0,
+        per_frame = cfg.training.updates_per_rollout / (offline_frames if cfg.data.mode == "offline" else (
+            cfg.data.rollout_frames or self.episode_cap))  # (episodes that end early make it more)
+        progress = self._progress = Progress(
+            cfg.total_frames, self.frames, self.updates, per_frame, 0 if self.data.offline is not None else
+            cfg.data.warmup_frames, torch.get_num_threads(), desc=job_label(cfg), enabled=cfg.logging.progress,
         )
-        progress.set_postfix(threads=torch.get_num_threads(), refresh=False)
-        start, update_clock, updates_at_clock = time.perf_counter(), time.perf_counter(), self.updates
+        start = time.perf_counter()
         try:
             if schedule.evaluation_due(self.frames):
                 self._evaluate(start)
+                progress.evaluated(self.last_eval.return_mean)
             # (a run resumed from its final checkpoint, killed in the final evaluation, collects nothing more)
             for rollout in rollouts if self.frames < cfg.total_frames else ():
                 # 1. Collect: one batched env step (or a remote rollout) into the online data buffer.
                 frames, ended = self._ingest(rollout, offline_frames)
-                progress.update(frames)
+                progress.collected(frames)
                 # 2-3. For each training rollout that ended: Bellman updates and gradient steps.
                 beta, share = schedule.beta(self.frames), schedule.online_share(self.frames)
                 if beta is not None:
@@ -340,13 +342,7 @@ class Trainer:
                 # 4. Evaluate, log, checkpoint.
                 if schedule.evaluation_due(self.frames):
                     self._evaluate(start)
-                    now = time.perf_counter()
-                    ups = (self.updates - updates_at_clock) / max(now - update_clock, 1e-9)
-                    update_clock, updates_at_clock = now, self.updates
-                    progress.set_postfix(
-                        eval_return=f"{self.last_eval.return_mean:.1f}", updates=self.updates,
-                        updates_per_s=f"{ups:.1f}", threads=torch.get_num_threads(), refresh=False,
-                    )
+                    progress.evaluated(self.last_eval.return_mean)
                 if self.probe is not None and self.probe.due(self.frames):
                     self._probe()
                 due = schedule.checkpoint_due(self.frames, time.perf_counter())
@@ -364,7 +360,7 @@ class Trainer:
             final = self.final_evaluation()
             # the bar's last values are the last evaluation's, and the run says where its results are
             if self.last_eval is not None:  # (None when resumed from the final checkpoint: nothing was evaluated)
-                progress.set_postfix(eval_return=f"{self.last_eval.return_mean:.1f}", updates=self.updates)
+                progress.evaluated(self.last_eval.return_mean)
             progress.close()
             self._say_done(final, self.wall_time + time.perf_counter() - start)
         except KeyboardInterrupt:  # Ctrl-C: one line (where it stopped, what is intact, how to resume), in run.log too
@@ -405,10 +401,17 @@ class Trainer:
         cfg = self.cfg.training
         losses, q_means, target_means = [], [], []
         first_update = self.updates
-        for _ in range(self.schedule.bellman_updates(rollouts) * cfg.gpb):  # (gpb gradient steps per Bellman update)
+        progress, clock, counted = getattr(self, "_progress", None), time.perf_counter(), 0
+        for i in range(self.schedule.bellman_updates(rollouts) * cfg.gpb):  # (gpb gradient steps per Bellman update)
             loss, q_mean, target_mean = self.update()
             self.updates += 1
             losses.append(loss), q_means.append(q_mean), target_means.append(target_mean)
+            if progress is not None and (i + 1) % 32 == 0:  # (the bar moves during a long run of updates too)
+                now = time.perf_counter()
+                progress.updated(i + 1 - counted, now - clock)
+                clock, counted = now, i + 1
+        if progress is not None and len(losses) > counted:
+            progress.updated(len(losses) - counted, time.perf_counter() - clock)
         values = torch.stack([torch.stack(losses), torch.stack(q_means), torch.stack(target_means)]).detach()
         self._check_finite(values, first_update)
         loss, q_mean, target_mean = values.mean(1).tolist()
