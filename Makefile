@@ -1,5 +1,6 @@
 # Two commands: `make run` trains the default agent, `make test` runs the test suite.
-# Both create .venv if missing and install the package with its test, distributed (Ray) and tune (Optuna) extras, torch
+# Both create .venv if missing and install the package with its test, distributed (Ray), tune (Optuna) and logger
+# (wandb, mlflow) extras, torch
 # pinned by constraints.txt.
 VENV ?= .venv
 PY := $(VENV)/bin/python
@@ -18,7 +19,7 @@ endif
 
 $(VENV)/.installed: pyproject.toml constraints.txt
 	test -x $(PY) || python3 -m venv $(VENV)
-	$(PY) -m pip install -q -e ".[test,distributed,tune]" -c constraints.txt
+	$(PY) -m pip install -q -e ".[test,distributed,tune,wandb,mlflow]" -c constraints.txt
 	touch $@
 
 run: $(VENV)/.installed

@@ -91,7 +91,9 @@ diagnose:                   # the critic diagnostic during training (python -m q
   tolerance: 0.001          # discounted weight each rollout leaves out (horizon log(tolerance) / log(gamma) steps)
 
 logging:
-  tensorboard: true         # TensorBoard scalars under <run dir>/tensorboard
+  backend: tensorboard      # where the scalars go: tensorboard (<run dir>/tensorboard), csv (<run dir>/csv), mlflow (<run dir>/mlflow.db; extra [mlflow]), wandb (project below; extra [wandb]; WANDB_MODE=offline keeps it local), none
+  project: qtopt-torchrl    # the W&B project of logging.backend=wandb
+  tensorboard: true         # false: no scalars logged at all (older commands' switch; logging.backend=none says the same)
   progress: true            # progress bar (frames, eval return, updates/s, ETA) on stderr
 
 hydra:

@@ -103,6 +103,9 @@ class StartupCheck(Callback):
                 del cfg["hydra"]
             validate(cfg)
             distributed(cfg)  # (Ray installed, where the run needs it)
+            from qtopt_torchrl.loggers import check_backend
+
+            check_backend(cfg)  # (the logger's package installed)
             from qtopt_torchrl.envs import check_env_id, check_spaces  # (imports TorchRL: after the cheap checks)
 
             check_env_id(cfg.env.id)

@@ -103,6 +103,7 @@ CHOICES = {  # (a callable: the options a registry holds, read when a config is 
     "cem.refit": ("clipped", "raw"),
     "search.kind": ("cem", "memory"),
     "search.start": ("uniform", "action"),
+    "logging.backend": ("tensorboard", "csv", "wandb", "mlflow", "none"),
 }
 
 
@@ -238,6 +239,7 @@ SCHEMA = {
     "diagnose.episodes": Int(1),
     "diagnose.tolerance": Float(0.0, 1.0, lo_open=True, hi_open=True),
     "logging.tensorboard": Bool(),
+    "logging.project": Str(),
     "logging.progress": Bool(),
     "env.name": Str(),
     "env.id": Str(),

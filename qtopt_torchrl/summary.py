@@ -76,6 +76,9 @@ def run_summary(cfg, run_dir: Path, frames: int, updates: int, wall_time_s: floa
         ("checkpoint", "weights and buffers: resume=true hydra.run.dir=" + shown),
         ("dataset", "the online buffer saved as an offline dataset (data=mixed data.offline_path=...)"),
         ("tensorboard", f"{python} -m tensorboard.main --logdir {shown}/tensorboard"),
+        ("csv", f"the logged scalars, a CSV file each ({shown}/csv/scalars/)"),
+        ("mlflow.db", f"the MLflow store: mlflow ui --backend-store-uri sqlite:///{shown}/mlflow.db"),
+        ("wandb", f"the W&B run's files (offline: wandb sync {shown}/wandb/offline-run-*)"),
         ("run.log", "this run's log"),
     ]
     for name, what in items:

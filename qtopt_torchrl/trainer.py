@@ -59,6 +59,7 @@ from qtopt_torchrl.machine import describe as describe_machine, record_machine
 from qtopt_torchrl.modules import CEMConfig, compile_scoring, fused_scoring, make_actor, make_critic, make_exploration_policy, resolve_device
 from qtopt_torchrl.objectives import make_loss, make_optimizer, make_target_updater
 from qtopt_torchrl.objectives.stabilized import DISCOUNT_KEY, Stabilizers
+from qtopt_torchrl.loggers import flush as flush_logger, make_logger
 from qtopt_torchrl.progress import Progress
 from qtopt_torchrl.data.nstep import n_step_rollout
 from qtopt_torchrl.schedule import Schedule, rollouts_ended
@@ -372,8 +373,7 @@ class Trainer:
             progress.close()
             rollouts.close()
             self.eval_env.close()
-            if self.logger is not None and hasattr(self.logger, "experiment"):
-                self.logger.experiment.flush()
+            flush_logger(self.logger)
         return self.last_eval
 
     def _say_done(self, final, wall_time_s: float) -> None:
@@ -642,11 +642,14 @@ class Trainer:
         return result
 
     def _make_logger(self):
-        if not self.cfg.logging.tensorboard:
-            return None
-        from torchrl.record.loggers import TensorboardLogger
+        """The scalars' logger of ``logging.backend`` (``qtopt_torchrl.loggers``)."""
+        from qtopt_torchrl.config import run_name
 
-        return TensorboardLogger(exp_name="tensorboard", log_dir=str(self.run_dir))
+        cfg = self.cfg
+        name = run_name(cfg.env.name, cfg.agent.name, cfg.get("variant_name"), cfg.replay.name,
+                        cfg.replay.get("prioritize"), cfg.exploration.name, cfg.loss.name, cfg.data.mode,
+                        OmegaConf.select(cfg, "distributed.name", default="none"))
+        return make_logger(cfg, self.run_dir, f"{name}-seed{cfg.seed}")
 
     def _log(self, scalars: dict[str, float]) -> None:
         if self.logger is None:
