@@ -15,7 +15,7 @@ ifneq ($(STRAY),)
 $(error make takes run.py overrides in ARGS, not as make variables ($(STRAY)): make run ARGS="$(filter-out $(foreach t,$(TAKEN),$(t)=%),$(MAKEOVERRIDES))")
 endif
 
-.PHONY: run test bench clean
+.PHONY: run demo test test-fast bench clean
 
 $(VENV)/.installed: pyproject.toml constraints.txt
 	test -x $(PY) || python3 -m venv $(VENV)
@@ -24,6 +24,11 @@ $(VENV)/.installed: pyproject.toml constraints.txt
 
 run: $(VENV)/.installed
 	$(PY) run.py $(ARGS)
+
+# A run that shows learning in about two minutes: the lean recipe on Pendulum-v1, from -1,400 to about -150.
+demo: $(VENV)/.installed
+	$(PY) run.py env=pendulum recipe=lean total_frames=16000 data.warmup_frames=2000 eval.interval_frames=1000 \
+		eval.final_episodes=20 $(ARGS)
 
 test: $(VENV)/.installed
 	$(PY) -m pytest $(PYTEST_ARGS)
