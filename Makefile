@@ -9,10 +9,9 @@ PYTEST_ARGS ?=
 # A variable given on make's command line that is none of these is a run.py override meant for ARGS:
 # refuse it rather than silently train the default (`make run total_frames=1000`).
 TAKEN := ARGS PYTEST_ARGS VENV
-GIVEN := $(foreach v,$(MAKEOVERRIDES),$(firstword $(subst =, ,$(v))))
-STRAY := $(filter-out $(TAKEN),$(GIVEN))
+STRAY := $(filter-out $(TAKEN),$(foreach v,$(.VARIABLES),$(if $(filter command line,$(origin $(v))),$(v))))
 ifneq ($(STRAY),)
-$(error make takes run.py overrides in ARGS, not as make variables ($(STRAY)): make run ARGS="$(filter-out $(foreach t,$(TAKEN),$(t)=%),$(MAKEOVERRIDES))")
+$(error make takes run.py overrides in ARGS, not as make variables ($(STRAY)): make run ARGS="$(foreach v,$(STRAY),$(v)=$($(v)))")
 endif
 
 .PHONY: run demo test test-fast bench clean
