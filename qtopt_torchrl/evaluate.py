@@ -48,9 +48,10 @@ def parse_cem(text: str) -> dict[str, int | float]:
     return out | ({"init_std": init_std} if init_std is not None else {})
 
 
-def load_agent(path: Path, cem: dict | None = None):
+def load_agent(path: Path, cem: dict | None = None, threads: int | None = None):
     """``(cfg, trainer)`` rebuilt from a run directory or checkpoint, weights loaded (no data buffer); ``cem``
-    (``parse_cem``) replaces the run's CEM settings, the acting policy's and the loss's alike."""
+    (``parse_cem``) replaces the run's CEM settings, the acting policy's and the loss's alike; ``threads``, torch's
+    threads (``None``: the run's ``threads``, else every core)."""
     from qtopt_torchrl.trainer import Trainer
 
     path = Path(path)
@@ -69,6 +70,8 @@ def load_agent(path: Path, cem: dict | None = None):
         build.data.mode, build.data.offline_path, build.data.save_dataset = "online", None, False
         build.data.warmup_frames = 0
         build.cem.update(cem or {})
+        if threads is not None:
+            build.threads = threads
     run_dir = checkpoint.parent
     trainer = Trainer(build, run_dir)
     try:
@@ -119,16 +122,19 @@ def main(argv=None) -> None:
     parser.add_argument("--env", default=None, help="refuse the checkpoint unless it was trained on this env id")
     parser.add_argument("--json", type=Path, default=None, help="also write the statistics to this JSON file")
     parser.add_argument("--cem", default=None, help="act with this CEM: SAMPLES,ELITES,ITERATIONS[,INIT_STD] (default: the run's)")
+    parser.add_argument("--threads", type=int, default=None, help="torch threads (default: the run's threads setting)")
     args = parser.parse_args(argv)
     silence_c_stdout()  # stdout carries the JSON statistics only
     with main_guard():
         if args.episodes < 1:
             raise ConfigError(f"--episodes={args.episodes} must be >= 1")
+        if args.threads is not None and args.threads < 1:
+            raise ConfigError(f"--threads={args.threads} must be >= 1")
         from qtopt_torchrl.evaluation import evaluate_episodes, summarize
         from qtopt_torchrl.trainer import final_eval_seed, solved_threshold
 
         cem = parse_cem(args.cem) if args.cem else None
-        cfg, trainer = load_agent(args.path, cem)
+        cfg, trainer = load_agent(args.path, cem, args.threads)
         check_env(cfg, args.env)
         seed = final_eval_seed(cfg.seed) if args.seed is None else args.seed
         policy = trainer.policy if args.exploration else trainer.actor

@@ -197,3 +197,13 @@ def test_another_cem_acts_and_is_recorded(trained_run):
     for text in ("64,6,2,0", "64,6", "64,6,2,0.1,5"):
         with pytest.raises(ConfigError, match="INIT_STD"):
             parse_cem(text)
+
+
+def test_evaluate_takes_threads_and_refuses_a_bad_count(tmp_path, capsys):
+    import pytest
+
+    from qtopt_torchrl.evaluate import main
+
+    with pytest.raises(SystemExit) as stop:
+        main([str(tmp_path), "--threads", "0"])
+    assert stop.value.code == 2 and "--threads=0 must be >= 1" in capsys.readouterr().err
