@@ -71,6 +71,9 @@ def _scenery(part: str) -> bool:
     return part in ("floor", "target", "world", "ground") or part.startswith(("arena", "side"))
 
 
+TARGET_RGBA = [0.9, 0.1, 0.1, 1.0]  # the colour a task's target is drawn in (Reacher's)
+
+
 class Camera:
     """Renders one PyBullet env's frames under its ``Framing``; call ``reset()`` after each ``env.reset``.
 
@@ -88,6 +91,14 @@ class Camera:
 
     def reset(self) -> None:
         self.start = robot_position(self.base)
+        self._highlight_target()
+
+    def _highlight_target(self) -> None:
+        """Reacher's target is a dark green dot on a green floor in PyBullet's colours: paint it red."""
+        target = getattr(getattr(self.base, "robot", None), "parts", {}).get("target")
+        if target is not None:
+            target._p.changeVisualShape(target.bodies[target.bodyIndex], target.bodyPartIndex,
+                                        rgbaColor=TARGET_RGBA)
 
     def target(self) -> list[float]:
         if self.start is None:

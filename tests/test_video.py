@@ -51,3 +51,21 @@ def test_the_robot_is_framed_closer_than_pybullets_own_camera(env_id):
     mine, pybullet = np.mean(shares, 0)
     print(f"{env_id}: the robot covers {mine:.2%} of the frame ({pybullet:.2%} with PyBullet's camera)")
     assert mine > 3 * pybullet and mine > 0.005
+
+
+def test_reachers_target_stands_out_from_the_floor():
+    # PyBullet draws Reacher's target dark green on a green floor; the recorder paints it red, so a frame shows it.
+    import gymnasium as gym
+
+    from qtopt_torchrl.envs import _register_pybullet
+    from qtopt_torchrl.video import Camera
+
+    _register_pybullet()
+    env = gym.make("ReacherBulletEnv-v0", render_mode="rgb_array")
+    env.reset(seed=0)
+    camera = Camera(env, (160, 120))
+    camera.reset()
+    frame = camera.render().astype(int)
+    env.close()
+    red = (frame[..., 0] > 150) & (frame[..., 1] < 80) & (frame[..., 2] < 80)
+    assert red.sum() >= 4, red.sum()
