@@ -8,7 +8,9 @@ How fast seed 0 learns depends on the machine's numerics (``machine.json``), so 
 where it was measured: with the CEM scored in bf16 (AMX machines) seed 0 reached 1000 at 7000 frames, and the
 threshold is half the cap; in fp32 (an AVX2 machine, session 18) its evaluations were 9, 62, 55, 110, 275 at
 0-4000 frames and 94-181 from then to 11k (seed 1: 31-147), and the threshold is 100, 2.5x the most an untrained
-policy keeps the pole up.
+policy keeps the pole up. The fast learning is the fused kernel's, not bf16's: with the CEM scored in oneDNN's bf16
+(an AMD EPYC with AVX-512 BF16 and no AMX) seed 0's evaluations were 9, 66, 16, 136, 111, 92, 111, 102, 111, 145 and
+127 at 0-10k frames, as in fp32, so the 500 holds where the fused kernel scores and 100 everywhere else.
 The discount is 0.99 rather than the default 0.9: the reward is survival (1 per step), and at 0.9 a
 fall 20 steps ahead is barely visible in Q (seed 0 peaked at 386 within this budget on the AMX machine).
 """
@@ -22,7 +24,7 @@ from qtopt_torchrl.trainer import Trainer
 
 from test_end_to_end import ROOT
 
-THRESHOLD = {"bf16": 500.0, "fp32": 100.0}  # by the CEM's scoring precision here (see above)
+THRESHOLD = {True: 500.0, False: 100.0}  # by whether the fused AMX kernel scored the CEM here (see above)
 
 
 @pytest.mark.slow
@@ -36,7 +38,7 @@ def test_qtopt_learns_inverted_pendulum(tmp_path):
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
         cfg = compose(config_name="config", overrides=overrides)
     Trainer(cfg, tmp_path).train()
-    threshold = THRESHOLD[json.loads((tmp_path / "machine.json").read_text())["segments"][0]["cem_scoring"]]
+    threshold = THRESHOLD[bool(json.loads((tmp_path / "machine.json").read_text())["segments"][0]["fused_kernel"])]
     with open(tmp_path / "eval.csv") as f:
         returns = [float(r["return_mean"]) for r in csv.DictReader(f)]
     assert returns[0] < 60, f"the untrained policy should fall quickly, got {returns[0]}"
