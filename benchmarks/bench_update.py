@@ -224,6 +224,7 @@ def main() -> None:
     parser.add_argument(
         "--system-malloc", action="store_true", help="leave glibc's allocator thresholds alone (qtopt_torchrl.allocator)"
     )
+    parser.add_argument("--recipe", default="", help="also time and count this recipe's update against the peak (lean)")
     parser.add_argument("--agents", default="", help="also time these agents (q2r_opt, q2f_opt, q2f_opt_first) against qtopt, Reacher sizes")
     args = parser.parse_args()
     if args.threads:
@@ -274,6 +275,8 @@ def main() -> None:
                   f"updates/s), {r['qtopt_general'] / r[agent]:.2f}x its general update ({r['qtopt_general']:.1f})")
     project, fp32, per_state = last
     fraction = default_update_against_peak(args.seconds, args.rounds)
+    if args.recipe:
+        default_update_against_peak(args.seconds, args.rounds, args.recipe)
     print(f"updates_per_s={project:.1f} ratio_vs_fp32={project / fp32:.2f} ratio_vs_per_state={project / per_state:.1f} "
           f"peak_fraction={fraction:.3f}")
 
@@ -293,9 +296,9 @@ def matmul_peak(dtype: torch.dtype, n: int = 1024, seconds: float = 1.0) -> floa
     return best
 
 
-def default_update_against_peak(seconds: float, rounds: int) -> float:
-    """Time and count the default configuration's update; print it beside the measured matmul peaks; return the
-    fraction of the peak of the precision its search scores in."""
+def default_update_against_peak(seconds: float, rounds: int, recipe: str | None = None) -> float:
+    """Time and count the default configuration's update (or ``recipe``'s); print it beside the measured matmul
+    peaks; return the fraction of the peak of the precision its search scores in."""
     import tempfile
 
     sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -303,23 +306,33 @@ def default_update_against_peak(seconds: float, rounds: int) -> float:
 
     from qtopt_torchrl.trainer import Trainer  # noqa: E402
 
-    cfg = compose_run(None, "reacher", [f"threads={torch.get_num_threads()}", "total_frames=100000"])
-    with tempfile.TemporaryDirectory() as run_dir:
-        trainer = Trainer(cfg, run_dir)
+    common = [f"threads={torch.get_num_threads()}", "total_frames=100000"]
+    cfg = compose_run(recipe, "reacher", common)
+
+    def built(config, run_dir):
+        trainer = Trainer(config, run_dir)
         rollouts = trainer._rollouts()
         while len(trainer.data) < 4096:  # random frames: the warm-up's data
             trainer._ingest(next(rollouts), 0)
         rollouts.close()
-        rate = compare({"default": (trainer.update, "fused")}, seconds, rounds)["default"]
+        return trainer
+
+    with tempfile.TemporaryDirectory() as run_dir:
+        rate = compare({"default": (built(cfg, run_dir).update, "fused")}, seconds, rounds)["default"]
+    # (counted in fp32: oneDNN's bf16 calls and the fused kernel are opaque to the counter; the FLOPs are the same)
+    with tempfile.TemporaryDirectory() as run_dir:
+        counting = built(compose_run(recipe, "reacher", [*common, "precision.cem=fp32"]), run_dir)
+        for _ in range(3):
+            counting.update()
         with FlopCount() as flops:
-            trainer.update()
+            counting.update()
     scoring = scoring_dtype(cfg.precision.cem, torch.device("cpu")) or torch.float32
     peaks = {"fp32": matmul_peak(torch.float32)}
     if scoring == torch.bfloat16:
         peaks["bf16"] = matmul_peak(torch.bfloat16)
     name = "bf16" if scoring == torch.bfloat16 else "fp32"
     achieved = flops.total * rate
-    print(f"default update (search {cfg.search.kind}, Reacher): "
+    print(f"{recipe or 'default'} update (search {cfg.search.kind}, Reacher): "
           f"{rate:.1f} updates/s x {flops.total / 1e9:.3f} GFLOP = {achieved / 1e9:.1f} GFLOP/s; matmul peak "
           + ", ".join(f"{k} {v / 1e9:.1f} GFLOP/s" for k, v in peaks.items())
           + f"; {achieved / peaks[name]:.1%} of the {name} peak (its search scores in {name})")
