@@ -32,6 +32,10 @@ demo: $(VENV)/.installed
 test: $(VENV)/.installed
 	$(PY) -m pytest $(PYTEST_ARGS)
 
+# The quick tier while developing: the unit tests, without the files that train agents (tests/conftest.py).
+test-fast: $(VENV)/.installed
+	$(PY) -m pytest -m "not slow" $(PYTEST_ARGS)
+
 bench: $(VENV)/.installed
 	$(PY) benchmarks/bench_update.py $(ARGS)
 
