@@ -378,6 +378,9 @@ def test_claims_name_the_curves_they_compare(tmp_path):
     curves = _claim_sweep(tmp_path, [1, 2, 3], [1, 2, 3])
     with pytest.raises(ConfigError, match="no curve 'c'.*a, b"):
         judge(parse_claim("c > b final"), curves)
+    # half a figure (one data mode, so its curves name none): the claim's mode is what is missing, not a measure
+    with pytest.raises(ConfigError, match="no curve 'a mixed' .*holds no mixed runs.*its curves: a, b"):
+        judge(parse_claim("a mixed > b mixed final"), curves)
     with pytest.raises(ConfigError, match="A > B|A ~ B"):
         parse_claim("a better than b")
     out = subprocess.run([sys.executable, "-m", "qtopt_torchrl.analysis", "compare", str(tmp_path), "a ~ b final"],

@@ -254,7 +254,10 @@ def judge(claim: Claim, curves: dict[str, list[RunCurve]], metric: str = "return
     for label in sorted(claim.labels):
         if label not in curves:
             head, _, last = label.rpartition(" ")
-            hint = f" ({last!r} is no measure: {MEASURES})" if head in curves else ""
+            if head in curves and last in ("online", "mixed", "offline"):  # (a figure of one data mode names none)
+                hint = f" (it holds no {last} runs: where all its runs share one data mode, its curves do not name it)"
+            else:
+                hint = f" ({last!r} is no measure: {MEASURES})" if head in curves else ""
             raise ConfigError(f"no curve {label!r} in this figure{hint}; its curves: {', '.join(sorted(curves))}")
     measure = Measure.parse(claim.measure)
     a, b = (_gains(side, curves, measure, metric) for side in (claim.a, claim.b))
