@@ -597,7 +597,7 @@ def _check_dataset_paths(cfg: DictConfig, run_dir: Path, resumed: bool = False) 
 
     if cfg.data.mode in ("mixed", "offline"):
         try:
-            manifest = read_manifest(cfg.data.offline_path)
+            manifest = read_manifest(cfg.data.offline_path, cfg.env.name, OmegaConf.select(cfg, "env.paper_frames"))
         except ConfigError as err:
             raise ConfigError(f"data.offline_path: {err}") from None
         n_step = OmegaConf.select(cfg, "stabilizers.n_step", default=1)

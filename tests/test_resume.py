@@ -169,6 +169,10 @@ def test_dataset_problems_are_found_before_training(tmp_path):
     proc = _run(tmp_path / "c", "data=offline", f"data.offline_path={small}")  # batch_size=32 > 20
     assert proc.returncode == 2
     assert "data=offline with a dataset of 20 transitions" in _error_line(proc) and "batch_size=32" in proc.stderr
+    # a missing dataset: the command that makes it names the run's env and its full budget
+    proc = _run(tmp_path / "d", "data=mixed", "env=hopper", f"data.offline_path={tmp_path / 'none'}")
+    assert proc.returncode == 2 and "python run.py env=hopper variant=vanilla total_frames=1000000 " \
+        f"data.save_dataset=true data.dataset_path={tmp_path / 'none'}" in _error_line(proc)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["file", "small", "taken"]
 
 

@@ -143,13 +143,15 @@ def save_dataset(
     return manifest
 
 
-def read_manifest(path: str | Path) -> dict[str, Any]:
-    """The manifest of the dataset at ``path``; a one-line ``ConfigError`` if it is not a dataset."""
+def read_manifest(path: str | Path, env: str | None = None, frames: int | None = None) -> dict[str, Any]:
+    """The manifest of the dataset at ``path``; a one-line ``ConfigError`` if it is not a dataset (for a missing
+    one, the command that makes it, with the run's ``env`` name and its full budget ``frames`` where given)."""
     path = Path(path)
     if not path.is_dir():
+        budget = f" total_frames={frames}" if frames else ""
         raise ConfigError(
             f"dataset {path} does not exist (or is not a directory): make it with the README's recipe "
-            f"(\"Offline data\"): python run.py env=<env> variant=vanilla data.save_dataset=true "
+            f"(\"Offline data\"): python run.py env={env or '<env>'} variant=vanilla{budget} data.save_dataset=true "
             f"data.dataset_path={path} (the paper's vanilla online run, which the figures' mixed runs read)"
         )
     try:
