@@ -93,7 +93,8 @@ class Progress:
         postfix = {}
         if self.eval_return is not None:
             postfix["eval_return"] = f"{self.eval_return:.1f}"
-        postfix.update(updates=self.updates, updates_per_s=f"{rate:.1f}", threads=self.threads,
+        # (strings: tqdm writes a number such as 90000 as 9e+4)
+        postfix.update(updates=f"{self.updates:,}", updates_per_s=f"{rate:.1f}", threads=str(self.threads),
                        left=_duration(eta) if eta is not None else "?")
         self.bar.set_postfix(postfix, refresh=True)
 

@@ -50,3 +50,7 @@ def test_the_postfix_shows_the_threads_the_rate_and_the_time_left(monkeypatch):
     shown = bar.bar.postfix
     bar.close()
     assert "eval_return=-3.2" in shown and "threads=2" in shown and "left=" in shown and "updates=50" in shown
+    bar = Progress(10**6, 0, 90_000, updates_per_frame=1.0, warmup_frames=0, threads=1, enabled=True)
+    shown = bar.bar.postfix
+    bar.close()
+    assert "updates=90,000" in shown, shown  # (not tqdm's 9e+4)
