@@ -1,6 +1,5 @@
 """logging.backend: the run's scalars through TorchRL's loggers, checked where they land (offline: a CSV file per
 scalar, an MLflow SQLite store, W&B's offline run)."""
-import json
 import os
 import subprocess
 import sys
@@ -33,7 +32,6 @@ def test_mlflow_backend_logs_the_curve_into_a_file_store(tmp_path):
     pytest.importorskip("mlflow")
     done = _run(tmp_path / "run", "logging.backend=mlflow")
     assert done.returncode == 0, done.stderr[-2000:]
-    import mlflow
     from mlflow.tracking import MlflowClient
 
     client = MlflowClient(tracking_uri=f"sqlite:///{tmp_path / 'run' / 'mlflow.db'}")
@@ -42,7 +40,6 @@ def test_mlflow_backend_logs_the_curve_into_a_file_store(tmp_path):
     history = client.get_metric_history(run.info.run_id, "eval/return_mean")
     assert sorted(m.step for m in history) == _evaluated_frames(tmp_path / "run")
     assert run.info.status == "FINISHED"
-    del mlflow
 
 
 def test_wandb_backend_offline_keeps_the_run_on_disk(tmp_path):

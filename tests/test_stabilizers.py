@@ -218,7 +218,6 @@ def test_target_smoothing_noise_is_in_half_widths_of_a_box_that_is_not_symmetric
     # TD3's noise std 0.2 and clip 0.5 are in half-widths of the box: on [-2, 0.5] (half-width 1.25) the noise on
     # an action at the centre has std 0.2 x 1.25 (clipped at 0.5 x 1.25), not 0.2.
     from qtopt_torchrl.objectives.stabilized import StabilizedQTOptLoss
-    from qtopt_torchrl.modules import MLPCritic
 
     low, high = torch.tensor([-2.0, -2.0]), torch.tensor([0.5, 0.5])
     loss = StabilizedQTOptLoss(MLPCritic(3, 2, [8]), low, high, target_noise=0.2, target_noise_clip=0.5)
