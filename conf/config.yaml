@@ -35,6 +35,7 @@ cem:                        # the CEM maximiser of Q over actions (QT-Opt: 64 / 
   init_std: 1.0             # initial std in action-box units (1 = half the box width; mean starts at the centre)
   std_floor: 0.01           # lower bound of the refit std in box units (no collapse, no NaN with one elite)
   refit: clipped            # what the Gaussian is refit to: clipped (the elites' actions, QT-Opt) or raw (their draws before the clip: its mean may leave the box, so the search reaches the box's faces and corners)
+  output: best              # what the search returns: best (the best candidate of any round, QT-Opt) or mean (the last round's elites' mean, clipped to the box)
 
 search:                     # the Bellman target's max over actions (acting always runs the CEM above)
   kind: cem                 # cem: a fresh CEM (cem.*) for every target; memory: around the best action remembered for each transition from its last target, plus uniform draws (qtopt_torchrl/modules/search.py)

@@ -101,6 +101,7 @@ CHOICES = {  # (a callable: the options a registry holds, read when a config is 
     "replay.prioritize": ("data", "training", "both"),
     "agent.embedding_layer": ("first", "last"),
     "cem.refit": ("clipped", "raw"),
+    "cem.output": ("best", "mean"),
     "search.kind": ("cem", "memory"),
     "search.start": ("uniform", "action"),
     "logging.backend": ("tensorboard", "csv", "wandb", "mlflow", "none"),
@@ -428,7 +429,7 @@ def validate(cfg: DictConfig) -> None:
             raise ConfigError(f"diagnose.interval_frames needs a PyBullet env (the probe restores its simulator "
                               f"states), not {cfg.env.id!r}: set diagnose.interval_frames=null")
     _validate_loss(cfg)
-    from qtopt_torchrl.objectives.stabilized import Stabilizers
+    from qtopt_torchrl.objectives.stabilizers import Stabilizers
 
     Stabilizers.of(cfg)
     _validate_parts(cfg)

@@ -5,6 +5,7 @@ A critic whose best action is a corner of the box (or a point inside it) is know
 distance to it over the box's diagonal. The box is not symmetric ([-2, 0.5] per dimension), so a search that
 forgot to scale from box units to actions lands in the wrong place.
 """
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -42,11 +43,13 @@ def _peaks(dim, where):
 
 @pytest.mark.parametrize("dim", [2, 6, 8])
 @pytest.mark.parametrize("where", ["corner", "inside"])
-def test_lean_acting_cem_finds_the_best_action_anywhere_in_the_box(dim, where):
+@pytest.mark.parametrize("output", ["best", "mean"])
+def test_lean_acting_cem_finds_the_best_action_anywhere_in_the_box(dim, where, output):
+    # (output=mean returns the last elites' mean: on a peak it sits where the best candidate does)
     torch.manual_seed(0)
     low, high = _box(dim)
     peak, best = _peaks(dim, where)
-    actor = CEMActor(QuadraticCritic(dim), low, high, _recipe_cem("lean"))
+    actor = CEMActor(QuadraticCritic(dim), low, high, replace(_recipe_cem("lean"), output=output))
     action = actor.act(peak.expand(256, dim))
     assert (action >= low).all() and (action <= high).all()
     distance = _relative_distance(action, best, low, high)
@@ -176,3 +179,25 @@ def test_a_search_started_at_the_transitions_action_climbs_from_it():
     assert ((first - action.unsqueeze(1)).abs() <= 4 * 0.05 * (high - low) / 2 + 1e-6).all()
     with pytest.raises(ValueError, match="search.uniform_samples=0 must be >= 1 with search.start=uniform"):
         SearchConfig(kind="memory", uniform_samples=0)
+
+
+def test_the_mean_output_is_the_last_elites_mean_clipped_to_the_box():
+    # A critic that scores a candidate by its first coordinate: every round's elites are its 8 largest draws
+    # there. output=mean returns their mean (raw draws, clipped), scored; output=best the single best draw.
+    class FirstCoordinate(torch.nn.Module):
+        def forward(self, observation, action):
+            return action[..., :1]
+
+    low, high = _box(3)
+    config = CEMConfig(num_samples=16, num_elites=4, num_iterations=1, init_std=0.5, refit="raw", output="mean")
+    torch.manual_seed(1)
+    noise = torch.randn(1, 5, 16, 3)
+    actor = CEMActor(FirstCoordinate(), low, high, config)
+    from qtopt_torchrl.modules.cem import cem_maximize, critic_scorer
+    action, score = cem_maximize(critic_scorer(actor.critic, torch.zeros(5, 3), None), low, high, 5, config, noise)
+    drawn = noise[0] * 0.5
+    elites = drawn.gather(1, drawn.clamp(-1, 1)[..., 0].topk(4, dim=1).indices.unsqueeze(-1).expand(-1, -1, 3))
+    centre, half = (high + low) / 2, (high - low) / 2
+    expected = centre + half * elites.mean(dim=1).clamp(-1, 1)
+    torch.testing.assert_close(action, expected)
+    torch.testing.assert_close(score, expected[:, 0])

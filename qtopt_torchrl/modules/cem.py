@@ -33,6 +33,7 @@ class SearchingScorer(Protocol):
 
 
 REFITS = ("clipped", "raw")
+OUTPUTS = ("best", "mean")
 
 
 @dataclass(frozen=True)
@@ -50,6 +51,10 @@ class CEMConfig:
             draws land on the faces the critic favours: the search reaches a corner of an 8-D box (mean
             coordinate 0.96 at 64 / 8 / 4 against 0.85 clipped, ``tests/test_cem.py``), where the clipped refit's
             std shrinks before its mean gets there. Inside the box the two are the same search.
+        output: what the search returns: ``best``, the best candidate scored in any round (QT-Opt), or ``mean``,
+            the last round's elites' mean clipped to the box (scored once more). Where the critic is flat the mean
+            of the elites stays near their centre rather than jumping to whichever draw the critic's noise favours;
+            where it has a peak, the elites and their mean sit on it (a corner included, with ``refit=raw``).
     """
 
     num_samples: int = 64
@@ -58,6 +63,7 @@ class CEMConfig:
     init_std: float = 1.0
     std_floor: float = 1e-2
     refit: str = "clipped"
+    output: str = "best"
 
     def __post_init__(self):
         for name in ("num_samples", "num_elites", "num_iterations"):
@@ -71,6 +77,8 @@ class CEMConfig:
             raise ValueError("cem.init_std and cem.std_floor must be > 0")
         if self.refit not in REFITS:
             raise ValueError(f"cem.refit={self.refit!r} is not one of {', '.join(REFITS)}")
+        if self.output not in OUTPUTS:
+            raise ValueError(f"cem.output={self.output!r} is not one of {', '.join(OUTPUTS)}")
 
 
 def cem_maximize(
@@ -102,13 +110,15 @@ def cem_maximize(
     own, seeded from torch's generator (the kernel draws them in parallel, where ``torch.randn`` took 0.17 ms of
     a target on one thread).
     """
-    if isinstance(score, SearchingScorer) and init_mean is None and config.refit == "clipped":
+    if (isinstance(score, SearchingScorer) and init_mean is None and config.refit == "clipped"
+            and config.output == "best"):
         # (the kernel's search starts at the centre and refits to the clipped elites)
         return score.maximize(low, high, config.num_elites, config.init_std, config.std_floor, noise,
                               config.num_iterations, config.num_samples)
     centre, half = (high + low) / 2, (high - low) / 2
     action_dim = low.shape[-1]
     raw = config.refit == "raw"
+    last = config.num_iterations if config.output == "mean" else config.num_iterations - 1
     # (addcmul, the explicit std, no refit after the last round and no comparison in the first: at these
     # sizes each op is mostly dispatch overhead, and these are fewer)
     for it in range(config.num_iterations):
@@ -135,9 +145,12 @@ def cem_maximize(
             best_score = torch.where(improved, elite_scores[:, 0], best_score)
         if raw:  # (the Gaussian of the draws before their clip: see CEMConfig.refit)
             elites = drawn.gather(1, index)
-        if it + 1 < config.num_iterations:
+        if it < last:
             mean = elites.mean(dim=1, keepdim=True)
             std = (elites - mean).square_().mean(dim=1, keepdim=True).sqrt_().clamp_min_(config.std_floor)
+    if config.output == "mean":
+        action = torch.addcmul(centre, half, mean.squeeze(1).clamp(-1.0, 1.0))
+        return action, score(action.unsqueeze(1)).float().squeeze(1)
     return torch.addcmul(centre, half, best_u), best_score
 
 
