@@ -58,7 +58,7 @@ from qtopt_torchrl.evaluation import EvalResult, evaluate, evaluate_episodes, ma
 from qtopt_torchrl.machine import describe as describe_machine, record_machine
 from qtopt_torchrl.modules import CEMConfig, compile_scoring, fused_scoring, make_actor, make_critic, make_exploration_policy, resolve_device
 from qtopt_torchrl.objectives import make_loss, make_optimizer, make_target_updater
-from qtopt_torchrl.objectives.stabilized import DISCOUNT_KEY, Stabilizers
+from qtopt_torchrl.objectives.stabilizers import DISCOUNT_KEY, Stabilizers
 from qtopt_torchrl.loggers import flush as flush_logger, make_logger
 from qtopt_torchrl.progress import Progress
 from qtopt_torchrl.data.nstep import n_step_rollout

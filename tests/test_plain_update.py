@@ -12,7 +12,7 @@ from qtopt_torchrl.data.buffers import PERConfig
 from qtopt_torchrl.modules import CEMConfig, MLPCritic, QRCritic
 from qtopt_torchrl.fast import kernel as fused
 from qtopt_torchrl.modules.critic import critic_module
-from qtopt_torchrl.objectives import ClippedAdam, PolyakLagUpdate, QTOptLoss, QuantileQTOptLoss, StabilizedQTOptLoss
+from qtopt_torchrl.objectives import ClippedAdam, PolyakLagUpdate, QTOptLoss, QuantileQTOptLoss
 from qtopt_torchrl.fast.update import PlainUpdate
 
 needs_kernel = pytest.mark.skipif(fused._library() is None, reason="the plain update needs the fused AMX kernel")
@@ -69,7 +69,7 @@ def _state(loss):
     return [t.detach().clone() for params in sets for t in params.values(True, True)]
 
 
-STABILIZED = {  # StabilizedQTOptLoss's settings the plain update runs (issue 20's candidates)
+STABILIZED = {  # QTOptLoss's stabiliser settings the plain update runs (issue 20's candidates)
     "smoothing": dict(target_noise=0.2),
     "twin": dict(twin=True),
     "twin+smoothing": dict(twin=True, target_noise=0.2, target_noise_clip=0.3),
@@ -85,7 +85,7 @@ def test_the_plain_update_is_the_general_update(loss_function, stabilizers):
     the first update to fp32 rounding (the backward's matmuls are autograd's, in another order), after three
     within 1e-4 of the parameters' scale (a rounding can move a bf16-scored CEM choice). The loss, mean Q and
     mean target it reports are the loss module's."""
-    kwargs = {} if stabilizers is None else dict(loss_cls=StabilizedQTOptLoss, **STABILIZED[stabilizers])
+    kwargs = {} if stabilizers is None else dict(**STABILIZED[stabilizers])
     general, plain = _parts(loss_function, **kwargs), _parts(loss_function, **kwargs)
     assert PlainUpdate.applies(*plain, gpb=1)
     step = PlainUpdate(plain[0], plain[1], plain[2], plain[3])
@@ -177,8 +177,8 @@ def test_it_applies_only_where_it_is_the_general_update():
     assert PlainUpdate.applies(bare, ClippedAdam(bare.parameters(), lr=1e-3, fused=True), PolyakLagUpdate(bare, tau=0.1, lag=2),
                                _parts()[3], gpb=1)
     assert not PlainUpdate.applies(*_parts(), gpb=2)
-    assert PlainUpdate.applies(*_parts(loss_cls=StabilizedQTOptLoss, twin=True, target_noise=0.2), gpb=1)
-    assert not PlainUpdate.applies(*_parts(loss_cls=StabilizedQTOptLoss, n_step=3), gpb=1)  # (per-transition discounts)
+    assert PlainUpdate.applies(*_parts(twin=True, target_noise=0.2), gpb=1)
+    assert not PlainUpdate.applies(*_parts(n_step=3), gpb=1)  # (per-transition discounts)
     assert not PlainUpdate.applies(*_parts(per=PERConfig()), gpb=1)
     assert not PlainUpdate.applies(*_parts("pal"), gpb=1)
     assert not PlainUpdate.applies(*_parts(critic=MLPCritic(OBS, ACT, [64], noisy_sigma=0.05)), gpb=1)

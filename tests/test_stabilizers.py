@@ -12,7 +12,7 @@ from qtopt_torchrl.data.nstep import n_step_rollout
 from qtopt_torchrl.errors import ConfigError
 from qtopt_torchrl.modules import CEMConfig, MLPCritic, make_critic, network_of
 from qtopt_torchrl.modules.layernorm import LayerNormCritic
-from qtopt_torchrl.objectives import QTOptLoss, StabilizedQTOptLoss, Stabilizers
+from qtopt_torchrl.objectives import QTOptLoss, Stabilizers
 from qtopt_torchrl.fast.update import PlainUpdate, is_plain
 from test_config import _compose
 from test_plain_update import ACT, OBS, _parts, _transitions, needs_kernel
@@ -66,7 +66,7 @@ def test_n_step_windows_stop_at_truncation_and_stay_in_their_env():
 def _loss(**kwargs):
     torch.manual_seed(0)
     critic = make_critic(OmegaConf.create({"critic": "mlp", "hidden_sizes": [32, 32]}), OBS, ACT)
-    return StabilizedQTOptLoss(critic, -torch.ones(ACT), torch.ones(ACT), cem=CEMConfig(), gamma=0.9,
+    return QTOptLoss(critic, -torch.ones(ACT), torch.ones(ACT), cem=CEMConfig(), gamma=0.9,
                                precision="fp32", **kwargs)
 
 
@@ -74,16 +74,19 @@ def _batch(n=16):
     return _transitions(n, seed=3)
 
 
-def test_off_it_is_qtopts_target():
-    torch.manual_seed(0)
-    critic = make_critic(OmegaConf.create({"critic": "mlp", "hidden_sizes": [32, 32]}), OBS, ACT)
-    plain = QTOptLoss(critic, -torch.ones(ACT), torch.ones(ACT), cem=CEMConfig(), gamma=0.9, precision="fp32")
-    torch.manual_seed(1)
-    expected = plain.compute_target(_batch())
-    stabilized = _loss()
-    stabilized.load_state_dict(plain.state_dict())
-    torch.manual_seed(1)
-    assert torch.equal(stabilized.compute_target(_batch()), expected)
+def test_off_it_is_qtopts_target(monkeypatch):
+    # all off: r + gamma (1 - terminated) min(Q_theta1, Q_theta2)(s', a*) at the search's a*, unsmoothed
+    loss = _loss()
+    batch = _batch()
+    a_star = torch.tensor([[0.5, -0.5]])
+    _known_action(loss, monkeypatch, a_star)
+    target = loss.compute_target(batch)
+    next_obs, reward = batch["next", "observation"], batch["next", "reward"].reshape(-1)
+    action = a_star.expand(16, -1)
+    q = torch.minimum(_q(loss, loss.target_value_network_params, next_obs, action),
+                      _q(loss, loss.lagged_value_network_params, next_obs, action))
+    not_done = 1 - batch["next", "terminated"].reshape(-1).float()
+    torch.testing.assert_close(target, reward + 0.9 * not_done * q)
 
 
 def _known_action(loss, monkeypatch, action):
@@ -171,9 +174,9 @@ def test_smoothing_and_the_twin_run_on_the_fast_path_n_step_and_layer_norm_do_no
     # (tests/test_plain_update.py: the fast path's smoothing and twin are the general path's, step for step)
     assert PlainUpdate.applies(*_parts(), gpb=1)
     for options in ({"target_noise": 0.2}, {"twin": True}, {"twin": True, "target_noise": 0.2}, {}):
-        loss_cls = functools.partial(StabilizedQTOptLoss, **options)
+        loss_cls = functools.partial(QTOptLoss, **options)
         assert PlainUpdate.applies(*_parts(loss_cls=loss_cls), gpb=1), options
-    loss_cls = functools.partial(StabilizedQTOptLoss, twin=True, n_step=3)  # (per-transition discounts)
+    loss_cls = functools.partial(QTOptLoss, twin=True, n_step=3)  # (per-transition discounts)
     assert not PlainUpdate.applies(*_parts(loss_cls=loss_cls), gpb=1)
     assert not PlainUpdate.applies(*_parts(critic=LayerNormCritic(OBS, ACT, [64, 48])), gpb=1)
 
@@ -217,10 +220,8 @@ def test_the_trainer_stores_n_step_transitions(tmp_path):
 def test_target_smoothing_noise_is_in_half_widths_of_a_box_that_is_not_symmetric():
     # TD3's noise std 0.2 and clip 0.5 are in half-widths of the box: on [-2, 0.5] (half-width 1.25) the noise on
     # an action at the centre has std 0.2 x 1.25 (clipped at 0.5 x 1.25), not 0.2.
-    from qtopt_torchrl.objectives.stabilized import StabilizedQTOptLoss
-
     low, high = torch.tensor([-2.0, -2.0]), torch.tensor([0.5, 0.5])
-    loss = StabilizedQTOptLoss(MLPCritic(3, 2, [8]), low, high, target_noise=0.2, target_noise_clip=0.5)
+    loss = QTOptLoss(MLPCritic(3, 2, [8]), low, high, target_noise=0.2, target_noise_clip=0.5)
     torch.manual_seed(0)
     centre = ((low + high) / 2).expand(40_000, 2)
     noise = loss.smooth(centre) - centre

@@ -32,7 +32,7 @@ from tensordict import TensorDict, TensorDictBase
 from qtopt_torchrl.data.buffers import TRANSITION_KEYS, select_transitions
 from qtopt_torchrl.errors import ConfigError
 from qtopt_torchrl.manifest import MANIFEST, list_files, valid_file_list, verify_files
-from qtopt_torchrl.objectives.stabilized import DISCOUNT_KEY
+from qtopt_torchrl.objectives.stabilizers import DISCOUNT_KEY
 
 FORMAT = "qtopt-torchrl-dataset"
 FORMAT_VERSION = 2  # 2: n_step, gamma and the action box in the manifest, each n-step transition's discount

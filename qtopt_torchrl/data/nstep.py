@@ -16,7 +16,7 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDictBase
 
-from qtopt_torchrl.objectives.stabilized import DISCOUNT_KEY
+from qtopt_torchrl.objectives.stabilizers import DISCOUNT_KEY
 
 
 def n_step_rollout(rollout: TensorDictBase, n: int, gamma: float) -> TensorDictBase:

@@ -16,8 +16,8 @@ gradient step, with the same arithmetic and the same random draws, without it:
   step.
 
 It applies (``PlainUpdate.applies``) to a scalar ReLU ``MLPCritic`` with a plain linear head (no noisy nets),
-``QTOptLoss`` or ``StabilizedQTOptLoss`` with target smoothing and / or the twin critic (one-step data: the
-n-step returns' per-transition discounts take the general path), the Huber or MSE loss, bf16 scoring on the fused kernel, online data in a uniform buffer over a
+``QTOptLoss`` with or without target smoothing and the twin critic (one-step data: the n-step returns'
+per-transition discounts take the general path), the Huber or MSE loss, bf16 scoring on the fused kernel, online data in a uniform buffer over a
 ``LazyTensorStorage`` (``UniformReplay``), the paper's one-batch training buffer, one gradient step per Bellman
 update and ``ClippedAdam``. Anything else takes the general path (``qtopt_torchrl.update.GeneralUpdate``; both
 are picked by ``make_update`` and called alike). ``tests/test_plain_update.py`` checks that both give the same
@@ -37,14 +37,13 @@ from qtopt_torchrl.modules.critic import is_plain, network_of
 from qtopt_torchrl.objectives.functional import clipped_double_q_target
 from qtopt_torchrl.objectives.optim import ClippedAdam
 from qtopt_torchrl.objectives.qtopt import PolyakLagUpdate, QTOptLoss
-from qtopt_torchrl.objectives.stabilized import StabilizedQTOptLoss
 
 
 class PlainUpdate:
     """The trainer's update (one Bellman update, one gradient step, one target step) on plain tensors.
 
     Args:
-        loss: the ``QTOptLoss`` (or ``StabilizedQTOptLoss``) whose theta, theta1 and theta2 (and twin) it updates.
+        loss: the ``QTOptLoss`` whose theta, theta1 and theta2 (and twin) it updates.
         optimizer: the ``ClippedAdam`` over the loss's parameters.
         target_updater: the ``PolyakLagUpdate`` of theta1 and theta2.
         bellman: the Bellman updater whose data buffer and batch size it uses.
@@ -62,9 +61,9 @@ class PlainUpdate:
         self.theta = plain_layers(self.network, loss.value_network_params)
         self.theta1 = plain_layers(self.network, loss.target_value_network_params)
         self.theta2 = plain_layers(self.network, loss.lagged_value_network_params)
-        self.smooth = getattr(loss, "target_noise", 0.0) > 0
+        self.smooth = loss.target_noise > 0
         self.twin = self.twin1 = None  # the twin critic's theta and Polyak target, where the loss has one
-        if getattr(loss, "twin", False):
+        if loss.twin:
             twin_network = network_of(loss.twin_value_network)
             self.twin = plain_layers(twin_network, loss.twin_value_network_params)
             self.twin1 = plain_layers(twin_network, loss.target_twin_value_network_params)
@@ -80,10 +79,9 @@ class PlainUpdate:
         """Whether ``PlainUpdate`` does what the general update would (see the module's docstring)."""
         network = network_of(loss.value_network)
         buffer = bellman.data.online
-        stabilized = type(loss) is StabilizedQTOptLoss and loss.n_step == 1
         if not (
-            (type(loss) is QTOptLoss or stabilized) and loss.loss_function in ("huber", "mse") and is_plain(network)
-            and loss.search is None and loss.cem.refit == "clipped"
+            type(loss) is QTOptLoss and loss.n_step == 1 and loss.loss_function in ("huber", "mse") and is_plain(network)
+            and loss.search is None and loss.cem.refit == "clipped" and loss.cem.output == "best"
             and isinstance(optimizer, ClippedAdam) and len(optimizer.param_groups) == 1
             and isinstance(target_updater, PolyakLagUpdate) and gpb == 1
             and bellman.holds_one_batch and not is_prioritized(bellman.training_buffer)
@@ -94,7 +92,7 @@ class PlainUpdate:
         ):
             return False
         theta = {id(t) for t in plain_layers(network, loss.value_network_params)}
-        if stabilized and loss.twin:
+        if loss.twin:
             twin = network_of(loss.twin_value_network)
             if not (is_plain(twin) and fused_critic(twin)):
                 return False
@@ -110,8 +108,8 @@ class PlainUpdate:
         observation, action, next_observation, reward, terminated = batch
         reward, terminated = reward.reshape(-1), terminated.reshape(-1).float()
 
-        # The Bellman targets: QTOptLoss.compute_target's (StabilizedQTOptLoss's: a* smoothed, the twin's Polyak
-        # target in place of theta2), on theta1's and theta2's (or the twin's) tensors.
+        # The Bellman targets: QTOptLoss.compute_target's (a* smoothed where target_noise > 0, the twin's Polyak
+        # target in place of theta2 with a twin), on theta1's and theta2's (or the twin's) tensors.
         theta1 = self.theta1
         scorer = fused_scorer(theta1[:-2], next_observation, *theta1[-2:])
         a_star, _ = scorer.maximize(loss.action_low, loss.action_high, cem.num_elites, cem.init_std, cem.std_floor,

@@ -10,9 +10,9 @@ from qtopt_torchrl.modules.search import MemorySearch, SearchConfig
 from qtopt_torchrl.objectives.optim import ClippedAdam
 from qtopt_torchrl.objectives.qtopt import PolyakLagUpdate, QTOptLoss
 from qtopt_torchrl.objectives.quantile import QuantileQTOptLoss
-from qtopt_torchrl.objectives.stabilized import Stabilizers, StabilizedQTOptLoss
+from qtopt_torchrl.objectives.stabilizers import Stabilizers
 
-__all__ = ["ClippedAdam", "PolyakLagUpdate", "QTOptLoss", "QuantileQTOptLoss", "StabilizedQTOptLoss", "Stabilizers", "make_loss", "make_optimizer", "make_target_updater"]
+__all__ = ["ClippedAdam", "PolyakLagUpdate", "QTOptLoss", "QuantileQTOptLoss", "Stabilizers", "make_loss", "make_optimizer", "make_target_updater"]
 
 
 def make_loss(cfg, critic, action_spec, cem, precision: str) -> QTOptLoss:
@@ -33,13 +33,10 @@ def make_loss(cfg, critic, action_spec, cem, precision: str) -> QTOptLoss:
             critic, low, high, num_taus=cfg.agent.get("num_taus", 32),
             num_target_taus=cfg.agent.get("num_target_taus", 32), **common,
         )
-    if stabilizers.in_loss:  # (issue 20's candidates; the default trains on PlainUpdate's QTOptLoss)
-        return StabilizedQTOptLoss(
-            critic, low, high, target_noise=stabilizers.target_noise,
-            target_noise_clip=stabilizers.target_noise_clip, twin=stabilizers.twin,
-            n_step=stabilizers.n_step, **common,
-        )
-    return QTOptLoss(critic, low, high, **common)
+    return QTOptLoss(
+        critic, low, high, target_noise=stabilizers.target_noise, target_noise_clip=stabilizers.target_noise_clip,
+        twin=stabilizers.twin, n_step=stabilizers.n_step, **common,
+    )
 
 
 def search_config(cfg) -> SearchConfig:

@@ -1,7 +1,7 @@
 """The Bellman targets and the element-wise losses of TD errors ``delta = Q(s, a) - y``, as plain functions.
 
-The targets are written here once, for every path that computes one (``QTOptLoss.compute_target``,
-``QuantileQTOptLoss.compute_target``, ``PlainUpdate``): ``clipped_double_q_target`` for scalar critics,
+The targets' last step is written here once, for every path that computes one (``QTOptLoss.compute_target``,
+which ``QuantileQTOptLoss`` shares, and ``PlainUpdate``): ``clipped_double_q_target`` for scalar critics,
 ``lower_mean_target`` for distributional ones.
 
 The ``*_element`` functions return a tensor of the shape of ``delta``; the loss modules average it
@@ -29,7 +29,7 @@ def clipped_double_q_target(
 
 
 def lower_mean_target(
-    reward: torch.Tensor, terminated: torch.Tensor, gamma: float, z1: torch.Tensor, z2: torch.Tensor
+    reward: torch.Tensor, terminated: torch.Tensor, gamma: float | torch.Tensor, z1: torch.Tensor, z2: torch.Tensor
 ) -> torch.Tensor:
     """The distributional reading of the clipped double Q (Q2-Opt, Bodnar et al. 2020): per sample, of the two
     lagged target distributions at ``a*`` the one with the lower mean, ``z = z1 if mean(z1) <= mean(z2)
@@ -39,12 +39,14 @@ def lower_mean_target(
     Args:
         reward: ``r`` ``[B]``.
         terminated: ``[B]`` as float, 1 where ``s'`` is terminal.
-        gamma: the discount.
+        gamma: the discount, or ``[B]`` per-transition discounts.
         z1, z2: samples (quantiles) of theta1's and theta2's return distributions at ``(s', a*)`` ``[B, N']``,
             at the same fractions.
     Returns the target samples ``y`` ``[B, N']``.
     """
     lower = (z1.mean(-1) <= z2.mean(-1)).unsqueeze(-1)  # [B, 1]
+    if isinstance(gamma, torch.Tensor):
+        gamma = gamma.reshape(-1, 1)
     return reward.unsqueeze(-1) + gamma * (1.0 - terminated.unsqueeze(-1)) * torch.where(lower, z1, z2)
 
 

@@ -1,4 +1,4 @@
-"""``QTOptLoss``: the QT-Opt critic loss with clipped double Q over lagged target networks.
+"""``QTOptLoss``: the QT-Opt critic loss with clipped double Q over lagged target networks, and TD3's stabilisers.
 
 Three parameter sets of one critic (Kalashnikov et al. 2018, section 4.2):
 - theta, the online critic, trained;
@@ -7,8 +7,24 @@ Three parameter sets of one critic (Kalashnikov et al. 2018, section 4.2):
 
 The target is ``y = r + gamma * (1 - terminated) * min(Q_theta1, Q_theta2)(s', a*)`` with
 ``a* = CEM argmax_a Q_theta1(s', a)`` (``functional.clipped_double_q_target``). Truncation is not
-termination: a truncated transition still bootstraps. The Bellman updater calls ``compute_target``; ``forward`` reuses a target already
-in the batch and computes one otherwise.
+termination: a truncated transition still bootstraps. The Bellman updater calls ``compute_target``; ``forward``
+reuses a target already in the batch and computes one otherwise.
+
+``compute_target`` is the one place the target's steps are written, for every critic (the distributional loss,
+``objectives.quantile``, changes only what the two target critics return and how they are combined):
+
+1. ``a* = argmax_a Q_theta1(s', a)``: a fresh CEM, or the search around each transition's remembered best action
+   (``search``);
+2. smoothed (TD3's target smoothing, Fujimoto et al. 2018, section 5.3, when ``target_noise > 0``): ``a* +
+   clip(N(0, sigma), -c, c)`` in half-widths of the box, clipped to the box, so that a narrow spike of the
+   critic's error at the argmax does not pass into the target;
+3. the two target critics' values there: theta1's and theta2's, or (``twin``) theta1's and an independent twin
+   critic's Polyak target (its own initialisation, trained on the same targets; theta2's errors are theta1's a
+   few hundred steps earlier, the twin's are its own);
+4. combined with the discount: each transition's own ``discount`` (``gamma^m`` of an m-step return,
+   ``stabilizers.n_step``) where the data carries one, else ``gamma``.
+
+The stabilisers are off in vanilla QT-Opt (``stabilizers`` in ``conf/config.yaml``).
 
 Noise: TorchRL losses run their forward under ``ExplorationType.DETERMINISTIC``, which would switch a
 noisy critic's noise off. QT-Opt with noisy nets trains and bootstraps through the noisy weights
@@ -36,6 +52,7 @@ from qtopt_torchrl.modules.cem import CEMConfig, cem_maximize, critic_scorer, sc
 from qtopt_torchrl.modules.search import MemorySearch
 from qtopt_torchrl.objectives.elements import element_loss
 from qtopt_torchrl.objectives.functional import clipped_double_q_target
+from qtopt_torchrl.objectives.stabilizers import DISCOUNT_KEY, independent_copy
 
 
 class QTOptLoss(LossModule):
@@ -53,6 +70,11 @@ class QTOptLoss(LossModule):
             action is always re-scored in fp32 by both target critics.
         search: the target's maximiser where it is not a fresh CEM (``modules.search.MemorySearch``: around the
             best action remembered for each transition); ``None``: the CEM of ``cem``.
+        target_noise: std of the Gaussian added to the target's ``a*``, in half-widths of the box (0: none).
+        target_noise_clip: the noise is clipped to +-this many half-widths before the action is clipped to the box.
+        twin: train an independent second critic; the target's minimum is over both critics' Polyak targets.
+        n_step: the data's n-step horizon (``stabilizers.n_step``): above 1 the transitions carry their own
+            ``discount``, which ``discount`` reads.
     """
 
     @dataclass
@@ -79,6 +101,9 @@ class QTOptLoss(LossModule):
     value_network: TensorDictModule
     value_network_params: TensorDictParams
     target_value_network_params: TensorDictParams
+    twin_value_network: nn.Module  # (with twin=True)
+    twin_value_network_params: TensorDictParams
+    target_twin_value_network_params: TensorDictParams
 
     def __init__(
         self,
@@ -92,11 +117,19 @@ class QTOptLoss(LossModule):
         kappa: float = 1.0,
         pal_alpha: float = 0.4,
         search: MemorySearch | None = None,
+        target_noise: float = 0.0,
+        target_noise_clip: float = 0.5,
+        twin: bool = False,
+        n_step: int = 1,
     ):
         super().__init__()
         element_loss(loss_function)  # (a ValueError naming the registered ones)
         if not 0.0 <= gamma <= 1.0:
             raise ValueError(f"loss.gamma must be in [0, 1], got {gamma}")
+        if target_noise < 0 or target_noise_clip < 0:
+            raise ValueError(
+                f"stabilizers.target_noise={target_noise} and target_noise_clip={target_noise_clip} must be >= 0"
+            )
         self._set_in_keys()
         self.convert_to_functional(critic, "value_network", create_target_params=True)
         # theta2: a lagged copy of theta1, held as buffers (never trained, never Polyak-stepped).
@@ -113,6 +146,10 @@ class QTOptLoss(LossModule):
         self.kappa = kappa
         self.pal_alpha = pal_alpha
         self.search = search
+        self.target_noise, self.target_noise_clip, self.twin = float(target_noise), float(target_noise_clip), twin
+        self.n_step = int(n_step)
+        if twin:  # its own parameters (trained) and a Polyak target (stepped by the same target updater)
+            self.convert_to_functional(independent_copy(critic), "twin_value_network", create_target_params=True)
 
     def _set_in_keys(self):
         k = self.tensor_keys
@@ -189,33 +226,77 @@ class QTOptLoss(LossModule):
             return compiled
         return cem_maximize(critic_scorer(network, next_obs, dtype), low, high, next_obs.shape[0], self.cem)[0], None
 
+    def smooth(self, action: torch.Tensor) -> torch.Tensor:
+        """``action`` plus clipped Gaussian noise (half-widths of the box), clipped to the box (step 2)."""
+        if self.target_noise == 0.0:
+            return action
+        half = (self.action_high - self.action_low) / 2
+        noise = (torch.randn_like(action) * self.target_noise).clamp_(-self.target_noise_clip, self.target_noise_clip)
+        return torch.maximum(torch.minimum(action + noise * half, self.action_high), self.action_low)
+
+    def twin_q(self, observation: torch.Tensor, action: torch.Tensor, params) -> torch.Tensor:
+        """The twin critic's ``Q [B]`` under ``params`` (its theta or its Polyak target)."""
+        with set_exploration_type(ExplorationType.RANDOM), params.to_module(self.twin_value_network):
+            return self.q(network_of(self.twin_value_network), observation, action)
+
+    def discount(self, tensordict: TensorDictBase) -> torch.Tensor | float:
+        """``gamma``, or each transition's own ``discount`` (``gamma^m`` of an m-step return) where stored."""
+        discount = tensordict.get(DISCOUNT_KEY, None)
+        return self.gamma if discount is None else discount.reshape(-1).to(torch.float32)
+
     @torch.no_grad()
     def compute_target(self, tensordict: TensorDictBase) -> torch.Tensor:
-        """Clipped double-Q target ``y [B]`` for a batch of transitions (no gradient)."""
+        """The Bellman target of a batch of transitions (no gradient): ``y [B]`` here (``[B, N']`` samples for a
+        distributional critic), in the module docstring's four steps."""
         next_obs, reward, terminated = self.target_inputs(tensordict)
+        with set_exploration_type(ExplorationType.RANDOM):
+            with self.params_in(self.target_value_network_params):
+                a_star, first = self.target_action(next_obs, tensordict)  # 1. (theta1's Q with it, where known)
+                action = self.smooth(a_star)  # 2.
+            if action is not a_star:
+                first = None  # (theta1's Q at a* is not its Q at the smoothed action)
+            first, second = self.target_values(next_obs, action, first)  # 3.
+        return self.combine(reward, terminated, self.discount(tensordict), first, second)  # 4.
+
+    def target_values(self, next_obs: torch.Tensor, action: torch.Tensor, q1: torch.Tensor | None
+                      ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Step 3: the two target critics' ``Q [B]`` at ``action``: theta1's (``q1`` where the search already
+        scored it in fp32) and theta2's, or the twin's Polyak target's."""
         network = network_of(self.value_network)
-        with set_exploration_type(ExplorationType.RANDOM), self.params_in(self.target_value_network_params):
-            a_star, q1 = self.target_action(next_obs, tensordict)
-            if q1 is None:
-                q1 = self.q(network, next_obs, a_star)  # fp32 re-score of the chosen action
-        with set_exploration_type(ExplorationType.RANDOM), self.params_in(self.lagged_value_network_params):
-            q2 = self.q(network, next_obs, a_star)
-        return clipped_double_q_target(reward, terminated, self.gamma, q1, q2)
+        if q1 is None:
+            with self.params_in(self.target_value_network_params):
+                q1 = self.q(network, next_obs, action)  # fp32 re-score of the chosen action
+        if self.twin:
+            return q1, self.twin_q(next_obs, action, self.target_twin_value_network_params)
+        with self.params_in(self.lagged_value_network_params):
+            return q1, self.q(network, next_obs, action)
+
+    @staticmethod
+    def combine(reward, terminated, discount, first, second) -> torch.Tensor:
+        """Step 4: ``r + discount (1 - terminated) min(first, second)`` (``functional.clipped_double_q_target``)."""
+        return clipped_double_q_target(reward, terminated, discount, first, second)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         k = self.tensor_keys
         target = tensordict.get(k.target_value, None)
         if target is None:
             target = self.compute_target(tensordict)
+            if self.twin:  # (one target for both critics)
+                tensordict.set(k.target_value, target)
         target = target.reshape(-1)
         with self.params_in(self.value_network_params):
             q = self.q(network_of(self.value_network), tensordict.get(k.observation), tensordict.get(k.action))
         delta = q - target
         element = self.element_loss(delta)  # [B]
-        loss = self.reduce(element, delta, tensordict.get(k.priority_weight, None))
+        weight = tensordict.get(k.priority_weight, None)
+        loss = self.reduce(element, delta, weight)
         tensordict.set(k.value, q.detach().unsqueeze(-1))
         # Priority = element-wise loss magnitude (Rainbow's choice, followed by the paper).
         tensordict.set(k.priority, element.detach().abs().unsqueeze(-1))
+        if self.twin:  # the twin's loss on the same target (its errors do not set the priorities)
+            twin_q = self.twin_q(tensordict.get(k.observation), tensordict.get(k.action), self.twin_value_network_params)
+            twin_delta = twin_q - target
+            loss = loss + self.reduce(self.element_loss(twin_delta), twin_delta, weight)
         return TensorDict(
             {"loss_value": loss, "q_mean": q.detach().mean(), "target_mean": target.mean()}, batch_size=[]
         )

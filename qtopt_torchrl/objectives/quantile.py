@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from qtopt_torchrl.fast.quantile import lagged_quantiles, quantiles
 from qtopt_torchrl.modules.critic import network_of
@@ -41,23 +40,24 @@ class QuantileQTOptLoss(QTOptLoss):
         super().__init__(critic, action_low, action_high, **kwargs)
         self.num_taus, self.num_target_taus = num_taus, num_target_taus
 
-    @torch.no_grad()
-    def compute_target(self, tensordict: TensorDictBase) -> torch.Tensor:
-        """Target samples ``y [B, N']`` of the lower-mean lagged target distribution (no gradient)."""
-        next_obs, reward, terminated = self.target_inputs(tensordict)
+    # compute_target is QTOptLoss's: a* of theta1 (the CEM or the search), then these two steps.
+    def target_values(self, next_obs: torch.Tensor, action: torch.Tensor, q1=None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Step 3: theta1's and theta2's return distributions at ``(s', a*)``, ``[B, N']`` samples each at the
+        same fractions (IQN's kernel draws both in one pass where it runs)."""
+        both = lagged_quantiles(self, next_obs, action, self.num_target_taus)
+        if both is not None:
+            return both
         network = network_of(self.value_network)
-        with set_exploration_type(ExplorationType.RANDOM):
-            with self.params_in(self.target_value_network_params):
-                a_star, _ = self.target_action(next_obs, tensordict)
-            both = lagged_quantiles(self, next_obs, a_star, self.num_target_taus)  # (the IQN kernel, one pass)
-            if both is not None:
-                z1, z2 = both
-            else:
-                with self.params_in(self.target_value_network_params):
-                    z1, taus = quantiles(network, next_obs, a_star, num_taus=self.num_target_taus)
-                with self.params_in(self.lagged_value_network_params):
-                    z2, _ = quantiles(network, next_obs, a_star, taus=taus)
-        return lower_mean_target(reward, terminated, self.gamma, z1, z2)
+        with self.params_in(self.target_value_network_params):
+            z1, taus = quantiles(network, next_obs, action, num_taus=self.num_target_taus)
+        with self.params_in(self.lagged_value_network_params):
+            z2, _ = quantiles(network, next_obs, action, taus=taus)
+        return z1, z2
+
+    @staticmethod
+    def combine(reward, terminated, discount, first, second) -> torch.Tensor:
+        """Step 4: the lower-mean distribution's samples ``y [B, N']`` (``functional.lower_mean_target``)."""
+        return lower_mean_target(reward, terminated, discount, first, second)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         k = self.tensor_keys
