@@ -268,6 +268,17 @@ def test_legend_names_only_what_differs(tmp_path):
     assert set(group_runs(scan(tmp_path).runs)["figX"]) == {"tau=0.005", "tau=0.01"}
 
 
+def test_a_ray_run_is_labelled_by_its_placement_not_by_what_its_placement_changes(tmp_path):
+    """A Ray run differs from the one-process runs in distributed.name and in what Ray sets with it (one env per
+    collector): the legend names the placement."""
+    for seed in (1, 2):
+        _fake_run(tmp_path / f"one-{seed}", "vanilla", seed, np.zeros(len(FRAMES)),
+                  distributed={"name": "none"}, collector={"num_envs": 8})
+    _fake_run(tmp_path / "ray-1", "vanilla", 1, np.zeros(len(FRAMES)), distributed={"name": "ray", "num_collectors": 2},
+              collector={"num_envs": 1})
+    assert set(group_runs(scan(tmp_path).runs)["figX"]) == {"one process", "ray"}
+
+
 def test_table_carries_the_reduced_budget_caveat(tmp_path):
     _fake_run(tmp_path / "a", "vanilla", 1, np.zeros(len(FRAMES)), scale=0.1)
     md = table(group_runs(scan(tmp_path).runs)["figX"], None)

@@ -28,13 +28,15 @@ from qtopt_torchrl.errors import ConfigError
 from qtopt_torchrl.machine import run_code, run_numerics
 
 # Keys that name a curve when they vary (a variant stands for the group choices it makes).
-NAME_KEYS = ("variant_name", "agent.name", "data.mode", "exploration.sigma_init", "batch_size",
+NAME_KEYS = ("variant_name", "agent.name", "data.mode", "distributed.name", "exploration.sigma_init", "batch_size",
              "training.buffer_size")
 # Keys that never name a curve: what a curve averages over, what a figure is split by, and bookkeeping.
 IGNORED_KEYS = ("seed", "resume", "data.offline_path", "data.dataset_path", "logging.", "checkpoint.", "device",
                 "threads", "experiment_name", "env.", "total_frames", "frames_scale")
 # Values shown bare in a legend (their key is obvious from the value).
-BARE_KEYS = ("variant_name", "agent.name", "data.mode")
+BARE_KEYS = ("variant_name", "agent.name", "data.mode", "distributed.name")
+# Bare values a reader would not recognise, as the legend words them.
+BARE_WORDS = {("distributed.name", "none"): "one process"}
 
 METRICS = {
     # metric: (eval.csv column, y-axis label)
@@ -290,7 +292,10 @@ def _label(flat: dict, keys: list[str]) -> str:
         value = flat.get(key)
         if value is None and key not in BARE_KEYS:  # unset here (no noisy layer has a sigma): the rest names it
             continue
-        parts.append(str(value) if key in BARE_KEYS else f"{key.rsplit('.', 1)[-1]}={value}")
+        if key in BARE_KEYS:
+            parts.append(BARE_WORDS.get((key, value), str(value)))
+        else:
+            parts.append(f"{key.rsplit('.', 1)[-1]}={value}")
     # one curve alone: name it by what it is (agent and variant)
     return " ".join(parts) or " ".join(str(flat[k]) for k in ("agent.name", "variant_name") if flat.get(k)) or "run"
 
