@@ -94,6 +94,36 @@ def test_scoring_dtype_choices(monkeypatch):
         assert scoring_dtype("auto", cpu) is expected, flags
 
 
+def test_a_process_capped_at_avx2_sees_no_avx512_or_amx_flags(monkeypatch, tmp_path):
+    # ATEN_CPU_CAPABILITY=avx2 / ONEDNN_MAX_CPU_ISA=AVX2 make torch and oneDNN compute as on an AVX2 CPU: auto then
+    # scores in fp32 and the AMX kernel is off, as on that CPU (how an AVX2 machine's speed is measured on a newer one)
+    import builtins
+
+    import qtopt_torchrl.fast.kernel as kernel
+
+    cpuinfo = tmp_path / "cpuinfo"
+    cpuinfo.write_text("processor\t: 0\nflags\t\t: fpu avx2 avx512f avx512_bf16 amx_tile amx_bf16\n")
+    real_open = builtins.open
+    monkeypatch.setattr(builtins, "open", lambda f, *a, **k: real_open(cpuinfo if f == "/proc/cpuinfo" else f, *a, **k))
+    def flags():  # (read once per process; cleared here, and for the tests after this one)
+        kernel.cpu_flags.cache_clear()
+        return kernel.cpu_flags()
+
+    for name in ("ATEN_CPU_CAPABILITY", "ONEDNN_MAX_CPU_ISA", "DNNL_MAX_CPU_ISA"):
+        monkeypatch.delenv(name, raising=False)
+    try:
+        assert {"avx512_bf16", "amx_bf16"} <= flags()
+        for name, value in (("ATEN_CPU_CAPABILITY", "avx2"), ("ONEDNN_MAX_CPU_ISA", "AVX2"), ("DNNL_MAX_CPU_ISA", "SSE41")):
+            monkeypatch.setenv(name, value)
+            assert flags() == {"fpu", "avx2"}, name
+            assert scoring_dtype("auto", torch.device("cpu")) is None, name
+            monkeypatch.delenv(name)
+        monkeypatch.setenv("ONEDNN_MAX_CPU_ISA", "AVX512_CORE_AMX")
+        assert "amx_bf16" in flags()
+    finally:
+        kernel.cpu_flags.cache_clear()
+
+
 def test_cem_starts_at_each_states_initial_mean():
     """init_mean [B, A] (a proposal's action, box units) is the first round's centre, per state: a narrow search
     from it finds an optimum that the same search from the box centre cannot reach; in a box [low, high] that is not

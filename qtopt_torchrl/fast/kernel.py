@@ -84,12 +84,25 @@ def _cache_dir() -> Path:
 
 @functools.cache
 def cpu_flags() -> frozenset[str]:
-    """The CPU's feature flags as ``/proc/cpuinfo`` lists them (empty where there is none to read)."""
+    """The CPU's feature flags as ``/proc/cpuinfo`` lists them (empty where there is none to read), less the
+    AVX-512 and AMX ones where torch and oneDNN are told not to use them (``isa_capped``)."""
     try:
         with open("/proc/cpuinfo") as f:
-            return frozenset(word for line in f if line.startswith("flags") for word in line.split(":", 1)[1].split())
+            flags = frozenset(word for line in f if line.startswith("flags") for word in line.split(":", 1)[1].split())
     except OSError:
         return frozenset()
+    if isa_capped():
+        flags = frozenset(f for f in flags if not f.startswith(("avx512", "amx")))
+    return flags
+
+
+def isa_capped() -> bool:
+    """Whether ``ATEN_CPU_CAPABILITY`` (torch's kernels) or ``ONEDNN_MAX_CPU_ISA`` (oneDNN's) caps this process
+    below AVX-512: then it computes as an AVX2 CPU would, and ``precision.cem=auto`` picks what it picks there
+    (fp32), so ``ATEN_CPU_CAPABILITY=avx2 ONEDNN_MAX_CPU_ISA=AVX2`` measures an AVX2 machine's path on a newer CPU."""
+    aten = os.environ.get("ATEN_CPU_CAPABILITY", "").strip().lower()
+    onednn = os.environ.get("ONEDNN_MAX_CPU_ISA", os.environ.get("DNNL_MAX_CPU_ISA", "")).strip().upper()
+    return aten in ("default", "avx2") or (bool(onednn) and not onednn.startswith(("AVX512", "AVX10", "AMX", "ALL")))
 
 
 def _cpu_has_amx() -> bool:
