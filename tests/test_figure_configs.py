@@ -24,7 +24,7 @@ ABSENT = "<absent>"  # a key the base config has and a job's config does not
 ADDED = {
     "diagnose.interval_frames": None, "diagnose.states": 10, "diagnose.actions": 5, "diagnose.episodes": 2,
     "diagnose.tolerance": 0.001, "optim.lr_final": None,
-    "cem.refit": "clipped", "search.kind": "cem", "search.local_samples": 8, "search.local_std": 0.1,
+    "cem.refit": "clipped", "cem.output": "best", "search.kind": "cem", "search.local_samples": 8, "search.local_std": 0.1,
     "search.uniform_samples": 4, "search.start": "uniform",
     "logging.backend": "tensorboard", "logging.project": "qtopt-torchrl",
 }
