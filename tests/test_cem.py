@@ -1,3 +1,4 @@
+import pytest
 import torch
 
 from helpers import QuadraticCritic
@@ -73,8 +74,6 @@ def test_cem_returns_best_scored_action_over_iterations():
 
 
 def test_cem_config_rejects_inconsistent_values():
-    import pytest
-
     with pytest.raises(ValueError, match="num_elites"):
         CEMConfig(num_samples=4, num_elites=5)
     with pytest.raises(ValueError, match="num_iterations"):
@@ -108,3 +107,23 @@ def test_cem_starts_at_each_states_initial_mean():
     u = torch.tensor([[0.8, -0.8], [-0.7, 0.75]])
     from_mean, best = cem_maximize(score, low, high, 2, config, init_mean=u)
     assert (from_mean - optimum).abs().max() < 0.15 and (best > -0.02).all()
+
+
+def test_the_initial_mean_is_the_first_rounds_first_candidate():
+    # (so a CEM started at a proposal's action scores at least as high as it: cem.start=proposal)
+    low, high = torch.tensor([-2.0, -2.0]), torch.tensor([0.5, 0.5])
+    mid, half = (high + low) / 2, (high - low) / 2
+    noise = torch.randn(1, 8, 16, 2)
+    u = torch.rand(8, 2) * 2 - 1
+    calls = []
+
+    def score(a):
+        calls.append(a.clone())
+        return -a.square().sum(-1)
+
+    cem_maximize(score, low, high, 8, CEMConfig(16, 4, 1, 0.5), noise, init_mean=u)
+    torch.testing.assert_close(calls[0][:, 0], torch.addcmul(mid, half, u))
+    rest = (u.unsqueeze(1) + 0.5 * noise[0, :, 1:]).clamp(-1, 1)  # the other draws as before
+    torch.testing.assert_close(calls[0][:, 1:], torch.addcmul(mid, half, rest))
+    with pytest.raises(ValueError, match="cem.start='top' is not one of centre, proposal"):
+        CEMConfig(start="top")

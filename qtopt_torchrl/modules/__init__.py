@@ -52,10 +52,12 @@ def make_critic(agent_cfg, observation_dim: int, action_dim: int, exploration_cf
     return critic_module(build_critic(agent_cfg, observation_dim, action_dim, sigma, cls))
 
 
-def make_actor(critic: nn.Module, action_spec, cem: CEMConfig, precision: str) -> CEMActor:
-    """The greedy CEM actor over ``critic`` for an env's (bounded) ``action_spec``."""
+def make_actor(critic: nn.Module, action_spec, cem: CEMConfig, precision: str,
+               proposal: nn.Module | None = None) -> CEMActor:
+    """The greedy CEM actor over ``critic`` for an env's (bounded) ``action_spec``; ``proposal``: where
+    ``cem.start=proposal`` starts each state's CEM (the loss's ``proposal``; settable later as ``actor.proposal``)."""
     low, high = action_bounds(action_spec)
-    return CEMActor(critic, low, high, cem, precision)
+    return CEMActor(critic, low, high, cem, precision, proposal=proposal)
 
 
 def make_exploration_policy(actor: CEMActor, action_spec, exploration_cfg) -> nn.Module:

@@ -34,6 +34,7 @@ class SearchingScorer(Protocol):
 
 REFITS = ("clipped", "raw")
 OUTPUTS = ("best", "mean")
+STARTS = ("centre", "proposal")
 
 
 @dataclass(frozen=True)
@@ -55,6 +56,10 @@ class CEMConfig:
             the last round's elites' mean clipped to the box (scored once more). Where the critic is flat the mean
             of the elites stays near their centre rather than jumping to whichever draw the critic's noise favours;
             where it has a peak, the elites and their mean sit on it (a corner included, with ``refit=raw``).
+        start: where the acting CEM's first Gaussian is centred: ``centre``, the box's centre (QT-Opt), or
+            ``proposal``, each state's action of the target search's learned proposal (``search.kind=proposal``,
+            ``modules.search.ProposalSearch``), which is then also one of the first round's candidates. The
+            target's CEM (``search.kind=cem``) always starts at the centre.
     """
 
     num_samples: int = 64
@@ -64,6 +69,7 @@ class CEMConfig:
     std_floor: float = 1e-2
     refit: str = "clipped"
     output: str = "best"
+    start: str = "centre"
 
     def __post_init__(self):
         for name in ("num_samples", "num_elites", "num_iterations"):
@@ -79,6 +85,8 @@ class CEMConfig:
             raise ValueError(f"cem.refit={self.refit!r} is not one of {', '.join(REFITS)}")
         if self.output not in OUTPUTS:
             raise ValueError(f"cem.output={self.output!r} is not one of {', '.join(OUTPUTS)}")
+        if self.start not in STARTS:
+            raise ValueError(f"cem.start={self.start!r} is not one of {', '.join(STARTS)}")
 
 
 def cem_maximize(
@@ -101,7 +109,8 @@ def cem_maximize(
             round when ``None``. (``compiled_target_cem`` draws them eagerly: Inductor's own CPU random
             numbers take 9x as long.)
         init_mean: each state's initial mean ``[B, A]`` in box units (a proposal's action); the box centre
-            when ``None``. The search is still the CEM over ``score``.
+            when ``None``. The search is still the CEM over ``score``; the mean itself (clipped to the box) is the
+            first round's first candidate, in place of its first draw, so the result scores at least as high as it.
 
     Returns:
         ``(best_action [B, A], best_score [B])``: the best candidate scored in any iteration.
@@ -128,8 +137,9 @@ def cem_maximize(
             draws = noise[it]
         if it == 0 and init_mean is None:  # the initial Gaussian: mean 0 (the box centre), std init_std
             drawn = draws * config.init_std  # [B, S, A], in box units
-        elif it == 0:  # mean init_mean, std init_std
+        elif it == 0:  # mean init_mean, std init_std; init_mean itself is the first candidate
             drawn = torch.add(init_mean.unsqueeze(1), draws, alpha=config.init_std)
+            drawn[:, 0] = init_mean
         else:
             drawn = torch.addcmul(mean, std, draws)
         u = drawn.clamp(-1.0, 1.0) if raw else drawn.clamp_(-1.0, 1.0)
@@ -169,6 +179,8 @@ class CEMActor(TensorDictModuleBase):
         config: CEM hyper-parameters.
         precision: ``auto|fp32|bf16``, the dtype the candidates are scored in.
         observation_key, action_key: tensordict keys read and written.
+        proposal: ``cem.start=proposal``: the network ``observation -> u [A]`` (box units) each state's CEM starts
+            at (the target search's, ``modules.search.Proposal``); the trainer sets it once the loss is built.
     """
 
     def __init__(
@@ -180,9 +192,11 @@ class CEMActor(TensorDictModuleBase):
         precision: str = "fp32",
         observation_key="observation",
         action_key="action",
+        proposal: nn.Module | None = None,
     ):
         super().__init__()
         self.critic = critic
+        self.proposal = proposal
         self.register_buffer("low", torch.as_tensor(low, dtype=torch.float32).flatten())
         self.register_buffer("high", torch.as_tensor(high, dtype=torch.float32).flatten())
         self.config = config
@@ -196,8 +210,15 @@ class CEMActor(TensorDictModuleBase):
         batch_shape = observation.shape[:-1]
         flat = observation.reshape(-1, observation.shape[-1])
         dtype = scoring_dtype(self.precision, flat.device)
+        init_mean = None
+        if self.config.start == "proposal":
+            if self.proposal is None:
+                raise ValueError("cem.start=proposal starts the acting CEM at the target search's proposal, and "
+                                 "this actor has none: use search.kind=proposal (or cem.start=centre)")
+            init_mean = self.proposal(flat).to(self.low.dtype)
         action, _ = cem_maximize(
-            critic_scorer(self.critic, flat, dtype), self.low, self.high, flat.shape[0], self.config
+            critic_scorer(self.critic, flat, dtype), self.low, self.high, flat.shape[0], self.config,
+            init_mean=init_mean,
         )
         return action.reshape(*batch_shape, -1)
 
