@@ -9,7 +9,7 @@ defaults:
   - loss: huber             # element loss of the TD error: huber, mse, pal
   - replay: uniform         # data-buffer sampling: uniform, per
   - exploration: epsilon    # exploration around the CEM policy: epsilon (-greedy), noisy (nets), gaussian (action noise)
-  - recipe: tuned           # the update schedule (gamma, lr, tau, updates per rollout, warmup): tuned (= tuned_v1), tuned_v1, lean, paper
+  - recipe: tuned           # the update schedule (gamma, lr, tau, updates per rollout, warmup): tuned (= tuned_v1), tuned_v1, lean, lean_proposal, paper
   - data: online            # where transitions come from: online (collection from scratch), mixed, offline
   - variant: tuned          # a combination of the above under one curve name (experiments sweep it); the paper's
                             # variants (vanilla, pal, per, noisy, ...) and figures pin recipe=paper
@@ -36,13 +36,16 @@ cem:                        # the CEM maximiser of Q over actions (QT-Opt: 64 / 
   std_floor: 0.01           # lower bound of the refit std in box units (no collapse, no NaN with one elite)
   refit: clipped            # what the Gaussian is refit to: clipped (the elites' actions, QT-Opt) or raw (their draws before the clip: its mean may leave the box, so the search reaches the box's faces and corners)
   output: best              # what the search returns: best (the best candidate of any round, QT-Opt) or mean (the last round's elites' mean, clipped to the box)
+  start: centre             # where acting's first Gaussian is centred: centre (the box's, QT-Opt) or proposal (each state's action of the target search's learned proposal, itself a first-round candidate; needs search.kind=proposal)
 
 search:                     # the Bellman target's max over actions (acting always runs the CEM above)
-  kind: cem                 # cem: a fresh CEM (cem.*) for every target; memory: around the best action remembered for each transition from its last target, plus uniform draws (qtopt_torchrl/modules/search.py)
-  local_samples: 8          # memory: candidates drawn around the remembered action
-  local_std: 0.1            # memory: their std in half-widths of the box
-  uniform_samples: 4        # memory: candidates drawn uniformly over the box (one starts the search where nothing is remembered)
-  start: uniform            # memory: where a transition's search starts before anything is remembered: uniform (a draw) or action (the transition's own action, inside the data's support)
+  kind: cem                 # cem: a fresh CEM (cem.*) for every target; memory: around the best action remembered for each transition from its last target, plus uniform draws; proposal: memory's candidates plus a learned proposal mu(s') and draws around it, the proposal then regressed onto the best (Amortized Q-learning; qtopt_torchrl/modules/search.py)
+  local_samples: 8          # memory: candidates drawn around the remembered action (proposal: around the proposal's action)
+  local_std: 0.1            # memory, proposal: their std in half-widths of the box
+  uniform_samples: 4        # memory, proposal: candidates drawn uniformly over the box (one starts the search where nothing is remembered)
+  start: uniform            # memory, proposal: where a transition's search starts before anything is remembered: uniform (a draw) or action (the transition's own action, inside the data's support)
+  proposal_hidden: [256, 256]  # proposal: hidden layer sizes of the proposal MLP (ReLU; observation -> tanh -> action box)
+  proposal_lr: 1.0e-3       # proposal: Adam learning rate of the proposal's one step toward the search's best actions after each target
 
 collector:                  # acting: the CEM policy over a batch of envs stepped together (or over one env)
   num_envs: 8               # envs stepped together, one CEM call per step for all (updates follow each ended episode)

@@ -102,7 +102,8 @@ CHOICES = {  # (a callable: the options a registry holds, read when a config is 
     "agent.embedding_layer": ("first", "last"),
     "cem.refit": ("clipped", "raw"),
     "cem.output": ("best", "mean"),
-    "search.kind": ("cem", "memory"),
+    "cem.start": ("centre", "proposal"),
+    "search.kind": ("cem", "memory", "proposal"),
     "search.start": ("uniform", "action"),
     "logging.backend": ("tensorboard", "csv", "wandb", "mlflow", "none"),
 }
@@ -217,6 +218,8 @@ SCHEMA = {
     "search.local_samples": Int(0),
     "search.local_std": Float(0.0, 2.0, lo_open=True),
     "search.uniform_samples": Int(0),
+    "search.proposal_hidden": Sizes(),
+    "search.proposal_lr": Float(0.0, lo_open=True),
     "collector.num_envs": Int(1),
     **{key: Choice(*allowed) if isinstance(allowed, tuple) else Choice(allowed) for key, allowed in CHOICES.items()},
     "precision.fused": Bool(),
@@ -416,6 +419,12 @@ def validate(cfg: DictConfig) -> None:
         raise ConfigError(
             f"cem.std_floor={cfg.cem.std_floor} must be below cem.init_std={cfg.cem.init_std}: a floor at or above the "
             f"initial std keeps the CEM from narrowing its search; lower cem.std_floor (default 0.01)"
+        )
+    search_kind = OmegaConf.select(cfg, "search.kind", default="cem")
+    if OmegaConf.select(cfg, "cem.start", default="centre") == "proposal" and search_kind != "proposal":
+        raise ConfigError(
+            f"cem.start=proposal starts the acting CEM at the target search's learned proposal, and "
+            f"search.kind={search_kind} has none: set search.kind=proposal (recipe=lean_proposal) or cem.start=centre"
         )
     _validate_extensions(cfg)
     _validate_data(cfg)

@@ -176,6 +176,7 @@ class Trainer:
 
         # Loss, targets, optimizer.
         self.loss = make_loss(cfg, critic, self.env.action_spec, cem, cfg.precision.cem).to(self.device)
+        self.actor.proposal = self.loss.proposal  # (cem.start=proposal: acting starts at the target search's proposal)
         self.target_updater = make_target_updater(cfg, self.loss)
         self.optimizer = make_optimizer(self.loss.parameters(), cfg.optim.lr, self.device, cfg.optim.max_grad_norm)
 

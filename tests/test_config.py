@@ -92,6 +92,15 @@ def test_every_env_option_builds_its_env():
         ("agent=q2f_opt agent.embedding_layer=middle", "agent.embedding_layer"),
         ("agent=q2f_opt agent.embedding_layer=first agent.hidden_sizes=[64]", "agent.embedding_layer"),
         ("data=mixed data.offline_path=/x data.online_fraction.end=2", "data.online_fraction.end"),
+        ("cem.start=top", "cem.start='top' is not one of centre, proposal"),
+        ("cem.start=proposal", "cem.start=proposal starts the acting CEM at the target search's learned proposal, and "
+                               "search.kind=cem has none: set search.kind=proposal"),
+        ("recipe=lean cem.start=proposal", "search.kind=memory has none"),
+        ("search.kind=beam", "search.kind='beam' is not one of cem, memory, proposal"),
+        ("recipe=lean_proposal search.proposal_lr=0", "search.proposal_lr=0 must be a finite number > 0"),
+        ("recipe=lean_proposal search.proposal_hidden=[256,0]", "search.proposal_hidden=[256, 0] must be positive"),
+        ("recipe=lean_proposal search.proposal_hidden=[]", "search.proposal_hidden=[] must be positive"),
+        ("recipe=lean_proposal distributed=ray", "search.kind=proposal"),
     ],
 )
 def test_inconsistent_values_name_the_key(override, key):

@@ -34,7 +34,7 @@ SETTINGS = [
     ("precision.cem=fp32",), ("precision.cem=bf16",), ("precision.fused=false",), ("precision.compile=true",),
     ("agent=q2r_opt",), ("agent=q2f_opt",), ("agent.hidden_sizes=[48]",),
     ("data=mixed",),
-    ("search.kind=memory",), ("cem.refit=raw",), ("recipe=lean",),
+    ("search.kind=memory",), ("cem.refit=raw",), ("recipe=lean",), ("recipe=lean_proposal",),
 ]
 
 

@@ -22,15 +22,34 @@ searches without memory. The memory is part of the loss's state (checkpoints, ex
 
 Whether the remembered argmax is as good a target as a fresh CEM is the study of ``docs/learning.md``; the
 paper's recipe keeps the CEM (``search.kind=cem``).
+
+``ProposalSearch`` (``search.kind=proposal``) adds a learned proposal, Amortized Q-learning's (Van de Wiele et al.
+2020): a network ``mu_phi(s)`` (an MLP, ReLU, tanh into box units) trained toward the search's best actions, so that
+the search of a state starts where the searches of similar states ended, and the acting CEM can start there too
+(``cem.start=proposal``, ``modules.cem.CEMActor``):
+
+    candidates of next state s' (box units):
+        u_mem                                    the remembered best (as MemorySearch; where none, its start)
+        mu_phi(s')                               the proposal's action
+        clip(mu_phi(s') + local_std * N(0, I)), x local_samples    a local search around it
+        U[-1, 1]^A, x uniform_samples            coverage of the whole box
+    a* = the best candidate under theta1 (one scoring call), remembered as MemorySearch remembers; then
+    one Adam step (lr proposal_lr) on mean ||mu_phi(s') - u*||^2, u* = a* in box units (detached)
+
+so the proposal is a regression onto the search's argmax, and the search a hill climb around both the transition's
+memory and the proposal's generalisation across states. Its parameters and its Adam state are the search's state
+(the loss's: checkpoints, exact resume); they are not among the loss's ``parameters()`` (the critic's optimizer
+does not step them).
 """
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 
 import torch
 from torch import nn
 
-KINDS = ("cem", "memory")
+KINDS = ("cem", "memory", "proposal")
 STARTS = ("uniform", "action")
 
 
@@ -46,6 +65,10 @@ class SearchConfig:
         start: where the search of a transition starts before anything is remembered: ``uniform`` (a uniform draw)
             or ``action`` (the transition's own action: an action the data holds near ``s'``, so the search climbs
             from the data's support instead of from wherever the critic extrapolates).
+        proposal_hidden: ``kind=proposal``: the proposal network's hidden layer sizes (ReLU).
+        proposal_lr: ``kind=proposal``: its Adam learning rate (one step after each target search).
+
+    With ``kind=proposal`` the local samples are drawn around the proposal's action, not around the remembered one.
     """
 
     kind: str = "cem"
@@ -53,6 +76,8 @@ class SearchConfig:
     local_std: float = 0.1
     uniform_samples: int = 4
     start: str = "uniform"
+    proposal_hidden: tuple[int, ...] = (256, 256)
+    proposal_lr: float = 1e-3
 
     def __post_init__(self):
         if self.kind not in KINDS:
@@ -68,11 +93,22 @@ class SearchConfig:
                              f"a uniform draw starts the search of a transition with no remembered action")
         if not 0 < float(self.local_std) <= 2:
             raise ValueError(f"search.local_std={self.local_std} must be in (0, 2] half-widths of the box")
+        hidden = self.proposal_hidden
+        if not (isinstance(hidden, (list, tuple)) and hidden
+                and all(isinstance(h, int) and not isinstance(h, bool) and h > 0 for h in hidden)):
+            raise ValueError(f"search.proposal_hidden={hidden!r} must be a non-empty list of positive integers "
+                             f"(the proposal's hidden layer sizes, e.g. [256, 256])")
+        object.__setattr__(self, "proposal_hidden", tuple(hidden))
+        lr = self.proposal_lr
+        if isinstance(lr, bool) or not isinstance(lr, (int, float)) or not 0 < float(lr) < float("inf"):
+            raise ValueError(f"search.proposal_lr={lr!r} must be a finite number > 0 (the proposal's Adam "
+                             f"learning rate, e.g. 1e-3)")
 
     @property
     def candidates(self) -> int:
-        """Critic evaluations per next state: the remembered action, the local and the uniform samples."""
-        return 1 + self.local_samples + self.uniform_samples
+        """Critic evaluations per next state: the remembered action, (``kind=proposal``) the proposal's, the local
+        and the uniform samples."""
+        return 1 + (self.kind == "proposal") + self.local_samples + self.uniform_samples
 
 
 class MemorySearch(nn.Module):
@@ -129,13 +165,8 @@ class MemorySearch(nn.Module):
         for s, rows, slots in self._parts(source, index):
             self._rows(s, int(slots.max()) + 1)[slots] = u[rows]
 
-    @torch.no_grad()
-    def maximize(self, score, low: torch.Tensor, high: torch.Tensor, batch_size: int,
-                 source: torch.Tensor | None = None, index: torch.Tensor | None = None,
-                 action: torch.Tensor | None = None) -> torch.Tensor:
-        """``a* [B, A]``: the best of the candidates (module docstring) under ``score`` (``[B, S, A] -> [B, S]``),
-        remembered for the transitions ``(source, index)`` (``None``: a search without memory); ``action``
-        ``[B, A]``, the transitions' own actions, is where ``start=action`` starts."""
+    def _uniform_and_memory(self, low, high, batch_size, source, index, action):
+        """``(uniform draws [B, U, A], the remembered action or, where none, the start [B, A])``, box units."""
         c, device, dtype = self.config, low.device, low.dtype
         mid, half = (high + low) / 2, (high - low) / 2
         remembered = self.remembered(source, index, batch_size).to(device=device, dtype=dtype)  # [B, A]
@@ -147,15 +178,36 @@ class MemorySearch(nn.Module):
             start = uniform[:, 0]
         else:  # (start=action called without the actions: a draw of its own)
             start = torch.rand(batch_size, self.action_dim, device=device, dtype=dtype) * 2 - 1
-        centre = torch.where(known, remembered, start)  # [B, A]
-        local = torch.randn(batch_size, c.local_samples, self.action_dim, device=device, dtype=dtype)
-        local = torch.add(centre.unsqueeze(1), local, alpha=c.local_std).clamp_(-1.0, 1.0)
-        u = torch.cat([centre.unsqueeze(1), local, uniform], dim=1)  # [B, S, A]
+        return uniform, torch.where(known, remembered, start)
+
+    def _local(self, centre: torch.Tensor) -> torch.Tensor:
+        """``local_samples`` draws around ``centre [B, A]`` (std ``local_std``), clipped to the box: ``[B, L, A]``."""
+        c = self.config
+        local = torch.randn(centre.shape[0], c.local_samples, self.action_dim, device=centre.device, dtype=centre.dtype)
+        return torch.add(centre.unsqueeze(1), local, alpha=c.local_std).clamp_(-1.0, 1.0)
+
+    def _best(self, score, low, high, u: torch.Tensor, source, index) -> torch.Tensor:
+        """The best of the candidates ``u [B, S, A]`` under ``score`` (one call), remembered: ``[B, A]``, box units."""
+        mid, half = (high + low) / 2, (high - low) / 2
         scores = score(torch.addcmul(mid, half, u)).float()  # [B, S]
         best = scores.argmax(dim=-1)
         best_u = u.gather(1, best.view(-1, 1, 1).expand(-1, 1, self.action_dim)).squeeze(1)  # [B, A]
         self.remember(source, index, best_u)
-        return torch.addcmul(mid, half, best_u)
+        return best_u
+
+    @torch.no_grad()
+    def maximize(self, score, low: torch.Tensor, high: torch.Tensor, batch_size: int,
+                 source: torch.Tensor | None = None, index: torch.Tensor | None = None,
+                 action: torch.Tensor | None = None, observation: torch.Tensor | None = None) -> torch.Tensor:
+        """``a* [B, A]``: the best of the candidates (module docstring) under ``score`` (``[B, S, A] -> [B, S]``),
+        remembered for the transitions ``(source, index)`` (``None``: a search without memory); ``action``
+        ``[B, A]``, the transitions' own actions, is where ``start=action`` starts. ``observation`` (the next
+        states) is ``ProposalSearch``'s; this search does not read it."""
+        uniform, centre = self._uniform_and_memory(low, high, batch_size, source, index, action)
+        local = self._local(centre)
+        u = torch.cat([centre.unsqueeze(1), local, uniform], dim=1)  # [B, S, A]
+        best_u = self._best(score, low, high, u, source, index)
+        return torch.addcmul((high + low) / 2, (high - low) / 2, best_u)
 
     # the memory goes with the loss's state_dict (checkpoints): its rows, by source
     def get_extra_state(self):
@@ -163,3 +215,78 @@ class MemorySearch(nn.Module):
 
     def set_extra_state(self, state):
         self.memory = [m.clone() for m in state["memory"]]
+
+
+class Proposal(nn.Module):
+    """``mu_phi(s)``: an MLP (ReLU) from the observation to the action box, through tanh, in box units
+    (``u`` in [-1, 1]^A; the action is ``centre + half-width * u``).
+
+    Args:
+        observation_dim, action_dim: its input and output sizes.
+        hidden: hidden layer sizes.
+    """
+
+    def __init__(self, observation_dim: int, action_dim: int, hidden: tuple[int, ...] = (256, 256)):
+        super().__init__()
+        layers: list[nn.Module] = []
+        for n_in, n_out in zip((observation_dim, *hidden[:-1]), hidden):
+            layers += [nn.Linear(n_in, n_out), nn.ReLU()]
+        self.net = nn.Sequential(*layers, nn.Linear(hidden[-1], action_dim), nn.Tanh())
+
+    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        return self.net(observation)
+
+
+class ProposalSearch(MemorySearch):
+    """``MemorySearch`` plus a learned proposal (``search.kind=proposal``; the module docstring).
+
+    Args:
+        config: the search's sizes (``SearchConfig``), the proposal's layers and learning rate.
+        action_dim: A.
+        observation_dim: the proposal's input size.
+    """
+
+    def __init__(self, config: SearchConfig, action_dim: int, observation_dim: int):
+        super().__init__(config, action_dim)
+        self.proposal = Proposal(observation_dim, action_dim, config.proposal_hidden)
+        self.optimizer = torch.optim.Adam(self.proposal.parameters(), lr=config.proposal_lr)
+
+    def fit(self, observation: torch.Tensor, target: torch.Tensor, proposed: torch.Tensor | None = None) -> torch.Tensor:
+        """One Adam step on ``mean ||mu_phi(observation) - target||^2`` (``target [B, A]`` in box units, detached);
+        ``proposed``: ``mu_phi(observation)`` already computed with its graph. Returns the loss before the step."""
+        with torch.enable_grad():
+            if proposed is None:
+                proposed = self.proposal(observation)
+            loss = (proposed - target.detach().to(proposed.dtype)).square().mean()
+            self.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+        self.optimizer.step()
+        return loss.detach()
+
+    @torch.no_grad()
+    def maximize(self, score, low: torch.Tensor, high: torch.Tensor, batch_size: int,
+                 source: torch.Tensor | None = None, index: torch.Tensor | None = None,
+                 action: torch.Tensor | None = None, observation: torch.Tensor | None = None) -> torch.Tensor:
+        """``a* [B, A]`` as ``MemorySearch.maximize``, over the candidates of the module docstring, the proposal's at
+        the next states ``observation [B, obs]`` among them; then the proposal's step toward ``a*``."""
+        if observation is None:
+            raise ValueError("search.kind=proposal searches from the proposal's action at each next state: pass "
+                             "the next observations (observation=...)")
+        observation = observation.reshape(batch_size, -1)
+        with torch.enable_grad():
+            proposed = self.proposal(observation)  # [B, A], its graph kept for the step
+        uniform, remembered = self._uniform_and_memory(low, high, batch_size, source, index, action)
+        mu = proposed.detach().to(low.dtype)
+        local = self._local(mu)
+        u = torch.cat([remembered.unsqueeze(1), mu.unsqueeze(1), local, uniform], dim=1)  # [B, S, A]
+        best_u = self._best(score, low, high, u, source, index)
+        self.fit(observation, best_u, proposed)
+        return torch.addcmul((high + low) / 2, (high - low) / 2, best_u)
+
+    # the proposal's Adam state goes with the memory (its parameters are in the state_dict already)
+    def get_extra_state(self):
+        return {**super().get_extra_state(), "optimizer": copy.deepcopy(self.optimizer.state_dict())}
+
+    def set_extra_state(self, state):
+        super().set_extra_state(state)
+        self.optimizer.load_state_dict(copy.deepcopy(state["optimizer"]))

@@ -6,23 +6,22 @@ import torch
 from qtopt_torchrl.envs import action_bounds
 from qtopt_torchrl.errors import ConfigError
 from qtopt_torchrl.modules.critic import network_of
-from qtopt_torchrl.modules.search import MemorySearch, SearchConfig
+from qtopt_torchrl.modules.search import MemorySearch, ProposalSearch, SearchConfig
 from qtopt_torchrl.objectives.optim import ClippedAdam
 from qtopt_torchrl.objectives.qtopt import PolyakLagUpdate, QTOptLoss
 from qtopt_torchrl.objectives.quantile import QuantileQTOptLoss
 from qtopt_torchrl.objectives.stabilizers import Stabilizers
 
-__all__ = ["ClippedAdam", "PolyakLagUpdate", "QTOptLoss", "QuantileQTOptLoss", "Stabilizers", "make_loss", "make_optimizer", "make_target_updater"]
+__all__ = ["ClippedAdam", "PolyakLagUpdate", "QTOptLoss", "QuantileQTOptLoss", "Stabilizers", "make_loss", "make_optimizer", "make_search", "make_target_updater"]
 
 
 def make_loss(cfg, critic, action_spec, cem, precision: str) -> QTOptLoss:
     """The critic loss for ``cfg.loss`` over ``critic`` (``QuantileQTOptLoss`` for distributional critics)."""
     low, high = action_bounds(action_spec)
-    search = search_config(cfg)
     common = dict(
         cem=cem, gamma=cfg.gamma, loss_function=cfg.loss.name, precision=precision,
         kappa=cfg.loss.get("kappa", 1.0), pal_alpha=cfg.loss.get("alpha", 0.4),
-        search=MemorySearch(search, low.numel()) if search.kind == "memory" else None,
+        search=make_search(search_config(cfg), low.numel(), critic),
     )
     stabilizers = Stabilizers.of(cfg)
     if getattr(network_of(critic), "distributional", False):
@@ -37,6 +36,20 @@ def make_loss(cfg, critic, action_spec, cem, precision: str) -> QTOptLoss:
         critic, low, high, target_noise=stabilizers.target_noise, target_noise_clip=stabilizers.target_noise_clip,
         twin=stabilizers.twin, n_step=stabilizers.n_step, **common,
     )
+
+
+def make_search(config: SearchConfig, action_dim: int, critic) -> MemorySearch | None:
+    """The target's maximiser of ``search.kind``: ``None`` (the CEM), ``MemorySearch`` or ``ProposalSearch`` (its
+    proposal takes the critic's observations; its initialisation draws from torch's generator)."""
+    if config.kind == "memory":
+        return MemorySearch(config, action_dim)
+    if config.kind == "proposal":
+        observation_dim = getattr(network_of(critic), "observation_dim", None)
+        if observation_dim is None:
+            raise ConfigError(f"search.kind=proposal needs the critic's observation size (an observation_dim "
+                              f"attribute, as MLPCritic's): {type(network_of(critic)).__name__} has none")
+        return ProposalSearch(config, action_dim, int(observation_dim))
+    return None
 
 
 def search_config(cfg) -> SearchConfig:

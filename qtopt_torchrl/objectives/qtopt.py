@@ -14,7 +14,8 @@ reuses a target already in the batch and computes one otherwise.
 ``objectives.quantile``, changes only what the two target critics return and how they are combined):
 
 1. ``a* = argmax_a Q_theta1(s', a)``: a fresh CEM, or the search around each transition's remembered best action
-   (``search``);
+   (``search``), and a learned proposal's (``search.kind=proposal``: the search then steps its proposal toward
+   ``a*``);
 2. smoothed (TD3's target smoothing, Fujimoto et al. 2018, section 5.3, when ``target_noise > 0``): ``a* +
    clip(N(0, sigma), -c, c)`` in half-widths of the box, clipped to the box, so that a narrow spike of the
    critic's error at the argmax does not pass into the target;
@@ -49,7 +50,7 @@ from qtopt_torchrl.fast.plain import q_value
 from qtopt_torchrl.fast.scorers import compiled_target_cem
 from qtopt_torchrl.modules.critic import is_plain, network_of
 from qtopt_torchrl.modules.cem import CEMConfig, cem_maximize, critic_scorer, scoring_dtype
-from qtopt_torchrl.modules.search import MemorySearch
+from qtopt_torchrl.modules.search import MemorySearch, Proposal
 from qtopt_torchrl.objectives.elements import element_loss
 from qtopt_torchrl.objectives.functional import clipped_double_q_target
 from qtopt_torchrl.objectives.stabilizers import DISCOUNT_KEY, independent_copy
@@ -69,7 +70,8 @@ class QTOptLoss(LossModule):
         precision: ``auto|fp32|bf16``, dtype the target CEM scores candidates in; the chosen
             action is always re-scored in fp32 by both target critics.
         search: the target's maximiser where it is not a fresh CEM (``modules.search.MemorySearch``: around the
-            best action remembered for each transition); ``None``: the CEM of ``cem``.
+            best action remembered for each transition; ``ProposalSearch``: and a learned proposal's, trained by its
+            own optimizer: its parameters are not among ``parameters()``); ``None``: the CEM of ``cem``.
         target_noise: std of the Gaussian added to the target's ``a*``, in half-widths of the box (0: none).
         target_noise_clip: the noise is clipped to +-this many half-widths before the action is clipped to the box.
         twin: train an independent second critic; the target's minimum is over both critics' Polyak targets.
@@ -159,6 +161,20 @@ class QTOptLoss(LossModule):
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         self._set_in_keys()
 
+    def named_parameters(self, prefix: str = "", recurse: bool = True):
+        """The critics' trained parameters (LossModule's: theta and a twin's, not the targets), not the target
+        search's: a proposal (``search.kind=proposal``) has its own optimizer and state (``modules.search``)."""
+        search = f"{prefix}.search." if prefix else "search."
+        for name, param in super().named_parameters(prefix=prefix, recurse=recurse):
+            if not name.startswith(search):
+                yield name, param
+
+    @property
+    def proposal(self) -> Proposal | None:
+        """The target search's learned proposal (``search.kind=proposal``), which the acting CEM may start at
+        (``cem.start=proposal``); ``None`` without one."""
+        return getattr(self.search, "proposal", None)
+
     @property
     def element_form(self):
         """The element loss ``loss_function`` names (``objectives.elements``)."""
@@ -210,7 +226,7 @@ class QTOptLoss(LossModule):
         (``fast.scorers.compiled_target_cem``), theta1's fp32 ``Q(s', a*)`` ``[B]`` with it (else ``None``). Call
         it with theta1 in the network (``params_in``), under ``ExplorationType.RANDOM``. With a ``search``, its
         argmax instead, around what it remembers of the transitions of ``tensordict`` (by ``data_source`` and
-        ``data_index``)."""
+        ``data_index``), and from its proposal's actions at ``next_obs`` (``search.kind=proposal``)."""
         network = network_of(self.value_network)
         dtype = scoring_dtype(self.precision, next_obs.device)
         low, high = self.action_low, self.action_high
@@ -220,7 +236,8 @@ class QTOptLoss(LossModule):
             index = None if tensordict is None else tensordict.get(k.data_index, None)
             action = None if tensordict is None else tensordict.get(k.action, None)
             scorer = critic_scorer(network, next_obs, dtype)
-            return self.search.maximize(scorer, low, high, next_obs.shape[0], source, index, action), None
+            a_star = self.search.maximize(scorer, low, high, next_obs.shape[0], source, index, action, next_obs)
+            return a_star, None
         compiled = compiled_target_cem(network, next_obs, dtype, low, high, self.cem, cem_maximize)
         if compiled is not None:
             return compiled
