@@ -82,7 +82,10 @@ def test_smoke_run_writes_outputs_and_resumes(tmp_path):
     # the lean recipe's target search remembers an action per transition: the checkpoint holds that too (its first
     # checkpoint comes after the first updates, at 460 frames: 2 envs' rollouts of 150 frames end at 300)
     (2, 0.0, ("recipe=lean", "training.updates_per_rollout=8", "checkpoint.interval_frames=460")),
-], ids=["2envs", "1env-later", "lean"])
+    # and lean_proposal's its proposal's parameters and Adam moments (acting starts at the proposal, and each target
+    # steps it): the same first checkpoint
+    (2, 0.0, ("recipe=lean_proposal", "training.updates_per_rollout=8", "checkpoint.interval_frames=460")),
+], ids=["2envs", "1env-later", "lean", "proposal"])
 def test_a_run_killed_at_any_moment_and_resumed_is_the_uninterrupted_run(tmp_path, num_envs, kill_after, extra):
     """SIGKILL once the first checkpoint exists (mid-episode: episodes are 150 frames, checkpoints every 230),
     at once or a little later, then ``resume=true``: the same ``eval.csv`` (but wall time) and ``final_eval.json``."""
