@@ -130,8 +130,7 @@ def main(argv=None) -> None:
             raise ConfigError(f"--episodes={args.episodes} must be >= 1")
         if args.threads is not None and args.threads < 1:
             raise ConfigError(f"--threads={args.threads} must be >= 1")
-        from qtopt_torchrl.evaluation import evaluate_episodes, summarize
-        from qtopt_torchrl.trainer import final_eval_seed, solved_threshold
+        from qtopt_torchrl.evaluation import evaluate_episodes, final_eval_seed, solved_threshold, summarize
 
         cem = parse_cem(args.cem) if args.cem else None
         cfg, trainer = load_agent(args.path, cem, args.threads)

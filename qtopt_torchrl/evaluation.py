@@ -18,7 +18,7 @@ from torch import nn
 from torchrl.envs import EnvBase, SerialEnv  # noqa: F401  (SerialEnv: re-exported for tests)
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from qtopt_torchrl.envs import make_batched_env, quiet_stdout
+from qtopt_torchrl.envs import check_env_id, make_batched_env, quiet_stdout
 
 
 @dataclass
@@ -76,6 +76,16 @@ def play_first_episodes(env: EnvBase, policy, max_steps: int) -> tuple[torch.Ten
             break
         td = following
     return returns, lengths
+
+
+def final_eval_seed(seed: int) -> int:
+    """Seed of the final evaluation's episodes (apart from training's and the curve's)."""
+    return seed + 20_000
+
+
+def solved_threshold(env_id: str) -> float | None:
+    """The env's registered ``reward_threshold`` ("solved"), if it defines one."""
+    return check_env_id(env_id).reward_threshold
 
 
 @dataclass

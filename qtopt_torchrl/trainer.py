@@ -54,7 +54,9 @@ from qtopt_torchrl.data.datasets import load_dataset, save_dataset
 from qtopt_torchrl.data.mixing import ONLINE, MixedReplay
 from qtopt_torchrl.envs import action_bounds, check_env_id, env_dims, episode_recorders, make_batched_env, make_env
 from qtopt_torchrl.errors import ConfigError, RunInterrupted, RunStopped
-from qtopt_torchrl.evaluation import EvalResult, evaluate, evaluate_episodes, make_eval_env, summarize
+from qtopt_torchrl.evaluation import (
+    EvalResult, evaluate, evaluate_episodes, final_eval_seed, make_eval_env, solved_threshold, summarize,
+)
 from qtopt_torchrl.machine import describe as describe_machine, record_machine
 from qtopt_torchrl.modules import CEMConfig, compile_scoring, fused_scoring, make_actor, make_critic, make_exploration_policy, resolve_device
 from qtopt_torchrl.objectives import make_loss, make_optimizer, make_target_updater
@@ -80,16 +82,6 @@ class TrainingDiverged(RunStopped):
 
 
 Q_BOUND_FACTOR = 100.0  # |Q| beyond 100 x max|r| x horizon is divergence (README: "Divergence")
-
-
-def final_eval_seed(seed: int) -> int:
-    """Seed of the final evaluation's episodes (apart from training's and the curve's)."""
-    return seed + 20_000
-
-
-def solved_threshold(env_id: str) -> float | None:
-    """The env's registered ``reward_threshold`` ("solved"), if it defines one."""
-    return check_env_id(env_id).reward_threshold
 
 
 def numerics_line(machine: dict, device: torch.device) -> str:
