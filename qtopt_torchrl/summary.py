@@ -1,11 +1,13 @@
-"""What a finished run says at its end: where its results are and what it reached.
+"""What a finished run says at its end: where its results are and what it reached; and what a stopped one says.
 
 ``run_summary`` is printed at the end of ``Trainer.train`` and written to the run's ``run.log``, so a
-new user need not guess where the outputs went or which number to read.
+new user need not guess where the outputs went or which number to read. ``interrupted_message`` is the one line of
+a run stopped by Ctrl-C: how to resume it.
 """
 from __future__ import annotations
 
 import os
+import shlex
 import sys
 from pathlib import Path
 
@@ -91,3 +93,24 @@ def run_summary(cfg, run_dir: Path, frames: int, updates: int, wall_time_s: floa
     lines.append(f"  watch it:  {python} -m qtopt_torchrl.evaluate {shown} --video {shown}/agent.mp4")
     lines.append(f"  its curve: {python} -m qtopt_torchrl.analysis plot {shown}")
     return "\n".join(lines)
+
+
+def interrupted_message(cfg, run_dir: Path, frames: int) -> str:
+    """What a run stopped by Ctrl-C says: the frame it stopped at, the checkpoint that is intact, and the command
+    that resumes it (this command's overrides, with ``resume=true`` and its run dir)."""
+    from hydra.core.hydra_config import HydraConfig
+
+    from qtopt_torchrl.checkpoint import describe_disk, find_checkpoint
+
+    overrides = []
+    if HydraConfig.initialized():
+        overrides = [o for o in HydraConfig.get().overrides.task
+                     if not o.startswith(("hydra.run.dir=", "resume=", "hydra.sweep"))]
+    shown = _shown(Path(run_dir))
+    script = _shown(Path(sys.argv[0]).absolute()) if sys.argv and sys.argv[0].endswith("run.py") else "run.py"
+    command = " ".join([python_command(), script, *(shlex.quote(o) for o in overrides), "resume=true",
+                        f"hydra.run.dir={shlex.quote(shown)}"])
+    if find_checkpoint(Path(run_dir)) is None:
+        return (f"stopped (Ctrl-C) at frame {frames:,}, before the first checkpoint: {command} starts it again "
+                f"from frame 0")
+    return f"stopped (Ctrl-C) at frame {frames:,}; {describe_disk(Path(run_dir))}: resume with {command}"

@@ -21,7 +21,6 @@ import json
 import logging
 import math
 import random
-import shlex
 import sys
 import time
 from pathlib import Path
@@ -35,7 +34,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from qtopt_torchrl.allocator import keep_freed_memory
 from qtopt_torchrl.bellman import BellmanUpdater
 from qtopt_torchrl.checkpoint import (
-    describe_disk, find_checkpoint, load_checkpoint, rng_state, save_checkpoint, set_rng_state, settle_checkpoint,
+    describe_disk, load_checkpoint, rng_state, save_checkpoint, set_rng_state, settle_checkpoint,
 )
 from qtopt_torchrl.config import (
     RESUMABLE, check_memory, check_run, finished_message, saved_dataset_is_own, validate, write_atomically,
@@ -65,6 +64,7 @@ from qtopt_torchrl.loggers import flush as flush_logger, make_logger
 from qtopt_torchrl.progress import Progress
 from qtopt_torchrl.data.nstep import n_step_rollout
 from qtopt_torchrl.schedule import Schedule, rollouts_ended
+from qtopt_torchrl.summary import interrupted_message, run_summary
 from qtopt_torchrl.update import bellman_step, make_update
 from qtopt_torchrl.version import __version__
 
@@ -91,27 +91,6 @@ def numerics_line(machine: dict, device: torch.device) -> str:
         "oneDNN" if machine["cem_scoring"] == "bf16" and device.type == "cpu" else "torch")
     return (f"running on {where}: the CEM scores in {machine['cem_scoring']} ({scorer}), "
             f"{machine['threads']} torch thread(s) of {machine['cpu_count']} cores")
-
-
-def interrupted_message(cfg: DictConfig, run_dir: Path, frames: int) -> str:
-    """What a run stopped by Ctrl-C says: the frame it stopped at, the checkpoint that is intact, and the command
-    that resumes it (this command's overrides, with ``resume=true`` and its run dir)."""
-    from hydra.core.hydra_config import HydraConfig
-
-    from qtopt_torchrl.summary import _shown, python_command
-
-    overrides = []
-    if HydraConfig.initialized():
-        overrides = [o for o in HydraConfig.get().overrides.task
-                     if not o.startswith(("hydra.run.dir=", "resume=", "hydra.sweep"))]
-    shown = _shown(Path(run_dir))
-    script = _shown(Path(sys.argv[0]).absolute()) if sys.argv and sys.argv[0].endswith("run.py") else "run.py"
-    command = " ".join([python_command(), script, *(shlex.quote(o) for o in overrides), "resume=true",
-                        f"hydra.run.dir={shlex.quote(shown)}"])
-    if find_checkpoint(Path(run_dir)) is None:
-        return (f"stopped (Ctrl-C) at frame {frames:,}, before the first checkpoint: {command} starts it again "
-                f"from frame 0")
-    return f"stopped (Ctrl-C) at frame {frames:,}; {describe_disk(Path(run_dir))}: resume with {command}"
 
 
 def collector_envs(cfg: DictConfig) -> int:
@@ -370,8 +349,6 @@ class Trainer:
 
     def _say_done(self, final, wall_time_s: float) -> None:
         """Print the end-of-run summary (``qtopt_torchrl.summary``) and write it to ``run.log``."""
-        from qtopt_torchrl.summary import run_summary
-
         text = run_summary(self.cfg, self.run_dir, self.frames, self.updates, wall_time_s, self.last_eval, final,
                            self.train_episodes)
         logging.getLogger(__name__).info("run finished\n%s", text)
