@@ -39,18 +39,11 @@ from qtopt_torchrl.checkpoint import (
 from qtopt_torchrl.config import (
     RESUMABLE, check_memory, check_run, finished_message, saved_dataset_is_own, validate, write_atomically,
 )
-from qtopt_torchrl.data import (
-    PERConfig,
-    is_prioritized,
-    make_data_buffer,
-    make_training_buffer,
-    route_priorities,
-    select_transitions,
-    set_beta,
-    training_buffer_size,
-)
-from qtopt_torchrl.data.datasets import load_dataset, save_dataset
-from qtopt_torchrl.data.mixing import ONLINE, MixedReplay
+from qtopt_torchrl.data import is_prioritized, route_priorities, select_transitions, set_beta
+from qtopt_torchrl.data.datasets import save_dataset
+from qtopt_torchrl.data.mixing import ONLINE
+from qtopt_torchrl.data.nstep import n_step_rollout, stored_transitions
+from qtopt_torchrl.data.replay import LocalBuffers, make_replay
 from qtopt_torchrl.envs import action_bounds, check_env_id, env_dims, episode_recorders, make_batched_env, make_env
 from qtopt_torchrl.errors import ConfigError, RunInterrupted, RunStopped
 from qtopt_torchrl.evaluation import (
@@ -59,10 +52,9 @@ from qtopt_torchrl.evaluation import (
 from qtopt_torchrl.machine import describe as describe_machine, record_machine
 from qtopt_torchrl.modules import CEMConfig, compile_scoring, fused_scoring, make_actor, make_critic, make_exploration_policy, resolve_device
 from qtopt_torchrl.objectives import make_loss, make_optimizer, make_target_updater
-from qtopt_torchrl.objectives.stabilizers import DISCOUNT_KEY, Stabilizers
+from qtopt_torchrl.objectives.stabilizers import Stabilizers
 from qtopt_torchrl.loggers import flush as flush_logger, make_logger
 from qtopt_torchrl.progress import Progress
-from qtopt_torchrl.data.nstep import n_step_rollout
 from qtopt_torchrl.schedule import Schedule, rollouts_ended
 from qtopt_torchrl.summary import interrupted_message, run_summary
 from qtopt_torchrl.update import bellman_step, make_update
@@ -152,22 +144,17 @@ class Trainer:
 
         # Replay: data buffer(s) -> Bellman updater -> training buffer (any of them prioritized).
         self.per = self.schedule.per
-        where = cfg.replay.get("prioritize", "none")
-        data_per = self.per if where in ("data", "both") else None
-        training_per = self.per if where in ("training", "both") else None
-        self.data = self._make_data(data_per, observation_dim, action_dim)
-        training_size = training_buffer_size(
-            cfg.batch_size, cfg.training.buffer_size, training_per is not None,
-            int(cfg.replay.get("training_buffer_batches", 1)),
+        self.data, self.training_buffer = make_replay(
+            cfg, self.per, self.schedule.online_share(0), (observation_dim, action_dim), self.env.action_spec,
+            self.stabilizers.n_step, self._buffers(),
         )
-        self.training_buffer = make_training_buffer(training_size, cfg.batch_size, self.device, training_per)
         self.bellman = BellmanUpdater(self.loss, self.data, self.training_buffer, cfg.batch_size)
         self.prioritized = any(
             b is not None and is_prioritized(b) for b in [*self.data.buffers, self.training_buffer]
         )
         # One gradient step a call, picked here once: the fast update on plain tensors where every setting allows
         # it, else the general one through the buffers, the loss module and autograd (qtopt_torchrl.update).
-        # (Its hooks are looked up at each call: the distributed trainer replaces the training buffer after this.)
+        # (Its hooks are looked up at each call: a test may replace them on the trainer.)
         self.update = make_update(
             self.loss, self.optimizer, self.target_updater, self.bellman, cfg.training.gpb,
             bellman_update=lambda: self._bellman_update(), sample=lambda: self.training_buffer.sample(),
@@ -191,25 +178,9 @@ class Trainer:
 
             self.probe = DiagnosisProbe.of(cfg)
 
-    def _make_data(self, per: PERConfig | None, observation_dim: int, action_dim: int) -> MixedReplay:
-        """The data buffers of ``data.mode``: online (collected), offline (a dataset), or both (mixed)."""
-        cfg = self.cfg
-        online = offline = None
-        if cfg.data.mode != "offline":
-            online = make_data_buffer(cfg.replay.capacity, cfg.batch_size, self.device, per)
-        if cfg.data.mode in ("mixed", "offline"):
-            low, high = action_bounds(self.env.action_spec)
-            transitions, _ = load_dataset(  # (its n-step horizon and gamma must be this run's: check_serves)
-                cfg.data.offline_path, env_id=cfg.env.id, observation_dim=observation_dim, action_dim=action_dim,
-                n_step=self.stabilizers.n_step, gamma=float(cfg.gamma), action_low=low, action_high=high,
-            )
-            # The keys of the online buffer's transitions, so that a mixed batch's two halves concatenate.
-            transitions = self._stored(transitions)
-            # Offline priorities start fresh (the paper saves none): every transition at priority 1.
-            offline = make_data_buffer(transitions.numel(), cfg.batch_size, self.device, per)
-            offline.extend(transitions.to(self.device))
-        share = self.schedule.online_share(0)
-        return MixedReplay(online, offline, 1.0 if share is None else share)
+    def _buffers(self):
+        """Where the replay's buffers live (``data.replay``): in this process, on ``self.device``."""
+        return LocalBuffers(self.cfg.batch_size, self.device)
 
     @property
     def data_buffer(self):
@@ -418,16 +389,7 @@ class Trainer:
         if len(self._pending) < n:
             return None
         window = n_step_rollout(torch.stack(self._pending, dim=-1), n, self.cfg.gamma)[..., 0]
-        return self._stored(window)
-
-    def _stored(self, transitions: TensorDictBase) -> TensorDictBase:
-        """Flat transitions with the keys every data buffer of this run holds: ``TRANSITION_KEYS``, and with
-        n-step returns (``stabilizers.n_step`` > 1) each one's ``discount`` (``gamma^m``), which its target
-        bootstraps with wherever it goes (online, offline, a mixed batch, a saved dataset)."""
-        stored = select_transitions(transitions)
-        if self.stabilizers.n_step > 1:
-            stored.set(DISCOUNT_KEY, transitions.get(DISCOUNT_KEY).reshape(-1, 1))
-        return stored
+        return stored_transitions(window, n)
 
     def horizon(self) -> tuple[float, str]:
         """The steps a return sums, in the bound's words: ``1 / (1 - gamma)``, or at gamma = 1 the episode cap (an

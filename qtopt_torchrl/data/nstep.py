@@ -16,6 +16,7 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDictBase
 
+from qtopt_torchrl.data.buffers import select_transitions
 from qtopt_torchrl.objectives.stabilizers import DISCOUNT_KEY
 
 
@@ -57,3 +58,14 @@ def n_step_rollout(rollout: TensorDictBase, n: int, gamma: float) -> TensorDictB
     out.set("next", out_next)
     out.set(DISCOUNT_KEY, discount.reshape(reward.shape))
     return out
+
+
+def stored_transitions(transitions: TensorDictBase, n: int) -> TensorDictBase:
+    """Flat transitions with the keys every data buffer of a run holds: ``TRANSITION_KEYS``, and with n-step
+    returns (``n`` > 1) each one's ``discount`` (``gamma^m``), which its target bootstraps with wherever it goes
+    (online, offline, a mixed batch, a saved dataset)."""
+    stored = select_transitions(transitions)
+    if n > 1:
+        stored.set(DISCOUNT_KEY, transitions.get(DISCOUNT_KEY).reshape(-1, 1))
+    return stored
+

@@ -13,7 +13,8 @@ its constructor inside the actor, and adds ``set_beta`` (the single-process path
 ``buffer.sampler.beta``, an attribute a Ray client cannot reach).
 
 Buffer actors are pinned to the driver's node: ``dumps``/``loads`` run inside the actor, so the
-checkpoint folders land on the driver's disk, next to ``state.pt``.
+checkpoint folders land on the driver's disk, next to ``state.pt``. ``RayBuffers`` is how the distributed trainer
+builds them: the run's replay is ``data.replay.make_replay``'s, as in a single process.
 """
 from __future__ import annotations
 
@@ -91,3 +92,17 @@ def make_ray_buffer(
         replay_buffer_cls=RayPrioritizedBuffer, remote_config=remote_config, storage=storage,
         alpha=per.alpha, beta=per.beta_start, eps=per.eps, batch_size=batch_size,
     )
+
+
+class RayBuffers:
+    """``data.replay``'s buffer maker for the distributed trainer: each buffer a Ray actor (``make_ray_buffer``)
+    with the Ray options ``resources``; the offline transitions go to it from CPU memory."""
+
+    device = "cpu"
+
+    def __init__(self, batch_size: int, resources: dict):
+        self.batch_size, self.resources = batch_size, resources
+
+    def __call__(self, size: int, per: PERConfig | None, training: bool) -> RayReplayBuffer:
+        # (the training buffer samples without replacement when not prioritized, as the local one does)
+        return make_ray_buffer(size, self.batch_size, per, training, self.resources)

@@ -5,7 +5,8 @@
     trainer: sample training buffer -> gradient step -> targets -> publish weights to the WeightStore
 
 The driver runs ``Trainer.train`` unchanged: its loop, evaluation, logging, ``eval.csv`` and
-checkpoints. This subclass replaces what the loop's hooks do: ``_rollouts`` yields the summaries of
+checkpoints, and builds the same replay (``data.replay.make_replay``), its buffers Ray actors (``_buffers``).
+This subclass replaces what the loop's hooks do: ``_rollouts`` yields the summaries of
 rollouts that collectors already wrote into the data buffer, ``_ingest`` counts their frames and
 one training rollout each (a collector's task is one episode, or ``data.rollout_frames``),
 ``_bellman_update`` waits for one Bellman batch from the updaters' pipeline, ``_set_beta`` sets the
@@ -32,11 +33,9 @@ from omegaconf import DictConfig, OmegaConf, open_dict
 from ray.exceptions import ActorUnavailableError, RayActorError
 
 from qtopt_torchrl.config import validate
-from qtopt_torchrl.data import is_prioritized, training_buffer_size
-from qtopt_torchrl.data.datasets import load_dataset
-from qtopt_torchrl.data.mixing import MixedReplay
+from qtopt_torchrl.data import is_prioritized
 from qtopt_torchrl.distributed.actors import BellmanWorker, CollectorWorker, WeightStore
-from qtopt_torchrl.distributed.buffers import driver_node_strategy, make_ray_buffer
+from qtopt_torchrl.distributed.buffers import RayBuffers, driver_node_strategy
 from qtopt_torchrl.distributed.health import WorkerHealth
 from qtopt_torchrl.envs import env_dims
 from qtopt_torchrl.errors import ConfigError, RunStopped
@@ -123,19 +122,11 @@ class DistributedTrainer(Trainer):
         self._dead: dict[tuple[str, int], str | None] = {}  # (kind, slot) -> the incarnation that failed
         try:
             check_resources(cfg)
-            super().__init__(cfg, run_dir)  # builds the data buffer actors through _make_data
-            where = cfg.replay.get("prioritize", "none")
-            training_per = self.per if where in ("training", "both") else None
-            size = training_buffer_size(
-                cfg.batch_size, cfg.training.buffer_size, training_per is not None,
-                int(cfg.replay.get("training_buffer_batches", 1)),
-            )
-            self.training_buffer = make_ray_buffer(size, cfg.batch_size, training_per, True, self._buffer_resources())
+            super().__init__(cfg, run_dir)  # builds the buffer actors through _buffers
             self.bellman = None  # the updaters are actors
             # TorchRL's Ray owner objects pass isinstance checks for the class their actor holds, so
             # is_prioritized, and with it route_priorities, work on them as on local buffers.
             self._training_prioritized = is_prioritized(self.training_buffer)
-            self.prioritized = any(b is not None and is_prioritized(b) for b in [*self.data.buffers, self.training_buffer])
             self._beta_clients = [
                 b.client() for b in [*self.data.buffers, self.training_buffer] if b is not None and is_prioritized(b)
             ]
@@ -143,24 +134,9 @@ class DistributedTrainer(Trainer):
             self.close()
             raise
 
-    def _buffer_resources(self) -> dict:
-        return OmegaConf.to_container(self.dist.buffer_resources, resolve=True)
-
-    def _make_data(self, per, observation_dim: int, action_dim: int) -> MixedReplay:
-        """The data buffers of ``data.mode``, each a buffer actor on the driver's node."""
-        cfg = self.cfg
-        self._data_per = per
-        online = offline = None
-        if cfg.data.mode != "offline":
-            online = make_ray_buffer(cfg.replay.capacity, cfg.batch_size, per, False, self._buffer_resources())
-        if cfg.data.mode in ("mixed", "offline"):
-            transitions, _ = load_dataset(
-                cfg.data.offline_path, env_id=cfg.env.id, observation_dim=observation_dim, action_dim=action_dim
-            )
-            offline = make_ray_buffer(transitions.numel(), cfg.batch_size, per, False, self._buffer_resources())
-            offline.extend(transitions.cpu())
-        share = self.schedule.online_share(0)
-        return MixedReplay(online, offline, 1.0 if share is None else share)
+    def _buffers(self) -> RayBuffers:
+        """The replay's buffers (``data.replay``) as Ray actors on the driver's node."""
+        return RayBuffers(self.cfg.batch_size, OmegaConf.to_container(self.dist.buffer_resources, resolve=True))
 
     # ----------------------------------------------------------------------------- workers
     def _worker_options(self, kind: str) -> dict:
