@@ -39,10 +39,10 @@ from qtopt_torchrl.checkpoint import (
 from qtopt_torchrl.config import (
     RESUMABLE, check_memory, check_run, finished_message, saved_dataset_is_own, validate, write_atomically,
 )
-from qtopt_torchrl.data import is_prioritized, route_priorities, select_transitions, set_beta
+from qtopt_torchrl.data import is_prioritized, route_priorities, set_beta
 from qtopt_torchrl.data.datasets import save_dataset
 from qtopt_torchrl.data.mixing import ONLINE
-from qtopt_torchrl.data.nstep import n_step_rollout, stored_transitions
+from qtopt_torchrl.data.nstep import NStepWindows
 from qtopt_torchrl.data.replay import LocalBuffers, make_replay
 from qtopt_torchrl.envs import action_bounds, check_env_id, env_dims, episode_recorders, make_batched_env, make_env
 from qtopt_torchrl.errors import ConfigError, RunInterrupted, RunStopped
@@ -166,7 +166,7 @@ class Trainer:
         self.updates = 0
         self.train_episodes = 0  # training rollouts ended so far (episodes, unless data.rollout_frames)
         self._carry = None  # the training envs' next-step tensordict (observations, step counts, returns)
-        self._pending = []  # n-step returns: the last n - 1 env steps, whose windows are not complete yet
+        self.windows = NStepWindows(self.stabilizers.n_step, cfg.gamma)  # n-step returns' pending steps
         self.wall_time = 0.0
         self.reward_max = 0.0  # largest |reward| in the data so far (the divergence bound's scale)
         self.train_returns: list[float] = []
@@ -366,7 +366,7 @@ class Trainer:
         else:
             frames = rollout.numel()
             ended = rollouts_ended(rollout, self.cfg.data.rollout_frames, (self.frames + frames) // frames)
-            transitions = self._transitions(rollout)
+            transitions = self.windows.transitions(rollout)  # (n-step: those of the step n - 1 back, or None)
             if transitions is not None:
                 slots = self.data.extend(transitions.to(self.device))
                 if self.loss.search is not None:  # (what the target's search remembers of the slots' old transitions)
@@ -377,19 +377,6 @@ class Trainer:
         if rollout is not None:
             self._record_training_episodes(rollout.reshape(-1))
         return frames, ended
-
-    def _transitions(self, step):
-        """The data buffer's transitions of a batched env step: the step's own, or (``stabilizers.n_step``
-        = n > 1) the n-step transitions of the step n - 1 steps back, whose window (its env's next n steps,
-        cut at the episode's end) is now complete; ``None`` while the first n - 1 steps are pending."""
-        n = self.stabilizers.n_step
-        if n == 1:
-            return select_transitions(step)
-        self._pending = [*self._pending[-(n - 1):], step]
-        if len(self._pending) < n:
-            return None
-        window = n_step_rollout(torch.stack(self._pending, dim=-1), n, self.cfg.gamma)[..., 0]
-        return stored_transitions(window, n)
 
     def horizon(self) -> tuple[float, str]:
         """The steps a return sums, in the bound's words: ``1 / (1 - gamma)``, or at gamma = 1 the episode cap (an
@@ -647,7 +634,7 @@ class Trainer:
         return {
             "train": [r.episode_state() for r in train] if train is not None else None,
             "carry": self._carry,
-            "pending": self._pending,
+            "pending": self.windows.pending,
             "eval_rng": [r.rng_state() for r in evaluation] if evaluation is not None else None,
         }
 
@@ -661,7 +648,7 @@ class Trainer:
         for recorder, episode in zip(train, states["train"]):
             recorder.restore(episode)
         self._carry = states["carry"]
-        self._pending = list(states.get("pending", []))
+        self.windows.pending = list(states.get("pending", []))
         if evaluation is not None and states["eval_rng"] is not None and len(evaluation) == len(states["eval_rng"]):
             for recorder, rng in zip(evaluation, states["eval_rng"]):
                 recorder.set_rng_state(rng)

@@ -10,6 +10,9 @@ truncated 1-step transition does).
 TorchRL's ``MultiStepTransform`` was the first choice; in torchrl 0.14 a window that reaches a termination keeps
 ``terminated = False`` and its ``nonterminal`` flag true (it would bootstrap from the terminal state), so this
 computes the same returns itself and takes the termination of the window's last step.
+
+The loop steps its envs one batched step at a time: ``NStepWindows`` keeps the last ``n - 1`` steps and turns each
+new one into the n-step transitions of the step ``n - 1`` back, whose window is then complete.
 """
 from __future__ import annotations
 
@@ -69,3 +72,28 @@ def stored_transitions(transitions: TensorDictBase, n: int) -> TensorDictBase:
         stored.set(DISCOUNT_KEY, transitions.get(DISCOUNT_KEY).reshape(-1, 1))
     return stored
 
+
+class NStepWindows:
+    """The data buffer's transitions of each batched env step, in the order the loop takes the steps.
+
+    Args:
+        n: ``stabilizers.n_step`` (1: each step's own transitions).
+        gamma: the discount the returns are summed with.
+    """
+
+    def __init__(self, n: int, gamma: float):
+        self.n, self.gamma = n, gamma
+        self.pending: list[TensorDictBase] = []  # the last n - 1 steps, whose windows are not complete yet
+
+    def transitions(self, step: TensorDictBase) -> TensorDictBase | None:
+        """The step's own transitions, or (n > 1) the n-step transitions of the step n - 1 steps back, whose window
+        (its env's next n steps, cut at the episode's end) is now complete; ``None`` while the first n - 1 steps
+        are pending."""
+        n = self.n
+        if n == 1:
+            return select_transitions(step)
+        self.pending = [*self.pending[-(n - 1):], step]
+        if len(self.pending) < n:
+            return None
+        window = n_step_rollout(torch.stack(self.pending, dim=-1), n, self.gamma)[..., 0]
+        return stored_transitions(window, n)
