@@ -8,6 +8,9 @@ checkpoint intact; resume and ``evaluate`` verify every file against the manifes
 A write that fails (a full disk, whatever raises) removes ``checkpoint.tmp`` and stops the run with one line;
 a kill between the swap's two renames leaves the complete new ``checkpoint.tmp`` beside ``checkpoint.old``,
 and resume takes the new one (``find_checkpoint``, ``settle_checkpoint``).
+
+``Checkpointer`` is what a trainer holds: it writes a run's parts, buffers, counters (``RunState``), schedule, RNG
+states and env states as one checkpoint, and on resume puts every one of them back.
 """
 from __future__ import annotations
 
@@ -16,14 +19,17 @@ import json
 import os
 import random
 import shutil
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import torch
+from omegaconf import OmegaConf
 
 from qtopt_torchrl.errors import ConfigError
 from qtopt_torchrl.manifest import MANIFEST, list_files, valid_file_list, verify_files
+from qtopt_torchrl.version import __version__
 
 FORMAT = "qtopt-torchrl-checkpoint"
 FORMAT_VERSION = 2  # 2: manifest.json with each file's size and SHA-256; buffers hold their filled rows only
@@ -248,3 +254,82 @@ def load_checkpoint(path: Path, buffers: dict[str, Any]) -> dict[str, Any]:
     for name, buffer in buffers.items():
         buffer.loads(path / name)
     return state
+
+
+@dataclass
+class RunState:
+    """A run's counters: what its checkpoints save of its progress (``counters``, ``train_returns``) besides the
+    parts, buffers, schedule and RNG states."""
+
+    frames: int = 0
+    updates: int = 0
+    train_episodes: int = 0  # training rollouts ended so far (episodes, unless data.rollout_frames)
+    wall_time: float = 0.0  # seconds trained before this process took the run on (a resumed run's)
+    reward_max: float = 0.0  # largest |reward| in the data so far (the divergence bound's scale)
+    eval_frames: int = -1  # the frame of the last curve evaluation (-1: none yet)
+    train_returns: list[float] = field(default_factory=list)
+
+
+class Checkpointer:
+    """The checkpoints of the run in ``run_dir``: ``save`` writes one, ``resume`` puts the last one back.
+
+    Args:
+        run_dir: the run's directory (``RUN_DIR/checkpoint``).
+        cfg: the run's config (saved with each checkpoint; its ``env.id`` must be the checkpoint's on resume).
+        parts: name -> anything with ``state_dict`` and ``load_state_dict`` (the loss, the optimizer, the target
+            updater), each saved under its name.
+        data: the run's data buffers (``MixedReplay``): the online one as ``data_buffer``, the offline one as
+            ``offline_buffer`` (the training buffer is refilled by the next Bellman update: it is not saved).
+    """
+
+    def __init__(self, run_dir: Path, cfg, parts: dict[str, Any], data):
+        self.run_dir, self.cfg, self.parts, self.data = Path(run_dir), cfg, parts, data
+
+    def buffers(self) -> dict[str, Any]:
+        names = {"data_buffer": self.data.online, "offline_buffer": self.data.offline}
+        return {name: buffer for name, buffer in names.items() if buffer is not None}
+
+    def save(self, state: RunState, wall_time_s: float, schedule, envs: dict) -> Path:
+        """Write the checkpoint of now: ``wall_time_s`` trained so far, the ``schedule``'s counters (``next_eval``,
+        ``next_checkpoint``) and ``envs``, the envs' states (``envs.env_states``)."""
+        saved = {name: part.state_dict() for name, part in self.parts.items()}
+        saved.update({
+            "counters": {
+                "reward_max": state.reward_max,
+                "frames": state.frames,
+                "updates": state.updates,
+                "train_episodes": state.train_episodes,
+                "wall_time_s": wall_time_s,
+                **schedule.state_dict(),  # next_eval, next_checkpoint
+                "eval_frames": state.eval_frames,
+            },
+            "train_returns": state.train_returns[-100:],
+            "rng": rng_state(),
+            "envs": envs,
+            "env_id": self.cfg.env.id,
+            "library_version": __version__,
+            "config": OmegaConf.to_container(self.cfg, resolve=True),
+        })
+        return save_checkpoint(self.run_dir, saved, self.buffers())
+
+    def resume(self, state: RunState, schedule, restore_envs: Callable[[dict | None], None]) -> Path:
+        """Load the last checkpoint into the parts, the buffers, ``state`` and ``schedule``; hand its env states
+        (``None`` in a checkpoint without them) to ``restore_envs``; set the global RNGs last. Returns its path."""
+        path = settle_checkpoint(self.run_dir)  # (a complete checkpoint.tmp a kill left unrenamed is the newest)
+        saved = load_checkpoint(path, self.buffers())  # (verified against its manifest)
+        if saved["env_id"] != self.cfg.env.id:
+            raise ConfigError(
+                f"checkpoint {path} was trained on {saved['env_id']!r}, not env.id={self.cfg.env.id!r}"
+            )
+        for name, part in self.parts.items():
+            part.load_state_dict(saved[name])
+        c = saved["counters"]
+        state.frames, state.updates, state.wall_time = c["frames"], c["updates"], c["wall_time_s"]
+        state.train_episodes = c.get("train_episodes", 0)
+        schedule.load_state_dict(c)
+        state.eval_frames = c["eval_frames"]
+        state.train_returns = list(saved["train_returns"])
+        restore_envs(saved.get("envs"))
+        state.reward_max = c.get("reward_max", 0.0)
+        set_rng_state(saved["rng"])
+        return path

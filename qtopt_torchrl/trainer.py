@@ -33,9 +33,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from qtopt_torchrl.allocator import keep_freed_memory
 from qtopt_torchrl.bellman import BellmanUpdater
-from qtopt_torchrl.checkpoint import (
-    describe_disk, load_checkpoint, rng_state, save_checkpoint, set_rng_state, settle_checkpoint,
-)
+from qtopt_torchrl.checkpoint import Checkpointer, RunState, describe_disk
 from qtopt_torchrl.config import (
     RESUMABLE, check_memory, check_run, finished_message, saved_dataset_is_own, validate, write_atomically,
 )
@@ -45,7 +43,7 @@ from qtopt_torchrl.data.mixing import ONLINE
 from qtopt_torchrl.data.nstep import NStepWindows
 from qtopt_torchrl.data.replay import LocalBuffers, make_replay
 from qtopt_torchrl.envs import action_bounds, check_env_id, env_dims, episode_recorders, make_batched_env, make_env
-from qtopt_torchrl.errors import ConfigError, RunInterrupted, RunStopped
+from qtopt_torchrl.errors import RunInterrupted, RunStopped
 from qtopt_torchrl.evaluation import (
     EvalResult, evaluate, evaluate_episodes, final_eval_seed, make_eval_env, solved_threshold, summarize,
 )
@@ -58,7 +56,6 @@ from qtopt_torchrl.progress import Progress
 from qtopt_torchrl.schedule import Schedule, rollouts_ended
 from qtopt_torchrl.summary import interrupted_message, run_summary
 from qtopt_torchrl.update import bellman_step, make_update
-from qtopt_torchrl.version import __version__
 
 logging.getLogger("torchrl").setLevel(logging.WARNING)  # it logs every storage allocation at INFO
 
@@ -96,6 +93,12 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
+def _counter(name: str) -> property:
+    """The trainer's ``name``: its ``RunState``'s (what checkpoints save), read and set as the trainer's own."""
+    return property(lambda self: getattr(self.state, name), lambda self, value: setattr(self.state, name, value),
+                    doc=f"``RunState.{name}``")
+
+
 class Trainer:
     """One QT-Opt run in ``run_dir``: builds the components from ``cfg`` and runs the loop.
 
@@ -105,6 +108,8 @@ class Trainer:
     """
 
     plain_updates = True  # the fast update where it applies (the distributed trainer's data buffers are actors)
+    frames, updates, train_episodes = _counter("frames"), _counter("updates"), _counter("train_episodes")
+    wall_time, reward_max, train_returns = _counter("wall_time"), _counter("reward_max"), _counter("train_returns")
 
     def __init__(self, cfg: DictConfig, run_dir: str | Path):
         validate(cfg)
@@ -118,6 +123,7 @@ class Trainer:
         self.device = resolve_device(cfg.device)
         self.episode_cap = cfg.env.max_episode_steps or check_env_id(cfg.env.id).max_episode_steps or 1000
         self.schedule = Schedule.of(cfg, self.episode_cap)  # updates, evaluations, checkpoints, annealing
+        self.state = RunState()  # frames, updates, training rollouts, ... (what checkpoints save)
 
         # Environment and the DNN model / CEM blocks.
         self.num_envs = collector_envs(cfg)
@@ -162,16 +168,12 @@ class Trainer:
         )
 
         self.eval_env = make_eval_env(cfg.env.id, cfg.eval.episodes, cfg.seed + 10_000, self.episode_cap)
-        self.frames = 0
-        self.updates = 0
-        self.train_episodes = 0  # training rollouts ended so far (episodes, unless data.rollout_frames)
         self._carry = None  # the training envs' next-step tensordict (observations, step counts, returns)
         self.windows = NStepWindows(self.stabilizers.n_step, cfg.gamma)  # n-step returns' pending steps
-        self.wall_time = 0.0
-        self.reward_max = 0.0  # largest |reward| in the data so far (the divergence bound's scale)
-        self.train_returns: list[float] = []
         self.last_eval: EvalResult | None = None
         self.logger = None
+        self.checkpointer = Checkpointer(self.run_dir, cfg, {
+            "loss": self.loss, "optimizer": self.optimizer, "target_updater": self.target_updater}, self.data)
         self.probe = None  # the critic diagnostic every diagnose.interval_frames (PyBullet envs; off by default)
         if OmegaConf.select(cfg, "diagnose.interval_frames", default=None) is not None:
             from qtopt_torchrl.diagnosis import DiagnosisProbe
@@ -186,10 +188,6 @@ class Trainer:
     def data_buffer(self):
         """The online data buffer (``None`` in offline mode)."""
         return self.data.online
-
-    def _buffers_to_checkpoint(self) -> dict:
-        names = {"data_buffer": self.data.online, "offline_buffer": self.data.offline}
-        return {name: buffer for name, buffer in names.items() if buffer is not None}
 
     def _rollouts(self):
         """Batched env steps (``[num_envs]`` transitions) from the exploring CEM policy, random actions
@@ -295,7 +293,7 @@ class Trainer:
                     self._checkpoint(start)
                 if self.frames >= cfg.total_frames:
                     break
-            if self._last_eval_frames != self.frames:
+            if self.state.eval_frames != self.frames:
                 self._evaluate(start)
             self._checkpoint(start)
             if cfg.data.save_dataset:
@@ -305,7 +303,7 @@ class Trainer:
             if self.last_eval is not None:  # (None when resumed from the final checkpoint: nothing was evaluated)
                 progress.evaluated(self.last_eval.return_mean)
             progress.close()
-            self._say_done(final, self.wall_time + time.perf_counter() - start)
+            self._say_done(final, self._wall_time(start))
         except KeyboardInterrupt:  # Ctrl-C: one line (where it stopped, what is intact, how to resume), in run.log too
             progress.close()
             message = interrupted_message(self.cfg, self.run_dir, self.frames)
@@ -480,19 +478,15 @@ class Trainer:
         for value in returns.tolist():
             self._log({"train/episode_return": value})
 
-    @property
-    def _last_eval_frames(self) -> int:
-        return getattr(self, "_eval_frames", -1)
-
     def _evaluate(self, start: float) -> None:
         result = evaluate(self.eval_env, self.actor, self.episode_cap)
-        self.last_eval, self._eval_frames = result, self.frames
+        self.last_eval, self.state.eval_frames = result, self.frames
         self.schedule.evaluated(self.frames)
         recent = self.train_returns[-10:]
         row = {
             "frames": self.frames,
             "updates": self.updates,
-            "wall_time_s": round(self.wall_time + time.perf_counter() - start, 2),
+            "wall_time_s": round(self._wall_time(start), 2),
             "return_mean": result.return_mean,
             "return_std": result.return_std,
             "reward_per_step": result.reward_per_step,
@@ -575,51 +569,18 @@ class Trainer:
         for name, value in scalars.items():
             self.logger.log_scalar(name, value, step=self.frames)
 
+    def _wall_time(self, start: float) -> float:
+        """The run's seconds of training so far, ``start`` being this process's start of the loop."""
+        return self.wall_time + time.perf_counter() - start
+
     def _checkpoint(self, start: float) -> None:
         self._check_parameters()  # never a checkpoint of a diverged state
-        state = {
-            "loss": self.loss.state_dict(),
-            "optimizer": self.optimizer.state_dict(),
-            "target_updater": self.target_updater.state_dict(),
-            "counters": {
-                "reward_max": self.reward_max,
-                "frames": self.frames,
-                "updates": self.updates,
-                "train_episodes": self.train_episodes,
-                "wall_time_s": self.wall_time + time.perf_counter() - start,
-                **self.schedule.state_dict(),  # next_eval, next_checkpoint
-                "eval_frames": self._last_eval_frames,
-            },
-            "train_returns": self.train_returns[-100:],
-            "rng": rng_state(),
-            "envs": self._env_states(),
-            "env_id": self.cfg.env.id,
-            "library_version": __version__,
-            "config": OmegaConf.to_container(self.cfg, resolve=True),
-        }
-        save_checkpoint(self.run_dir, state, self._buffers_to_checkpoint())
+        self.checkpointer.save(self.state, self._wall_time(start), self.schedule, self._env_states())
         self.schedule.checkpointed(time.perf_counter())
 
     def _resume(self) -> None:
-        path = settle_checkpoint(self.run_dir)  # (a complete checkpoint.tmp a kill left unrenamed is the newest)
-        state = load_checkpoint(path, self._buffers_to_checkpoint())  # (verified against its manifest)
-        if state["env_id"] != self.cfg.env.id:
-            raise ConfigError(
-                f"checkpoint {path} was trained on {state['env_id']!r}, not env.id={self.cfg.env.id!r}"
-            )
-        self.loss.load_state_dict(state["loss"])
-        self.optimizer.load_state_dict(state["optimizer"])
-        self.target_updater.load_state_dict(state["target_updater"])
-        c = state["counters"]
-        self.frames, self.updates, self.wall_time = c["frames"], c["updates"], c["wall_time_s"]
-        self.train_episodes = c.get("train_episodes", 0)
-        self.schedule.load_state_dict(c)
-        self._eval_frames = c["eval_frames"]
-        self.train_returns = list(state["train_returns"])
-        self._restore_env_states(state.get("envs"))
-        self.reward_max = c.get("reward_max", 0.0)
-        set_rng_state(state["rng"])
-        self._truncate_csv("eval.csv", EVAL_COLUMNS, self._eval_frames)
+        path = self.checkpointer.resume(self.state, self.schedule, self._restore_env_states)
+        self._truncate_csv("eval.csv", EVAL_COLUMNS, self.state.eval_frames)
         if self.probe is not None:
             from qtopt_torchrl.diagnosis import PROBE_COLUMNS
 

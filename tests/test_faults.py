@@ -203,12 +203,12 @@ def test_the_divergence_bound_holds_at_gamma_1_and_names_a_remedy_that_works(tmp
 
 # ----------------------------------------------------------------------------- resume corner cases
 def test_a_resumed_run_writes_no_extra_checkpoint(tmp_path, monkeypatch):
-    import qtopt_torchrl.trainer as trainer_module
+    import qtopt_torchrl.checkpoint as checkpoint_module
 
     class Killed(Exception):
         pass
 
-    real, saved = trainer_module.save_checkpoint, []
+    real, saved = checkpoint_module.save_checkpoint, []
 
     def kill_after_the_first(run_dir, state, buffers):
         real(run_dir, state, buffers)
@@ -216,7 +216,7 @@ def test_a_resumed_run_writes_no_extra_checkpoint(tmp_path, monkeypatch):
         if len(saved) == 1:
             raise Killed  # (killed right after the checkpoint at frame 300: the interval's, not the final one)
 
-    monkeypatch.setattr(trainer_module, "save_checkpoint", kill_after_the_first)
+    monkeypatch.setattr(checkpoint_module, "save_checkpoint", kill_after_the_first)
     with pytest.raises(Killed):
         _trainer(tmp_path, "total_frames=600").train()
     resumed = _trainer(tmp_path, "total_frames=600", "resume=true")

@@ -339,6 +339,7 @@ def test_checkpoints_hold_the_filled_rows_only_and_load_back(tmp_path):
 def test_a_slow_run_checkpoints_every_interval_minutes(tmp_path, monkeypatch):
     import time as real_time
 
+    import qtopt_torchrl.checkpoint as checkpoint_module
     import qtopt_torchrl.trainer as trainer_module
 
     class Clock:  # the trainer's clock, a minute per reading: every interval_minutes=5 falls due
@@ -353,8 +354,8 @@ def test_a_slow_run_checkpoints_every_interval_minutes(tmp_path, monkeypatch):
             return self.now
 
     frames = []
-    real = trainer_module.save_checkpoint
-    monkeypatch.setattr(trainer_module, "save_checkpoint",
+    real = checkpoint_module.save_checkpoint
+    monkeypatch.setattr(checkpoint_module, "save_checkpoint",
                         lambda run_dir, state, buffers: frames.append(state["counters"]["frames"]) or real(run_dir, state, buffers))
     monkeypatch.setattr(trainer_module, "time", Clock())
     _trainer(tmp_path, "total_frames=600", "checkpoint.interval_frames=100000", "checkpoint.interval_minutes=5").train()
