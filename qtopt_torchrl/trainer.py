@@ -33,9 +33,9 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from qtopt_torchrl.allocator import keep_freed_memory
 from qtopt_torchrl.bellman import BellmanUpdater
-from qtopt_torchrl.checkpoint import Checkpointer, RunState, describe_disk
+from qtopt_torchrl.checkpoint import Checkpointer, RunState
 from qtopt_torchrl.config import (
-    RESUMABLE, check_memory, check_run, finished_message, saved_dataset_is_own, validate, write_atomically,
+    check_memory, check_run, finished_message, saved_dataset_is_own, validate, write_atomically,
 )
 from qtopt_torchrl.data import is_prioritized, route_priorities, set_beta
 from qtopt_torchrl.data.datasets import save_dataset
@@ -43,10 +43,11 @@ from qtopt_torchrl.data.mixing import ONLINE
 from qtopt_torchrl.data.nstep import NStepWindows
 from qtopt_torchrl.data.replay import LocalBuffers, make_replay
 from qtopt_torchrl.envs import action_bounds, check_env_id, env_dims, episode_recorders, make_batched_env, make_env
-from qtopt_torchrl.errors import RunInterrupted, RunStopped
+from qtopt_torchrl.errors import RunInterrupted
 from qtopt_torchrl.evaluation import (
     EvalResult, evaluate, evaluate_episodes, final_eval_seed, make_eval_env, solved_threshold, summarize,
 )
+from qtopt_torchrl.guard import Q_BOUND_FACTOR, DivergenceGuard, TrainingDiverged  # noqa: F401
 from qtopt_torchrl.machine import describe as describe_machine, record_machine
 from qtopt_torchrl.modules import CEMConfig, compile_scoring, fused_scoring, make_actor, make_critic, make_exploration_policy, resolve_device
 from qtopt_torchrl.objectives import make_loss, make_optimizer, make_target_updater
@@ -57,20 +58,13 @@ from qtopt_torchrl.schedule import Schedule, rollouts_ended
 from qtopt_torchrl.summary import interrupted_message, run_summary
 from qtopt_torchrl.update import bellman_step, make_update
 
+# (Q_BOUND_FACTOR and TrainingDiverged are imported from here too)
 logging.getLogger("torchrl").setLevel(logging.WARNING)  # it logs every storage allocation at INFO
 
 EVAL_COLUMNS = (
     "frames", "updates", "wall_time_s", "return_mean", "return_std", "reward_per_step",
     "episode_length", "train_return", "train_episodes",
 )
-
-
-class TrainingDiverged(RunStopped):
-    """The loss, the parameters or the Q estimates became non-finite or left ``q_bound``; nothing of
-    that state is saved, and the message says what is on disk."""
-
-
-Q_BOUND_FACTOR = 100.0  # |Q| beyond 100 x max|r| x horizon is divergence (README: "Divergence")
 
 
 def numerics_line(machine: dict, device: torch.device) -> str:
@@ -172,6 +166,8 @@ class Trainer:
         self.windows = NStepWindows(self.stabilizers.n_step, cfg.gamma)  # n-step returns' pending steps
         self.last_eval: EvalResult | None = None
         self.logger = None
+        self.guard = DivergenceGuard(cfg, self.run_dir, self.episode_cap, self.loss, self.optimizer, self.data,
+                                     self.state)
         self.checkpointer = Checkpointer(self.run_dir, cfg, {
             "loss": self.loss, "optimizer": self.optimizer, "target_updater": self.target_updater}, self.data)
         self.probe = None  # the critic diagnostic every diagnose.interval_frames (PyBullet envs; off by default)
@@ -323,6 +319,10 @@ class Trainer:
         logging.getLogger(__name__).info("run finished\n%s", text)
         print(text, flush=True)
 
+    def q_bound(self) -> float:
+        """The largest ``|Q|`` a sane critic reaches (``guard.DivergenceGuard.q_bound``)."""
+        return self.guard.q_bound()
+
     def _ready_to_train(self) -> bool:
         """Whether the rollouts that just ended are followed by updates: once ``data.warmup_frames`` frames are
         counted (without offline data) and the data buffer holds a batch. The warm-up is the frames this loop has
@@ -351,7 +351,7 @@ class Trainer:
         if progress is not None and len(losses) > counted:
             progress.updated(len(losses) - counted, time.perf_counter() - clock)
         values = torch.stack([torch.stack(losses), torch.stack(q_means), torch.stack(target_means)]).detach()
-        self._check_finite(values, first_update)
+        self.guard.check(values, first_update)
         loss, q_mean, target_mean = values.mean(1).tolist()
         self._log({"train/loss": loss, "train/q_mean": q_mean, "train/target_mean": target_mean})
 
@@ -375,65 +375,6 @@ class Trainer:
         if rollout is not None:
             self._record_training_episodes(rollout.reshape(-1))
         return frames, ended
-
-    def horizon(self) -> tuple[float, str]:
-        """The steps a return sums, in the bound's words: ``1 / (1 - gamma)``, or at gamma = 1 the episode cap (an
-        undiscounted return sums at most an episode)."""
-        gamma = float(self.cfg.gamma)
-        if gamma < 1:
-            return 1 / (1 - gamma), "/ (1 - gamma)"
-        return float(self.episode_cap), f"x the episode cap {self.episode_cap} (gamma = 1)"
-
-    def q_bound(self) -> float:
-        """The largest ``|Q|`` (and Bellman target) a sane critic reaches: ``Q_BOUND_FACTOR`` times the largest
-        reward summed over the horizon, ``max(1, max |r| seen) x horizon()``."""
-        if self.data.offline is not None and not getattr(self, "_offline_rewards_seen", False):
-            self._offline_rewards_seen = True
-            try:  # a local offline buffer: its rewards count from the start (a Ray actor's do not)
-                rewards = self.data.offline.storage[: len(self.data.offline)]["next", "reward"]
-                self.reward_max = max(self.reward_max, rewards.abs().max().item())
-            except Exception:  # noqa: BLE001
-                pass
-        return Q_BOUND_FACTOR * max(1.0, self.reward_max) * self.horizon()[0]
-
-    def _check_finite(self, values: torch.Tensor, first_update: int) -> None:
-        """Stop when a rollout's losses, mean Q estimates or mean targets (``values`` ``[3, U]``, one
-        column per update) or the parameters are non-finite or beyond ``q_bound``: one sync per rollout."""
-        bound = self.q_bound()
-        bad = ~torch.isfinite(values)
-        bad[1:] |= values[1:].abs() > bound
-        if bad.any():
-            column = int(bad.any(0).nonzero()[0])
-            row = int(bad[:, column].nonzero()[0])
-            value = values[row, column].item()
-            what = ("the loss", "the mean Q estimate", "the mean Bellman target")[row]
-            beyond = "" if not math.isfinite(value) or row == 0 else (
-                f", beyond the bound |Q| <= {bound:.4g} = {Q_BOUND_FACTOR:g} x max(1, max|r| = "
-                f"{self.reward_max:.3g}) {self.horizon()[1]}"
-            )
-            self._diverged(f"{what} became {value:.4g}{beyond}", first_update + column + 1)
-        self._check_parameters()
-
-    def _check_parameters(self, update: int | None = None) -> None:
-        """The critic's, the targets' and the optimizer's tensors are all finite (before any checkpoint)."""
-        tensors = [t for t in self.loss.state_dict().values() if torch.is_tensor(t) and t.is_floating_point()]
-        for state in self.optimizer.state_dict().get("state", {}).values():
-            tensors += [t for t in state.values() if torch.is_tensor(t) and t.is_floating_point()]
-        if tensors and not bool(torch.stack([t.isfinite().all() for t in tensors]).all()):
-            self._diverged("the parameters became non-finite", self.updates if update is None else update)
-
-    def _diverged(self, what: str, update: int) -> None:
-        saved = describe_disk(self.run_dir)
-        optim = self.cfg.optim
-        clip = " and optim.max_grad_norm=10" if optim.max_grad_norm is None else ""
-        resumable = ", ".join(k.rstrip(".") + (".*" if k.endswith(".") else "") for k in RESUMABLE)
-        # (resume=true is no remedy: it may not change optim.*, and the same rate diverges again)
-        raise TrainingDiverged(
-            f"training diverged: {what} at update {update} (frame {self.frames}); nothing of this state was "
-            f"saved, {saved}: start a fresh run in a new hydra.run.dir with a lower optim.lr (this run's is "
-            f"{optim.lr:g}: try {optim.lr / 10:g}){clip}; resume=true would diverge again (it may change only "
-            f"{resumable})"
-        )
 
     def _bellman_update(self) -> TensorDictBase | None:
         """One Bellman update for the general update (``update.bellman_step``): the batch to train on, or
@@ -574,7 +515,7 @@ class Trainer:
         return self.wall_time + time.perf_counter() - start
 
     def _checkpoint(self, start: float) -> None:
-        self._check_parameters()  # never a checkpoint of a diverged state
+        self.guard.check_parameters()  # never a checkpoint of a diverged state
         self.checkpointer.save(self.state, self._wall_time(start), self.schedule, self._env_states())
         self.schedule.checkpointed(time.perf_counter())
 

@@ -188,9 +188,9 @@ def test_the_divergence_bound_holds_at_gamma_1_and_names_a_remedy_that_works(tmp
     trainer = _trainer(tmp_path, "total_frames=300", "gamma=1.0", "env.max_episode_steps=50")
     trainer.reward_max = 2.0
     assert trainer.q_bound() == pytest.approx(Q_BOUND_FACTOR * 2.0 * 50)  # 100 x max|r| x the episode cap
-    trainer._check_finite(torch.tensor([[0.1], [9999.0], [5.0]]), first_update=0)
+    trainer.guard.check(torch.tensor([[0.1], [9999.0], [5.0]]), first_update=0)
     with pytest.raises(TrainingDiverged) as err:
-        trainer._check_finite(torch.tensor([[0.1], [6e9], [5.0]]), first_update=0)
+        trainer.guard.check(torch.tensor([[0.1], [6e9], [5.0]]), first_update=0)
     message = str(err.value)
     assert "the mean Q estimate became 6e+09, beyond the bound |Q| <= 1e+04" in message
     assert "x the episode cap 50 (gamma = 1)" in message

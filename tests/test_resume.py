@@ -292,11 +292,11 @@ def test_a_q_estimate_beyond_the_bound_stops_the_run(tmp_path):
     trainer.reward_max = 0.5  # the bound's scale is max(1, max |r|): 100 x 1 / (1 - 0.9) = 1000
     assert trainer.q_bound() == pytest.approx(Q_BOUND_FACTOR / (1 - 0.9))
     ok = torch.tensor([[0.1, 0.2], [999.0, -999.0], [5.0, 6.0]])
-    trainer._check_finite(ok, first_update=10)
+    trainer.guard.check(ok, first_update=10)
     with pytest.raises(TrainingDiverged, match=r"the mean Q estimate became -1001, beyond the bound .* at update 12"):
-        trainer._check_finite(torch.tensor([[0.1, 0.2], [999.0, -1001.0], [5.0, 6.0]]), first_update=10)
+        trainer.guard.check(torch.tensor([[0.1, 0.2], [999.0, -1001.0], [5.0, 6.0]]), first_update=10)
     with pytest.raises(TrainingDiverged, match=r"the loss became nan at update 11 .*no checkpoint was written yet"):
-        trainer._check_finite(torch.tensor([[float("nan"), 0.2], [1.0, 1.0], [5.0, 6.0]]), first_update=10)
+        trainer.guard.check(torch.tensor([[float("nan"), 0.2], [1.0, 1.0], [5.0, 6.0]]), first_update=10)
 
 
 def test_a_checkpoint_needs_room_and_leaves_nothing_half_written(tmp_path, monkeypatch):
