@@ -15,11 +15,7 @@ that a variant is a config, never a copied loop.
 """
 from __future__ import annotations
 
-import csv
-import io
-import json
 import logging
-import math
 import random
 import sys
 import time
@@ -44,9 +40,7 @@ from qtopt_torchrl.data.nstep import NStepWindows
 from qtopt_torchrl.data.replay import LocalBuffers, make_replay
 from qtopt_torchrl.envs import action_bounds, check_env_id, env_dims, episode_recorders, make_batched_env, make_env
 from qtopt_torchrl.errors import RunInterrupted
-from qtopt_torchrl.evaluation import (
-    EvalResult, evaluate, evaluate_episodes, final_eval_seed, make_eval_env, solved_threshold, summarize,
-)
+from qtopt_torchrl.evaluation import EvalResult, final_eval_seed, make_eval_env, solved_threshold  # noqa: F401
 from qtopt_torchrl.guard import Q_BOUND_FACTOR, DivergenceGuard, TrainingDiverged  # noqa: F401
 from qtopt_torchrl.machine import describe as describe_machine, record_machine
 from qtopt_torchrl.modules import CEMConfig, compile_scoring, fused_scoring, make_actor, make_critic, make_exploration_policy, resolve_device
@@ -54,17 +48,13 @@ from qtopt_torchrl.objectives import make_loss, make_optimizer, make_target_upda
 from qtopt_torchrl.objectives.stabilizers import Stabilizers
 from qtopt_torchrl.loggers import flush as flush_logger, make_logger
 from qtopt_torchrl.progress import Progress
+from qtopt_torchrl.records import EVAL_COLUMNS, CriticProbe, Evaluations  # noqa: F401
 from qtopt_torchrl.schedule import Schedule, rollouts_ended
 from qtopt_torchrl.summary import interrupted_message, run_summary
 from qtopt_torchrl.update import bellman_step, make_update
 
-# (Q_BOUND_FACTOR and TrainingDiverged are imported from here too)
+# (EVAL_COLUMNS, Q_BOUND_FACTOR, TrainingDiverged, final_eval_seed and solved_threshold are imported from here too)
 logging.getLogger("torchrl").setLevel(logging.WARNING)  # it logs every storage allocation at INFO
-
-EVAL_COLUMNS = (
-    "frames", "updates", "wall_time_s", "return_mean", "return_std", "reward_per_step",
-    "episode_length", "train_return", "train_episodes",
-)
 
 
 def numerics_line(machine: dict, device: torch.device) -> str:
@@ -166,15 +156,13 @@ class Trainer:
         self.windows = NStepWindows(self.stabilizers.n_step, cfg.gamma)  # n-step returns' pending steps
         self.last_eval: EvalResult | None = None
         self.logger = None
+        # The loop's parts: the divergence guard, checkpoints, evaluations and the critic probe (off by default).
         self.guard = DivergenceGuard(cfg, self.run_dir, self.episode_cap, self.loss, self.optimizer, self.data,
                                      self.state)
         self.checkpointer = Checkpointer(self.run_dir, cfg, {
             "loss": self.loss, "optimizer": self.optimizer, "target_updater": self.target_updater}, self.data)
-        self.probe = None  # the critic diagnostic every diagnose.interval_frames (PyBullet envs; off by default)
-        if OmegaConf.select(cfg, "diagnose.interval_frames", default=None) is not None:
-            from qtopt_torchrl.diagnosis import DiagnosisProbe
-
-            self.probe = DiagnosisProbe.of(cfg)
+        self.evaluations = Evaluations(cfg, self.run_dir, self.eval_env, self.actor, self.episode_cap, self._log)
+        self.probe = CriticProbe.of(cfg, self.run_dir, self._log)  # every diagnose.interval_frames (PyBullet envs)
 
     def _buffers(self):
         """Where the replay's buffers live (``data.replay``): in this process, on ``self.device``."""
@@ -281,7 +269,7 @@ class Trainer:
                     self._evaluate(start)
                     progress.evaluated(self.last_eval.return_mean)
                 if self.probe is not None and self.probe.due(self.frames):
-                    self._probe()
+                    self.probe.run(self)
                 due = schedule.checkpoint_due(self.frames, time.perf_counter())
                 if due is not None:  # (by frames, or by wall time: a kill of a slow run loses minutes)
                     if due == "frames":  # (before the state is saved: a run resumed from it must not find it due again)
@@ -419,51 +407,15 @@ class Trainer:
         for value in returns.tolist():
             self._log({"train/episode_return": value})
 
-    def _evaluate(self, start: float) -> None:
-        result = evaluate(self.eval_env, self.actor, self.episode_cap)
-        self.last_eval, self.state.eval_frames = result, self.frames
+    def _evaluate(self, start: float) -> EvalResult:
+        """A curve evaluation now (``records.Evaluations``); the next is due an interval later."""
+        self.last_eval = self.evaluations.curve(self.state, lambda: self._wall_time(start))
         self.schedule.evaluated(self.frames)
-        recent = self.train_returns[-10:]
-        row = {
-            "frames": self.frames,
-            "updates": self.updates,
-            "wall_time_s": round(self._wall_time(start), 2),
-            "return_mean": result.return_mean,
-            "return_std": result.return_std,
-            "reward_per_step": result.reward_per_step,
-            "episode_length": result.episode_length,
-            "train_return": float(np.mean(recent)) if recent else math.nan,
-            "train_episodes": self.train_episodes,
-        }
-        self._append_row("eval.csv", EVAL_COLUMNS, row)
-        self._log({f"eval/{k}": row[k] for k in ("return_mean", "return_std", "reward_per_step", "episode_length")})
-        self._log({"time/wall_time_s": row["wall_time_s"], "time/updates": self.updates})
-        logging.getLogger(__name__).info(
-            "evaluation at frame %d: return %.2f +- %.2f (std), %d updates, %.0f s",
-            self.frames, result.return_mean, result.return_std, self.updates, row["wall_time_s"],
-        )
+        return self.last_eval
 
-    def _append_row(self, name: str, columns, row: dict) -> None:
-        """Append ``row`` to the run's CSV file ``name`` (its header first, in a new file)."""
-        path = self.run_dir / name
-        new = not path.exists()
-        with path.open("a", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=columns)
-            if new:
-                writer.writeheader()
-            writer.writerow(row)
-
-    def _probe(self) -> None:
-        """The critic diagnostic now (``diagnose.DiagnosisProbe``): a row of ``diagnose.csv``, ``diagnose/*`` scalars."""
-        from qtopt_torchrl.diagnosis import PROBE_COLUMNS
-
-        row = self.probe.run(self)
-        self._append_row("diagnose.csv", PROBE_COLUMNS, row)
-        self._log({f"diagnose/{k}": v for k, v in row.items() if k not in ("frames", "updates")})
-        logging.getLogger(__name__).info(
-            "critic probe at frame %d: bias %+.2f, Spearman %.2f, best-action agreement %.2f (chance %.2f), %.1f s",
-            self.frames, row["bias_mean"], row["spearman_mean"], row["best_action_agreement"],
-            row["chance_agreement"], row["seconds"])
+    def final_evaluation(self):
+        """``eval.final_episodes`` deterministic episodes at the end of the run -> ``final_eval.json``."""
+        return self.evaluations.final(self.state)
 
     def save_dataset(self, path: str | Path | None = None) -> Path:
         """Save the online data buffer as an offline dataset (default: ``data.dataset_path`` or
@@ -478,21 +430,6 @@ class Trainer:
         )
         logging.getLogger(__name__).info("saved %d transitions as a dataset in %s", len(self.data.online), path)
         return path
-
-    def final_evaluation(self):
-        """``eval.final_episodes`` deterministic episodes at the end of the run -> ``final_eval.json``."""
-        n = self.cfg.eval.final_episodes
-        if not n:
-            return None
-        seed = final_eval_seed(self.cfg.seed)
-        returns, lengths = evaluate_episodes(self.eval_env, self.actor, self.episode_cap, n, seed)
-        result = summarize(
-            returns, lengths, solved_threshold(self.cfg.env.id),
-            frames=self.frames, updates=self.updates, seed=seed,
-        )
-        (self.run_dir / "final_eval.json").write_text(json.dumps(result.to_dict(), indent=2) + "\n")
-        self._log({"eval/final_return_mean": result.mean})
-        return result
 
     def _make_logger(self):
         """The scalars' logger of ``logging.backend`` (``qtopt_torchrl.loggers``)."""
@@ -521,12 +458,9 @@ class Trainer:
 
     def _resume(self) -> None:
         path = self.checkpointer.resume(self.state, self.schedule, self._restore_env_states)
-        self._truncate_csv("eval.csv", EVAL_COLUMNS, self.state.eval_frames)
+        self.evaluations.resumed(self.state)  # (eval.csv's and diagnose.csv's rows after it will be written again)
         if self.probe is not None:
-            from qtopt_torchrl.diagnosis import PROBE_COLUMNS
-
-            self.probe.scheduled_after(self.frames)
-            self._truncate_csv("diagnose.csv", PROBE_COLUMNS, self.frames)
+            self.probe.resumed(self.frames)
         logging.getLogger(__name__).info("resumed from %s at frame %d", path, self.frames)
 
     def _env_states(self) -> dict:
@@ -554,19 +488,3 @@ class Trainer:
         if evaluation is not None and states["eval_rng"] is not None and len(evaluation) == len(states["eval_rng"]):
             for recorder, rng in zip(evaluation, states["eval_rng"]):
                 recorder.set_rng_state(rng)
-
-    def _truncate_csv(self, name: str, columns, last_frames: int) -> None:
-        """Drop the rows of ``name`` (``eval.csv``, ``diagnose.csv``) written after the checkpoint (they will be
-        written again)."""
-        path = self.run_dir / name
-        if not path.exists():
-            return
-        with path.open() as f:  # (a row cut short by a kill has empty columns: it goes too)
-            rows = [r for r in csv.DictReader(f) if None not in r.values() and r["frames"].isdigit()
-                    and int(r["frames"]) <= last_frames]
-        text = io.StringIO()
-        writer = csv.DictWriter(text, fieldnames=columns)
-        writer.writeheader()
-        writer.writerows(rows)
-        write_atomically(path, text.getvalue())  # a kill mid-write leaves the old file, never half of it
-

@@ -11,7 +11,6 @@ import sys
 import pytest
 import torch
 
-from qtopt_torchrl.trainer import EVAL_COLUMNS
 from qtopt_torchrl.errors import ConfigError
 
 from test_end_to_end import ROOT, TINY, _rows, _run
@@ -375,9 +374,9 @@ def test_eval_csv_is_rewritten_atomically_without_a_torn_row(tmp_path, monkeypat
     text = path.read_text()
     monkeypatch.setattr(os, "replace", lambda *a: (_ for _ in ()).throw(OSError("killed")))
     with pytest.raises(OSError):
-        trainer._truncate_csv("eval.csv", EVAL_COLUMNS, 300)
+        trainer.evaluations.table.truncate(300)
     assert path.read_text() == text  # a kill mid-rewrite leaves the old file whole
     monkeypatch.undo()
-    trainer._truncate_csv("eval.csv", EVAL_COLUMNS, 300)
+    trainer.evaluations.table.truncate(300)
     with path.open() as f:
         assert [r["frames"] for r in csv.DictReader(f)] == ["0", "300"]
