@@ -62,6 +62,25 @@ def make_logger(cfg, run_dir: Path, name: str):
                       wandb_kwargs={"project": project, "config": OmegaConf.to_container(cfg, resolve=True)})
 
 
+def run_logger(cfg, run_dir: Path):
+    """``make_logger`` for the run ``cfg`` in ``run_dir``, named as its outputs directory is (``config.run_name``)
+    and its seed."""
+    from qtopt_torchrl.config import run_name
+
+    name = run_name(cfg.env.name, cfg.agent.name, cfg.get("variant_name"), cfg.replay.name,
+                    cfg.replay.get("prioritize"), cfg.exploration.name, cfg.loss.name, cfg.data.mode,
+                    OmegaConf.select(cfg, "distributed.name", default="none"))
+    return make_logger(cfg, run_dir, f"{name}-seed{cfg.seed}")
+
+
+def log_scalars(logger, scalars: dict[str, float], step: int) -> None:
+    """Log each of ``scalars`` at ``step`` (nothing where there is no logger: ``none``, or before the run starts)."""
+    if logger is None:
+        return
+    for name, value in scalars.items():
+        logger.log_scalar(name, value, step=step)
+
+
 def flush(logger) -> None:
     """Write out what the logger buffers (TensorBoard's writer; MLflow and W&B end their run)."""
     if logger is None:

@@ -49,6 +49,18 @@ class Progress:
                         mininterval=1.0 if tty else 30.0, bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}{postfix}]")
         self.refresh(force=True)
 
+    @classmethod
+    def of(cls, cfg, frames: int, updates: int, rollout_frames: int, offline_data: bool,
+           desc: str | None = None) -> Progress:
+        """The bar of the run ``cfg`` (``logging.progress``) from ``frames`` and ``updates`` on: the schedule's
+        ``training.updates_per_rollout`` updates per ``rollout_frames`` frames (episodes that end early make it
+        more) once the ``data.warmup_frames`` are in (none with offline data), on torch's threads."""
+        import torch
+
+        return cls(cfg.total_frames, frames, updates, cfg.training.updates_per_rollout / rollout_frames,
+                   0 if offline_data else cfg.data.warmup_frames, torch.get_num_threads(), desc=desc,
+                   enabled=cfg.logging.progress)
+
     def collected(self, frames: int) -> None:
         """``frames`` more frames, everything since the last call but updates counting as their time."""
         now = time.perf_counter()

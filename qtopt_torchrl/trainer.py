@@ -12,6 +12,13 @@ however long episodes are; with ``data.rollout_frames`` set, it is every that ma
 stepped one batched step at a time, so evaluations and the end of the budget fall within
 ``num_envs`` frames of where they are due. Everything is built from small ``make_*`` builders so
 that a variant is a config, never a copied loop.
+
+``Trainer.train`` is the loop; what it calls between the steps is a part of its own module: the replay
+(``data.replay.make_replay``, the distributed trainer's too), the counters and the checkpoints
+(``checkpoint.RunState``, ``checkpoint.Checkpointer``), the divergence guard (``guard.DivergenceGuard``), the
+evaluations and the critic probe with their CSV files (``records``), the bar (``progress``) and the scalars
+(``loggers``). The hooks the distributed trainer overrides (``_rollouts``, ``_ingest``, ``_bellman_update``,
+``_set_beta``, ``_buffers``) stay here.
 """
 from __future__ import annotations
 
@@ -42,11 +49,11 @@ from qtopt_torchrl.envs import action_bounds, check_env_id, env_dims, episode_re
 from qtopt_torchrl.errors import RunInterrupted
 from qtopt_torchrl.evaluation import EvalResult, final_eval_seed, make_eval_env, solved_threshold  # noqa: F401
 from qtopt_torchrl.guard import Q_BOUND_FACTOR, DivergenceGuard, TrainingDiverged  # noqa: F401
+from qtopt_torchrl.loggers import flush as flush_logger, log_scalars, run_logger
 from qtopt_torchrl.machine import describe as describe_machine, record_machine
 from qtopt_torchrl.modules import CEMConfig, compile_scoring, fused_scoring, make_actor, make_critic, make_exploration_policy, resolve_device
 from qtopt_torchrl.objectives import make_loss, make_optimizer, make_target_updater
 from qtopt_torchrl.objectives.stabilizers import Stabilizers
-from qtopt_torchrl.loggers import flush as flush_logger, make_logger
 from qtopt_torchrl.progress import Progress
 from qtopt_torchrl.records import EVAL_COLUMNS, CriticProbe, Evaluations  # noqa: F401
 from qtopt_torchrl.schedule import Schedule, rollouts_ended
@@ -55,6 +62,7 @@ from qtopt_torchrl.update import bellman_step, make_update
 
 # (EVAL_COLUMNS, Q_BOUND_FACTOR, TrainingDiverged, final_eval_seed and solved_threshold are imported from here too)
 logging.getLogger("torchrl").setLevel(logging.WARNING)  # it logs every storage allocation at INFO
+log = logging.getLogger(__name__)
 
 
 def numerics_line(machine: dict, device: torch.device) -> str:
@@ -199,75 +207,30 @@ class Trainer:
     # ----------------------------------------------------------------------------- the loop
     def train(self) -> EvalResult | None:
         """Run until ``total_frames``; returns the last evaluation."""
-        cfg = self.cfg
-        start_as = check_run(cfg, self.run_dir)  # refusals come before anything is loaded or written
-        if start_as == "finished":
-            logging.getLogger(__name__).warning(finished_message(cfg, self.run_dir))
+        cfg, schedule = self.cfg, self.schedule
+        if not self._start():  # (a finished run is left as it is)
             return None
-        if start_as == "resume":
-            self._resume()
-        elif start_as == "restart":  # resume=true in a run killed before its first checkpoint
-            logging.getLogger(__name__).warning(
-                "%s holds no checkpoint yet: the run starts again from frame 0", self.run_dir
-            )
-            (self.run_dir / "eval.csv").unlink(missing_ok=True)
-        # (after a resume too: config.yaml says the budget this run now has)
-        write_atomically(self.run_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
-        machine = describe_machine(self.device, cfg.precision.cem, cfg.precision.get("fused", True))
-        other_numerics = record_machine(self.run_dir, machine, self.frames)  # (machine.json)
-        if other_numerics:
-            logging.getLogger(__name__).warning(other_numerics)
-        if cfg.logging.progress:  # what the numbers and the speed of this run depend on, once, before the bar
-            print(numerics_line(machine, self.device), file=sys.stderr, flush=True)
-        self.schedule.checkpointed(time.perf_counter())  # (time-based checkpoints count from the start)
-        logging.getLogger(__name__).info(
-            "%s %s on %s, seed %d: %d frames into %s", cfg.get("variant_name"), cfg.agent.name, cfg.env.id,
-            cfg.seed, cfg.total_frames, self.run_dir,
-        )
-        if self.data.offline is None and cfg.total_frames <= cfg.data.warmup_frames:
-            logging.getLogger(__name__).warning(
-                "total_frames=%d ends inside the warm-up (data.warmup_frames=%d random frames): the run will make 0 "
-                "updates, and its evaluations are of an untrained critic; give total_frames > %d or lower "
-                "data.warmup_frames", cfg.total_frames, cfg.data.warmup_frames, cfg.data.warmup_frames)
-        self.logger = self._make_logger()
         rollouts = self._rollouts()
         # Offline mode collects nothing: each round of updates_per_rollout updates counts one rollout's
         # worth of frames, so that its curves share both axes (frames, updates) with online and mixed runs.
-        offline_frames, schedule = self.schedule.offline_rollout_frames, self.schedule
-        from qtopt_torchrl.sweeps import job_label
-
-        per_frame = cfg.training.updates_per_rollout / (offline_frames if cfg.data.mode == "offline" else (
-            cfg.data.rollout_frames or self.episode_cap))  # (episodes that end early make it more)
-        progress = self._progress = Progress(
-            cfg.total_frames, self.frames, self.updates, per_frame, 0 if self.data.offline is not None else
-            cfg.data.warmup_frames, torch.get_num_threads(), desc=job_label(cfg), enabled=cfg.logging.progress,
-        )
+        offline_frames = schedule.offline_rollout_frames
+        progress = self._progress = self._progress_bar(offline_frames)
         start = time.perf_counter()
         try:
             if schedule.evaluation_due(self.frames):
-                self._evaluate(start)
-                progress.evaluated(self.last_eval.return_mean)
+                progress.evaluated(self._evaluate(start).return_mean)
             # (a run resumed from its final checkpoint, killed in the final evaluation, collects nothing more)
             for rollout in rollouts if self.frames < cfg.total_frames else ():
                 # 1. Collect: one batched env step (or a remote rollout) into the online data buffer.
                 frames, ended = self._ingest(rollout, offline_frames)
                 progress.collected(frames)
                 # 2-3. For each training rollout that ended: Bellman updates and gradient steps.
-                beta, share = schedule.beta(self.frames), schedule.online_share(self.frames)
-                if beta is not None:
-                    self._set_beta(beta)
-                if share is not None:
-                    self.data.online_fraction = share
+                self._anneal()
                 if ended and self._ready_to_train():
-                    lr = schedule.learning_rate(self.frames)  # (optim.lr_final: the rate of the frame they follow)
-                    if lr is not None:
-                        for group in self.optimizer.param_groups:
-                            group["lr"] = lr
                     self._train_on_rollouts(ended)
-                # 4. Evaluate, log, checkpoint.
+                # 4. Evaluate, probe, checkpoint.
                 if schedule.evaluation_due(self.frames):
-                    self._evaluate(start)
-                    progress.evaluated(self.last_eval.return_mean)
+                    progress.evaluated(self._evaluate(start).return_mean)
                 if self.probe is not None and self.probe.due(self.frames):
                     self.probe.run(self)
                 due = schedule.checkpoint_due(self.frames, time.perf_counter())
@@ -277,6 +240,7 @@ class Trainer:
                     self._checkpoint(start)
                 if self.frames >= cfg.total_frames:
                     break
+            # 5. The end: the last evaluation and checkpoint, the dataset, the final evaluation, the summary.
             if self.state.eval_frames != self.frames:
                 self._evaluate(start)
             self._checkpoint(start)
@@ -291,7 +255,7 @@ class Trainer:
         except KeyboardInterrupt:  # Ctrl-C: one line (where it stopped, what is intact, how to resume), in run.log too
             progress.close()
             message = interrupted_message(self.cfg, self.run_dir, self.frames)
-            logging.getLogger(__name__).warning(message)
+            log.warning(message)
             raise RunInterrupted(message) from None
         finally:
             progress.close()
@@ -300,16 +264,65 @@ class Trainer:
             flush_logger(self.logger)
         return self.last_eval
 
+    def _start(self) -> bool:
+        """Before the loop: ``check_run``'s refusals, then the resume (or the start again), ``config.yaml``,
+        ``machine.json``, the start's lines and the logger; ``False`` for a run already finished."""
+        cfg = self.cfg
+        start_as = check_run(cfg, self.run_dir)  # refusals come before anything is loaded or written
+        if start_as == "finished":
+            log.warning(finished_message(cfg, self.run_dir))
+            return False
+        if start_as == "resume":
+            self._resume()
+        elif start_as == "restart":  # resume=true in a run killed before its first checkpoint
+            log.warning("%s holds no checkpoint yet: the run starts again from frame 0", self.run_dir)
+            (self.run_dir / "eval.csv").unlink(missing_ok=True)
+        # (after a resume too: config.yaml says the budget this run now has)
+        write_atomically(self.run_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
+        machine = describe_machine(self.device, cfg.precision.cem, cfg.precision.get("fused", True))
+        other_numerics = record_machine(self.run_dir, machine, self.frames)  # (machine.json)
+        if other_numerics:
+            log.warning(other_numerics)
+        if cfg.logging.progress:  # what the numbers and the speed of this run depend on, once, before the bar
+            print(numerics_line(machine, self.device), file=sys.stderr, flush=True)
+        self.schedule.checkpointed(time.perf_counter())  # (time-based checkpoints count from the start)
+        log.info("%s %s on %s, seed %d: %d frames into %s", cfg.get("variant_name"), cfg.agent.name, cfg.env.id,
+                 cfg.seed, cfg.total_frames, self.run_dir)
+        if self.data.offline is None and cfg.total_frames <= cfg.data.warmup_frames:
+            log.warning(
+                "total_frames=%d ends inside the warm-up (data.warmup_frames=%d random frames): the run will make 0 "
+                "updates, and its evaluations are of an untrained critic; give total_frames > %d or lower "
+                "data.warmup_frames", cfg.total_frames, cfg.data.warmup_frames, cfg.data.warmup_frames)
+        self.logger = run_logger(cfg, self.run_dir)
+        return True
+
+    def _progress_bar(self, offline_frames: int) -> Progress:
+        """The run's bar (``logging.progress``), its time left from the updates a rollout's frames are followed by."""
+        from qtopt_torchrl.sweeps import job_label
+
+        cfg = self.cfg
+        rollout_frames = offline_frames if cfg.data.mode == "offline" else (cfg.data.rollout_frames or self.episode_cap)
+        return Progress.of(cfg, self.frames, self.updates, rollout_frames, self.data.offline is not None,
+                           desc=job_label(cfg))
+
     def _say_done(self, final, wall_time_s: float) -> None:
         """Print the end-of-run summary (``qtopt_torchrl.summary``) and write it to ``run.log``."""
         text = run_summary(self.cfg, self.run_dir, self.frames, self.updates, wall_time_s, self.last_eval, final,
                            self.train_episodes)
-        logging.getLogger(__name__).info("run finished\n%s", text)
+        log.info("run finished\n%s", text)
         print(text, flush=True)
 
-    def q_bound(self) -> float:
-        """The largest ``|Q|`` a sane critic reaches (``guard.DivergenceGuard.q_bound``)."""
-        return self.guard.q_bound()
+    def _wall_time(self, start: float) -> float:
+        """The run's seconds of training so far, ``start`` being this process's start of the loop."""
+        return self.wall_time + time.perf_counter() - start
+
+    def _anneal(self) -> None:
+        """Prioritized replay's beta and a mixed run's online share at this frame (``schedule``)."""
+        beta, share = self.schedule.beta(self.frames), self.schedule.online_share(self.frames)
+        if beta is not None:
+            self._set_beta(beta)
+        if share is not None:
+            self.data.online_fraction = share
 
     def _ready_to_train(self) -> bool:
         """Whether the rollouts that just ended are followed by updates: once ``data.warmup_frames`` frames are
@@ -323,7 +336,12 @@ class Trainer:
         return len(self.data) >= cfg.batch_size
 
     def _train_on_rollouts(self, rollouts: int) -> None:
-        """``updates_per_rollout`` gradient steps per ended rollout, ``gpb`` per Bellman update (paper: 32, 1)."""
+        """``updates_per_rollout`` gradient steps per ended rollout, ``gpb`` per Bellman update (paper: 32, 1), at
+        the learning rate of this frame; then the divergence guard's check of what they did."""
+        lr = self.schedule.learning_rate(self.frames)  # (optim.lr_final: the rate of the frame they follow)
+        if lr is not None:
+            for group in self.optimizer.param_groups:
+                group["lr"] = lr
         cfg = self.cfg.training
         losses, q_means, target_means = [], [], []
         first_update = self.updates
@@ -342,6 +360,10 @@ class Trainer:
         self.guard.check(values, first_update)
         loss, q_mean, target_mean = values.mean(1).tolist()
         self._log({"train/loss": loss, "train/q_mean": q_mean, "train/target_mean": target_mean})
+
+    def q_bound(self) -> float:
+        """The largest ``|Q|`` a sane critic reaches (``guard.DivergenceGuard.q_bound``)."""
+        return self.guard.q_bound()
 
     # ------------------------------------------------------- hooks (distributed mode overrides them)
     def _ingest(self, rollout, offline_frames: int) -> tuple[int, int]:
@@ -407,6 +429,9 @@ class Trainer:
         for value in returns.tolist():
             self._log({"train/episode_return": value})
 
+    def _log(self, scalars: dict[str, float]) -> None:
+        log_scalars(self.logger, scalars, self.frames)
+
     def _evaluate(self, start: float) -> EvalResult:
         """A curve evaluation now (``records.Evaluations``); the next is due an interval later."""
         self.last_eval = self.evaluations.curve(self.state, lambda: self._wall_time(start))
@@ -428,29 +453,10 @@ class Trainer:
             config=OmegaConf.to_container(self.cfg, resolve=True), replace=saved_dataset_is_own(self.cfg, path),
             n_step=self.stabilizers.n_step, gamma=float(self.cfg.gamma), action_low=low, action_high=high,
         )
-        logging.getLogger(__name__).info("saved %d transitions as a dataset in %s", len(self.data.online), path)
+        log.info("saved %d transitions as a dataset in %s", len(self.data.online), path)
         return path
 
-    def _make_logger(self):
-        """The scalars' logger of ``logging.backend`` (``qtopt_torchrl.loggers``)."""
-        from qtopt_torchrl.config import run_name
-
-        cfg = self.cfg
-        name = run_name(cfg.env.name, cfg.agent.name, cfg.get("variant_name"), cfg.replay.name,
-                        cfg.replay.get("prioritize"), cfg.exploration.name, cfg.loss.name, cfg.data.mode,
-                        OmegaConf.select(cfg, "distributed.name", default="none"))
-        return make_logger(cfg, self.run_dir, f"{name}-seed{cfg.seed}")
-
-    def _log(self, scalars: dict[str, float]) -> None:
-        if self.logger is None:
-            return
-        for name, value in scalars.items():
-            self.logger.log_scalar(name, value, step=self.frames)
-
-    def _wall_time(self, start: float) -> float:
-        """The run's seconds of training so far, ``start`` being this process's start of the loop."""
-        return self.wall_time + time.perf_counter() - start
-
+    # ----------------------------------------------------------------------------- checkpoints
     def _checkpoint(self, start: float) -> None:
         self.guard.check_parameters()  # never a checkpoint of a diverged state
         self.checkpointer.save(self.state, self._wall_time(start), self.schedule, self._env_states())
@@ -461,7 +467,7 @@ class Trainer:
         self.evaluations.resumed(self.state)  # (eval.csv's and diagnose.csv's rows after it will be written again)
         if self.probe is not None:
             self.probe.resumed(self.frames)
-        logging.getLogger(__name__).info("resumed from %s at frame %d", path, self.frames)
+        log.info("resumed from %s at frame %d", path, self.frames)
 
     def _env_states(self) -> dict:
         """What continues the envs exactly: each training copy's episode so far and the carried
@@ -477,9 +483,7 @@ class Trainer:
     def _restore_env_states(self, states: dict | None) -> None:
         train, evaluation = episode_recorders(self.env), episode_recorders(self.eval_env)
         if states is None or states["train"] is None or train is None or len(train) != len(states["train"]):
-            logging.getLogger(__name__).warning(
-                "the checkpoint holds no episode states for these envs: the training envs start new episodes"
-            )
+            log.warning("the checkpoint holds no episode states for these envs: the training envs start new episodes")
             return
         for recorder, episode in zip(train, states["train"]):
             recorder.restore(episode)
