@@ -12,16 +12,18 @@ however long episodes are; with ``data.rollout_frames`` set, it is every that ma
 stepped one batched step at a time, so evaluations and the end of the budget fall within
 ``num_envs`` frames of where they are due. Everything is built from small ``make_*`` builders so
 that a variant is a config, never a copied loop.
+
+``Trainer.train`` is the loop; what it calls between the steps is a part of its own module: the replay
+(``data.replay.make_replay``, the distributed trainer's too), the counters and the checkpoints
+(``checkpoint.RunState``, ``checkpoint.Checkpointer``), the divergence guard (``guard.DivergenceGuard``), the
+evaluations and the critic probe with their CSV files (``records``), the bar (``progress``) and the scalars
+(``loggers``). The hooks the distributed trainer overrides (``_rollouts``, ``_ingest``, ``_bellman_update``,
+``_set_beta``, ``_buffers``) stay here.
 """
 from __future__ import annotations
 
-import csv
-import io
-import json
 import logging
-import math
 import random
-import shlex
 import sys
 import time
 from pathlib import Path
@@ -34,62 +36,33 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from qtopt_torchrl.allocator import keep_freed_memory
 from qtopt_torchrl.bellman import BellmanUpdater
-from qtopt_torchrl.checkpoint import (
-    describe_disk, find_checkpoint, load_checkpoint, rng_state, save_checkpoint, set_rng_state, settle_checkpoint,
-)
+from qtopt_torchrl.checkpoint import Checkpointer, RunState
 from qtopt_torchrl.config import (
-    RESUMABLE, check_memory, check_run, finished_message, saved_dataset_is_own, validate, write_atomically,
+    check_memory, check_run, finished_message, saved_dataset_is_own, validate, write_atomically,
 )
-from qtopt_torchrl.data import (
-    PERConfig,
-    is_prioritized,
-    make_data_buffer,
-    make_training_buffer,
-    route_priorities,
-    select_transitions,
-    set_beta,
-    training_buffer_size,
-)
-from qtopt_torchrl.data.datasets import load_dataset, save_dataset
-from qtopt_torchrl.data.mixing import ONLINE, MixedReplay
+from qtopt_torchrl.data import is_prioritized, route_priorities, set_beta
+from qtopt_torchrl.data.datasets import save_dataset
+from qtopt_torchrl.data.mixing import ONLINE
+from qtopt_torchrl.data.nstep import NStepWindows
+from qtopt_torchrl.data.replay import LocalBuffers, make_replay
 from qtopt_torchrl.envs import action_bounds, check_env_id, env_dims, episode_recorders, make_batched_env, make_env
-from qtopt_torchrl.errors import ConfigError, RunInterrupted, RunStopped
-from qtopt_torchrl.evaluation import EvalResult, evaluate, evaluate_episodes, make_eval_env, summarize
+from qtopt_torchrl.errors import RunInterrupted
+from qtopt_torchrl.evaluation import EvalResult, final_eval_seed, make_eval_env, solved_threshold  # noqa: F401
+from qtopt_torchrl.guard import Q_BOUND_FACTOR, DivergenceGuard, TrainingDiverged  # noqa: F401
+from qtopt_torchrl.loggers import flush as flush_logger, log_scalars, run_logger
 from qtopt_torchrl.machine import describe as describe_machine, record_machine
 from qtopt_torchrl.modules import CEMConfig, compile_scoring, fused_scoring, make_actor, make_critic, make_exploration_policy, resolve_device
 from qtopt_torchrl.objectives import make_loss, make_optimizer, make_target_updater
-from qtopt_torchrl.objectives.stabilizers import DISCOUNT_KEY, Stabilizers
-from qtopt_torchrl.loggers import flush as flush_logger, make_logger
+from qtopt_torchrl.objectives.stabilizers import Stabilizers
 from qtopt_torchrl.progress import Progress
-from qtopt_torchrl.data.nstep import n_step_rollout
+from qtopt_torchrl.records import EVAL_COLUMNS, CriticProbe, Evaluations  # noqa: F401
 from qtopt_torchrl.schedule import Schedule, rollouts_ended
+from qtopt_torchrl.summary import interrupted_message, run_summary
 from qtopt_torchrl.update import bellman_step, make_update
-from qtopt_torchrl.version import __version__
 
+# (EVAL_COLUMNS, Q_BOUND_FACTOR, TrainingDiverged, final_eval_seed and solved_threshold are imported from here too)
 logging.getLogger("torchrl").setLevel(logging.WARNING)  # it logs every storage allocation at INFO
-
-EVAL_COLUMNS = (
-    "frames", "updates", "wall_time_s", "return_mean", "return_std", "reward_per_step",
-    "episode_length", "train_return", "train_episodes",
-)
-
-
-class TrainingDiverged(RunStopped):
-    """The loss, the parameters or the Q estimates became non-finite or left ``q_bound``; nothing of
-    that state is saved, and the message says what is on disk."""
-
-
-Q_BOUND_FACTOR = 100.0  # |Q| beyond 100 x max|r| x horizon is divergence (README: "Divergence")
-
-
-def final_eval_seed(seed: int) -> int:
-    """Seed of the final evaluation's episodes (apart from training's and the curve's)."""
-    return seed + 20_000
-
-
-def solved_threshold(env_id: str) -> float | None:
-    """The env's registered ``reward_threshold`` ("solved"), if it defines one."""
-    return check_env_id(env_id).reward_threshold
+log = logging.getLogger(__name__)
 
 
 def numerics_line(machine: dict, device: torch.device) -> str:
@@ -99,27 +72,6 @@ def numerics_line(machine: dict, device: torch.device) -> str:
         "oneDNN" if machine["cem_scoring"] == "bf16" and device.type == "cpu" else "torch")
     return (f"running on {where}: the CEM scores in {machine['cem_scoring']} ({scorer}), "
             f"{machine['threads']} torch thread(s) of {machine['cpu_count']} cores")
-
-
-def interrupted_message(cfg: DictConfig, run_dir: Path, frames: int) -> str:
-    """What a run stopped by Ctrl-C says: the frame it stopped at, the checkpoint that is intact, and the command
-    that resumes it (this command's overrides, with ``resume=true`` and its run dir)."""
-    from hydra.core.hydra_config import HydraConfig
-
-    from qtopt_torchrl.summary import _shown, python_command
-
-    overrides = []
-    if HydraConfig.initialized():
-        overrides = [o for o in HydraConfig.get().overrides.task
-                     if not o.startswith(("hydra.run.dir=", "resume=", "hydra.sweep"))]
-    shown = _shown(Path(run_dir))
-    script = _shown(Path(sys.argv[0]).absolute()) if sys.argv and sys.argv[0].endswith("run.py") else "run.py"
-    command = " ".join([python_command(), script, *(shlex.quote(o) for o in overrides), "resume=true",
-                        f"hydra.run.dir={shlex.quote(shown)}"])
-    if find_checkpoint(Path(run_dir)) is None:
-        return (f"stopped (Ctrl-C) at frame {frames:,}, before the first checkpoint: {command} starts it again "
-                f"from frame 0")
-    return f"stopped (Ctrl-C) at frame {frames:,}; {describe_disk(Path(run_dir))}: resume with {command}"
 
 
 def collector_envs(cfg: DictConfig) -> int:
@@ -133,6 +85,12 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
+def _counter(name: str) -> property:
+    """The trainer's ``name``: its ``RunState``'s (what checkpoints save), read and set as the trainer's own."""
+    return property(lambda self: getattr(self.state, name), lambda self, value: setattr(self.state, name, value),
+                    doc=f"``RunState.{name}``")
+
+
 class Trainer:
     """One QT-Opt run in ``run_dir``: builds the components from ``cfg`` and runs the loop.
 
@@ -142,6 +100,8 @@ class Trainer:
     """
 
     plain_updates = True  # the fast update where it applies (the distributed trainer's data buffers are actors)
+    frames, updates, train_episodes = _counter("frames"), _counter("updates"), _counter("train_episodes")
+    wall_time, reward_max, train_returns = _counter("wall_time"), _counter("reward_max"), _counter("train_returns")
 
     def __init__(self, cfg: DictConfig, run_dir: str | Path):
         validate(cfg)
@@ -155,6 +115,7 @@ class Trainer:
         self.device = resolve_device(cfg.device)
         self.episode_cap = cfg.env.max_episode_steps or check_env_id(cfg.env.id).max_episode_steps or 1000
         self.schedule = Schedule.of(cfg, self.episode_cap)  # updates, evaluations, checkpoints, annealing
+        self.state = RunState()  # frames, updates, training rollouts, ... (what checkpoints save)
 
         # Environment and the DNN model / CEM blocks.
         self.num_envs = collector_envs(cfg)
@@ -182,22 +143,17 @@ class Trainer:
 
         # Replay: data buffer(s) -> Bellman updater -> training buffer (any of them prioritized).
         self.per = self.schedule.per
-        where = cfg.replay.get("prioritize", "none")
-        data_per = self.per if where in ("data", "both") else None
-        training_per = self.per if where in ("training", "both") else None
-        self.data = self._make_data(data_per, observation_dim, action_dim)
-        training_size = training_buffer_size(
-            cfg.batch_size, cfg.training.buffer_size, training_per is not None,
-            int(cfg.replay.get("training_buffer_batches", 1)),
+        self.data, self.training_buffer = make_replay(
+            cfg, self.per, self.schedule.online_share(0), (observation_dim, action_dim), self.env.action_spec,
+            self.stabilizers.n_step, self._buffers(),
         )
-        self.training_buffer = make_training_buffer(training_size, cfg.batch_size, self.device, training_per)
         self.bellman = BellmanUpdater(self.loss, self.data, self.training_buffer, cfg.batch_size)
         self.prioritized = any(
             b is not None and is_prioritized(b) for b in [*self.data.buffers, self.training_buffer]
         )
         # One gradient step a call, picked here once: the fast update on plain tensors where every setting allows
         # it, else the general one through the buffers, the loss module and autograd (qtopt_torchrl.update).
-        # (Its hooks are looked up at each call: the distributed trainer replaces the training buffer after this.)
+        # (Its hooks are looked up at each call: a test may replace them on the trainer.)
         self.update = make_update(
             self.loss, self.optimizer, self.target_updater, self.bellman, cfg.training.gpb,
             bellman_update=lambda: self._bellman_update(), sample=lambda: self.training_buffer.sample(),
@@ -205,50 +161,26 @@ class Trainer:
         )
 
         self.eval_env = make_eval_env(cfg.env.id, cfg.eval.episodes, cfg.seed + 10_000, self.episode_cap)
-        self.frames = 0
-        self.updates = 0
-        self.train_episodes = 0  # training rollouts ended so far (episodes, unless data.rollout_frames)
         self._carry = None  # the training envs' next-step tensordict (observations, step counts, returns)
-        self._pending = []  # n-step returns: the last n - 1 env steps, whose windows are not complete yet
-        self.wall_time = 0.0
-        self.reward_max = 0.0  # largest |reward| in the data so far (the divergence bound's scale)
-        self.train_returns: list[float] = []
+        self.windows = NStepWindows(self.stabilizers.n_step, cfg.gamma)  # n-step returns' pending steps
         self.last_eval: EvalResult | None = None
         self.logger = None
-        self.probe = None  # the critic diagnostic every diagnose.interval_frames (PyBullet envs; off by default)
-        if OmegaConf.select(cfg, "diagnose.interval_frames", default=None) is not None:
-            from qtopt_torchrl.diagnosis import DiagnosisProbe
+        # The loop's parts: the divergence guard, checkpoints, evaluations and the critic probe (off by default).
+        self.guard = DivergenceGuard(cfg, self.run_dir, self.episode_cap, self.loss, self.optimizer, self.data,
+                                     self.state)
+        self.checkpointer = Checkpointer(self.run_dir, cfg, {
+            "loss": self.loss, "optimizer": self.optimizer, "target_updater": self.target_updater}, self.data)
+        self.evaluations = Evaluations(cfg, self.run_dir, self.eval_env, self.actor, self.episode_cap, self._log)
+        self.probe = CriticProbe.of(cfg, self.run_dir, self._log)  # every diagnose.interval_frames (PyBullet envs)
 
-            self.probe = DiagnosisProbe.of(cfg)
-
-    def _make_data(self, per: PERConfig | None, observation_dim: int, action_dim: int) -> MixedReplay:
-        """The data buffers of ``data.mode``: online (collected), offline (a dataset), or both (mixed)."""
-        cfg = self.cfg
-        online = offline = None
-        if cfg.data.mode != "offline":
-            online = make_data_buffer(cfg.replay.capacity, cfg.batch_size, self.device, per)
-        if cfg.data.mode in ("mixed", "offline"):
-            low, high = action_bounds(self.env.action_spec)
-            transitions, _ = load_dataset(  # (its n-step horizon and gamma must be this run's: check_serves)
-                cfg.data.offline_path, env_id=cfg.env.id, observation_dim=observation_dim, action_dim=action_dim,
-                n_step=self.stabilizers.n_step, gamma=float(cfg.gamma), action_low=low, action_high=high,
-            )
-            # The keys of the online buffer's transitions, so that a mixed batch's two halves concatenate.
-            transitions = self._stored(transitions)
-            # Offline priorities start fresh (the paper saves none): every transition at priority 1.
-            offline = make_data_buffer(transitions.numel(), cfg.batch_size, self.device, per)
-            offline.extend(transitions.to(self.device))
-        share = self.schedule.online_share(0)
-        return MixedReplay(online, offline, 1.0 if share is None else share)
+    def _buffers(self):
+        """Where the replay's buffers live (``data.replay``): in this process, on ``self.device``."""
+        return LocalBuffers(self.cfg.batch_size, self.device)
 
     @property
     def data_buffer(self):
         """The online data buffer (``None`` in offline mode)."""
         return self.data.online
-
-    def _buffers_to_checkpoint(self) -> dict:
-        names = {"data_buffer": self.data.online, "offline_buffer": self.data.offline}
-        return {name: buffer for name, buffer in names.items() if buffer is not None}
 
     def _rollouts(self):
         """Batched env steps (``[num_envs]`` transitions) from the exploring CEM policy, random actions
@@ -276,77 +208,32 @@ class Trainer:
     # ----------------------------------------------------------------------------- the loop
     def train(self) -> EvalResult | None:
         """Run until ``total_frames``; returns the last evaluation."""
-        cfg = self.cfg
-        start_as = check_run(cfg, self.run_dir)  # refusals come before anything is loaded or written
-        if start_as == "finished":
-            logging.getLogger(__name__).warning(finished_message(cfg, self.run_dir))
+        cfg, schedule = self.cfg, self.schedule
+        if not self._start():  # (a finished run is left as it is)
             return None
-        if start_as == "resume":
-            self._resume()
-        elif start_as == "restart":  # resume=true in a run killed before its first checkpoint
-            logging.getLogger(__name__).warning(
-                "%s holds no checkpoint yet: the run starts again from frame 0", self.run_dir
-            )
-            (self.run_dir / "eval.csv").unlink(missing_ok=True)
-        # (after a resume too: config.yaml says the budget this run now has)
-        write_atomically(self.run_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
-        machine = describe_machine(self.device, cfg.precision.cem, cfg.precision.get("fused", True))
-        other_numerics = record_machine(self.run_dir, machine, self.frames)  # (machine.json)
-        if other_numerics:
-            logging.getLogger(__name__).warning(other_numerics)
-        if cfg.logging.progress:  # what the numbers and the speed of this run depend on, once, before the bar
-            print(numerics_line(machine, self.device), file=sys.stderr, flush=True)
-        self.schedule.checkpointed(time.perf_counter())  # (time-based checkpoints count from the start)
-        logging.getLogger(__name__).info(
-            "%s %s on %s, seed %d: %d frames into %s", cfg.get("variant_name"), cfg.agent.name, cfg.env.id,
-            cfg.seed, cfg.total_frames, self.run_dir,
-        )
-        if self.data.offline is None and cfg.total_frames <= cfg.data.warmup_frames:
-            logging.getLogger(__name__).warning(
-                "total_frames=%d ends inside the warm-up (data.warmup_frames=%d random frames): the run will make 0 "
-                "updates, and its evaluations are of an untrained critic; give total_frames > %d or lower "
-                "data.warmup_frames", cfg.total_frames, cfg.data.warmup_frames, cfg.data.warmup_frames)
-        self.logger = self._make_logger()
         rollouts = self._rollouts()
         # Offline mode collects nothing: each round of updates_per_rollout updates counts one rollout's
         # worth of frames, so that its curves share both axes (frames, updates) with online and mixed runs.
-        offline_frames, schedule = self.schedule.offline_rollout_frames, self.schedule
-        from qtopt_torchrl.sweeps import job_label
-
-        per_frame = cfg.training.updates_per_rollout / (offline_frames if cfg.data.mode == "offline" else (
-            cfg.data.rollout_frames or self.episode_cap))  # (episodes that end early make it more)
-        progress = self._progress = Progress(
-            cfg.total_frames, self.frames, self.updates, per_frame, 0 if self.data.offline is not None else
-            cfg.data.warmup_frames, torch.get_num_threads(), desc=job_label(cfg), enabled=cfg.logging.progress,
-        )
+        offline_frames = schedule.offline_rollout_frames
+        progress = self._progress = self._progress_bar(offline_frames)
         start = time.perf_counter()
         try:
             if schedule.evaluation_due(self.frames):
-                self._evaluate(start)
-                progress.evaluated(self.last_eval.return_mean)
+                progress.evaluated(self._evaluate(start).return_mean)
             # (a run resumed from its final checkpoint, killed in the final evaluation, collects nothing more)
             for rollout in rollouts if self.frames < cfg.total_frames else ():
                 # 1. Collect: one batched env step (or a remote rollout) into the online data buffer.
                 frames, ended = self._ingest(rollout, offline_frames)
                 progress.collected(frames)
                 # 2-3. For each training rollout that ended: Bellman updates and gradient steps.
-                beta, share = schedule.beta(self.frames), schedule.online_share(self.frames)
-                if beta is not None:
-                    self._set_beta(beta)
-                if share is not None:
-                    self.data.online_fraction = share
+                self._anneal()
                 if ended and self._ready_to_train():
-                    lr = schedule.learning_rate(self.frames)  # (optim.lr_final: the rate of the frame they follow)
-                    if lr is not None:
-                        for group in self.optimizer.param_groups:
-                            group["lr"] = lr
                     self._train_on_rollouts(ended)
-                # 4. Evaluate, log, checkpoint.
+                # 4. Evaluate, probe, checkpoint.
                 if schedule.evaluation_due(self.frames):
-                    self._evaluate(start)
-                    progress.evaluated(self.last_eval.return_mean)
+                    progress.evaluated(self._evaluate(start).return_mean)
                 if self.probe is not None and self.probe.due(self.frames):
-                    self._probe()
+                    self.probe.run(self)
                 due = schedule.checkpoint_due(self.frames, time.perf_counter())
                 if due is not None:  # (by frames, or by wall time: a kill of a slow run loses minutes)
                     if due == "frames":  # (before the state is saved: a run resumed from it must not find it due again)
@@ -354,7 +241,8 @@ class Trainer:
                     self._checkpoint(start)
                 if self.frames >= cfg.total_frames:
                     break
-            if self._last_eval_frames != self.frames:
+            # 5. The end: the last evaluation and checkpoint, the dataset, the final evaluation, the summary.
+            if self.state.eval_frames != self.frames:
                 self._evaluate(start)
             self._checkpoint(start)
             if cfg.data.save_dataset:
@@ -364,11 +252,11 @@ class Trainer:
             if self.last_eval is not None:  # (None when resumed from the final checkpoint: nothing was evaluated)
                 progress.evaluated(self.last_eval.return_mean)
             progress.close()
-            self._say_done(final, self.wall_time + time.perf_counter() - start)
+            self._say_done(final, self._wall_time(start))
         except KeyboardInterrupt:  # Ctrl-C: one line (where it stopped, what is intact, how to resume), in run.log too
             progress.close()
             message = interrupted_message(self.cfg, self.run_dir, self.frames)
-            logging.getLogger(__name__).warning(message)
+            log.warning(message)
             raise RunInterrupted(message) from None
         finally:
             progress.close()
@@ -377,14 +265,65 @@ class Trainer:
             flush_logger(self.logger)
         return self.last_eval
 
+    def _start(self) -> bool:
+        """Before the loop: ``check_run``'s refusals, then the resume (or the start again), ``config.yaml``,
+        ``machine.json``, the start's lines and the logger; ``False`` for a run already finished."""
+        cfg = self.cfg
+        start_as = check_run(cfg, self.run_dir)  # refusals come before anything is loaded or written
+        if start_as == "finished":
+            log.warning(finished_message(cfg, self.run_dir))
+            return False
+        if start_as == "resume":
+            self._resume()
+        elif start_as == "restart":  # resume=true in a run killed before its first checkpoint
+            log.warning("%s holds no checkpoint yet: the run starts again from frame 0", self.run_dir)
+            (self.run_dir / "eval.csv").unlink(missing_ok=True)
+        # (after a resume too: config.yaml says the budget this run now has)
+        write_atomically(self.run_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
+        machine = describe_machine(self.device, cfg.precision.cem, cfg.precision.get("fused", True))
+        other_numerics = record_machine(self.run_dir, machine, self.frames)  # (machine.json)
+        if other_numerics:
+            log.warning(other_numerics)
+        if cfg.logging.progress:  # what the numbers and the speed of this run depend on, once, before the bar
+            print(numerics_line(machine, self.device), file=sys.stderr, flush=True)
+        self.schedule.checkpointed(time.perf_counter())  # (time-based checkpoints count from the start)
+        log.info("%s %s on %s, seed %d: %d frames into %s", cfg.get("variant_name"), cfg.agent.name, cfg.env.id,
+                 cfg.seed, cfg.total_frames, self.run_dir)
+        if self.data.offline is None and cfg.total_frames <= cfg.data.warmup_frames:
+            log.warning(
+                "total_frames=%d ends inside the warm-up (data.warmup_frames=%d random frames): the run will make 0 "
+                "updates, and its evaluations are of an untrained critic; give total_frames > %d or lower "
+                "data.warmup_frames", cfg.total_frames, cfg.data.warmup_frames, cfg.data.warmup_frames)
+        self.logger = run_logger(cfg, self.run_dir)
+        return True
+
+    def _progress_bar(self, offline_frames: int) -> Progress:
+        """The run's bar (``logging.progress``), its time left from the updates a rollout's frames are followed by."""
+        from qtopt_torchrl.sweeps import job_label
+
+        cfg = self.cfg
+        rollout_frames = offline_frames if cfg.data.mode == "offline" else (cfg.data.rollout_frames or self.episode_cap)
+        return Progress.of(cfg, self.frames, self.updates, rollout_frames, self.data.offline is not None,
+                           desc=job_label(cfg))
+
     def _say_done(self, final, wall_time_s: float) -> None:
         """Print the end-of-run summary (``qtopt_torchrl.summary``) and write it to ``run.log``."""
-        from qtopt_torchrl.summary import run_summary
-
         text = run_summary(self.cfg, self.run_dir, self.frames, self.updates, wall_time_s, self.last_eval, final,
                            self.train_episodes)
-        logging.getLogger(__name__).info("run finished\n%s", text)
+        log.info("run finished\n%s", text)
         print(text, flush=True)
+
+    def _wall_time(self, start: float) -> float:
+        """The run's seconds of training so far, ``start`` being this process's start of the loop."""
+        return self.wall_time + time.perf_counter() - start
+
+    def _anneal(self) -> None:
+        """Prioritized replay's beta and a mixed run's online share at this frame (``schedule``)."""
+        beta, share = self.schedule.beta(self.frames), self.schedule.online_share(self.frames)
+        if beta is not None:
+            self._set_beta(beta)
+        if share is not None:
+            self.data.online_fraction = share
 
     def _ready_to_train(self) -> bool:
         """Whether the rollouts that just ended are followed by updates: once ``data.warmup_frames`` frames are
@@ -398,7 +337,12 @@ class Trainer:
         return len(self.data) >= cfg.batch_size
 
     def _train_on_rollouts(self, rollouts: int) -> None:
-        """``updates_per_rollout`` gradient steps per ended rollout, ``gpb`` per Bellman update (paper: 32, 1)."""
+        """``updates_per_rollout`` gradient steps per ended rollout, ``gpb`` per Bellman update (paper: 32, 1), at
+        the learning rate of this frame; then the divergence guard's check of what they did."""
+        lr = self.schedule.learning_rate(self.frames)  # (optim.lr_final: the rate of the frame they follow)
+        if lr is not None:
+            for group in self.optimizer.param_groups:
+                group["lr"] = lr
         cfg = self.cfg.training
         losses, q_means, target_means = [], [], []
         first_update = self.updates
@@ -414,9 +358,13 @@ class Trainer:
         if progress is not None and len(losses) > counted:
             progress.updated(len(losses) - counted, time.perf_counter() - clock)
         values = torch.stack([torch.stack(losses), torch.stack(q_means), torch.stack(target_means)]).detach()
-        self._check_finite(values, first_update)
+        self.guard.check(values, first_update)
         loss, q_mean, target_mean = values.mean(1).tolist()
         self._log({"train/loss": loss, "train/q_mean": q_mean, "train/target_mean": target_mean})
+
+    def q_bound(self) -> float:
+        """The largest ``|Q|`` a sane critic reaches (``guard.DivergenceGuard.q_bound``)."""
+        return self.guard.q_bound()
 
     # ------------------------------------------------------- hooks (distributed mode overrides them)
     def _ingest(self, rollout, offline_frames: int) -> tuple[int, int]:
@@ -427,7 +375,7 @@ class Trainer:
         else:
             frames = rollout.numel()
             ended = rollouts_ended(rollout, self.cfg.data.rollout_frames, (self.frames + frames) // frames)
-            transitions = self._transitions(rollout)
+            transitions = self.windows.transitions(rollout)  # (n-step: those of the step n - 1 back, or None)
             if transitions is not None:
                 slots = self.data.extend(transitions.to(self.device))
                 if self.loss.search is not None:  # (what the target's search remembers of the slots' old transitions)
@@ -438,87 +386,6 @@ class Trainer:
         if rollout is not None:
             self._record_training_episodes(rollout.reshape(-1))
         return frames, ended
-
-    def _transitions(self, step):
-        """The data buffer's transitions of a batched env step: the step's own, or (``stabilizers.n_step``
-        = n > 1) the n-step transitions of the step n - 1 steps back, whose window (its env's next n steps,
-        cut at the episode's end) is now complete; ``None`` while the first n - 1 steps are pending."""
-        n = self.stabilizers.n_step
-        if n == 1:
-            return select_transitions(step)
-        self._pending = [*self._pending[-(n - 1):], step]
-        if len(self._pending) < n:
-            return None
-        window = n_step_rollout(torch.stack(self._pending, dim=-1), n, self.cfg.gamma)[..., 0]
-        return self._stored(window)
-
-    def _stored(self, transitions: TensorDictBase) -> TensorDictBase:
-        """Flat transitions with the keys every data buffer of this run holds: ``TRANSITION_KEYS``, and with
-        n-step returns (``stabilizers.n_step`` > 1) each one's ``discount`` (``gamma^m``), which its target
-        bootstraps with wherever it goes (online, offline, a mixed batch, a saved dataset)."""
-        stored = select_transitions(transitions)
-        if self.stabilizers.n_step > 1:
-            stored.set(DISCOUNT_KEY, transitions.get(DISCOUNT_KEY).reshape(-1, 1))
-        return stored
-
-    def horizon(self) -> tuple[float, str]:
-        """The steps a return sums, in the bound's words: ``1 / (1 - gamma)``, or at gamma = 1 the episode cap (an
-        undiscounted return sums at most an episode)."""
-        gamma = float(self.cfg.gamma)
-        if gamma < 1:
-            return 1 / (1 - gamma), "/ (1 - gamma)"
-        return float(self.episode_cap), f"x the episode cap {self.episode_cap} (gamma = 1)"
-
-    def q_bound(self) -> float:
-        """The largest ``|Q|`` (and Bellman target) a sane critic reaches: ``Q_BOUND_FACTOR`` times the largest
-        reward summed over the horizon, ``max(1, max |r| seen) x horizon()``."""
-        if self.data.offline is not None and not getattr(self, "_offline_rewards_seen", False):
-            self._offline_rewards_seen = True
-            try:  # a local offline buffer: its rewards count from the start (a Ray actor's do not)
-                rewards = self.data.offline.storage[: len(self.data.offline)]["next", "reward"]
-                self.reward_max = max(self.reward_max, rewards.abs().max().item())
-            except Exception:  # noqa: BLE001
-                pass
-        return Q_BOUND_FACTOR * max(1.0, self.reward_max) * self.horizon()[0]
-
-    def _check_finite(self, values: torch.Tensor, first_update: int) -> None:
-        """Stop when a rollout's losses, mean Q estimates or mean targets (``values`` ``[3, U]``, one
-        column per update) or the parameters are non-finite or beyond ``q_bound``: one sync per rollout."""
-        bound = self.q_bound()
-        bad = ~torch.isfinite(values)
-        bad[1:] |= values[1:].abs() > bound
-        if bad.any():
-            column = int(bad.any(0).nonzero()[0])
-            row = int(bad[:, column].nonzero()[0])
-            value = values[row, column].item()
-            what = ("the loss", "the mean Q estimate", "the mean Bellman target")[row]
-            beyond = "" if not math.isfinite(value) or row == 0 else (
-                f", beyond the bound |Q| <= {bound:.4g} = {Q_BOUND_FACTOR:g} x max(1, max|r| = "
-                f"{self.reward_max:.3g}) {self.horizon()[1]}"
-            )
-            self._diverged(f"{what} became {value:.4g}{beyond}", first_update + column + 1)
-        self._check_parameters()
-
-    def _check_parameters(self, update: int | None = None) -> None:
-        """The critic's, the targets' and the optimizer's tensors are all finite (before any checkpoint)."""
-        tensors = [t for t in self.loss.state_dict().values() if torch.is_tensor(t) and t.is_floating_point()]
-        for state in self.optimizer.state_dict().get("state", {}).values():
-            tensors += [t for t in state.values() if torch.is_tensor(t) and t.is_floating_point()]
-        if tensors and not bool(torch.stack([t.isfinite().all() for t in tensors]).all()):
-            self._diverged("the parameters became non-finite", self.updates if update is None else update)
-
-    def _diverged(self, what: str, update: int) -> None:
-        saved = describe_disk(self.run_dir)
-        optim = self.cfg.optim
-        clip = " and optim.max_grad_norm=10" if optim.max_grad_norm is None else ""
-        resumable = ", ".join(k.rstrip(".") + (".*" if k.endswith(".") else "") for k in RESUMABLE)
-        # (resume=true is no remedy: it may not change optim.*, and the same rate diverges again)
-        raise TrainingDiverged(
-            f"training diverged: {what} at update {update} (frame {self.frames}); nothing of this state was "
-            f"saved, {saved}: start a fresh run in a new hydra.run.dir with a lower optim.lr (this run's is "
-            f"{optim.lr:g}: try {optim.lr / 10:g}){clip}; resume=true would diverge again (it may change only "
-            f"{resumable})"
-        )
 
     def _bellman_update(self) -> TensorDictBase | None:
         """One Bellman update for the general update (``update.bellman_step``): the batch to train on, or
@@ -563,55 +430,18 @@ class Trainer:
         for value in returns.tolist():
             self._log({"train/episode_return": value})
 
-    @property
-    def _last_eval_frames(self) -> int:
-        return getattr(self, "_eval_frames", -1)
+    def _log(self, scalars: dict[str, float]) -> None:
+        log_scalars(self.logger, scalars, self.frames)
 
-    def _evaluate(self, start: float) -> None:
-        result = evaluate(self.eval_env, self.actor, self.episode_cap)
-        self.last_eval, self._eval_frames = result, self.frames
+    def _evaluate(self, start: float) -> EvalResult:
+        """A curve evaluation now (``records.Evaluations``); the next is due an interval later."""
+        self.last_eval = self.evaluations.curve(self.state, lambda: self._wall_time(start))
         self.schedule.evaluated(self.frames)
-        recent = self.train_returns[-10:]
-        row = {
-            "frames": self.frames,
-            "updates": self.updates,
-            "wall_time_s": round(self.wall_time + time.perf_counter() - start, 2),
-            "return_mean": result.return_mean,
-            "return_std": result.return_std,
-            "reward_per_step": result.reward_per_step,
-            "episode_length": result.episode_length,
-            "train_return": float(np.mean(recent)) if recent else math.nan,
-            "train_episodes": self.train_episodes,
-        }
-        self._append_row("eval.csv", EVAL_COLUMNS, row)
-        self._log({f"eval/{k}": row[k] for k in ("return_mean", "return_std", "reward_per_step", "episode_length")})
-        self._log({"time/wall_time_s": row["wall_time_s"], "time/updates": self.updates})
-        logging.getLogger(__name__).info(
-            "evaluation at frame %d: return %.2f +- %.2f (std), %d updates, %.0f s",
-            self.frames, result.return_mean, result.return_std, self.updates, row["wall_time_s"],
-        )
+        return self.last_eval
 
-    def _append_row(self, name: str, columns, row: dict) -> None:
-        """Append ``row`` to the run's CSV file ``name`` (its header first, in a new file)."""
-        path = self.run_dir / name
-        new = not path.exists()
-        with path.open("a", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=columns)
-            if new:
-                writer.writeheader()
-            writer.writerow(row)
-
-    def _probe(self) -> None:
-        """The critic diagnostic now (``diagnose.DiagnosisProbe``): a row of ``diagnose.csv``, ``diagnose/*`` scalars."""
-        from qtopt_torchrl.diagnosis import PROBE_COLUMNS
-
-        row = self.probe.run(self)
-        self._append_row("diagnose.csv", PROBE_COLUMNS, row)
-        self._log({f"diagnose/{k}": v for k, v in row.items() if k not in ("frames", "updates")})
-        logging.getLogger(__name__).info(
-            "critic probe at frame %d: bias %+.2f, Spearman %.2f, best-action agreement %.2f (chance %.2f), %.1f s",
-            self.frames, row["bias_mean"], row["spearman_mean"], row["best_action_agreement"],
-            row["chance_agreement"], row["seconds"])
+    def final_evaluation(self):
+        """``eval.final_episodes`` deterministic episodes at the end of the run -> ``final_eval.json``."""
+        return self.evaluations.final(self.state)
 
     def save_dataset(self, path: str | Path | None = None) -> Path:
         """Save the online data buffer as an offline dataset (default: ``data.dataset_path`` or
@@ -624,91 +454,21 @@ class Trainer:
             config=OmegaConf.to_container(self.cfg, resolve=True), replace=saved_dataset_is_own(self.cfg, path),
             n_step=self.stabilizers.n_step, gamma=float(self.cfg.gamma), action_low=low, action_high=high,
         )
-        logging.getLogger(__name__).info("saved %d transitions as a dataset in %s", len(self.data.online), path)
+        log.info("saved %d transitions as a dataset in %s", len(self.data.online), path)
         return path
 
-    def final_evaluation(self):
-        """``eval.final_episodes`` deterministic episodes at the end of the run -> ``final_eval.json``."""
-        n = self.cfg.eval.final_episodes
-        if not n:
-            return None
-        seed = final_eval_seed(self.cfg.seed)
-        returns, lengths = evaluate_episodes(self.eval_env, self.actor, self.episode_cap, n, seed)
-        result = summarize(
-            returns, lengths, solved_threshold(self.cfg.env.id),
-            frames=self.frames, updates=self.updates, seed=seed,
-        )
-        (self.run_dir / "final_eval.json").write_text(json.dumps(result.to_dict(), indent=2) + "\n")
-        self._log({"eval/final_return_mean": result.mean})
-        return result
-
-    def _make_logger(self):
-        """The scalars' logger of ``logging.backend`` (``qtopt_torchrl.loggers``)."""
-        from qtopt_torchrl.config import run_name
-
-        cfg = self.cfg
-        name = run_name(cfg.env.name, cfg.agent.name, cfg.get("variant_name"), cfg.replay.name,
-                        cfg.replay.get("prioritize"), cfg.exploration.name, cfg.loss.name, cfg.data.mode,
-                        OmegaConf.select(cfg, "distributed.name", default="none"))
-        return make_logger(cfg, self.run_dir, f"{name}-seed{cfg.seed}")
-
-    def _log(self, scalars: dict[str, float]) -> None:
-        if self.logger is None:
-            return
-        for name, value in scalars.items():
-            self.logger.log_scalar(name, value, step=self.frames)
-
+    # ----------------------------------------------------------------------------- checkpoints
     def _checkpoint(self, start: float) -> None:
-        self._check_parameters()  # never a checkpoint of a diverged state
-        state = {
-            "loss": self.loss.state_dict(),
-            "optimizer": self.optimizer.state_dict(),
-            "target_updater": self.target_updater.state_dict(),
-            "counters": {
-                "reward_max": self.reward_max,
-                "frames": self.frames,
-                "updates": self.updates,
-                "train_episodes": self.train_episodes,
-                "wall_time_s": self.wall_time + time.perf_counter() - start,
-                **self.schedule.state_dict(),  # next_eval, next_checkpoint
-                "eval_frames": self._last_eval_frames,
-            },
-            "train_returns": self.train_returns[-100:],
-            "rng": rng_state(),
-            "envs": self._env_states(),
-            "env_id": self.cfg.env.id,
-            "library_version": __version__,
-            "config": OmegaConf.to_container(self.cfg, resolve=True),
-        }
-        save_checkpoint(self.run_dir, state, self._buffers_to_checkpoint())
+        self.guard.check_parameters()  # never a checkpoint of a diverged state
+        self.checkpointer.save(self.state, self._wall_time(start), self.schedule, self._env_states())
         self.schedule.checkpointed(time.perf_counter())
 
     def _resume(self) -> None:
-        path = settle_checkpoint(self.run_dir)  # (a complete checkpoint.tmp a kill left unrenamed is the newest)
-        state = load_checkpoint(path, self._buffers_to_checkpoint())  # (verified against its manifest)
-        if state["env_id"] != self.cfg.env.id:
-            raise ConfigError(
-                f"checkpoint {path} was trained on {state['env_id']!r}, not env.id={self.cfg.env.id!r}"
-            )
-        self.loss.load_state_dict(state["loss"])
-        self.optimizer.load_state_dict(state["optimizer"])
-        self.target_updater.load_state_dict(state["target_updater"])
-        c = state["counters"]
-        self.frames, self.updates, self.wall_time = c["frames"], c["updates"], c["wall_time_s"]
-        self.train_episodes = c.get("train_episodes", 0)
-        self.schedule.load_state_dict(c)
-        self._eval_frames = c["eval_frames"]
-        self.train_returns = list(state["train_returns"])
-        self._restore_env_states(state.get("envs"))
-        self.reward_max = c.get("reward_max", 0.0)
-        set_rng_state(state["rng"])
-        self._truncate_csv("eval.csv", EVAL_COLUMNS, self._eval_frames)
+        path = self.checkpointer.resume(self.state, self.schedule, self._restore_env_states)
+        self.evaluations.resumed(self.state)  # (eval.csv's and diagnose.csv's rows after it will be written again)
         if self.probe is not None:
-            from qtopt_torchrl.diagnosis import PROBE_COLUMNS
-
-            self.probe.scheduled_after(self.frames)
-            self._truncate_csv("diagnose.csv", PROBE_COLUMNS, self.frames)
-        logging.getLogger(__name__).info("resumed from %s at frame %d", path, self.frames)
+            self.probe.resumed(self.frames)
+        log.info("resumed from %s at frame %d", path, self.frames)
 
     def _env_states(self) -> dict:
         """What continues the envs exactly: each training copy's episode so far and the carried
@@ -717,37 +477,19 @@ class Trainer:
         return {
             "train": [r.episode_state() for r in train] if train is not None else None,
             "carry": self._carry,
-            "pending": self._pending,
+            "pending": self.windows.pending,
             "eval_rng": [r.rng_state() for r in evaluation] if evaluation is not None else None,
         }
 
     def _restore_env_states(self, states: dict | None) -> None:
         train, evaluation = episode_recorders(self.env), episode_recorders(self.eval_env)
         if states is None or states["train"] is None or train is None or len(train) != len(states["train"]):
-            logging.getLogger(__name__).warning(
-                "the checkpoint holds no episode states for these envs: the training envs start new episodes"
-            )
+            log.warning("the checkpoint holds no episode states for these envs: the training envs start new episodes")
             return
         for recorder, episode in zip(train, states["train"]):
             recorder.restore(episode)
         self._carry = states["carry"]
-        self._pending = list(states.get("pending", []))
+        self.windows.pending = list(states.get("pending", []))
         if evaluation is not None and states["eval_rng"] is not None and len(evaluation) == len(states["eval_rng"]):
             for recorder, rng in zip(evaluation, states["eval_rng"]):
                 recorder.set_rng_state(rng)
-
-    def _truncate_csv(self, name: str, columns, last_frames: int) -> None:
-        """Drop the rows of ``name`` (``eval.csv``, ``diagnose.csv``) written after the checkpoint (they will be
-        written again)."""
-        path = self.run_dir / name
-        if not path.exists():
-            return
-        with path.open() as f:  # (a row cut short by a kill has empty columns: it goes too)
-            rows = [r for r in csv.DictReader(f) if None not in r.values() and r["frames"].isdigit()
-                    and int(r["frames"]) <= last_frames]
-        text = io.StringIO()
-        writer = csv.DictWriter(text, fieldnames=columns)
-        writer.writeheader()
-        writer.writerows(rows)
-        write_atomically(path, text.getvalue())  # a kill mid-write leaves the old file, never half of it
-

@@ -11,7 +11,6 @@ import sys
 import pytest
 import torch
 
-from qtopt_torchrl.trainer import EVAL_COLUMNS
 from qtopt_torchrl.errors import ConfigError
 
 from test_end_to_end import ROOT, TINY, _rows, _run
@@ -292,11 +291,11 @@ def test_a_q_estimate_beyond_the_bound_stops_the_run(tmp_path):
     trainer.reward_max = 0.5  # the bound's scale is max(1, max |r|): 100 x 1 / (1 - 0.9) = 1000
     assert trainer.q_bound() == pytest.approx(Q_BOUND_FACTOR / (1 - 0.9))
     ok = torch.tensor([[0.1, 0.2], [999.0, -999.0], [5.0, 6.0]])
-    trainer._check_finite(ok, first_update=10)
+    trainer.guard.check(ok, first_update=10)
     with pytest.raises(TrainingDiverged, match=r"the mean Q estimate became -1001, beyond the bound .* at update 12"):
-        trainer._check_finite(torch.tensor([[0.1, 0.2], [999.0, -1001.0], [5.0, 6.0]]), first_update=10)
+        trainer.guard.check(torch.tensor([[0.1, 0.2], [999.0, -1001.0], [5.0, 6.0]]), first_update=10)
     with pytest.raises(TrainingDiverged, match=r"the loss became nan at update 11 .*no checkpoint was written yet"):
-        trainer._check_finite(torch.tensor([[float("nan"), 0.2], [1.0, 1.0], [5.0, 6.0]]), first_update=10)
+        trainer.guard.check(torch.tensor([[float("nan"), 0.2], [1.0, 1.0], [5.0, 6.0]]), first_update=10)
 
 
 def test_a_checkpoint_needs_room_and_leaves_nothing_half_written(tmp_path, monkeypatch):
@@ -339,6 +338,7 @@ def test_checkpoints_hold_the_filled_rows_only_and_load_back(tmp_path):
 def test_a_slow_run_checkpoints_every_interval_minutes(tmp_path, monkeypatch):
     import time as real_time
 
+    import qtopt_torchrl.checkpoint as checkpoint_module
     import qtopt_torchrl.trainer as trainer_module
 
     class Clock:  # the trainer's clock, a minute per reading: every interval_minutes=5 falls due
@@ -353,8 +353,8 @@ def test_a_slow_run_checkpoints_every_interval_minutes(tmp_path, monkeypatch):
             return self.now
 
     frames = []
-    real = trainer_module.save_checkpoint
-    monkeypatch.setattr(trainer_module, "save_checkpoint",
+    real = checkpoint_module.save_checkpoint
+    monkeypatch.setattr(checkpoint_module, "save_checkpoint",
                         lambda run_dir, state, buffers: frames.append(state["counters"]["frames"]) or real(run_dir, state, buffers))
     monkeypatch.setattr(trainer_module, "time", Clock())
     _trainer(tmp_path, "total_frames=600", "checkpoint.interval_frames=100000", "checkpoint.interval_minutes=5").train()
@@ -374,9 +374,9 @@ def test_eval_csv_is_rewritten_atomically_without_a_torn_row(tmp_path, monkeypat
     text = path.read_text()
     monkeypatch.setattr(os, "replace", lambda *a: (_ for _ in ()).throw(OSError("killed")))
     with pytest.raises(OSError):
-        trainer._truncate_csv("eval.csv", EVAL_COLUMNS, 300)
+        trainer.evaluations.table.truncate(300)
     assert path.read_text() == text  # a kill mid-rewrite leaves the old file whole
     monkeypatch.undo()
-    trainer._truncate_csv("eval.csv", EVAL_COLUMNS, 300)
+    trainer.evaluations.table.truncate(300)
     with path.open() as f:
         assert [r["frames"] for r in csv.DictReader(f)] == ["0", "300"]
