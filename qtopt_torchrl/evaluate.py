@@ -2,6 +2,7 @@
 
     python -m qtopt_torchrl.evaluate RUN_DIR_OR_CHECKPOINT [--episodes N] [--seed S]
         [--video PATH.mp4] [--video-episodes K] [--exploration] [--cem SAMPLES,ELITES,ITERATIONS[,INIT_STD]]
+        [--cem-output best|mean]
 
 Loads the checkpoint (the run's config comes from its ``config.yaml``, or the one stored in the
 checkpoint), evaluates ``N`` episodes with the deterministic policy (mean weights of a noisy
@@ -11,7 +12,8 @@ CPU renderer), the camera framed on the robot (``qtopt_torchrl.video``). Without
 the final evaluation's episodes (seed = the run's seed + 20000) and so reproduces ``final_eval.json``.
 ``--cem 256,16,4`` acts with another CEM than the run's (e.g. whether a finer argmax of the same critic scores
 higher; the statistics then carry a ``cem`` entry); a fourth value sets its initial std (``cem.init_std``, in
-half-widths of the box: ``64,6,2,0.1`` starts the search narrow around the box's centre).
+half-widths of the box: ``64,6,2,0.1`` starts the search narrow around the box's centre); ``--cem-output mean``
+acts with the last round's elites' mean instead of the best draw (``cem.output``).
 """
 from __future__ import annotations
 
@@ -122,6 +124,8 @@ def main(argv=None) -> None:
     parser.add_argument("--env", default=None, help="refuse the checkpoint unless it was trained on this env id")
     parser.add_argument("--json", type=Path, default=None, help="also write the statistics to this JSON file")
     parser.add_argument("--cem", default=None, help="act with this CEM: SAMPLES,ELITES,ITERATIONS[,INIT_STD] (default: the run's)")
+    parser.add_argument("--cem-output", choices=("best", "mean"), default=None,
+                        help="act with the CEM's best draw or its last elites' mean (default: the run's cem.output)")
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: the run's threads setting)")
     args = parser.parse_args(argv)
     silence_c_stdout()  # stdout carries the JSON statistics only
@@ -132,7 +136,8 @@ def main(argv=None) -> None:
             raise ConfigError(f"--threads={args.threads} must be >= 1")
         from qtopt_torchrl.evaluation import evaluate_episodes, final_eval_seed, solved_threshold, summarize
 
-        cem = parse_cem(args.cem) if args.cem else None
+        cem = (parse_cem(args.cem) if args.cem else {}) | ({"output": args.cem_output} if args.cem_output else {})
+        cem = cem or None
         cfg, trainer = load_agent(args.path, cem, args.threads)
         check_env(cfg, args.env)
         seed = final_eval_seed(cfg.seed) if args.seed is None else args.seed

@@ -197,6 +197,9 @@ def test_another_cem_acts_and_is_recorded(trained_run):
     for text in ("64,6,2,0", "64,6", "64,6,2,0.1,5"):
         with pytest.raises(ConfigError, match="INIT_STD"):
             parse_cem(text)
+    proc = _evaluate(trained_run, "--episodes", 2, "--cem", "16,4,2", "--cem-output", "mean")  # the elites' mean
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert json.loads(proc.stdout)["cem"] == {"num_samples": 16, "num_elites": 4, "num_iterations": 2, "output": "mean"}
 
 
 def test_evaluate_takes_threads_and_refuses_a_bad_count(tmp_path, capsys):
