@@ -291,13 +291,6 @@ SCHEMA = {
 }
 
 
-def _get(cfg: DictConfig, dotted: str):
-    node = cfg
-    for part in dotted.split("."):
-        node = node[part]
-    return node
-
-
 def _value(cfg: DictConfig, key: str):
     """``(present, value)`` of a dotted key; an unresolvable interpolation is a one-line error."""
     parent, _, leaf = key.rpartition(".")
@@ -777,9 +770,8 @@ def _validate_distributed(cfg: DictConfig) -> None:
     dist = cfg.get("distributed")
     if dist is None or dist.get("name", "none") == "none":
         return
-    if dist.name != "ray":
-        raise ConfigError(f"distributed.name={dist.name!r} is not one of none, ray")
-    # (the actor counts, intervals, num_cpus and address are SCHEMA's; the resource groups' keys are free)
+    # (distributed.name, the actor counts, intervals, num_cpus and address are SCHEMA's; the resource groups' keys
+    # are free: each is a Ray resource, checked here)
     for group in ("collector_resources", "bellman_resources", "buffer_resources"):
         for key, value in dist[group].items():
             if key == "num_cpus" and value == "auto" and group != "buffer_resources":
