@@ -422,14 +422,14 @@ def validate(cfg: DictConfig) -> None:
     _validate_extensions(cfg)
     _validate_data(cfg)
     _validate_distributed(cfg)
-    # (from here on the checks import the parts: torch, TensorDict)
-    check_types(cfg, light=False)
     if OmegaConf.select(cfg, "diagnose.interval_frames", default=None) is not None:
-        from qtopt_torchrl.diagnosis import is_pybullet
+        from qtopt_torchrl.env_ids import is_pybullet  # (Gymnasium's registry, no torch)
 
         if not is_pybullet(cfg.env.id):
             raise ConfigError(f"diagnose.interval_frames needs a PyBullet env (the probe restores its simulator "
                               f"states), not {cfg.env.id!r}: set diagnose.interval_frames=null")
+    # (from here on the checks import the parts: torch, TensorDict)
+    check_types(cfg, light=False)
     _validate_loss(cfg)
     from qtopt_torchrl.objectives.stabilizers import Stabilizers
 

@@ -256,13 +256,6 @@ PROBE_COLUMNS = ("frames", "updates", "bias_mean", "bias_median", "abs_error_mea
                  "predicted_spread_mean", "regret_mean", "seconds")
 
 
-def is_pybullet(env_id: str) -> bool:
-    """Whether ``env_id`` is registered by ``pybullet_envs_gymnasium`` (whose states the diagnostic restores)."""
-    from qtopt_torchrl.envs import check_env_id
-
-    return "pybullet" in str(check_env_id(env_id).entry_point)
-
-
 class DiagnosisProbe:
     """``diagnose`` run during training every ``diagnose.interval_frames`` frames (``conf/config.yaml``:
     ``diagnose``): its numbers go to ``RUN_DIR/diagnose.csv`` (``PROBE_COLUMNS``), TensorBoard (``diagnose/*``)

@@ -6,13 +6,8 @@ the episode return (``episode_reward``) and a step counter that caps episodes.
 """
 from __future__ import annotations
 
-import contextlib
 import copy
-import ctypes
 import functools
-import importlib
-import os
-import sys
 import warnings
 from typing import NamedTuple
 
@@ -31,6 +26,8 @@ from torchrl.envs import (
     TransformedEnv,
 )
 
+# (Gymnasium's registry, torch-free: config.validate asks it before torch loads; _register_pybullet re-exported)
+from qtopt_torchrl.env_ids import _register_pybullet, check_env_id, quiet_stdout  # noqa: F401
 from qtopt_torchrl.errors import ConfigError
 
 PAPER_ENVS = (
@@ -40,65 +37,6 @@ PAPER_ENVS = (
     "HopperBulletEnv-v0",
     "Walker2DBulletEnv-v0",
 )
-
-
-def _register_pybullet() -> None:
-    with quiet_stdout():
-        import pybullet_envs_gymnasium  # noqa: F401  (registers the *BulletEnv-v0 ids)
-
-
-@contextlib.contextmanager
-def quiet_stdout(stderr: bool = False):
-    """Send C-level stdout (and with ``stderr``, stderr) to /dev/null for the duration (pybullet prints
-    ``argv[0]=`` per client, and its build time to stderr when it is first imported).
-
-    The C stdio buffer is flushed on both sides, so nothing printed inside leaks out later.
-    """
-    fds = (1, 2) if stderr else (1,)
-    try:
-        libc = ctypes.CDLL("libc.so.6")
-        saved = [os.dup(fd) for fd in fds]
-    except OSError:  # not glibc, or no file descriptor 1: leave stdout alone
-        yield
-        return
-    sys.stdout.flush()
-    sys.stderr.flush()
-    libc.fflush(None)
-    devnull = os.open(os.devnull, os.O_WRONLY)
-    for fd in fds:
-        os.dup2(devnull, fd)
-    try:
-        yield
-    finally:
-        libc.fflush(None)
-        for fd, copy in zip(fds, saved):
-            os.dup2(copy, fd)
-            os.close(copy)
-        os.close(devnull)
-
-
-def check_env_id(env_id: str) -> gym.envs.registration.EnvSpec:
-    """The Gymnasium spec of ``env_id``, or a one-line ``ConfigError`` naming what is accepted. ``module:Id`` is
-    Gymnasium's form for an env a user's module registers: the module is imported first, as ``gym.make`` does."""
-    _register_pybullet()
-    module, _, name = env_id.rpartition(":")
-    if module:
-        try:
-            importlib.import_module(module)
-        except ImportError as err:
-            raise ConfigError(
-                f"env.id={env_id!r}: module {module!r} cannot be imported ({err}); it must be importable from "
-                f"here (run from its folder with PYTHONPATH=., or pip install it) and register {name!r} with "
-                f"gymnasium.register"
-            ) from None
-    try:
-        return gym.spec(name)
-    except gym.error.Error as err:
-        raise ConfigError(
-            f"unknown env id {env_id!r} ({err}); use one of the env/ configs "
-            f"(reacher, halfcheetah, ant, hopper, walker2d, inverted_pendulum, pendulum) or "
-            f"env.id=<any registered Gymnasium id with Box observations and actions>"
-        ) from None
 
 
 class Spaces(NamedTuple):
