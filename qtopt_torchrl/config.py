@@ -10,6 +10,7 @@ from typing import NamedTuple
 from omegaconf import DictConfig, OmegaConf
 
 from qtopt_torchrl.errors import ConfigError
+from qtopt_torchrl.settings import BLOCKS, Bool, Choice, Float, Int, Sizes, Str, value_of
 
 
 def scale_frames(frames, scale) -> int:
@@ -90,114 +91,10 @@ def element_loss_names() -> tuple[str, ...]:
     return tuple(ELEMENT_LOSSES)
 
 
-CHOICES = {  # (a callable: the options a registry holds, read when a config is checked)
-    "agent.critic": critic_names,
-    "loss.name": element_loss_names,
-    "replay.name": ("uniform", "per"),
-    "exploration.name": ("epsilon", "noisy", "gaussian"),
-    "data.mode": ("online", "mixed", "offline"),
-    "precision.cem": ("auto", "fp32", "bf16"),
-    "collector.kind": ("vector", "serial", "parallel"),
-    "replay.prioritize": ("data", "training", "both"),
-    "agent.embedding_layer": ("first", "last"),
-    "cem.refit": ("clipped", "raw"),
-    "cem.output": ("best", "mean"),
-    "cem.start": ("centre", "proposal"),
-    "search.kind": ("cem", "memory", "proposal"),
-    "search.start": ("uniform", "action"),
-    "logging.backend": ("tensorboard", "csv", "wandb", "mlflow", "none"),
-}
-
-
-class Int:
-    """An integer key (``bool`` is not one) in ``[low, high]``; ``None`` allowed with ``null=True``."""
-
-    def __init__(self, low: int | None = None, high: int | None = None, null: bool = False):
-        self.low, self.high, self.null = low, high, null
-
-    def problem(self, value) -> str | None:
-        if value is None and self.null:
-            return None
-        bounds = " and ".join(
-            f"{op} {b}" for op, b in ((">=", self.low), ("<=", self.high)) if b is not None
-        )
-        wanted = f"an integer{' ' + bounds if bounds else ''}{' or null' if self.null else ''}"
-        if isinstance(value, bool) or not isinstance(value, int):
-            return f"must be {wanted}"
-        if (self.low is not None and value < self.low) or (self.high is not None and value > self.high):
-            return f"must be {wanted}"
-        return None
-
-
-class Float:
-    """A finite number in a range; ``lo_open`` / ``hi_open`` exclude the ends; ``None`` with ``null``."""
-
-    def __init__(self, low=None, high=None, lo_open=False, hi_open=False, null=False):
-        self.low, self.high, self.lo_open, self.hi_open, self.null = low, high, lo_open, hi_open, null
-
-    def _range(self) -> str:
-        if self.low is not None and self.high is not None:
-            return f" in {'(' if self.lo_open else '['}{self.low}, {self.high}{')' if self.hi_open else ']'}"
-        if self.low is not None:
-            return f" {'>' if self.lo_open else '>='} {self.low}"
-        if self.high is not None:
-            return f" {'<' if self.hi_open else '<='} {self.high}"
-        return ""
-
-    def problem(self, value) -> str | None:
-        if value is None and self.null:
-            return None
-        wanted = f"a finite number{self._range()}{' or null' if self.null else ''}"
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-            return f"must be {wanted}"
-        lo_ok = self.low is None or (value > self.low if self.lo_open else value >= self.low)
-        hi_ok = self.high is None or (value < self.high if self.hi_open else value <= self.high)
-        return None if lo_ok and hi_ok else f"must be {wanted}"
-
-
-class Bool:
-    def problem(self, value) -> str | None:
-        return None if isinstance(value, bool) else "must be true or false"
-
-
-class Str:
-    """A string (non-empty unless ``empty``); ``None`` allowed with ``null=True``."""
-
-    def __init__(self, null: bool = False, empty: bool = False):
-        self.null, self.empty = null, empty
-
-    def problem(self, value) -> str | None:
-        if value is None and self.null:
-            return None
-        if isinstance(value, str) and (value or self.empty):
-            return None
-        return f"must be a{'' if self.empty else ' non-empty'} string{' or null' if self.null else ''}"
-
-
-class Choice:
-    """One of ``allowed``, or of what ``Choice(names)`` returns, ``names`` a callable (a registry's names)."""
-
-    def __init__(self, *allowed):
-        self.allowed = allowed
-
-    def problem(self, value) -> str | None:
-        allowed = self.allowed[0]() if len(self.allowed) == 1 and callable(self.allowed[0]) else self.allowed
-        return None if value in allowed else f"is not one of {', '.join(allowed)}"
-
-
-class Sizes:
-    """A non-empty list of positive integers (``agent.hidden_sizes``)."""
-
-    def problem(self, value) -> str | None:
-        ok = isinstance(value, (list, tuple)) and len(value) > 0 and all(
-            isinstance(h, int) and not isinstance(h, bool) and h > 0 for h in value
-        )
-        return None if ok else "must be positive integers"
-
-
 UNIT = dict(low=0.0, high=1.0)
-# Every key of conf/ with its type and range, checked before anything is built or written. A key
-# absent from the composed config (another group's key) is skipped; relations between keys follow.
+# Every key of conf/ that no block's dataclass states (settings.BLOCKS: cem, search, stabilizers), with its type
+# and range, checked before anything is built or written. A key absent from the composed config (another group's
+# key) is skipped; relations between keys follow. A Choice of a callable reads a registry's options.
 SCHEMA = {
     "seed": Int(0, 2**32 - 1),  # (Gymnasium seeds must be non-negative; NumPy's fit in 32 bits)
     "total_frames": Int(1),
@@ -208,20 +105,9 @@ SCHEMA = {
     "frames_scale": Float(0.0, 1.0, lo_open=True),
     "experiment_name": Str(null=True),
     "variant_name": Str(),
-    "cem.num_samples": Int(1),
-    "cem.num_elites": Int(1),
-    "cem.num_iterations": Int(1),
-    # (half-widths of the box: beyond 10 nearly every draw is clipped onto the box's faces, a search of its corners)
-    "cem.init_std": Float(0.0, 10.0, lo_open=True),
-    # (a floor of a half-width or more keeps every round's Gaussian as wide as the box: the CEM never narrows)
-    "cem.std_floor": Float(0.0, 1.0, lo_open=True, hi_open=True),
-    "search.local_samples": Int(0),
-    "search.local_std": Float(0.0, 2.0, lo_open=True),
-    "search.uniform_samples": Int(0),
-    "search.proposal_hidden": Sizes(),
-    "search.proposal_lr": Float(0.0, lo_open=True),
     "collector.num_envs": Int(1),
-    **{key: Choice(*allowed) if isinstance(allowed, tuple) else Choice(allowed) for key, allowed in CHOICES.items()},
+    "collector.kind": Choice("vector", "serial", "parallel"),
+    "precision.cem": Choice("auto", "fp32", "bf16"),
     "precision.fused": Bool(),
     "precision.compile": Bool(),
     "target.tau": Float(0.0, 1.0, lo_open=True),
@@ -242,6 +128,7 @@ SCHEMA = {
     "diagnose.actions": Int(2),
     "diagnose.episodes": Int(1),
     "diagnose.tolerance": Float(0.0, 1.0, lo_open=True, hi_open=True),
+    "logging.backend": Choice("tensorboard", "csv", "wandb", "mlflow", "none"),
     "logging.tensorboard": Bool(),
     "logging.project": Str(),
     "logging.progress": Bool(),
@@ -250,7 +137,9 @@ SCHEMA = {
     "env.max_episode_steps": Int(1, null=True),
     "env.paper_frames": Int(1),
     "agent.name": Str(),
+    "agent.critic": Choice(critic_names),
     "agent.hidden_sizes": Sizes(),
+    "agent.embedding_layer": Choice("first", "last"),
     "agent.num_quantiles": Int(1),
     "agent.num_cosines": Int(1),
     "agent.num_taus": Int(1),
@@ -258,17 +147,22 @@ SCHEMA = {
     "agent.num_scoring_taus": Int(1),
     "agent.risk": Str(),
     "agent.risk_eta": Float(),
+    "loss.name": Choice(element_loss_names),
     "loss.kappa": Float(0.0, lo_open=True),
     "loss.alpha": Float(0.0),
+    "replay.name": Choice("uniform", "per"),
     "replay.capacity": Int(1),
+    "replay.prioritize": Choice("data", "training", "both"),
     "replay.training_buffer_batches": Int(1),
     "replay.alpha": Float(0.0),
     "replay.beta_start": Float(**UNIT),
     "replay.beta_end": Float(**UNIT),
     "replay.eps": Float(0.0, lo_open=True),
+    "exploration.name": Choice("epsilon", "noisy", "gaussian"),
     "exploration.epsilon": Float(**UNIT),
     "exploration.sigma_init": Float(0.0, lo_open=True),
     "exploration.sigma": Float(0.0, lo_open=True),
+    "data.mode": Choice("online", "mixed", "offline"),
     "data.offline_path": Str(null=True),
     "data.warmup_frames": Int(0),
     "data.rollout_frames": Int(1, null=True),
@@ -289,21 +183,14 @@ SCHEMA = {
     "distributed.threads": Int(1),
     "distributed.worker_logs": Bool(),
 }
-
-
-def _value(cfg: DictConfig, key: str):
-    """``(present, value)`` of a dotted key; an unresolvable interpolation is a one-line error."""
-    parent, _, leaf = key.rpartition(".")
-    node = OmegaConf.select(cfg, parent) if parent else cfg
-    if not isinstance(node, DictConfig) or leaf not in node:
-        return False, None
-    if OmegaConf.is_missing(node, leaf):
-        return True, "???"
-    try:
-        value = node[leaf]
-    except Exception as err:  # noqa: BLE001  (an interpolation that does not resolve)
-        raise ConfigError(f"{key} cannot be resolved ({type(err).__name__}: {str(err).splitlines()[0]})") from None
-    return True, OmegaConf.to_container(value, resolve=True) if OmegaConf.is_config(value) else value
+# The keys of conf/ that neither SCHEMA nor a block's dataclass states (a key, or every key under it), each checked
+# where named.
+CHECKED_ELSEWHERE = {
+    "device": "_check_device: auto, cpu, cuda or cuda:N, and CUDA only where it is present",
+    "distributed.collector_resources": "_validate_distributed: Ray resources, each a number >= 0 (num_cpus: or auto)",
+    "distributed.bellman_resources": "_validate_distributed: Ray resources, each a number >= 0 (num_cpus: or auto)",
+    "distributed.buffer_resources": "_validate_distributed: Ray resources, each a number >= 0",
+}
 
 
 def _non_finite(node, prefix: str = ""):
@@ -339,33 +226,44 @@ def _check_device(value) -> None:
             )
 
 
-def _reads_registry(cfg: DictConfig, key: str, rule) -> bool:
-    """Whether checking ``key`` imports the parts (torch): its options are a registry's (``CHOICES``' callables),
-    or its value is an interpolation (a resolver such as ``scalar_critic_only`` may read a registry)."""
-    if isinstance(rule, Choice) and len(rule.allowed) == 1 and callable(rule.allowed[0]):
-        return True
+def _interpolated(cfg: DictConfig, key: str) -> bool:
+    """Whether ``key``'s value is an interpolation: resolving it may import the parts (torch), as a resolver such as
+    ``scalar_critic_only`` reads a registry."""
     parent, _, leaf = key.rpartition(".")
     node = OmegaConf.select(cfg, parent) if parent else cfg
-    return isinstance(node, DictConfig) and leaf in node and OmegaConf.is_interpolation(node, leaf)
+    # (``leaf in node`` would resolve the value: its keys do not)
+    return isinstance(node, DictConfig) and leaf in node.keys() and OmegaConf.is_interpolation(node, leaf)
+
+
+def _check_blocks(cfg: DictConfig, light: bool | None) -> None:
+    """The blocks with a dataclass (``settings.BLOCKS``), each checked by building it (``Block.of``): before torch
+    loads where none of its values is an interpolation; else then only the values written as they are
+    (``Block.check_written``), and the whole block after it."""
+    for name, cls in BLOCKS.items():
+        node = OmegaConf.select(cfg, name, default=None)
+        interpolated = isinstance(node, DictConfig) and any(OmegaConf.is_interpolation(node, key) for key in node)
+        if light is None or light != interpolated:
+            cls.of(cfg)
+        elif light:
+            cls.check_written(cfg)
 
 
 def check_types(cfg: DictConfig, light: bool | None = None) -> None:
-    """Every key of ``SCHEMA`` present in ``cfg`` has its type and range; no value anywhere is NaN or inf.
+    """Every key of ``SCHEMA`` and of the blocks' dataclasses (``settings.BLOCKS``) present in ``cfg`` has its type
+    and range; no value anywhere is NaN or inf.
 
     ``light=True`` checks only what needs no import of the parts (most keys: a typo is refused in about a
     second, before torch loads); ``light=False`` the rest (registry options, interpolated values, the resolved
     config's non-finite values); ``None`` both."""
     for key, rule in SCHEMA.items():
-        if light is not None and _reads_registry(cfg, key, rule) == light:
+        reads_registry = (isinstance(rule, Choice) and rule.reads_registry) or _interpolated(cfg, key)
+        if light is not None and reads_registry == light:
             continue
-        present, value = _value(cfg, key)
-        if not present:
-            continue
-        if value == "???":
-            raise ConfigError(f"{key} must be set (it has no default): pass {key}=...")
-        problem = rule.problem(value)
-        if problem:
-            raise ConfigError(f"{key}={value!r} {problem}")
+        present, value = value_of(cfg, key)
+        message = rule.message(key, value) if present else None
+        if message:
+            raise ConfigError(message)
+    _check_blocks(cfg, light)
     # (unresolved, an interpolation is a string, not a non-finite float: light=True sees the written values)
     found = _non_finite(OmegaConf.to_container(cfg, resolve=light is not True))
     if found:
@@ -375,9 +273,10 @@ def check_types(cfg: DictConfig, light: bool | None = None) -> None:
 
 
 def validate(cfg: DictConfig) -> None:
-    """Raise ``ConfigError`` naming the first bad or inconsistent key of ``cfg``: each key's type and
-    range (``SCHEMA``), then the relations between keys. What needs no torch comes first (a bad value through
-    ``run.py`` is refused in about a second); the registries' options and the parts' own checks last."""
+    """Raise ``ConfigError`` naming the first bad or inconsistent key of ``cfg``: each key's type and range
+    (``SCHEMA``, the blocks' dataclasses: ``check_types``), then the relations between keys. What needs no torch
+    comes first (a bad value through ``run.py`` is refused in about a second); the registries' options and the
+    parts' own checks last."""
     if cfg.data.mode in ("mixed", "offline") and (
         OmegaConf.is_missing(cfg.data, "offline_path") or not cfg.data.offline_path
     ):
@@ -408,11 +307,6 @@ def validate(cfg: DictConfig) -> None:
         )
     if cfg.replay.capacity < cfg.batch_size:
         raise ConfigError(f"replay.capacity ({cfg.replay.capacity}) must be >= batch_size ({cfg.batch_size})")
-    if cfg.cem.std_floor >= cfg.cem.init_std:
-        raise ConfigError(
-            f"cem.std_floor={cfg.cem.std_floor} must be below cem.init_std={cfg.cem.init_std}: a floor at or above the "
-            f"initial std keeps the CEM from narrowing its search; lower cem.std_floor (default 0.01)"
-        )
     search_kind = OmegaConf.select(cfg, "search.kind", default="cem")
     if OmegaConf.select(cfg, "cem.start", default="centre") == "proposal" and search_kind != "proposal":
         raise ConfigError(
@@ -431,9 +325,6 @@ def validate(cfg: DictConfig) -> None:
     # (from here on the checks import the parts: torch, TensorDict)
     check_types(cfg, light=False)
     _validate_loss(cfg)
-    from qtopt_torchrl.objectives.stabilizers import Stabilizers
-
-    Stabilizers.of(cfg)
     _validate_parts(cfg)
 
 
@@ -691,20 +582,13 @@ def check_memory(cfg: DictConfig, observation_dim: int, action_dim: int, availab
 
 
 def _validate_parts(cfg: DictConfig) -> None:
-    """The parts' own checks, stated once, in their classes: the CEM's (``CEMConfig``), the critic's (its
-    constructor, run once at the config's sizes: risk measure, IQN's embedding layer, ...), and whether the
-    element loss has the form the critic needs (``objectives.elements``: a quantile form for a distributional one)."""
-    from qtopt_torchrl.modules.cem import CEMConfig
+    """The parts' own checks, stated once, in their classes: the critic's (its constructor, run once at the
+    config's sizes: risk measure, IQN's embedding layer, ...), and whether the element loss has the form the critic
+    needs (``objectives.elements``: a quantile form for a distributional one). (The CEM's and the target search's
+    are their dataclasses', ``check_types``'.)"""
     from qtopt_torchrl.modules.registry import build_critic, critic_class
     from qtopt_torchrl.objectives.elements import element_loss
 
-    from qtopt_torchrl.objectives import search_config
-
-    try:
-        CEMConfig(**cfg.cem)
-        search_config(cfg)
-    except (TypeError, ValueError) as err:
-        raise ConfigError(str(err)) from None
     agent = OmegaConf.to_container(cfg.agent, resolve=True)
     cls = critic_class(agent["critic"])
     try:
@@ -784,6 +668,9 @@ def _validate_distributed(cfg: DictConfig) -> None:
             f"search.kind={cfg.search.kind} remembers each transition's argmax in the process that computes its "
             f"targets: with distributed=ray (several Bellman updaters, remote buffers) use search.kind=cem"
         )
+    if OmegaConf.select(cfg, "stabilizers.n_step", default=1) > 1:
+        raise ConfigError("stabilizers.n_step > 1 needs the single-process loop (distributed=none): Ray's "
+                          "collectors write one-step transitions into the data buffer themselves")
     if cfg.data.save_dataset:
         raise ConfigError(
             "data.save_dataset=true is not supported with distributed=ray: make the dataset from the run's "

@@ -342,16 +342,99 @@ def test_tuning_recipe_searches_schema_keys_with_optunas_sweeper():
     # end of its interval is a valid run.
     from hydra.core.override_parser.overrides_parser import OverridesParser
 
-    from qtopt_torchrl.config import SCHEMA
-
     with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
         cfg = compose(config_name="config", overrides=["tune=lean"], return_hydra_config=True)
     assert "OptunaSweeper" in cfg.hydra.sweeper._target_ and cfg.hydra.sweeper.direction == "maximize"
     assert cfg.search.kind == "memory"  # the lean recipe's knobs
     parser = OverridesParser.create()
     for key, spec in cfg.hydra.sweeper.params.items():
-        assert key in SCHEMA, key
+        assert _rules_of(key) in (["SCHEMA"], ["dataclass"]), key
         bounds = parser.parse_override(f"{key}={spec}").value()  # an interval or a range sweep
         ends = (bounds.start, bounds.stop - 1) if hasattr(bounds, "stop") else (bounds.start, bounds.end)
         for end in ends:
             validate(_compose("recipe=lean", f"{key}={end}"))
+
+
+def _conf_keys() -> dict[str, list[str]]:
+    """Every leaf key conf/ writes, with the files that write it: config.yaml's, and each group option's under its
+    group (at the top for ``# @package _global_`` files); Hydra's own blocks and the defaults lists left out."""
+    import yaml
+
+    keys: dict[str, list[str]] = {}
+
+    def walk(node, prefix, path):
+        for key, value in node.items():
+            if key in ("defaults", "hydra") and not prefix:
+                continue
+            if isinstance(value, dict) and value:
+                walk(value, f"{prefix}{key}.", path)
+            else:
+                keys.setdefault(f"{prefix}{key}", []).append(str(path.relative_to(CONF)))
+
+    for path in [CONF / "config.yaml", *sorted(CONF.glob("*/*.yaml"))]:
+        text = path.read_text()
+        top = path.parent == CONF or "# @package _global_" in text.splitlines()[:3]
+        walk(yaml.safe_load(text) or {}, "" if top else f"{path.parent.name}.", path)
+    return keys
+
+
+def _rules_of(key: str) -> list[str]:
+    """Which of the config's statements state ``key``: a SCHEMA entry, a field of its block's dataclass, or
+    CHECKED_ELSEWHERE (as a key or a key under one)."""
+    from dataclasses import fields
+
+    from qtopt_torchrl.config import CHECKED_ELSEWHERE, SCHEMA
+    from qtopt_torchrl.settings import BLOCKS
+
+    block, _, name = key.partition(".")
+    return ([] + (["SCHEMA"] if key in SCHEMA else [])
+            + (["dataclass"] if block in BLOCKS and name in {f.name for f in fields(BLOCKS[block])} else [])
+            + (["CHECKED_ELSEWHERE"] if any(key == k or key.startswith(k + ".") for k in CHECKED_ELSEWHERE) else []))
+
+
+def test_every_key_of_conf_is_stated_once():
+    """Each key of conf/ has one rule: a SCHEMA entry (config.py), a field of its block's dataclass (settings.py:
+    cem, search, stabilizers), or an entry of CHECKED_ELSEWHERE; and each of those states a key conf/ writes. A
+    key added in one place only fails here."""
+    from dataclasses import fields
+
+    from qtopt_torchrl.config import CHECKED_ELSEWHERE, SCHEMA
+    from qtopt_torchrl.settings import BLOCKS
+
+    keys = _conf_keys()
+    wrong = {key: (_rules_of(key), files) for key, files in keys.items() if len(_rules_of(key)) != 1}
+    assert not wrong, f"keys of conf/ without exactly one rule (rules, files): {wrong}"
+    stale = [k for k in SCHEMA if k not in keys] + [k for k in CHECKED_ELSEWHERE
+                                                   if not any(key == k or key.startswith(k + ".") for key in keys)]
+    assert not stale, f"rules for keys no file of conf/ writes: {stale}"
+    assert not [k for k in SCHEMA if k.split(".")[0] in BLOCKS], "a block with a dataclass is checked by it alone"
+    for block, cls in BLOCKS.items():  # config.yaml, the manual, writes every setting of the blocks
+        unwritten = [f.name for f in fields(cls) if "config.yaml" not in keys.get(f"{block}.{f.name}", [])]
+        assert not unwritten, f"conf/config.yaml does not write {block}.{unwritten}"
+
+
+# Where the default run (recipe=tuned: conf/recipe/tuned_v1.yaml) differs from the blocks' dataclass defaults, which
+# are QT-Opt's (a config that predates a key gets its default): each on purpose, with its reason.
+DEFAULT_RUN_DIFFERS = {
+    "cem.num_iterations": (3, "tuned_v1's narrow CEM: the paper's 2 rounds reach no further from std 0.1 (learning.md 7e)"),
+    "cem.init_std": (0.1, "tuned_v1's narrow CEM: it starts around the box's centre (docs/learning.md 7e)"),
+    "stabilizers.target_noise": (0.2, "TD3's target smoothing, on in the tuned recipe (docs/learning.md 7h)"),
+}
+
+
+def test_the_blocks_defaults_are_written_once():
+    """conf/config.yaml writes each block's dataclass defaults as they are; the default run differs from them only
+    where DEFAULT_RUN_DIFFERS says why."""
+    import yaml
+    from dataclasses import fields
+
+    from qtopt_torchrl.settings import BLOCKS
+
+    written = yaml.safe_load((CONF / "config.yaml").read_text())
+    cfg = OmegaConf.to_container(_compose(), resolve=True)
+    differs = {}
+    for block, cls in BLOCKS.items():
+        defaults = {f.name: list(f.default) if isinstance(f.default, tuple) else f.default for f in fields(cls)}
+        assert written[block] == defaults, block
+        differs |= {f"{block}.{k}": v for k, v in cfg[block].items() if v != defaults[k]}
+    assert differs == {k: value for k, (value, _) in DEFAULT_RUN_DIFFERS.items()}

@@ -9,7 +9,6 @@ Everything is batched over states: one call scores a ``[B, S, A]`` tensor of can
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
 import torch
@@ -18,6 +17,8 @@ from torch import nn
 
 from qtopt_torchrl.fast.scorers import Scorer, make_scorer, scoring_dtype
 from qtopt_torchrl.modules.critic import network_of
+# (the cem block's dataclass and options live in the torch-free settings, which config.validate reads)
+from qtopt_torchrl.settings import CEM_STARTS as STARTS, OUTPUTS, REFITS, CEMConfig  # noqa: F401
 
 
 @runtime_checkable
@@ -30,63 +31,6 @@ class SearchingScorer(Protocol):
 
     def maximize(self, low: torch.Tensor, high: torch.Tensor, num_elites: int, init_std: float, std_floor: float,
                  noise: torch.Tensor | None, iterations: int, samples: int) -> tuple[torch.Tensor, torch.Tensor]: ...
-
-
-REFITS = ("clipped", "raw")
-OUTPUTS = ("best", "mean")
-STARTS = ("centre", "proposal")
-
-
-@dataclass(frozen=True)
-class CEMConfig:
-    """CEM hyper-parameters.
-
-    Args:
-        num_samples: candidate actions per state and iteration.
-        num_elites: best candidates the Gaussian is refit to.
-        num_iterations: sample-score-refit rounds.
-        init_std: initial std in action-box units (1 = half the box width).
-        std_floor: lower bound of the refit std (box units): no collapse, no NaN with one elite.
-        refit: what the Gaussian is refit to: ``clipped``, the elites' actions (QT-Opt), or ``raw``, the elites'
-            draws before the clip to the box. A raw mean may leave the box, so that most of the next round's
-            draws land on the faces the critic favours: the search reaches a corner of an 8-D box (mean
-            coordinate 0.96 at 64 / 8 / 4 against 0.85 clipped, ``tests/test_cem.py``), where the clipped refit's
-            std shrinks before its mean gets there. Inside the box the two are the same search.
-        output: what the search returns: ``best``, the best candidate scored in any round (QT-Opt), or ``mean``,
-            the last round's elites' mean clipped to the box (scored once more). Where the critic is flat the mean
-            of the elites stays near their centre rather than jumping to whichever draw the critic's noise favours;
-            where it has a peak, the elites and their mean sit on it (a corner included, with ``refit=raw``).
-        start: where the acting CEM's first Gaussian is centred: ``centre``, the box's centre (QT-Opt), or
-            ``proposal``, each state's action of the target search's learned proposal (``search.kind=proposal``,
-            ``modules.search.ProposalSearch``), which is then also one of the first round's candidates. The
-            target's CEM (``search.kind=cem``) always starts at the centre.
-    """
-
-    num_samples: int = 64
-    num_elites: int = 6
-    num_iterations: int = 2
-    init_std: float = 1.0
-    std_floor: float = 1e-2
-    refit: str = "clipped"
-    output: str = "best"
-    start: str = "centre"
-
-    def __post_init__(self):
-        for name in ("num_samples", "num_elites", "num_iterations"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"cem.{name} must be >= 1, got {getattr(self, name)}")
-        if self.num_elites > self.num_samples:
-            raise ValueError(
-                f"cem.num_elites ({self.num_elites}) must not exceed cem.num_samples ({self.num_samples})"
-            )
-        if not self.init_std > 0 or not self.std_floor > 0:
-            raise ValueError("cem.init_std and cem.std_floor must be > 0")
-        if self.refit not in REFITS:
-            raise ValueError(f"cem.refit={self.refit!r} is not one of {', '.join(REFITS)}")
-        if self.output not in OUTPUTS:
-            raise ValueError(f"cem.output={self.output!r} is not one of {', '.join(OUTPUTS)}")
-        if self.start not in STARTS:
-            raise ValueError(f"cem.start={self.start!r} is not one of {', '.join(STARTS)}")
 
 
 def cem_maximize(

@@ -44,71 +44,12 @@ does not step them).
 from __future__ import annotations
 
 import copy
-from dataclasses import dataclass
 
 import torch
 from torch import nn
 
-KINDS = ("cem", "memory", "proposal")
-STARTS = ("uniform", "action")
-
-
-@dataclass(frozen=True)
-class SearchConfig:
-    """The target's maximiser (``search`` in ``conf/config.yaml``).
-
-    Args:
-        kind: ``cem`` (a fresh CEM, ``cem.*``, for every target) or ``memory`` (``MemorySearch``).
-        local_samples: candidates drawn around the remembered action.
-        local_std: their std, in half-widths of the box.
-        uniform_samples: candidates drawn uniformly over the box.
-        start: where the search of a transition starts before anything is remembered: ``uniform`` (a uniform draw)
-            or ``action`` (the transition's own action: an action the data holds near ``s'``, so the search climbs
-            from the data's support instead of from wherever the critic extrapolates).
-        proposal_hidden: ``kind=proposal``: the proposal network's hidden layer sizes (ReLU).
-        proposal_lr: ``kind=proposal``: its Adam learning rate (one step after each target search).
-
-    With ``kind=proposal`` the local samples are drawn around the proposal's action, not around the remembered one.
-    """
-
-    kind: str = "cem"
-    local_samples: int = 8
-    local_std: float = 0.1
-    uniform_samples: int = 4
-    start: str = "uniform"
-    proposal_hidden: tuple[int, ...] = (256, 256)
-    proposal_lr: float = 1e-3
-
-    def __post_init__(self):
-        if self.kind not in KINDS:
-            raise ValueError(f"search.kind={self.kind!r} is not one of {', '.join(KINDS)}")
-        for name in ("local_samples", "uniform_samples"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
-                raise ValueError(f"search.{name}={value!r} must be an integer >= 0")
-        if self.start not in STARTS:
-            raise ValueError(f"search.start={self.start!r} is not one of {', '.join(STARTS)}")
-        if self.uniform_samples < 1 and self.start == "uniform":
-            raise ValueError(f"search.uniform_samples={self.uniform_samples} must be >= 1 with search.start=uniform: "
-                             f"a uniform draw starts the search of a transition with no remembered action")
-        if not 0 < float(self.local_std) <= 2:
-            raise ValueError(f"search.local_std={self.local_std} must be in (0, 2] half-widths of the box")
-        hidden = self.proposal_hidden
-        if not (isinstance(hidden, (list, tuple)) and hidden
-                and all(isinstance(h, int) and not isinstance(h, bool) and h > 0 for h in hidden)):
-            raise ValueError(f"search.proposal_hidden={hidden!r} must be a non-empty list of positive integers "
-                             f"(the proposal's hidden layer sizes, e.g. [256, 256])")
-        object.__setattr__(self, "proposal_hidden", tuple(hidden))
-        lr = self.proposal_lr
-        if isinstance(lr, bool) or not isinstance(lr, (int, float)) or not 0 < float(lr) < float("inf"):
-            raise ValueError(f"search.proposal_lr={lr!r} must be a finite number > 0 (the proposal's Adam "
-                             f"learning rate, e.g. 1e-3)")
-
-    @property
-    def candidates(self) -> int:
-        """Critic evaluations per next state: the remembered action, (``kind=proposal``) the proposal's, the local
-        and the uniform samples."""
-        return 1 + (self.kind == "proposal") + self.local_samples + self.uniform_samples
+# (the search block's dataclass and options live in the torch-free settings, which config.validate reads)
+from qtopt_torchrl.settings import SEARCH_KINDS as KINDS, SEARCH_STARTS as STARTS, SearchConfig  # noqa: F401
 
 
 class MemorySearch(nn.Module):

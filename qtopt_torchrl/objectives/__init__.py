@@ -54,10 +54,7 @@ def make_search(config: SearchConfig, action_dim: int, critic) -> MemorySearch |
 
 def search_config(cfg) -> SearchConfig:
     """The target's maximiser of ``cfg`` (``search``; the CEM in configs that predate it)."""
-    from omegaconf import OmegaConf
-
-    given = OmegaConf.select(cfg, "search", default=None)
-    return SearchConfig(**OmegaConf.to_container(given, resolve=True)) if given else SearchConfig()
+    return SearchConfig.of(cfg)
 
 
 def make_target_updater(cfg, loss: QTOptLoss) -> PolyakLagUpdate:
