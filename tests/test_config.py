@@ -229,6 +229,8 @@ BAD_VALUES = [
     ("cem.std_floor=10", "cem.std_floor"),
     ("cem.std_floor=0.5", "cem.std_floor=0.5 must be below cem.init_std=0.1"),
     ("cem.init_std=1e30", "cem.init_std"),
+    ("stabilizers.n_step=0", "stabilizers.n_step=0 must be an integer >= 1"),  # (under recipe=tuned's interpolation)
+    ("search.local_std=5", "search.local_std=5 must be a finite number in (0.0, 2.0]"),
     ("env.id=CarRacing-v3", 'pip install "gymnasium[box2d]"'),
     ("replay.capacity=1000000000000", "replay.capacity=1000000000000: the data buffers would take about"),
     ("data.save_dataset=true data.dataset_path=/proc/nope/ds", "data.dataset_path: /proc/nope/ds cannot be written"),
