@@ -18,7 +18,6 @@ from omegaconf import OmegaConf
 
 from qtopt_torchrl.errors import ConfigError
 
-BACKENDS = ("tensorboard", "csv", "wandb", "mlflow", "none")
 EXTRAS = {"wandb": "wandb", "mlflow": "mlflow"}  # backend -> the module it needs (its pip extra has the name)
 
 
