@@ -10,7 +10,7 @@
 
 Beside them, what the losses call in place of the module's own pass, each falling back to it where it does not
 apply: ``fast.plain.q_value`` (a plain ReLU critic's Q as one addmm a layer), ``fast.quantile`` (IQN's head and
-the quantile Huber loss on the kernels), ``fast.params.params_in`` (a parameter set swapped in).
+the quantile Huber loss on the kernels).
 
 ``fast.kernel``, ``fast.plain`` and ``fast.scorers`` read critics through their layers and ``score_head`` and
 import nothing else of the package (they sit below ``modules``); ``fast.quantile`` and ``fast.update`` sit above

@@ -45,7 +45,6 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import NoisyLinear
 from torchrl.objectives import LossModule, SoftUpdate
 
-from qtopt_torchrl.fast.params import params_in
 from qtopt_torchrl.fast.plain import q_value
 from qtopt_torchrl.fast.scorers import compiled_target_cem
 from qtopt_torchrl.modules.critic import is_plain, network_of
@@ -53,6 +52,7 @@ from qtopt_torchrl.modules.cem import CEMConfig, cem_maximize, critic_scorer, sc
 from qtopt_torchrl.modules.search import MemorySearch, Proposal
 from qtopt_torchrl.objectives.elements import element_loss
 from qtopt_torchrl.objectives.functional import clipped_double_q_target
+from qtopt_torchrl.objectives.params import params_in
 from qtopt_torchrl.objectives.stabilizers import DISCOUNT_KEY, independent_copy
 
 
@@ -192,7 +192,7 @@ class QTOptLoss(LossModule):
 
     def params_in(self, params: TensorDictParams):
         """``params`` (theta, theta1 or theta2) in ``value_network`` for the ``with`` block: what
-        ``params.to_module(value_network)`` does, at a third of its cost (``fast.params.params_in``)."""
+        ``params.to_module(value_network)`` does, at a third of its cost (``objectives.params.params_in``)."""
         return params_in(self.value_network, params, self.__dict__.setdefault("_slots", {}))
 
     @torch.no_grad()
