@@ -24,8 +24,9 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from qtopt_torchrl.allocator import keep_freed_memory  # noqa: E402
-from qtopt_torchrl.modules import CEMConfig, MLPCritic, cem_maximize, fused_scoring  # noqa: E402
-from qtopt_torchrl.fast import kernel as fused, make_scorer  # noqa: E402
+from qtopt_torchrl.modules import CEMConfig, MLPCritic, cem_maximize  # noqa: E402
+from qtopt_torchrl.fast import Backend  # noqa: E402
+from qtopt_torchrl.fast import kernel as fused  # noqa: E402
 from qtopt_torchrl.fast.quantile import fused_quantile_huber_loss  # noqa: E402
 from qtopt_torchrl.objectives.functional import quantile_huber_loss  # noqa: E402
 
@@ -50,14 +51,12 @@ def timed(variants: dict, calls: int, rounds: int = 10) -> dict[str, float]:
     best = dict.fromkeys(variants, float("inf"))
     per_window = max(calls // rounds, 1)
     for _ in range(rounds):
-        for name, (fn, kernel) in variants.items():
-            fused_scoring(kernel)
+        for name, fn in variants.items():
             fn(), fn()
             start = time.perf_counter()
             for _ in range(per_window):
                 fn()
             best[name] = min(best[name], (time.perf_counter() - start) * 1e3 / per_window)
-    fused_scoring(True)
     return best
 
 
@@ -77,13 +76,13 @@ def main() -> None:
     critic = MLPCritic(obs_dim, act_dim, [256, 256])
     states, low, high, config = torch.randn(256, obs_dim), -torch.ones(act_dim), torch.ones(act_dim), CEMConfig()
     candidates = torch.rand(256, 64, act_dim) * 2 - 1
-    bf16 = torch.bfloat16
+    kernel, onednn = Backend.choose("bf16", "cpu"), Backend.choose("bf16", "cpu", fused=False)  # (precision.fused)
     print(f"# {args.env} (obs {obs_dim}, act {act_dim}), 256 states, CEM 64/6/2, critic 256x256, {torch.get_num_threads()} threads")
     with torch.no_grad():
         score = timed(
             {
-                "kernel": (lambda: make_scorer(critic, states, bf16)(candidates), True),
-                "onednn": (lambda: make_scorer(critic, states, bf16)(candidates), False),
+                "kernel": lambda: kernel.scorer(critic, states)(candidates),
+                "onednn": lambda: onednn.scorer(critic, states)(candidates),
             },
             args.calls,
         )
@@ -91,9 +90,9 @@ def main() -> None:
               f"({score['onednn'] / score['kernel']:.2f}x)")
         cem = timed(
             {
-                "kernel": (lambda: cem_maximize(make_scorer(critic, states, bf16), low, high, 256, config), True),
-                "loop+kernel": (lambda: cem_maximize(TorchLoop(make_scorer(critic, states, bf16)), low, high, 256, config), True),
-                "loop+onednn": (lambda: cem_maximize(make_scorer(critic, states, bf16), low, high, 256, config), False),
+                "kernel": lambda: cem_maximize(kernel.scorer(critic, states), low, high, 256, config),
+                "loop+kernel": lambda: cem_maximize(TorchLoop(kernel.scorer(critic, states)), low, high, 256, config),
+                "loop+onednn": lambda: cem_maximize(onednn.scorer(critic, states), low, high, 256, config),
             },
             args.calls,
         )
@@ -106,7 +105,7 @@ def main() -> None:
         loss = fused_quantile_huber_loss(pred, target, taus, 1.0) if fused else None
         (quantile_huber_loss(pred, target, taus, 1.0) if loss is None else loss).mean().backward()
 
-    q = timed({"kernel": (lambda: quantile(True), True), "torch": (lambda: quantile(False), False)}, max(args.calls // 4, 10), rounds=5)
+    q = timed({"kernel": lambda: quantile(True), "torch": lambda: quantile(False)}, max(args.calls // 4, 10), rounds=5)
     print(f"quantile Huber loss, 256 x 100 x 100 pairs, forward + backward: kernel {q['kernel']:.3f} ms, "
           f"torch {q['torch']:.3f} ms ({q['torch'] / q['kernel']:.1f}x)")
     print(f"cem_ms={cem['kernel']:.3f} ratio_vs_onednn_loop={cem['loop+onednn'] / cem['kernel']:.2f}")

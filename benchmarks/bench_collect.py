@@ -30,6 +30,7 @@ from torchrl.collectors import Collector  # noqa: E402
 
 from qtopt_torchrl.allocator import keep_freed_memory  # noqa: E402
 from qtopt_torchrl.envs import env_dims, make_batched_env, make_env  # noqa: E402
+from qtopt_torchrl.fast import Backend  # noqa: E402
 from qtopt_torchrl.modules import CEMConfig, make_actor, make_critic  # noqa: E402
 from omegaconf import OmegaConf  # noqa: E402
 
@@ -41,7 +42,7 @@ def collector_for(env_id: str, num_envs: int, kind: str, steps_per_batch: int = 
     env = make_env(env_id, seed=0) if num_envs == 1 else make_batched_env(env_id, num_envs, 0, kind=kind)
     obs_dim, act_dim = env_dims(env)
     critic = make_critic(AGENT, obs_dim, act_dim)
-    actor = make_actor(critic, env.action_spec, CEMConfig(), "auto")
+    actor = make_actor(critic, env.action_spec, CEMConfig(), "auto", backend=Backend.choose("auto", "cpu"))
     collector = Collector(
         env, actor, frames_per_batch=num_envs * steps_per_batch, total_frames=-1, auto_register_policy_transforms=False
     )

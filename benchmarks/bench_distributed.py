@@ -38,6 +38,7 @@ from bench_update import BATCH, CEM, HIDDEN, random_transitions  # noqa: E402
 from qtopt_torchrl.bellman import BellmanUpdater  # noqa: E402
 from qtopt_torchrl.data import PERConfig, make_data_buffer, make_training_buffer  # noqa: E402
 from qtopt_torchrl.envs import env_dims, make_env  # noqa: E402
+from qtopt_torchrl.fast import Backend  # noqa: E402
 from qtopt_torchrl.modules import make_critic  # noqa: E402
 from qtopt_torchrl.objectives import make_loss  # noqa: E402
 
@@ -65,7 +66,8 @@ def fill(buffer, capacity: int, dims) -> None:
 
 def single_process(cfg, spec, dims, capacity: int, seconds: float) -> tuple[float, float]:
     """Bellman updates/s of the single-process path, and the seconds of one target computation."""
-    loss = make_loss(cfg, make_critic(cfg.agent, *dims, cfg.exploration), spec, CEM, cfg.precision.cem)
+    loss = make_loss(cfg, make_critic(cfg.agent, *dims, cfg.exploration), spec, CEM, cfg.precision.cem,
+                     backend=Backend.from_config(cfg.precision, "cpu"))
     data = make_data_buffer(capacity, BATCH)
     fill(data, capacity, dims)
     bellman = BellmanUpdater(loss, data, make_training_buffer(BATCH, BATCH), BATCH)
@@ -157,7 +159,8 @@ def main() -> None:
         per_data = make_ray_buffer(args.capacity, BATCH, PERConfig(), False, {"num_cpus": 0})
         fill(per_data, args.capacity, dims)
         store = ray.remote(WeightStore).options(num_cpus=0).remote()
-        loss = make_loss(cfg, make_critic(cfg.agent, *dims, cfg.exploration), spec, CEM, cfg.precision.cem)
+        loss = make_loss(cfg, make_critic(cfg.agent, *dims, cfg.exploration), spec, CEM, cfg.precision.cem,
+                         backend=Backend.from_config(cfg.precision, "cpu"))
         weights = {k: v.detach().clone() for k, v in loss.state_dict().items()}
         ray.get(store.publish.remote("loss", weights))
         rates = {}

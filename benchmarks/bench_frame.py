@@ -37,6 +37,7 @@ from torch.utils._python_dispatch import TorchDispatchMode  # noqa: E402
 from torch.utils.flop_counter import flop_registry  # noqa: E402
 
 import qtopt_torchrl.config  # noqa: E402,F401  (the config resolvers)
+from qtopt_torchrl.fast import Backend  # noqa: E402
 from qtopt_torchrl.machine import describe  # noqa: E402
 from qtopt_torchrl.modules import cem as cem_module  # noqa: E402
 from qtopt_torchrl.objectives import qtopt as qtopt_module  # noqa: E402
@@ -86,17 +87,17 @@ class ScoredPairs:
                 return inner(actions)
             return score
 
-        def q(network, observation, action):
+        def q(loss, network, observation, action):
             counter.count += action.shape[:-1].numel()
-            return counter._q(network, observation, action)
+            return counter._q(loss, network, observation, action)
 
         cem_module.critic_scorer = qtopt_module.critic_scorer = scorer
-        qtopt_module.QTOptLoss.q = staticmethod(q)
+        qtopt_module.QTOptLoss.q = q
         return self
 
     def __exit__(self, *exc):
         cem_module.critic_scorer = qtopt_module.critic_scorer = self._scorer
-        qtopt_module.QTOptLoss.q = staticmethod(self._q)
+        qtopt_module.QTOptLoss.q = self._q
 
 
 def counted(recipe: str, env: str, common: list[str]) -> dict:
@@ -165,7 +166,7 @@ def main(argv=None) -> None:
     threads = args.threads or os.cpu_count()
     torch.set_num_threads(threads)
     common = [f"threads={threads}"]
-    machine = describe(torch.device("cpu"), "auto", True)
+    machine = describe(torch.device("cpu"), Backend.choose("auto", "cpu"))
     print(f"machine: {platform.processor() or machine.get('cpu')}, SIMD {machine.get('cpu_capability')}, CEM scoring "
           f"{machine.get('cem_scoring')}, torch {torch.__version__}, {threads} thread(s), env {args.env}")
     results = {}

@@ -23,6 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_update import BATCH, CEM, HIDDEN, random_transitions, rate  # noqa: E402
 from qtopt_torchrl.bellman import BellmanUpdater  # noqa: E402
 from qtopt_torchrl.data import PERConfig, make_data_buffer, make_training_buffer, route_priorities  # noqa: E402
+from qtopt_torchrl.fast import Backend  # noqa: E402
 from qtopt_torchrl.modules import MLPCritic  # noqa: E402
 from qtopt_torchrl.objectives import PolyakLagUpdate, QTOptLoss  # noqa: E402
 
@@ -46,7 +47,7 @@ def sample_and_update(buffer, prioritized: bool):
 
 def update_step(per: PERConfig | None):
     critic = MLPCritic(9, 2, HIDDEN)
-    loss = QTOptLoss(critic, -torch.ones(2), torch.ones(2), cem=CEM, precision="auto")
+    loss = QTOptLoss(critic, -torch.ones(2), torch.ones(2), cem=CEM, precision="auto", backend=Backend.choose("auto", "cpu"))
     updater = PolyakLagUpdate(loss, tau=0.005, lag=100)
     optimizer = torch.optim.Adam(loss.parameters(), lr=3e-4)
     data = filled_buffer(100_000, per)

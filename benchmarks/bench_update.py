@@ -32,7 +32,7 @@ sizes: ``f`` is the default update's FLOP rate over the measured peak of the pre
 from __future__ import annotations
 
 import argparse
-import contextlib
+import dataclasses
 import os
 import platform
 import sys
@@ -46,9 +46,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from qtopt_torchrl.allocator import keep_freed_memory  # noqa: E402
 from qtopt_torchrl.bellman import BellmanUpdater  # noqa: E402
 from qtopt_torchrl.data import make_data_buffer, make_training_buffer  # noqa: E402
-from qtopt_torchrl.modules import CEMConfig, IQNCritic, MLPCritic, QRCritic, compile_scoring, scoring_dtype  # noqa: E402
-from qtopt_torchrl.fast import fused_scoring  # noqa: E402
-from qtopt_torchrl.fast import scorers as scorer_module  # noqa: E402
+from qtopt_torchrl.modules import CEMConfig, IQNCritic, MLPCritic, QRCritic  # noqa: E402
+from qtopt_torchrl.fast import Backend  # noqa: E402
 from qtopt_torchrl.objectives import PolyakLagUpdate, QTOptLoss, QuantileQTOptLoss, make_optimizer  # noqa: E402
 from qtopt_torchrl.update import make_update  # noqa: E402
 from tensordict import TensorDict  # noqa: E402
@@ -89,15 +88,15 @@ def make_critic(agent: str, obs_dim: int, act_dim: int):
     raise ValueError(f"unknown agent {agent!r}")
 
 
-def update_parts(obs_dim: int, act_dim: int, precision: str, agent: str = "qtopt"):
-    """The library's components of one update: ``(loss, target updater, optimizer, training buffer,
-    Bellman updater)`` over a data buffer of 50k random transitions."""
+def update_parts(obs_dim: int, act_dim: int, backend: Backend, agent: str = "qtopt"):
+    """The library's components of one update on ``backend`` (``scorer_path``'s): ``(loss, target updater, optimizer,
+    training buffer, Bellman updater)`` over a data buffer of 50k random transitions."""
     critic = make_critic(agent, obs_dim, act_dim)
     low, high = -torch.ones(act_dim), torch.ones(act_dim)
     if agent == "qtopt":
-        loss = QTOptLoss(critic, low, high, cem=CEM, precision=precision)
+        loss = QTOptLoss(critic, low, high, cem=CEM, backend=backend)
     else:
-        loss = QuantileQTOptLoss(critic, low, high, cem=CEM, precision=precision)
+        loss = QuantileQTOptLoss(critic, low, high, cem=CEM, backend=backend)
     updater = PolyakLagUpdate(loss, tau=0.005, lag=100)
     optimizer = make_optimizer(loss.parameters(), 3e-4, torch.device("cpu"), max_grad_norm=10.0)  # the trainer's default
     data = make_data_buffer(50_000, BATCH)
@@ -106,11 +105,11 @@ def update_parts(obs_dim: int, act_dim: int, precision: str, agent: str = "qtopt
     return loss, updater, optimizer, training, BellmanUpdater(loss, data, training, BATCH)
 
 
-def project_update(obs_dim: int, act_dim: int, precision: str, agent: str = "qtopt", plain: bool = True):
-    """The library's own update step, built from its components as the trainer builds it (``update.make_update``):
-    ``PlainUpdate`` (``fast/update.py``) where it applies and ``plain``, else the general update (the paper's
-    one-batch training buffer skipped: ``BellmanUpdater.holds_one_batch``)."""
-    loss, updater, optimizer, training, bellman = update_parts(obs_dim, act_dim, precision, agent)
+def project_update(obs_dim: int, act_dim: int, path: str = "fused", agent: str = "qtopt", plain: bool = True):
+    """The library's own update step on the backend of ``path`` (``scorer_path``), built from its components as the
+    trainer builds it (``update.make_update``): ``PlainUpdate`` (``fast/update.py``) where it applies and ``plain``,
+    else the general update (the paper's one-batch training buffer skipped: ``BellmanUpdater.holds_one_batch``)."""
+    loss, updater, optimizer, training, bellman = update_parts(obs_dim, act_dim, scorer_path(path), agent)
     return make_update(loss, optimizer, updater, bellman, 1, fast=plain)
 
 
@@ -169,23 +168,18 @@ def per_state_update(obs_dim: int, act_dim: int):
     return step
 
 
-@contextlib.contextmanager
-def scorer_path(path: str):
-    """Which bf16 CEM scorer the project's update uses: ``fused`` (the default on AMX CPUs: the fused AMX
-    kernel, ``fast/kernel.py``), ``onednn`` (three oneDNN calls per scoring pass: the default on AMX /
-    AVX512-BF16 CPUs until session 5, and where the kernel cannot run), ``generic`` (the state half
-    broadcast into the first layer, an fp32 head: what every other device runs, and the CPU default until
-    session 3); ``+compile`` adds ``precision.compile``."""
-    width = scorer_module._CONCAT_MAX_WIDTH
-    scorer_module._CONCAT_MAX_WIDTH = 0 if path.startswith("generic") else width  # 0: no input is narrow enough
-    fused_scoring(path.startswith("fused"))
-    compile_scoring(path.endswith("+compile"))
-    try:
-        yield
-    finally:
-        scorer_module._CONCAT_MAX_WIDTH = width
-        fused_scoring(True)
-        compile_scoring(False)
+def scorer_path(path: str, precision: str = "auto") -> Backend:
+    """The backend of the bf16 CEM scorer a variant's update uses: ``fused`` (the default on AMX CPUs: the fused AMX
+    kernel, ``fast/kernel.py``), ``onednn`` (three oneDNN calls per scoring pass, ``precision.fused=false``: the
+    default on AMX / AVX512-BF16 CPUs until session 5, and where the kernel cannot run), ``generic`` (the state half
+    broadcast into the first layer, an fp32 head: what every other device runs, and the CPU default until session
+    3); ``+compile`` adds ``precision.compile``; ``fp32``: ``precision.cem=fp32``. (Each is what ``Backend.choose``
+    picks for those settings here, and ``generic`` the same with the scoring path set to it.)"""
+    name, compiled = path.removesuffix("+compile"), path.endswith("+compile")
+    if name == "fp32":
+        return Backend.choose("fp32", "cpu", compile=compiled)
+    backend = Backend.choose(precision, "cpu", fused=name == "fused", compile=compiled)
+    return dataclasses.replace(backend, scoring="generic") if name == "generic" else backend
 
 
 def compare(variants: dict, seconds: float, rounds: int = 5) -> dict[str, float]:
@@ -193,20 +187,18 @@ def compare(variants: dict, seconds: float, rounds: int = 5) -> dict[str, float]
     a variant's rate is its best window. The machine is shared: interleaving gives every variant the
     same background load, and the best window is the least disturbed one.
 
-    ``variants`` maps a name to ``(step, path)``: ``path`` is the ``scorer_path`` it runs under.
+    ``variants`` maps a name to ``(step, compiled)``: ``compiled``, whether its first calls compile (more warm-up).
     """
     best = dict.fromkeys(variants, 0.0)
-    for name, (step, path) in variants.items():  # warm-up (and compilation)
-        with scorer_path(path):
-            for _ in range(10 if "compile" in path else 3):
-                step()
+    for name, (step, compiled) in variants.items():  # warm-up (and compilation)
+        for _ in range(10 if compiled else 3):
+            step()
     for _ in range(rounds):
-        for name, (step, path) in variants.items():
-            with scorer_path(path):
-                n, start = 0, time.perf_counter()
-                while time.perf_counter() - start < seconds / rounds or n == 0:
-                    step()
-                    n += 1
+        for name, (step, _) in variants.items():
+            n, start = 0, time.perf_counter()
+            while time.perf_counter() - start < seconds / rounds or n == 0:
+                step()
+                n += 1
             best[name] = max(best[name], n / (time.perf_counter() - start))
     return best
 
@@ -231,7 +223,7 @@ def main() -> None:
         torch.set_num_threads(args.threads)
     kept = False if args.system_malloc else keep_freed_memory()
     torch.manual_seed(0)
-    dtype = scoring_dtype("auto", torch.device("cpu"))
+    dtype = Backend.choose("auto", "cpu").dtype
     print(
         f"# machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cpus; torch {torch.__version__}, "
         f"{torch.get_num_threads()} threads, OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', 'unset')}; "
@@ -243,16 +235,16 @@ def main() -> None:
         obs_dim, act_dim = SIZES[env]
         bf16 = dtype == torch.bfloat16  # (without bf16 arithmetic the oneDNN and bf16 scorers do not run)
         variants = {
-            "project": (project_update(obs_dim, act_dim, "auto"), "fused"),
-            "general": (project_update(obs_dim, act_dim, "auto", plain=False), "fused"),
-            "fp32": (project_update(obs_dim, act_dim, "fp32"), "fused"),
-            "per_state": (per_state_update(obs_dim, act_dim), "fused"),
+            "project": (project_update(obs_dim, act_dim, "fused"), False),
+            "general": (project_update(obs_dim, act_dim, "fused", plain=False), False),
+            "fp32": (project_update(obs_dim, act_dim, "fp32"), False),
+            "per_state": (per_state_update(obs_dim, act_dim), False),
         }
         if bf16:
             variants.update({
-                "onednn": (project_update(obs_dim, act_dim, "auto", plain=False), "onednn"),
-                "generic": (project_update(obs_dim, act_dim, "auto", plain=False), "generic"),
-                "generic+compile": (project_update(obs_dim, act_dim, "auto", plain=False), "generic+compile"),
+                "onednn": (project_update(obs_dim, act_dim, "onednn", plain=False), False),
+                "generic": (project_update(obs_dim, act_dim, "generic", plain=False), False),
+                "generic+compile": (project_update(obs_dim, act_dim, "generic+compile", plain=False), True),
             })
         r = compare(variants, args.seconds, args.rounds)
         scorers = (f"oneDNN scorer {r['onednn']:.1f}; generic bf16 scorer {r['generic']:.1f}, with precision.compile "
@@ -267,8 +259,8 @@ def main() -> None:
         # qtopt as the trainer runs it (PlainUpdate) and its general update: the distributional agents run the
         # general path, and so do every PER, noisy-net or mixed-data configuration of any agent
         agents = ["qtopt", *args.agents.split(",")]
-        variants = {agent: (project_update(9, 2, "auto", agent), "fused") for agent in agents}
-        variants["qtopt_general"] = (project_update(9, 2, "auto", plain=False), "fused")
+        variants = {agent: (project_update(9, 2, "fused", agent), False) for agent in agents}
+        variants["qtopt_general"] = (project_update(9, 2, "fused", plain=False), False)
         r = compare(variants, args.seconds, args.rounds)
         for agent in agents[1:]:
             print(f"{agent}: {r[agent]:.1f} updates/s, {r['qtopt'] / r[agent]:.2f}x the cost of qtopt ({r['qtopt']:.1f} "
@@ -318,7 +310,7 @@ def default_update_against_peak(seconds: float, rounds: int, recipe: str | None 
         return trainer
 
     with tempfile.TemporaryDirectory() as run_dir:
-        rate = compare({"default": (built(cfg, run_dir).update, "fused")}, seconds, rounds)["default"]
+        rate = compare({"default": (built(cfg, run_dir).update, False)}, seconds, rounds)["default"]
     # (counted in fp32: oneDNN's bf16 calls and the fused kernel are opaque to the counter; the FLOPs are the same)
     with tempfile.TemporaryDirectory() as run_dir:
         counting = built(compose_run(recipe, "reacher", [*common, "precision.cem=fp32"]), run_dir)
@@ -326,7 +318,7 @@ def default_update_against_peak(seconds: float, rounds: int, recipe: str | None 
             counting.update()
         with FlopCount() as flops:
             counting.update()
-    scoring = scoring_dtype(cfg.precision.cem, torch.device("cpu")) or torch.float32
+    scoring = Backend.from_config(cfg.precision, "cpu").dtype or torch.float32
     peaks = {"fp32": matmul_peak(torch.float32)}
     if scoring == torch.bfloat16:
         peaks["bf16"] = matmul_peak(torch.bfloat16)

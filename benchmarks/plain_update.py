@@ -79,7 +79,7 @@ def main() -> None:
         sys.exit("the plain update needs the fused AMX kernel (an AMX-BF16 CPU and a C compiler)")
     keep_freed_memory()
     torch.manual_seed(0)
-    rates = compare({"plain": (plain_update(), "fused"), "project": (project_update(9, 2, "auto"), "fused")}, args.seconds)
+    rates = compare({"plain": (plain_update(), False), "project": (project_update(9, 2, "fused"), False)}, args.seconds)
     plain, project = 1e3 / rates["plain"], 1e3 / rates["project"]
     print(f"reacher sizes: plain tensors {rates['plain']:.1f} updates/s ({plain:.2f} ms), "
           f"this project's update {rates['project']:.1f} updates/s ({project:.2f} ms)")

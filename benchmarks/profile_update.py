@@ -30,7 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_update import SIZES, update_parts  # noqa: E402
 
 from qtopt_torchrl.allocator import keep_freed_memory  # noqa: E402
-from qtopt_torchrl.modules import compile_scoring  # noqa: E402
+from qtopt_torchrl.fast import Backend  # noqa: E402
 
 
 def main() -> None:
@@ -52,9 +52,9 @@ def main() -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     kept = False if args.system_malloc else keep_freed_memory()
-    compile_scoring(args.compile)
     torch.manual_seed(0)
-    loss, updater, optimizer, training, bellman = update_parts(*SIZES[args.env], args.precision, args.agent)
+    backend = Backend.choose(args.precision, "cpu", compile=args.compile)  # (precision.fused on: the default)
+    loss, updater, optimizer, training, bellman = update_parts(*SIZES[args.env], backend, args.agent)
 
     phases: dict[str, float] = {}
 

@@ -33,7 +33,7 @@ from qtopt_torchrl.checkpoint import find_checkpoint, load_checkpoint  # noqa: E
 from qtopt_torchrl.evaluate import load_agent  # noqa: E402
 from qtopt_torchrl.evaluation import evaluate_episodes, summarize  # noqa: E402
 from qtopt_torchrl.fast.plain import plain_forward, plain_layers  # noqa: E402
-from qtopt_torchrl.modules.cem import CEMConfig, cem_maximize, critic_scorer, scoring_dtype  # noqa: E402
+from qtopt_torchrl.modules.cem import CEMConfig, cem_maximize, critic_scorer  # noqa: E402
 from qtopt_torchrl.modules.critic import network_of  # noqa: E402
 from qtopt_torchrl.trainer import final_eval_seed, solved_threshold  # noqa: E402
 
@@ -83,7 +83,7 @@ class ProposalCEM(TensorDictModuleBase):
         else:
             base = self.actor.config
             config = CEMConfig(base.num_samples, base.num_elites, self.iterations, self.init_std, base.std_floor)
-            scorer = critic_scorer(self.actor.critic, flat, scoring_dtype(self.actor.precision, flat.device))
+            scorer = critic_scorer(self.actor.critic, flat, self.actor.backend)
             action, _ = cem_maximize(scorer, low, high, flat.shape[0], config, init_mean=u)
         tensordict.set("action", action.reshape(*observation.shape[:-1], -1))
         return tensordict

@@ -61,25 +61,21 @@ def code_version(package: Path | None = None) -> dict:
     return {"commit": commit.strip(), "tree_clean": status.strip() == ""}
 
 
-def describe(device, precision: str, fused: bool) -> dict:
-    """This process's machine as far as a run's numbers go: the CEM's scoring dtype (``precision.cem`` resolved
-    here), whether the fused AMX kernel scores it, the CPU's SIMD level (or the GPU), torch's version; then, for
-    reading wall times, the CPU model, cores and torch threads; then the code's commit and whether its tree was
-    clean, where it is a git checkout (``code_version``). (torch is imported here: ``analysis`` reads the records
-    without it.)"""
+def describe(device, backend) -> dict:
+    """This process's machine as far as a run's numbers go, under ``backend`` (the run's ``fast.Backend``, chosen for
+    ``device``): the CEM's scoring dtype (``precision.cem`` resolved here), whether the fused AMX kernel scores it, the
+    CPU's SIMD level (or the GPU), torch's version; then, for reading wall times, the CPU model, cores and torch
+    threads; then the code's commit and whether its tree was clean, where it is a git checkout (``code_version``).
+    (torch is imported here: ``analysis`` reads the records without it.)"""
     import torch
 
-    from qtopt_torchrl.fast.kernel import _library
-    from qtopt_torchrl.fast.scorers import scoring_dtype
-
-    dtype = scoring_dtype(precision, device)
     if device.type == "cuda":
         capability = f"cuda {torch.cuda.get_device_name(device)}"
     else:
         capability = torch.backends.cpu.get_cpu_capability()
     return {
-        "cem_scoring": "bf16" if dtype is torch.bfloat16 else "fp32",
-        "fused_kernel": bool(device.type == "cpu" and dtype is torch.bfloat16 and fused and _library() is not None),
+        "cem_scoring": "bf16" if backend.dtype is torch.bfloat16 else "fp32",
+        "fused_kernel": backend.scoring == "fused",
         "cpu_capability": capability,
         "torch": torch.__version__,
         "cpu": cpu_model(),
@@ -160,7 +156,10 @@ def main() -> None:
     to check before continuing a figure whose runs' ``machine.json`` say otherwise."""
     import torch
 
-    print(json.dumps(describe(torch.device("cpu"), "auto", True), indent=2))
+    from qtopt_torchrl.fast import Backend
+
+    cpu = torch.device("cpu")
+    print(json.dumps(describe(cpu, Backend.choose("auto", cpu)), indent=2))
 
 
 if __name__ == "__main__":

@@ -48,10 +48,11 @@ from qtopt_torchrl.data.replay import LocalBuffers, make_replay
 from qtopt_torchrl.envs import action_bounds, check_env_id, env_dims, episode_recorders, make_batched_env, make_env
 from qtopt_torchrl.errors import RunInterrupted
 from qtopt_torchrl.evaluation import EvalResult, final_eval_seed, make_eval_env, solved_threshold  # noqa: F401
+from qtopt_torchrl.fast import Backend
 from qtopt_torchrl.guard import Q_BOUND_FACTOR, DivergenceGuard, TrainingDiverged  # noqa: F401
 from qtopt_torchrl.loggers import flush as flush_logger, log_scalars, run_logger
 from qtopt_torchrl.machine import describe as describe_machine, record_machine
-from qtopt_torchrl.modules import CEMConfig, compile_scoring, fused_scoring, make_actor, make_critic, make_exploration_policy, resolve_device
+from qtopt_torchrl.modules import CEMConfig, make_actor, make_critic, make_exploration_policy, resolve_device
 from qtopt_torchrl.objectives import make_loss, make_optimizer, make_target_updater
 from qtopt_torchrl.objectives.stabilizers import Stabilizers
 from qtopt_torchrl.progress import Progress
@@ -130,13 +131,12 @@ class Trainer:
         critic = make_critic(
             cfg.agent, observation_dim, action_dim, cfg.exploration, layer_norm=self.stabilizers.layer_norm
         ).to(self.device)
-        compile_scoring(cfg.precision.get("compile", False))
-        fused_scoring(cfg.precision.get("fused", True))
-        self.actor = make_actor(critic, self.env.action_spec, cem, cfg.precision.cem).to(self.device)
+        self.backend = Backend.from_config(cfg.precision, self.device)  # (the fast code, chosen once: fast/backend.py)
+        self.actor = make_actor(critic, self.env.action_spec, cem, cfg.precision.cem, backend=self.backend).to(self.device)
         self.policy = make_exploration_policy(self.actor, self.env.action_spec, cfg.exploration).to(self.device)
 
         # Loss, targets, optimizer.
-        self.loss = make_loss(cfg, critic, self.env.action_spec, cem, cfg.precision.cem).to(self.device)
+        self.loss = make_loss(cfg, critic, self.env.action_spec, cem, cfg.precision.cem, backend=self.backend).to(self.device)
         self.actor.proposal = self.loss.proposal  # (cem.start=proposal: acting starts at the target search's proposal)
         self.target_updater = make_target_updater(cfg, self.loss)
         self.optimizer = make_optimizer(self.loss.parameters(), cfg.optim.lr, self.device, cfg.optim.max_grad_norm)
@@ -280,7 +280,7 @@ class Trainer:
             (self.run_dir / "eval.csv").unlink(missing_ok=True)
         # (after a resume too: config.yaml says the budget this run now has)
         write_atomically(self.run_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
-        machine = describe_machine(self.device, cfg.precision.cem, cfg.precision.get("fused", True))
+        machine = describe_machine(self.device, self.backend)
         other_numerics = record_machine(self.run_dir, machine, self.frames)  # (machine.json)
         if other_numerics:
             log.warning(other_numerics)

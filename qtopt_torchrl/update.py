@@ -8,7 +8,8 @@ call:
   hand it back reordered: ``BellmanUpdater.holds_one_batch``), takes the loss's gradient, steps the optimizer
   (the norm clip first) and the target networks, resamples a noisy critic's noise and routes the priorities;
 - ``fast.update.PlainUpdate``, the same update on plain tensors where every setting allows it
-  (``PlainUpdate.applies``: the default configuration on an AMX CPU).
+  (``PlainUpdate.applies``: the default configuration with a loss whose backend scores on the fused kernel,
+  ``fast.Backend.plain_update``: on an AMX CPU).
 
 Every setting the general path reads either works on the fast one or keeps it from being picked
 (``tests/test_update.py``).
@@ -81,7 +82,7 @@ def make_update(loss, optimizer, target_updater, bellman: BellmanUpdater, gpb: i
                 sample: Callable[[], TensorDictBase] | None = None,
                 route_priorities: Callable[[TensorDictBase], None] | None = None, fast: bool = True) -> Update:
     """The update the trainer calls: ``PlainUpdate`` where ``fast`` and it applies (``PlainUpdate.applies``, from the
-    components, ``precision.*`` and the hardware), else ``GeneralUpdate`` (its ``bellman_update`` and ``sample``
+    components and the loss's backend: ``precision.*`` and the hardware), else ``GeneralUpdate`` (its ``bellman_update`` and ``sample``
     default to ``bellman_step`` and the Bellman updater's training buffer)."""
     if fast and PlainUpdate.applies(loss, optimizer, target_updater, bellman, gpb):
         return PlainUpdate(loss, optimizer, target_updater, bellman)

@@ -2,7 +2,9 @@ import pytest
 import torch
 
 from helpers import QuadraticCritic
-from qtopt_torchrl.modules import CEMActor, CEMConfig, cem_maximize, scoring_dtype
+from qtopt_torchrl.fast import Backend
+from qtopt_torchrl.fast.scorers import scoring_dtype
+from qtopt_torchrl.modules import CEMActor, CEMConfig, cem_maximize
 
 
 def test_cem_finds_known_argmax_per_state():
@@ -91,6 +93,7 @@ def test_scoring_dtype_choices(monkeypatch):
                             ({"avx2", "avx512f"}, None), (set(), None)):
         monkeypatch.setattr(scorers, "cpu_flags", lambda flags=flags: frozenset(flags))
         assert scoring_dtype("auto", cpu) is expected, flags
+        assert Backend.choose("auto", cpu).dtype is expected and Backend.reference("auto").dtype is expected, flags
 
 
 def test_a_process_capped_at_avx2_sees_no_avx512_or_amx_flags(monkeypatch, tmp_path):

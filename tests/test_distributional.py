@@ -6,11 +6,13 @@ import torch
 from tensordict import TensorDict
 
 from qtopt_torchrl.modules import CEMActor, CEMConfig
-from qtopt_torchrl.fast import make_scorer
+from qtopt_torchrl.fast import Backend
 from qtopt_torchrl.modules.critic import IQNCritic, QRCritic, midpoint_taus
 from qtopt_torchrl.modules.risk import distort, quantile_weights
 from qtopt_torchrl.objectives import PolyakLagUpdate, QuantileQTOptLoss
 from qtopt_torchrl.objectives.functional import quantile_huber_loss
+
+FP32, BF16 = Backend.choose("fp32", "cpu"), Backend.choose("bf16", "cpu")
 
 
 def _by_hand(pred, target, taus, kappa):
@@ -108,10 +110,10 @@ def test_head_shapes_with_the_cem_sample_dimension(make):
     obs, actions = torch.randn(4, 5), torch.rand(4, 7, 2) * 2 - 1
     value, z, taus = critic(obs, actions)
     assert value.shape == (4, 7, 1) and z.shape[:2] == (4, 7) and taus.shape == z.shape
-    scores = make_scorer(critic, obs)(actions)
+    scores = FP32.scorer(critic, obs)(actions)
     assert scores.shape == (4, 7) and torch.allclose(scores, value.squeeze(-1), atol=1e-5)
     # bf16 scoring stays close to fp32 (head in fp32).
-    assert (make_scorer(critic, obs, torch.bfloat16)(actions) - scores).abs().max() < 0.02
+    assert (BF16.scorer(critic, obs)(actions) - scores).abs().max() < 0.02
     z_single, taus_single = critic.quantiles(obs, actions[:, 0], num_taus=6)
     assert z_single.shape[0] == 4
     actor = CEMActor(critic, -torch.ones(2), torch.ones(2), CEMConfig(16, 4, 2))
@@ -133,7 +135,7 @@ def test_iqn_score_is_the_mean_of_its_quantiles_at_the_scoring_fractions(layer):
         phi = torch.relu(critic.cosine(torch.cos(torch.pi * taus[:, None] * torch.arange(64.0))))
         by_hand = (hidden.unsqueeze(-2) * phi * critic.head.weight[0]).sum(-1) + critic.head.bias
         assert torch.allclose(z, by_hand, atol=1e-5)
-    assert torch.allclose(make_scorer(critic, obs)(actions), z.mean(-1), atol=1e-5)
+    assert torch.allclose(FP32.scorer(critic, obs)(actions), z.mean(-1), atol=1e-5)
     # Different fractions give different quantiles: the embedding is used.
     assert (critic.quantiles_at(hidden, torch.tensor([0.1, 0.9])).diff(dim=-1).abs() > 0).any()
 

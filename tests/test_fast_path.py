@@ -7,17 +7,17 @@ bf16's resolution the elites differ, and so do the next iteration's samples, so 
 the same (within 1e-3) on only 40-80% of states of a random critic. The guard there is the value of
 the choice: bf16 must lose less than the CEM's own sampling noise (fp32, another seed) does.
 """
+import dataclasses
+
 import pytest
 import torch
 from tensordict import TensorDict
 from torch.nn import functional as F
 
 from qtopt_torchrl.modules import CEMConfig, IQNCritic, MLPCritic, QRCritic, cem_maximize
-from qtopt_torchrl.modules.cem import scoring_dtype
-from qtopt_torchrl.fast import kernel as fused, make_scorer
+from qtopt_torchrl.fast import Backend
+from qtopt_torchrl.fast import kernel as fused
 from qtopt_torchrl.fast import scorers as scorer_module
-from qtopt_torchrl.modules import fused_scoring
-from qtopt_torchrl.fast import compile_scoring
 from qtopt_torchrl.objectives import PolyakLagUpdate, QTOptLoss
 
 TOL = 0.01  # of the per-state Q spread over 64 uniform candidate actions
@@ -25,20 +25,20 @@ STATES, OBS, ACT = 1000, 9, 2  # Reacher sizes, paper-sized critics
 LOW, HIGH = -torch.ones(ACT), torch.ones(ACT)
 
 needs_bf16 = pytest.mark.skipif(
-    scoring_dtype("auto", torch.device("cpu")) is None, reason="this CPU has no native bf16 (AMX / AVX512-BF16)"
+    Backend.choose("auto", "cpu").dtype is None, reason="this CPU has no native bf16 (AMX / AVX512-BF16)"
 )
-
+FP32 = Backend.choose("fp32", "cpu")
 
 
 @pytest.fixture(params=["fused", "onednn"])
 def cpu_scorer(request):
-    """The bf16 CPU scorer under test: the fused AMX kernel (the default where it runs) or oneDNN's calls
-    (``precision.fused=false``, and the default on AVX512-BF16 CPUs without AMX)."""
+    """The backend of the bf16 CPU scorer under test: the fused AMX kernel (the default where it runs) or oneDNN's
+    calls (``precision.fused=false``, and the default on AVX512-BF16 CPUs without AMX)."""
     if request.param == "fused" and fused._library() is None:
         pytest.skip("the fused AMX kernel does not run here")
-    fused_scoring(request.param == "fused")
-    yield request.param
-    fused_scoring(True)
+    backend = Backend.choose("bf16", "cpu", fused=request.param == "fused")
+    assert backend.scoring == request.param
+    return backend
 
 
 CRITICS = {
@@ -58,13 +58,13 @@ def _critic(name: str, seed: int = 0):
     return critic
 
 
-def _cem(critic, obs, dtype, seed):
+def _cem(critic, obs, backend, seed):
     """The CEM's choices from the draws of ``seed``, the same whichever scorer (the fused kernel would draw
     its own: ``test_fused_kernel.py`` tests those)."""
     torch.manual_seed(seed)
     config = CEMConfig()
     noise = torch.randn(config.num_iterations, obs.shape[0], config.num_samples, ACT)
-    action, _ = cem_maximize(make_scorer(critic, obs, dtype), LOW, HIGH, obs.shape[0], config, noise)
+    action, _ = cem_maximize(backend.scorer(critic, obs), LOW, HIGH, obs.shape[0], config, noise)
     return action
 
 
@@ -82,13 +82,13 @@ def _torch_draws_in_the_kernel(monkeypatch):
 
 
 @torch.no_grad()
-def _value_gaps(critic, dtype, seed_a=100, seed_b=100):
-    """Per state: fp32 Q of the fp32 CEM's choice (seed_a) minus fp32 Q of the ``dtype`` CEM's choice
+def _value_gaps(critic, backend, seed_a=100, seed_b=100):
+    """Per state: fp32 Q of the fp32 CEM's choice (seed_a) minus fp32 Q of the ``backend``'s CEM's choice
     (seed_b)."""
     obs = torch.randn(STATES, OBS)
-    rescore = make_scorer(critic, obs)
-    reference = rescore(_cem(critic, obs, None, seed_a).unsqueeze(1)).squeeze(1)
-    other = rescore(_cem(critic, obs, dtype, seed_b).unsqueeze(1)).squeeze(1)
+    rescore = FP32.scorer(critic, obs)
+    reference = rescore(_cem(critic, obs, FP32, seed_a).unsqueeze(1)).squeeze(1)
+    other = rescore(_cem(critic, obs, backend, seed_b).unsqueeze(1)).squeeze(1)
     return reference - other
 
 
@@ -100,7 +100,7 @@ def test_bf16_picks_the_fp32_best_candidate_on_98_percent_of_states(name, cpu_sc
     critic = _critic(name)
     obs, candidates = torch.randn(STATES, OBS), torch.rand(STATES, 64, ACT) * 2 - 1
     with torch.no_grad():
-        low, exact = make_scorer(critic, obs, torch.bfloat16)(candidates), make_scorer(critic, obs)(candidates)
+        low, exact = cpu_scorer.scorer(critic, obs)(candidates), FP32.scorer(critic, obs)(candidates)
     best = exact.max(1).values
     gap = best - exact.gather(1, low.argmax(1, keepdim=True)).squeeze(1)
     spread = best - exact.min(1).values
@@ -115,8 +115,8 @@ def test_bf16_moves_the_cem_choice_less_than_its_own_sampling_noise(name):
     """Over the whole CEM the trajectories part (other elites, then other samples), but the value lost
     to bf16 is smaller than what another seed of the fp32 CEM loses (measured: 3-10x smaller)."""
     critic = _critic(name)
-    bf16_gap = _value_gaps(critic, torch.bfloat16).abs().mean()
-    seed_gap = _value_gaps(critic, None, seed_b=101).abs().mean()
+    bf16_gap = _value_gaps(critic, Backend.choose("bf16", "cpu")).abs().mean()
+    seed_gap = _value_gaps(critic, FP32, seed_b=101).abs().mean()
     assert bf16_gap < 0.5 * seed_gap
 
 
@@ -131,19 +131,17 @@ def test_bf16_targets_agree_with_fp32_targets(compiled, cpu_scorer, monkeypatch)
     _torch_draws_in_the_kernel(monkeypatch)
     critic = _critic("mlp")
     targets, batch, rng_after, compile_held = {}, _transitions(), {}, False
-    for precision in ("fp32", "bf16"):
-        loss = QTOptLoss(critic, LOW, HIGH, gamma=0.9, cem=CEMConfig(), precision=precision)
+    backends = {"fp32": Backend.choose("fp32", "cpu", fused=cpu_scorer.fused),
+                "bf16": dataclasses.replace(cpu_scorer, compile=compiled)}
+    for precision, backend in backends.items():
+        loss = QTOptLoss(critic, LOW, HIGH, gamma=0.9, cem=CEMConfig(), precision=precision, backend=backend)
         PolyakLagUpdate(loss, tau=0.005, lag=100)  # theta1 = theta2 = theta at construction
         torch.manual_seed(7)
-        try:
-            compile_scoring(compiled and precision == "bf16")
-            targets[precision] = loss.compute_target(batch)
-            if precision == "bf16":
-                compile_held = scorer_module.compiling_enabled()  # (a failed compile switches it off)
-        finally:
-            compile_scoring(False)
+        targets[precision] = loss.compute_target(batch)
+        if precision == "bf16":
+            compile_held = backend.compiling  # (a failed compile switches it off)
         rng_after[precision] = torch.get_rng_state()
-    if compiled and cpu_scorer == "fused":  # (the kernel runs the whole CEM: nothing is compiled)
+    if compiled and cpu_scorer.scoring == "fused":  # (the kernel runs the whole CEM: nothing is compiled)
         assert "fn" not in scorer_module._COMPILED_CEM
     elif compiled:
         if not compile_held:  # compiling failed and the targets were computed eagerly
@@ -152,7 +150,7 @@ def test_bf16_targets_agree_with_fp32_targets(compiled, cpu_scorer, monkeypatch)
         assert "fn" in scorer_module._COMPILED_CEM
         assert torch.equal(rng_after["fp32"], rng_after["bf16"])  # as many draws as the eager CEM's
     with torch.no_grad():
-        q = make_scorer(critic, batch["next", "observation"])(torch.rand(STATES, 64, ACT) * 2 - 1)
+        q = FP32.scorer(critic, batch["next", "observation"])(torch.rand(STATES, 64, ACT) * 2 - 1)
     spread = q.max(1).values - q.min(1).values
     diff = (targets["fp32"] - targets["bf16"]).abs()
     assert (diff <= TOL * 0.9 * spread).float().mean() >= 0.98
@@ -193,32 +191,28 @@ def test_cpu_bf16_scorer_is_as_close_to_fp32_as_the_plain_bf16_pass(cpu_scorer):
     critic = _critic("mlp")
     obs, actions = torch.randn(32, OBS), torch.rand(32, 16, ACT) * 2 - 1
     with torch.no_grad():
-        fast = make_scorer(critic, obs, torch.bfloat16)(actions)
+        fast = cpu_scorer.scorer(critic, obs)(actions)
         plain = _plain_bf16_scores(critic, obs, actions, critic.head.weight, critic.head.bias)
-        exact = make_scorer(critic, obs)(actions)
+        exact = FP32.scorer(critic, obs)(actions)
     assert torch.allclose(exact, critic(obs, actions).squeeze(-1), atol=1e-4)
     assert (fast - exact).abs().mean() <= 1.1 * (plain - exact).abs().mean()
     assert (fast - exact).abs().max() < 0.02 * exact.abs().max()
 
 
-def test_compiled_scoring_equals_eager_scoring(monkeypatch):
+def test_compiled_scoring_equals_eager_scoring():
     """``precision.compile`` fuses the element-wise stages of the generic scorer (the kernel and the oneDNN
-    scorer have none, so they are switched off here); the scores are the eager ones."""
-    monkeypatch.setattr(scorer_module, "_CONCAT_MAX_WIDTH", 0)  # no input is narrow enough for oneDNN's path
-    monkeypatch.setitem(fused._STATE, "enabled", False)  # nor the kernel: the generic path
+    scorer have none, so the backend here scores on the generic one); the scores are the eager ones."""
+    generic = dataclasses.replace(Backend.choose("auto", "cpu", fused=False), scoring="generic")
     critic = _critic("mlp")
     obs, actions = torch.randn(8, OBS), torch.rand(8, 16, ACT) * 2 - 1
-    dtype = scoring_dtype("auto", torch.device("cpu"))
+    dtype = generic.dtype
     with torch.no_grad():
-        eager = make_scorer(critic, obs, dtype)(actions)
-        try:
-            compile_scoring(True)
-            compiled = make_scorer(critic, obs, dtype)(actions)
-            if not scorer_module._COMPILE["enabled"]:  # the stages fell back to eager: nothing compared
-                pytest.skip("torch.compile is unavailable here (no C++ compiler?)")
-            assert {"first", "head"} <= set(scorer_module._COMPILED)  # the scorer was built on compiled stages
-        finally:
-            compile_scoring(False)
+        eager = generic.scorer(critic, obs)(actions)
+        compiling = dataclasses.replace(generic, compile=True)
+        compiled = compiling.scorer(critic, obs)(actions)
+        if not compiling.compiling:  # the stages fell back to eager: nothing compared
+            pytest.skip("torch.compile is unavailable here (no C++ compiler?)")
+        assert {"first", "head"} <= set(scorer_module._COMPILED)  # the scorer was built on compiled stages
     tol = 1e-5 if dtype is None else 0.02 * eager.abs().max().item()
     assert torch.allclose(compiled, eager, atol=tol)
 
@@ -231,7 +225,7 @@ def test_scoring_leaves_the_global_rng_alone():
     scorer_module._onednn_works.cache_clear()
     state = torch.get_rng_state()
     with torch.no_grad():
-        make_scorer(critic, obs, torch.bfloat16)(actions)
+        Backend.choose("bf16", "cpu").scorer(critic, obs)(actions)
     assert torch.equal(torch.get_rng_state(), state)
 
 
@@ -245,7 +239,7 @@ def test_bf16_scores_keep_their_resolution_when_q_is_large(cpu_scorer):
         critic.head.bias.fill_(1000.0)
     obs, candidates = torch.randn(STATES, OBS), torch.rand(STATES, 64, ACT) * 2 - 1
     with torch.no_grad():
-        low, exact = make_scorer(critic, obs, torch.bfloat16)(candidates), make_scorer(critic, obs)(candidates)
+        low, exact = cpu_scorer.scorer(critic, obs)(candidates), FP32.scorer(critic, obs)(candidates)
     best, spread = exact.max(1).values, exact.max(1).values - exact.min(1).values
     assert 4.0 > 10 * TOL * spread.median()  # the premise: bf16's step at 1000 dwarfs the tolerance
 
@@ -262,11 +256,13 @@ import resource, torch
 from qtopt_torchrl.allocator import keep_freed_memory
 if not keep_freed_memory():
     print("no-glibc"); raise SystemExit
-from qtopt_torchrl.modules import CEMConfig, MLPCritic, fused_scoring
-fused_scoring(False)  # oneDNN's layer-at-a-time calls: 8 MB of activations per layer (the kernel keeps none)
+from qtopt_torchrl.fast import Backend
+from qtopt_torchrl.modules import CEMConfig, MLPCritic
 from qtopt_torchrl.objectives import PolyakLagUpdate, QTOptLoss
 from tensordict import TensorDict
-loss = QTOptLoss(MLPCritic(9, 2, [256, 256]), -torch.ones(2), torch.ones(2), cem=CEMConfig(), precision="auto")
+# (precision.fused=false: oneDNN's layer-at-a-time calls, 8 MB of activations per layer; the kernel keeps none)
+loss = QTOptLoss(MLPCritic(9, 2, [256, 256]), -torch.ones(2), torch.ones(2), cem=CEMConfig(), precision="auto",
+                 backend=Backend.choose("auto", "cpu", fused=False))
 PolyakLagUpdate(loss, tau=0.005, lag=100)
 batch = TensorDict({"next": {"observation": torch.randn(256, 9), "reward": torch.randn(256, 1),
                              "terminated": torch.zeros(256, 1, dtype=torch.bool)}}, [256])

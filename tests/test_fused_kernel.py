@@ -8,12 +8,14 @@ import warnings
 import pytest
 import torch
 
-from qtopt_torchrl.modules import CEMConfig, MLPCritic, cem_maximize, fused_scoring
-from qtopt_torchrl.fast import kernel as fused, make_scorer
-from qtopt_torchrl.fast.scorers import fused_critic
+from qtopt_torchrl.modules import CEMConfig, MLPCritic, cem_maximize
+from qtopt_torchrl.fast import Backend
+from qtopt_torchrl.fast import kernel as fused
+from qtopt_torchrl.fast.scorers import kernel_fits
 
 needs_kernel = pytest.mark.skipif(fused._library() is None, reason="the fused AMX kernel does not run here (no AMX-BF16 CPU)")
 BF16 = torch.bfloat16
+KERNEL = Backend.choose("bf16", "cpu")  # the kernel's scoring where it runs (precision.fused, the default)
 
 
 def _layers(widths, seed):
@@ -91,16 +93,15 @@ def test_the_critics_scorer_is_the_kernel_and_the_switch_turns_it_off():
     torch.manual_seed(0)
     critic = MLPCritic(9, 2, [256, 256])
     obs, actions = torch.randn(16, 9), torch.rand(16, 8, 2) * 2 - 1
+    off = Backend.choose("bf16", "cpu", fused=False)
+    assert (KERNEL.scoring, KERNEL.fused, off.scoring, off.fused) == ("fused", True, "onednn", False)
     with torch.no_grad():
         exact = critic(obs, actions).squeeze(-1)
-        assert fused_critic(critic)
-        kernel = make_scorer(critic, obs, BF16)(actions)
-        try:
-            fused_scoring(False)
-            assert not fused_critic(critic)
-            onednn = make_scorer(critic, obs, BF16)(actions)
-        finally:
-            fused_scoring(True)
+        assert kernel_fits(critic)
+        assert isinstance(KERNEL.scorer(critic, obs), fused.FusedScorer)
+        kernel = KERNEL.scorer(critic, obs)(actions)
+        assert not isinstance(off.scorer(critic, obs), fused.FusedScorer)
+        onednn = off.scorer(critic, obs)(actions)
     for scores in (kernel, onednn):
         assert (scores - exact).abs().max() < 0.02 * exact.abs().max()
     assert not torch.equal(kernel, onednn)
@@ -119,9 +120,11 @@ def test_a_failed_build_says_so_once_and_the_cem_scores_with_onednn(monkeypatch,
         critic = MLPCritic(9, 2, [64, 64])
         with warnings.catch_warnings():
             warnings.simplefilter("error")  # said once: the scorer does not warn again
-            assert not fused_critic(critic)
+            assert not kernel_fits(critic)
+            backend = Backend.choose("bf16", "cpu")
+            assert backend.scoring == "onednn" and not backend.fused
             with torch.no_grad():
-                scores = make_scorer(critic, torch.randn(4, 9), BF16)(torch.rand(4, 8, 2))
+                scores = backend.scorer(critic, torch.randn(4, 9))(torch.rand(4, 8, 2))
         assert scores.shape == (4, 8) and torch.isfinite(scores).all()
     finally:
         fused._library.cache_clear()  # the next caller builds (or finds) the real one
@@ -176,7 +179,7 @@ def test_the_kernel_cem_is_cem_maximize_over_the_kernel_scores(act_dim, samples,
     config = CEMConfig(samples, 6, 2)
     noise = torch.randn(2, batch, samples, act_dim)
     with torch.no_grad():
-        scorer = make_scorer(critic, states, BF16)
+        scorer = KERNEL.scorer(critic, states)
         assert isinstance(scorer, fused.FusedScorer)
         action, score = cem_maximize(scorer, low, high, batch, config, noise)
         loop_action, loop_score = cem_maximize(_PlainScorer(scorer), low, high, batch, config, noise)
@@ -231,7 +234,7 @@ def test_the_kernels_cem_on_its_own_draws_is_seeded_by_torch_and_as_good_as_the_
     config = CEMConfig()
     runs = {}
     with torch.no_grad():
-        scorer = make_scorer(critic, states, BF16)
+        scorer = KERNEL.scorer(critic, states)
         for name, seed, score in (("own", 5, scorer), ("again", 5, scorer), ("other", 6, scorer), ("loop", 5, _PlainScorer(scorer))):
             torch.manual_seed(seed)
             runs[name] = cem_maximize(score, low, high, 2000, config)[0]
@@ -257,7 +260,9 @@ def test_the_kernels_cem_on_its_own_draws_is_seeded_by_torch_and_as_good_as_the_
 )
 def test_the_kernel_quantile_huber_loss_and_its_gradient_are_torchs(batch, n, m, per_sample, kappa):
     """``quantile_huber_loss`` on the kernel (one pass over the pairs, gradient included) equals the torch
-    formula, value and gradient, within fp32 summation-order error (measured: 1e-7 to 3e-7 relative)."""
+    formula, value and gradient, within fp32 summation-order error (measured: 1e-7 to 3e-7 relative); a backend with
+    the kernels on computes it there (``precision.fused``, at any ``precision.cem``), one without them by the formula."""
+    from qtopt_torchrl.fast import REFERENCE
     from qtopt_torchrl.fast.quantile import fused_quantile_huber_loss
     from qtopt_torchrl.objectives.functional import quantile_huber_loss
 
@@ -274,6 +279,11 @@ def test_the_kernel_quantile_huber_loss_and_its_gradient_are_torchs(batch, n, m,
         results[kernel] = (loss.detach(), *torch.autograd.grad((loss * weights).sum(), pred))
     for got, want in zip(results[True], results[False]):
         assert torch.allclose(got, want, rtol=1e-5, atol=1e-6 * want.abs().max().item())
+    kernel_grad = lambda loss: "QuantileHuber" in type(loss.grad_fn).__name__  # noqa: E731
+    assert kernel_grad(Backend.choose("fp32", "cpu").quantile_huber(pred, target, taus, kappa))
+    for off in (Backend.choose("fp32", "cpu", fused=False), REFERENCE):
+        loss = off.quantile_huber(pred, target, taus, kappa)
+        assert not kernel_grad(loss) and torch.equal(loss, quantile_huber_loss(pred, target, taus, kappa))
 
 
 def _iqn_formula(features, taus, weight, bias):
@@ -322,9 +332,9 @@ def test_the_iqn_head_kernel_is_the_formula_to_3e_5_values_and_gradients(batch, 
 @needs_kernel
 @pytest.mark.parametrize("noisy", [None, 0.5], ids=["plain", "noisy"])
 def test_the_iqn_critic_runs_its_quantiles_on_the_kernel_with_torchs_values_and_gradients(noisy):
-    """``fast.quantile.quantiles`` of an IQN critic (embedding at the last layer) takes the kernel on fp32 CPU tensors, in the CEM's
-    sample layout too, and gives the values and the gradients of every parameter that torch's modules give with
-    ``precision.fused`` off; the embedding at the first layer keeps torch's path."""
+    """A fast backend's ``quantiles`` of an IQN critic (embedding at the last layer, ``fast.quantile``) takes the kernel
+    on fp32 CPU tensors, in the CEM's sample layout too, and gives the values and the gradients of every parameter that
+    torch's modules give with ``precision.fused`` off; the embedding at the first layer keeps torch's path."""
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
     from qtopt_torchrl.fast import quantile as fq
@@ -336,23 +346,22 @@ def test_the_iqn_critic_runs_its_quantiles_on_the_kernel_with_torchs_values_and_
     taus = torch.rand(16, 32)
     results = {}
     for kernel in (True, False):
-        try:
-            fused_scoring(kernel)
-            critic.zero_grad()
-            with set_exploration_type(ExplorationType.RANDOM):  # (a noisy head's noise on, as in the loss)
-                z, _ = fq.quantiles(critic, obs, act, taus=taus)
-            assert (type(z.grad_fn).__name__ == "ViewBackward0"
-                    and "IQNHead" in type(z.grad_fn.next_functions[0][0].next_functions[0][0]).__name__) == kernel
-            (z * torch.linspace(-1, 1, 32)).sum().backward()
-            with torch.no_grad():  # the CEM's layout, [B, S, A] actions and shared fractions
-                sampled = fq.quantiles_at(critic, critic.hidden(obs, act.unsqueeze(1).expand(-1, 3, -1)), taus[0])
-            results[kernel] = [z.detach(), sampled, *(p.grad.clone() for p in critic.parameters())]
-        finally:
-            fused_scoring(True)
+        backend = Backend.choose("fp32", "cpu", fused=kernel)
+        assert backend.fused == kernel
+        critic.zero_grad()
+        with set_exploration_type(ExplorationType.RANDOM):  # (a noisy head's noise on, as in the loss)
+            z, _ = backend.quantiles(critic, obs, act, taus=taus)
+        assert (type(z.grad_fn).__name__ == "ViewBackward0"
+                and "IQNHead" in type(z.grad_fn.next_functions[0][0].next_functions[0][0]).__name__) == kernel
+        (z * torch.linspace(-1, 1, 32)).sum().backward()
+        with torch.no_grad():  # the CEM's layout, [B, S, A] actions and shared fractions
+            hidden = critic.hidden(obs, act.unsqueeze(1).expand(-1, 3, -1))
+            sampled = fq.quantiles_at(critic, hidden, taus[0], backend.fused)
+        results[kernel] = [z.detach(), sampled, *(p.grad.clone() for p in critic.parameters())]
     for got, want in zip(results[True], results[False]):
         assert torch.allclose(got, want, rtol=1e-5, atol=1e-5 * want.abs().max().item())
     first = IQNCritic(9, 2, [16, 16], embedding_layer="first")
-    z, _ = fq.quantiles(first, obs, act, taus=taus)
+    z, _ = Backend.choose("fp32", "cpu").quantiles(first, obs, act, taus=taus)
     assert "IQNHead" not in type(z.grad_fn.next_functions[0][0]).__name__
 
 
@@ -360,7 +369,8 @@ def test_the_iqn_critic_runs_its_quantiles_on_the_kernel_with_torchs_values_and_
 def test_the_iqn_targets_theta1_and_theta2_in_one_kernel_pass_are_the_two_torch_passes():
     """``QuantileQTOptLoss.compute_target`` of an IQN critic evaluates theta1 and theta2 in one kernel pass at the
     same fractions (``fused_iqn_heads``: their cosines computed once); the same targets, from the same random
-    draws, as torch's two passes with ``precision.fused`` off (the CEM's fp32 scorer in both, so a* is the same)."""
+    draws, as torch's two passes with ``precision.fused`` off (the CEM's fp32 scorer in both, so a* is the same), and
+    as the reference backend's (the modules' own passes)."""
     from tensordict import TensorDict
 
     from qtopt_torchrl.modules import IQNCritic
@@ -380,12 +390,12 @@ def test_the_iqn_targets_theta1_and_theta2_in_one_kernel_pass_are_the_two_torch_
 
     quantile.fused_iqn_heads = lambda taus, heads: calls.append(len(heads)) or original(taus, heads)
     try:
-        for kernel in (True, False):
-            fused_scoring(kernel)
+        for kernel in (True, False, None):
+            loss.backend = Backend.choose("fp32", "cpu", fused=kernel) if kernel is not None else Backend.reference()
             torch.manual_seed(11)
             targets[kernel] = loss.compute_target(batch)
     finally:
         quantile.fused_iqn_heads = original
-        fused_scoring(True)
     assert calls == [2]
-    assert torch.allclose(targets[True], targets[False], rtol=1e-5, atol=1e-5 * targets[False].abs().max().item())
+    for other in (True, None):
+        assert torch.allclose(targets[other], targets[False], rtol=1e-5, atol=1e-5 * targets[False].abs().max().item())

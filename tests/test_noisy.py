@@ -2,7 +2,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from qtopt_torchrl.fast import make_scorer
+from qtopt_torchrl.fast import Backend
 from qtopt_torchrl.modules import CEMConfig, MLPCritic
 from qtopt_torchrl.objectives import PolyakLagUpdate, QTOptLoss
 
@@ -28,7 +28,7 @@ def test_noise_on_in_exploration_mode_off_in_deterministic_mode():
     assert torch.allclose(m0.squeeze(-1), mean_only.squeeze(0) + critic.head.bias_mu, atol=1e-6)
     # The CEM's scorer follows the same switch (acting explores, evaluation does not).
     with set_exploration_type(ExplorationType.DETERMINISTIC):
-        score = make_scorer(critic, obs)(act.unsqueeze(1))
+        score = Backend.choose("fp32", "cpu").scorer(critic, obs)(act.unsqueeze(1))
     assert torch.allclose(score.squeeze(1), m0.squeeze(-1), atol=1e-5)
 
 

@@ -10,6 +10,7 @@ from qtopt_torchrl.bellman import BellmanUpdater
 from qtopt_torchrl.data import make_data_buffer, make_training_buffer
 from qtopt_torchrl.data.buffers import PERConfig
 from qtopt_torchrl.modules import CEMConfig, MLPCritic, QRCritic
+from qtopt_torchrl.fast import Backend
 from qtopt_torchrl.fast import kernel as fused
 from qtopt_torchrl.modules.critic import critic_module
 from qtopt_torchrl.objectives import ClippedAdam, PolyakLagUpdate, QTOptLoss, QuantileQTOptLoss
@@ -17,6 +18,7 @@ from qtopt_torchrl.fast.update import PlainUpdate
 
 needs_kernel = pytest.mark.skipif(fused._library() is None, reason="the plain update needs the fused AMX kernel")
 OBS, ACT, BATCH = 9, 2, 64
+FAST = Backend.choose("auto", "cpu")  # the trainer's backend of the default configuration here
 
 
 def _transitions(n, seed=0):
@@ -37,13 +39,14 @@ def _transitions(n, seed=0):
     )
 
 
-def _parts(loss_function="huber", critic=None, per=None, loss_cls=QTOptLoss, **loss_kwargs):
+def _parts(loss_function="huber", critic=None, per=None, loss_cls=QTOptLoss, backend=FAST, **loss_kwargs):
     """A loss, its optimizer, target updater and Bellman updater over 1,000 stored transitions, all from seed 0;
-    the critic a TensorDict module, as the trainer builds it (``make_critic``)."""
+    the critic a TensorDict module and the loss on the default configuration's backend, as the trainer builds them
+    (``make_critic``, ``Backend.from_config``)."""
     torch.manual_seed(0)
     critic = critic_module(critic or MLPCritic(OBS, ACT, [64, 48]))
     loss = loss_cls(critic, -torch.ones(ACT), torch.ones(ACT), cem=CEMConfig(), loss_function=loss_function,
-                    precision="auto", kappa=0.5, **loss_kwargs)
+                    precision="auto", kappa=0.5, backend=backend, **loss_kwargs)
     updater = PolyakLagUpdate(loss, tau=0.2, lag=2)
     optimizer = ClippedAdam(loss.parameters(), lr=1e-3, max_grad_norm=1.0, fused=True)
     data = make_data_buffer(1000, BATCH, per=per)
@@ -170,10 +173,10 @@ def test_it_draws_as_many_random_numbers_as_the_general_update():
 @needs_kernel
 def test_it_applies_only_where_it_is_the_general_update():
     """Prioritized replay, distributional and noisy critics, PAL, several gradient steps per Bellman update
-    and oneDNN's scoring take the general path."""
+    and oneDNN's scoring (``precision.fused=false``), or the reference backend, take the general path."""
     assert PlainUpdate.applies(*_parts(), gpb=1)
     torch.manual_seed(0)
-    bare = QTOptLoss(MLPCritic(OBS, ACT, [64]), -torch.ones(ACT), torch.ones(ACT), precision="auto")  # (not wrapped)
+    bare = QTOptLoss(MLPCritic(OBS, ACT, [64]), -torch.ones(ACT), torch.ones(ACT), precision="auto", backend=FAST)  # (not wrapped)
     assert PlainUpdate.applies(bare, ClippedAdam(bare.parameters(), lr=1e-3, fused=True), PolyakLagUpdate(bare, tau=0.1, lag=2),
                                _parts()[3], gpb=1)
     assert not PlainUpdate.applies(*_parts(), gpb=2)
@@ -183,8 +186,5 @@ def test_it_applies_only_where_it_is_the_general_update():
     assert not PlainUpdate.applies(*_parts("pal"), gpb=1)
     assert not PlainUpdate.applies(*_parts(critic=MLPCritic(OBS, ACT, [64], noisy_sigma=0.05)), gpb=1)
     assert not PlainUpdate.applies(*_parts(critic=QRCritic(OBS, ACT, [64]), loss_cls=QuantileQTOptLoss), gpb=1)
-    try:
-        fused.fused_scoring(False)
-        assert not PlainUpdate.applies(*_parts(), gpb=1)
-    finally:
-        fused.fused_scoring(True)
+    assert not PlainUpdate.applies(*_parts(backend=Backend.choose("auto", "cpu", fused=False)), gpb=1)
+    assert not PlainUpdate.applies(*_parts(backend=None), gpb=1)  # (the reference: precision="auto", no backend)

@@ -1,15 +1,17 @@
-"""``fast.make_scorer``, the one place that picks a critic's CEM scorer: a critic class it has never seen gets the
-fast paths where its score head allows (a linear head over a ReLU torso), the plain-PyTorch scorer otherwise,
-and in every case the scores of its own module."""
+"""``fast.Backend.scorer``, where a run's backend gives a critic its CEM scorer: a critic class it has never seen gets
+the fast paths where its score head allows (a linear head over a ReLU torso), the plain-PyTorch scorer otherwise,
+and in every case the scores of its own module; the reference backend gives every critic its own scorer."""
 import pytest
 import torch
 from torch import nn
 
-from qtopt_torchrl.fast import kernel, make_scorer, scoring_dtype
+from qtopt_torchrl.fast import REFERENCE, Backend, kernel
 from qtopt_torchrl.modules import MLPCritic
 
 OBS, ACT = 9, 2
-BF16 = scoring_dtype("auto", torch.device("cpu"))  # (None where the CPU has no native bf16)
+FP32 = Backend.choose("fp32", "cpu")
+AUTO = Backend.choose("auto", "cpu")
+BF16 = AUTO if AUTO.dtype is torch.bfloat16 else None  # (None where the CPU has no native bf16)
 
 
 class DoubledCritic(MLPCritic):
@@ -54,15 +56,19 @@ def test_a_critic_the_factory_does_not_know_scores_as_its_module(name):
     obs, actions = _inputs()
     with torch.no_grad():
         want = _reference(critic, obs, actions)
-        torch.testing.assert_close(make_scorer(critic, obs)(actions), want, rtol=1e-5, atol=1e-5)  # fp32
+        torch.testing.assert_close(FP32.scorer(critic, obs)(actions), want, rtol=1e-5, atol=1e-5)  # fp32
+        torch.testing.assert_close(REFERENCE.scorer(critic, obs)(actions), want, rtol=1e-5, atol=1e-5)
         if BF16 is not None:
-            got = make_scorer(critic, obs, BF16)(actions)
+            got = BF16.scorer(critic, obs)(actions)
             assert (got - want).abs().max() < 0.02 * want.abs().max() + 0.02
 
 
 @pytest.mark.skipif(kernel._library() is None, reason="the fused AMX kernel does not run here")
 def test_a_new_linear_head_over_a_relu_torso_gets_the_kernel_and_another_torso_the_generic_scorer():
     obs, _ = _inputs()
-    assert isinstance(make_scorer(DoubledCritic(OBS, ACT, [32, 32]), obs, torch.bfloat16), kernel.FusedScorer)
+    bf16 = Backend.choose("bf16", "cpu")
+    assert bf16.scoring == "fused"
+    assert isinstance(bf16.scorer(DoubledCritic(OBS, ACT, [32, 32]), obs), kernel.FusedScorer)
     tanh = MLPCritic(OBS, ACT, [32, 32], activation=nn.Tanh)
-    assert not isinstance(make_scorer(tanh, obs, torch.bfloat16), kernel.FusedScorer)
+    assert not isinstance(bf16.scorer(tanh, obs), kernel.FusedScorer)
+    assert not isinstance(REFERENCE.scorer(DoubledCritic(OBS, ACT, [32, 32]), obs), kernel.FusedScorer)

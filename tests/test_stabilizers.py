@@ -13,7 +13,8 @@ from qtopt_torchrl.errors import ConfigError
 from qtopt_torchrl.modules import CEMConfig, MLPCritic, make_critic, network_of
 from qtopt_torchrl.modules.layernorm import LayerNormCritic
 from qtopt_torchrl.objectives import QTOptLoss, Stabilizers
-from qtopt_torchrl.fast.update import PlainUpdate, is_plain
+from qtopt_torchrl.fast.plain import relu_mlp
+from qtopt_torchrl.fast.update import PlainUpdate
 from test_config import _compose
 from test_plain_update import ACT, OBS, _parts, _transitions, needs_kernel
 
@@ -158,7 +159,7 @@ def test_layer_norm_critic_scores_as_it_evaluates():
     torch.manual_seed(0)
     critic = network_of(make_critic(OmegaConf.create({"critic": "mlp", "hidden_sizes": [32, 16]}), OBS, ACT,
                                     layer_norm=True))
-    assert isinstance(critic, LayerNormCritic) and not is_plain(critic)
+    assert isinstance(critic, LayerNormCritic) and not relu_mlp(critic)
     assert sum(isinstance(m, torch.nn.LayerNorm) for m in critic.modules()) == 2
     obs, actions = torch.randn(5, OBS), torch.rand(5, 7, ACT) * 2 - 1
     expected = critic(obs.unsqueeze(1).expand(-1, 7, -1).reshape(-1, OBS), actions.reshape(-1, ACT)).reshape(5, 7)

@@ -5,6 +5,7 @@ from tensordict import TensorDict
 
 from qtopt_torchrl.bellman import BellmanUpdater
 from qtopt_torchrl.data import make_data_buffer, make_training_buffer
+from qtopt_torchrl.fast import Backend
 from qtopt_torchrl.fast import kernel as fused
 from qtopt_torchrl.fast import update as plain
 from qtopt_torchrl.modules import CEMConfig, MLPCritic, QRCritic
@@ -61,7 +62,8 @@ def test_every_target_path_calls_the_functions(monkeypatch):
 
     if fused._library() is None:
         return  # (PlainUpdate needs the fused AMX kernel)
-    loss = qtopt.QTOptLoss(critic_module(MLPCritic(5, 2, [16])), low, high, cem=CEMConfig(), precision="auto")
+    loss = qtopt.QTOptLoss(critic_module(MLPCritic(5, 2, [16])), low, high, cem=CEMConfig(), precision="auto",
+                           backend=Backend.choose("auto", "cpu"))
     updater = qtopt.PolyakLagUpdate(loss, tau=0.2, lag=2)
     optimizer = ClippedAdam(loss.parameters(), lr=1e-3, max_grad_norm=1.0, fused=True)
     data = make_data_buffer(64, 8)

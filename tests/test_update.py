@@ -9,7 +9,6 @@ from hydra import compose, initialize_config_dir
 
 from test_plain_update import _state, _transitions
 
-from qtopt_torchrl.fast import compile_scoring, fused_scoring
 from qtopt_torchrl.fast.update import PlainUpdate
 from qtopt_torchrl.trainer import Trainer
 from qtopt_torchrl.update import GeneralUpdate
@@ -40,13 +39,6 @@ SETTINGS = [
 
 class GeneralTrainer(Trainer):
     plain_updates = False  # the general update whatever the settings
-
-
-@pytest.fixture(autouse=True)
-def _process_switches():
-    yield
-    compile_scoring(False)  # (the trainer sets these process-wide switches from its config)
-    fused_scoring(True)
 
 
 def _trainer(cls, overrides, tmp_path):

@@ -29,6 +29,7 @@ from qtopt_torchrl.bellman import BellmanUpdater, keep_data_weights
 from qtopt_torchrl.data import select_transitions
 from qtopt_torchrl.data.mixing import MixedReplay
 from qtopt_torchrl.envs import check_env_id, make_env
+from qtopt_torchrl.fast import Backend
 from qtopt_torchrl.modules import CEMConfig, make_actor, make_critic, make_exploration_policy
 from qtopt_torchrl.objectives import make_loss
 
@@ -64,16 +65,12 @@ def _pull(store, name: str, module: torch.nn.Module, have_version: int) -> int:
 
 
 def _worker_setup(cfg, seed: int) -> None:
-    import qtopt_torchrl.modules as modules
     from qtopt_torchrl.allocator import keep_freed_memory
     from qtopt_torchrl.trainer import seed_everything
 
     torch.set_num_threads(int(cfg.distributed.threads))
     keep_freed_memory()
     seed_everything(seed)
-    if hasattr(modules, "compile_scoring"):  # precision.compile, where this version has it
-        modules.compile_scoring(bool(cfg.precision.get("compile", False)))
-    modules.fused_scoring(bool(cfg.precision.get("fused", True)))
 
 
 class CollectorWorker:
@@ -94,7 +91,8 @@ class CollectorWorker:
         self.episode_cap = self.cfg.env.max_episode_steps or check_env_id(self.cfg.env.id).max_episode_steps or 1000
         self.env = make_env(self.cfg.env.id, seed=seed, max_episode_steps=self.episode_cap)
         critic = make_critic(self.cfg.agent, *_dims(self.env), self.cfg.exploration)
-        actor = make_actor(critic, self.env.action_spec, CEMConfig(**self.cfg.cem), self.cfg.precision.cem)
+        backend = Backend.from_config(self.cfg.precision, torch.device("cpu"))  # (the fast code, chosen once)
+        actor = make_actor(critic, self.env.action_spec, CEMConfig(**self.cfg.cem), self.cfg.precision.cem, backend=backend)
         self.policy = make_exploration_policy(actor, self.env.action_spec, self.cfg.exploration)
         self.data_buffer, self.store = data_buffer, store
         self.version = -1
@@ -180,7 +178,8 @@ class BellmanWorker:
         critic = make_critic(self.cfg.agent, *dims, self.cfg.exploration)
         gpu = float(self.cfg.distributed.bellman_resources.num_gpus) > 0
         device = torch.device("cuda" if gpu else "cpu")
-        self.loss = make_loss(self.cfg, critic, action_spec, cem, self.cfg.precision.cem).to(device)
+        backend = Backend.from_config(self.cfg.precision, device)  # (the fast code, chosen once)
+        self.loss = make_loss(self.cfg, critic, action_spec, cem, self.cfg.precision.cem, backend=backend).to(device)
         online, offline = data_buffers
         self.updater = RemoteBellmanUpdater(
             self.loss, MixedReplay(online, offline), training_buffer, int(self.cfg.batch_size),

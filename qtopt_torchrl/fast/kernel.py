@@ -21,9 +21,10 @@ targets' CEM, against 2.7 with the kernel's scoring inside the torch loop and 4.
 
 The kernel is C with AMX intrinsics, compiled with the system C compiler (``$CC``, else ``cc``) at first use
 and cached under ``$XDG_CACHE_HOME/qtopt_torchrl`` (about a second, once per machine and source version).
-Where the CPU lacks AMX, no compiler is found or the build fails, ``fused_scores`` is false and the CEM
+Where the CPU lacks AMX, no compiler is found or the build fails, ``available`` is false and the CEM
 uses the oneDNN scorer; a failed build or a kernel that disagrees with the fp32 reference on a probe says
-so once. ``precision.fused=false`` (``fused_scoring(False)``) turns it off.
+so once. ``precision.fused=false`` turns it off: ``fast.backend.Backend.choose`` then leaves it out of the run's
+backend (``Backend.fused``), and nothing here runs.
 
 Layouts (the AMX B operand holds pairs of consecutive K entries together, "VNNI"), packed per call by the
 kernel's ``qt_pack`` (one pass, where torch's pad / cast / transpose took a dozen ops and 0.1 ms):
@@ -53,22 +54,20 @@ from torch.nn import functional as F
 _SOURCE = Path(__file__).with_name("fused_mlp.c")
 _FLAGS = ("-O3", "-shared", "-fPIC", "-fopenmp", "-mavx512f", "-mavx512bw", "-mavx512vl", "-mavx512dq", "-mavx512bf16",
           "-mamx-tile", "-mamx-bf16")
-_STATE = {"enabled": True}  # precision.fused
 _ALIGN = 32  # tile width in bf16 K entries and in fp32 output columns
 
 
-def fused_scoring(enabled: bool) -> None:
-    """``precision.fused``: score CEM candidates (and compute the quantile Huber loss) with the fused
-    kernels where they run (the default), or with oneDNN's calls and torch's formula (``False``).
-    Process-wide, like ``precision.compile``."""
-    _STATE["enabled"] = bool(enabled)
+def available() -> bool:
+    """Whether the kernels run here: an AMX-BF16 CPU, and the kernel built and passed its probe (built at the first
+    call, cached after). What ``fast.backend.Backend.choose`` reads; whether a run uses them is its backend's
+    (``Backend.fused``: ``precision.fused`` and this)."""
+    return _library() is not None
 
 
 def fused_scores(width: int, hidden_sizes: Sequence[int]) -> bool:
-    """Whether a bf16 CPU scoring pass over ``[s, a]`` inputs ``width`` wide through ``hidden_sizes`` runs
-    on the fused kernel: it is on, it built and passed its probe here, and every padded layer fits."""
-    if not _STATE["enabled"]:
-        return False
+    """Whether a bf16 CPU scoring pass over ``[s, a]`` inputs ``width`` wide through ``hidden_sizes`` fits the fused
+    kernel: it built and passed its probe here, and every padded layer fits. (Whether a run uses the kernel at all
+    is its backend's: ``fast.backend.Backend.fused``.)"""
     lib = _library()
     return lib is not None and max(_pad(width), *map(_pad, hidden_sizes)) <= lib.qt_max_width()
 
@@ -327,11 +326,10 @@ class FusedScorer:
 
 
 def _runs_here(*tensors: torch.Tensor) -> bool:
-    """Whether a kernel may take ``tensors``: fp32 CPU tensors, outside ``torch.compile``, with ``precision.fused``
-    on and the kernel built here."""
+    """Whether a kernel may take ``tensors``: fp32 CPU tensors, outside ``torch.compile``, with the kernel built here.
+    (Whether a run uses the kernels at all is its backend's: ``fast.backend.Backend.fused``.)"""
     return (
-        _STATE["enabled"]
-        and not torch.compiler.is_compiling()
+        not torch.compiler.is_compiling()
         and all(t.device.type == "cpu" and t.dtype == torch.float32 for t in tensors)
         and _library() is not None
     )
@@ -341,7 +339,7 @@ def fused_quantile_applies(pred: torch.Tensor, target: torch.Tensor, taus: torch
     """Whether ``quantile_huber_loss(pred, target, taus)`` runs on the kernel: fp32 CPU tensors, gradients
     wanted for ``pred`` only (the loss modules' targets and fractions carry none), shapes ``[B, N]``, ``[B, M]`` and
     ``[B, N]`` or ``[N]``, outside
-    ``torch.compile``, with ``precision.fused`` on and the kernel built here."""
+    ``torch.compile``, with the kernel built here."""
     return (
         pred.dim() == 2 and target.dim() == 2 and pred.shape[0] == target.shape[0]  # (else the formula says why not)
         and taus.shape in (pred.shape, pred.shape[-1:])
@@ -379,7 +377,7 @@ def fused_quantile_huber(pred: torch.Tensor, target: torch.Tensor, taus: torch.T
 def fused_iqn_applies(features: torch.Tensor, taus: torch.Tensor, weight: torch.Tensor) -> bool:
     """Whether ``fused_iqn_head(features, taus, weight, bias)`` runs on the kernel: fp32 CPU tensors, no
     gradient wanted for the fractions (they are sampled, not learned), at most ``MAX_WIDTH`` cosines, outside
-    ``torch.compile``, with ``precision.fused`` on and the kernel built here."""
+    ``torch.compile``, with the kernel built here."""
     return (not taus.requires_grad and _runs_here(features, taus, weight)
             and _pad(weight.shape[1]) <= _library().qt_max_width())
 

@@ -1,10 +1,11 @@
 """A ReLU MLP critic's pass on plain tensors: its layers as a list (``plain_layers``) and the forward pass over them
 (``plain_forward``), one ``addmm`` a layer, with the hidden outputs a hand-written backward needs; ``q_value``, a
-plain critic's Q in the losses.
+plain critic's Q in the losses (``Backend.q``); and ``relu_mlp``, the one test of whether a critic is such an MLP.
 
-What the fused kernel's scorer (``fast.scorers.fused_scorer``) and ``fast.update.PlainUpdate`` run on: it reads a
-critic's ``state_layer``, ``action_layer``, ``torso`` and ``head`` (``modules.critic.MLPCritic``'s layout) and
-nothing else, so it serves any critic with that layout, a ReLU torso and a linear head.
+What the fast scorers (``fast.scorers``), the fused kernel's scorer (``fast.scorers.fused_scorer``), IQN's torso
+(``fast.quantile``) and ``fast.update.PlainUpdate`` run on: it reads a critic's ``state_layer``, ``action_layer``,
+``torso`` and ``head`` (``modules.critic.MLPCritic``'s layout) and nothing else, so it serves any critic with that
+layout, a ReLU torso and a linear head.
 """
 from __future__ import annotations
 
@@ -55,22 +56,30 @@ def plain_features(layers: Sequence[torch.Tensor], observation: torch.Tensor, ac
     return hidden
 
 
-def has_plain_torso(critic: nn.Module) -> bool:
-    """Whether ``critic`` has ``modules.critic.MLPCritic``'s layout with a ReLU torso (any head): its hidden features are
-    ``plain_features``'s."""
-    return (all(hasattr(critic, name) for name in ("state_layer", "action_layer", "torso"))
-            and type(critic.state_layer) is nn.Linear and type(critic.action_layer) is nn.Linear
-            and all(type(m) in (nn.Linear, nn.ReLU) for m in critic.torso))
+def relu_mlp(critic: nn.Module, value: bool = False) -> bool:
+    """Whether ``critic`` is a ReLU MLP as this module computes one: ``modules.critic.MLPCritic``'s layout, a linear
+    ``state_layer`` and ``action_layer`` and a ``torso`` of linear layers and ReLUs only (any head: its hidden
+    features are ``plain_features``', what the fast scorers and IQN's torso compute; its score is ``score_head``'s to
+    say). With ``value``, also that its Q is that torso's plain linear ``head``, as ``plain_forward`` computes it: an
+    ``MLPCritic`` itself (a subclass may compute another Q from the same layers) with an ``nn.Linear`` head (a noisy
+    head samples its weights): what ``q_value`` and ``fast.update.PlainUpdate`` take."""
+    torso = getattr(critic, "torso", None)
+    if not (type(getattr(critic, "state_layer", None)) is nn.Linear and type(getattr(critic, "action_layer", None)) is nn.Linear
+            and isinstance(torso, nn.Sequential) and all(type(m) in (nn.Linear, nn.ReLU) for m in torso)):
+        return False
+    if not value:
+        return True
+    from qtopt_torchrl.modules.critic import MLPCritic  # (deferred: modules imports this package's backend)
+
+    return type(critic) is MLPCritic and type(critic.head) is nn.Linear
 
 
-
-
-def q_value(network: nn.Module, observation: torch.Tensor, action: torch.Tensor, plain: bool) -> torch.Tensor:
-    """``network(observation, action)`` ``[B, 1]``, on ``plain_forward`` over the network's current tensors where
-    ``plain`` (``modules.critic.is_plain``) and the batch is flat (``[B, obs]``, ``[B, A]``). The module chain's dozen
-    calls cost as much as its matmuls at a batch of 256: 0.39 against 0.32 ms without gradient (the targets'
-    re-scores), 1.43 against 1.25 with the backward (the loss). The arithmetic is the same but for the order of
-    one add."""
-    if plain and observation.dim() == 2 and action.dim() == 2:
+def q_value(network: nn.Module, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+    """``network(observation, action)`` ``[B, 1]``, on ``plain_forward`` over the network's current tensors where it is
+    a plain critic (``relu_mlp(network, value=True)``) and the batch is flat (``[B, obs]``, ``[B, A]``). The module
+    chain's dozen calls cost as much as its matmuls at a batch of 256: 0.39 against 0.32 ms without gradient (the
+    targets' re-scores), 1.43 against 1.25 with the backward (the loss). The arithmetic is the same but for the order
+    of one add."""
+    if observation.dim() == 2 and action.dim() == 2 and relu_mlp(network, value=True):
         return plain_forward(plain_layers(network), observation, action)[0]
     return network(observation, action)

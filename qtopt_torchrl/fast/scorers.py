@@ -1,26 +1,26 @@
-"""The CEM's scorers, and the one place that picks a critic's (``make_scorer``): the first of the two seams of
-``qtopt_torchrl.fast``.
+"""The CEM's fast scorers: the first of the two seams of ``qtopt_torchrl.fast``, reached through a run's backend
+(``fast.backend.Backend.scorer``, which ``fast_scorer`` here serves).
 
 A scorer of a critic for states ``observation [B, obs]`` maps candidate actions ``[B, S, A]`` to scores
-``[B, S]`` in fp32 (``modules.cem.cem_maximize`` maximises it). ``make_scorer(critic, observation, dtype)`` reads
+``[B, S]`` in fp32 (``modules.cem.cem_maximize`` maximises it). ``fast_scorer(critic, observation, backend)`` reads
 what the critic says about its score (``score_head``: the score as one linear map of the last hidden
-features, see ``modules.critic``) and its layers, then the dtype (``precision.cem``, ``scoring_dtype``) and the
-hardware:
+features, see ``modules.critic``) and its layers, then what the backend chose (``Backend.scoring``, ``dtype``,
+``onednn``, ``compile``: from ``precision.*`` and the hardware, once):
 
-- a ReLU torso with a linear score head, bf16 on an AMX CPU: the fused kernel (``fast.kernel``,
-  ``precision.fused``), which also runs the whole CEM (``FusedScorer.maximize``);
-- the same in bf16 on other CPUs whose oneDNN runs the fused calls: ``_onednn_scorer``, every layer one oneDNN
-  call with its bias and ReLU fused. Its head rounds only ``Q`` minus a per-state reference to bf16, since
-  rounding Q itself would leave 3 significant digits, coarser than the differences between candidate actions
-  once Q is large (steps 0.25 apart at Q = 50);
-- the same elsewhere (fp32, CUDA, wide observations): ``_broadcast_scorer``, the state half broadcast into the
-  first layer and the head in fp32, the weights cast once per call (autocast would cast them at every layer
-  of every iteration);
+- a ReLU torso with a linear score head, bf16 on an AMX CPU (``scoring="fused"``): the fused kernel
+  (``fast.kernel``), which also runs the whole CEM (``FusedScorer.maximize``);
+- the same in bf16 on other CPUs whose oneDNN runs the fused calls (``scoring="onednn"``, and where the kernel does
+  not fit the critic): ``_onednn_scorer``, every layer one oneDNN call with its bias and ReLU fused. Its head rounds
+  only ``Q`` minus a per-state reference to bf16, since rounding Q itself would leave 3 significant digits, coarser
+  than the differences between candidate actions once Q is large (steps 0.25 apart at Q = 50);
+- the same elsewhere (``scoring="generic"``: fp32, CUDA, wide observations): ``_broadcast_scorer``, the state half
+  broadcast into the first layer and the head in fp32, the weights cast once per call (autocast would cast them at
+  every layer of every iteration);
 - an IQN critic whose embedding enters after the first layer: ``_per_fraction_scorer``;
-- any other critic: its own ``scorer`` (``MLPCritic.scorer``: the module in plain PyTorch, bf16 under
-  autocast on CPU with an fp32 head), or its forward.
+- any other critic: ``None`` (the backend then takes the critic's own plain-PyTorch scorer,
+  ``modules.critic.module_scorer``).
 
-``compile_scoring`` (``precision.compile``) compiles the targets' CEM over the oneDNN scorer
+``Backend.compile`` (``precision.compile``) compiles the targets' CEM over the oneDNN scorer
 (``compiled_target_cem``) and the broadcast scorer's element-wise stages.
 """
 from __future__ import annotations
@@ -33,7 +33,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from qtopt_torchrl.fast.kernel import FusedScorer, cpu_flags, fused_scores
-from qtopt_torchrl.fast.plain import plain_layers
+from qtopt_torchrl.fast.plain import plain_layers, relu_mlp
 
 Scorer = Callable[[torch.Tensor], torch.Tensor]  # actions [B, S, A] -> scores [B, S]
 
@@ -55,50 +55,16 @@ def scoring_dtype(precision: str, device: torch.device) -> torch.dtype | None:
     return torch.bfloat16 if cpu_flags() & {"amx_bf16", "avx512_bf16"} else None
 
 
-def make_scorer(critic: nn.Module, observation: torch.Tensor, dtype: torch.dtype | None = None) -> Scorer:
-    """The CEM scorer of ``critic`` (a critic network) for states ``observation [B, obs]`` in ``dtype`` (``None``:
-    fp32): the fastest path the critic's score head and layers allow here (see the module's docstring)."""
+def fast_scorer(critic: nn.Module, observation: torch.Tensor, backend) -> Scorer | None:
+    """The fast CEM scorer of ``critic`` (a critic network) for states ``observation [B, obs]`` under ``backend`` (a
+    fast ``fast.backend.Backend``): the fastest path the critic's score head and layers allow there (see the module's
+    docstring), or ``None`` where none does (the critic's own scorer then scores it)."""
     head = critic.score_head() if hasattr(critic, "score_head") else None
     if head is not None and relu_mlp(critic):
-        return _linear_head_scorer(critic, observation, dtype, *head)
+        return _linear_head_scorer(critic, observation, backend, *head)
     if getattr(critic, "embedding_layer", None) == "first" and relu_mlp(critic):  # (IQNCritic's)
-        return _per_fraction_scorer(critic, observation, dtype, critic.tau_embedding(critic.scoring_taus))
-    if hasattr(critic, "scorer"):
-        return critic.scorer(observation, dtype)
-    return lambda actions: _value(critic(observation, actions)).squeeze(-1)
-
-
-def _value(out):
-    """The scalar ``state_action_value`` of a critic's output (a distributional critic's comes first)."""
-    return out[0] if isinstance(out, tuple) else out
-
-
-def relu_mlp(critic: nn.Module) -> bool:
-    """Whether ``critic`` has ``MLPCritic``'s layout (``state_layer``, ``action_layer``, ``torso``) with a torso of
-    linear layers and ReLUs only: what the fast scorers compute."""
-    torso = getattr(critic, "torso", None)
-    return (
-        isinstance(getattr(critic, "state_layer", None), nn.Linear)
-        and isinstance(getattr(critic, "action_layer", None), nn.Linear)
-        and isinstance(torso, nn.Sequential)
-        and all(type(m) in (nn.Linear, nn.ReLU) for m in torso)
-    )
-
-
-_COMPILE = {"enabled": False}
-
-
-def compile_scoring(enabled: bool = True) -> None:
-    """``torch.compile`` the CEM where it pays (process-wide switch, ``precision.compile``; it needs a C++
-    compiler and compiles once per batch shape):
-
-    - with the bf16 oneDNN scorer, the Bellman targets' CEM and theta1's re-score become one graph
-      (``compiled_target_cem``): the element-wise work between the oneDNN calls is fused;
-    - on the broadcast scorer (fp32, CUDA, wide inputs), its element-wise stages are: the first layer (a
-      2-6 wide action matmul, the broadcast state half and the ReLU) becomes one pass, and the fp32 head
-      a fused reduction.
-    """
-    _COMPILE["enabled"] = bool(enabled)
+        return _per_fraction_scorer(critic, observation, backend, critic.tau_embedding(critic.scoring_taus))
+    return None
 
 
 def _first_layer_eager(actions, embedding, action_weight):
@@ -122,10 +88,11 @@ def _head_fusable(x, weight, bias):
 _COMPILED: dict = {}
 
 
-def _stage(name):
-    """The eager stage, or its compiled twin when ``compile_scoring`` is on (eager if compiling fails)."""
+def _stage(name, backend):
+    """The eager stage, or its compiled twin where ``backend`` compiles (``Backend.compiling``; eager once compiling
+    failed)."""
     eager = {"first": _first_layer_eager, "head": _head_eager}[name]
-    if not _COMPILE["enabled"]:
+    if not backend.compiling:
         return eager
     if name not in _COMPILED:
         fusable = {"first": _first_layer_fusable, "head": _head_fusable}[name]
@@ -133,24 +100,15 @@ def _stage(name):
     compiled = _COMPILED[name]
 
     def run(*args):
-        if not _COMPILE["enabled"]:  # compilation failed earlier in this process
+        if not backend.compiling:  # compilation failed earlier
             return eager(*args)
         try:
             return compiled(*args)
         except Exception as err:  # no C++ compiler, unsupported backend: stay correct, say it once
-            compile_failed("the CEM scorer's stages", err)
+            backend.compile_failed("the CEM scorer's stages", err)
             return eager(*args)
 
     return run
-
-
-def compile_failed(what: str, err: Exception) -> None:
-    """A ``torch.compile`` failure (no C++ compiler, an unsupported backend): say so once and switch
-    ``precision.compile`` off for the rest of the process, so every compiled path runs eagerly."""
-    import warnings
-
-    warnings.warn(f"precision.compile: compiling {what} failed ({type(err).__name__}); it runs eagerly")
-    _COMPILE["enabled"] = False
 
 
 @functools.cache
@@ -196,9 +154,15 @@ def _(x, other, weight, bias):
     return x.new_empty((x.shape[0], weight.shape[0]))
 
 
-def _linear_relu(x, weight, bias):
-    """``relu(x W^T + b)`` for 2-d ``x``; one oneDNN call (AMX) on CPU in bf16, a plain pair otherwise."""
-    if x.dtype == torch.bfloat16 and x.device.type == "cpu" and _onednn_works():
+def onednn_works() -> bool:
+    """Whether oneDNN's fused bf16 calls run here (``_onednn_works``, probed once): what ``Backend.choose`` reads."""
+    return _onednn_works()
+
+
+def _linear_relu(x, weight, bias, onednn: bool):
+    """``relu(x W^T + b)`` for 2-d ``x``; one oneDNN call (AMX) on CPU in bf16 where ``onednn`` (the backend's: they
+    run here), a plain pair otherwise."""
+    if onednn and x.dtype == torch.bfloat16 and x.device.type == "cpu":
         return torch.ops.mkldnn._linear_pointwise(x, weight, bias, "relu", [], "")
     return torch.relu(F.linear(x, weight, bias))
 
@@ -224,31 +188,33 @@ def _cast_layers(critic, observation, dtype):
 _CONCAT_MAX_WIDTH = 128
 
 
-def onednn_scores(critic, observation: torch.Tensor, dtype: torch.dtype | None) -> bool:
-    """Whether ``critic``'s CEM scoring of ``observation`` in ``dtype`` runs on ``_onednn_scorer``: bf16 on
-    a CPU whose oneDNN runs the fused calls, inputs ``[s, a]`` at most ``_CONCAT_MAX_WIDTH`` wide."""
+def onednn_scores(critic, observation: torch.Tensor, backend) -> bool:
+    """Whether ``critic``'s CEM scoring of ``observation`` under ``backend`` runs on ``_onednn_scorer``: its scoring is
+    the kernel's or oneDNN's (``Backend.scoring``), in bf16 on a CPU whose oneDNN runs the fused calls
+    (``Backend.onednn``), inputs ``[s, a]`` at most ``_CONCAT_MAX_WIDTH`` wide."""
     return (
-        dtype == torch.bfloat16
+        backend.scoring in ("fused", "onednn")
+        and backend.onednn
         and observation.device.type == "cpu"
         and critic.observation_dim + critic.action_dim <= _CONCAT_MAX_WIDTH
-        and _onednn_works()
     )
 
 
-def compiling_enabled() -> bool:
-    """Whether ``precision.compile`` is on in this process (``compile_scoring``)."""
-    return _COMPILE["enabled"]
-
-
-def fused_critic(critic) -> bool:
-    """Whether ``critic``'s bf16 CPU scoring runs on the fused AMX kernel (``fast.kernel``): it is on, it
-    runs here, and the critic's padded layers fit it."""
+def kernel_fits(critic) -> bool:
+    """Whether the fused AMX kernel (``fast.kernel``) takes ``critic`` (a ``relu_mlp``): it runs here and the
+    critic's padded layers fit it. (Whether a run scores on it is its backend's: ``Backend.scoring == "fused"``.)"""
     widths = [m.out_features for m in critic.torso if isinstance(m, nn.Linear)]
     return fused_scores(critic.observation_dim + critic.action_dim, [critic.state_layer.out_features, *widths])
 
 
+def kernel_scores(critic, observation: torch.Tensor, backend) -> bool:
+    """Whether ``critic``'s CEM scoring of ``observation`` under ``backend`` runs on the fused kernel: the backend
+    scores on it (bf16 on an AMX CPU, ``precision.fused``), the states are on the CPU and it fits the critic."""
+    return backend.scoring == "fused" and observation.device.type == "cpu" and kernel_fits(critic)
+
+
 def cpu_bf16_scorer(critic: nn.Module, observation: torch.Tensor, fused: bool) -> Callable[[torch.Tensor], torch.Tensor]:
-    """The bf16 CPU scorer of a scalar critic: the fused kernel where ``fused`` (``fused_critic``), else
+    """The bf16 CPU scorer of a scalar critic: the fused kernel where ``fused`` (``kernel_scores``), else
     oneDNN's calls (where ``onednn_scores``). What ``compiled_target_cem`` compiles."""
     return _cpu_bf16_scorer(critic, observation, critic.head.weight, critic.head.bias, fused)
 
@@ -320,7 +286,7 @@ def _onednn_scorer(critic, observation, head_weight, head_bias):
     return score
 
 
-def _linear_head_scorer(critic, observation, dtype, head_weight, head_bias):
+def _linear_head_scorer(critic, observation, backend, head_weight, head_bias):
     """The scorer of a ReLU critic whose score is one linear head ``head_weight [1, H]``, ``head_bias [1]`` over its
     last hidden layer: ``actions [B, S, A] -> [B, S]`` in fp32.
 
@@ -328,37 +294,37 @@ def _linear_head_scorer(critic, observation, dtype, head_weight, head_bias):
     ``_onednn_scorer`` (inputs up to ``_CONCAT_MAX_WIDTH`` wide); otherwise (fp32, CUDA, wide observations)
     ``_broadcast_scorer``.
     """
-    dtype = dtype or torch.float32
-    if dtype == torch.bfloat16 and observation.device.type == "cpu" and fused_critic(critic):
+    if kernel_scores(critic, observation, backend):
         # (any input width the kernel takes: at 200 wide it scores in 1.9 ms where the generic path takes
         # 4.3, at 382 in 3.4 against 3.9)
         return _cpu_bf16_scorer(critic, observation, head_weight, head_bias, True)
-    if onednn_scores(critic, observation, dtype):
+    if onednn_scores(critic, observation, backend):
         return _cpu_bf16_scorer(critic, observation, head_weight, head_bias, False)
-    return _broadcast_scorer(critic, observation, dtype, head_weight, head_bias)
+    return _broadcast_scorer(critic, observation, backend, head_weight, head_bias)
 
 
-def _broadcast_scorer(critic, observation, dtype, head_weight, head_bias):
-    """The weights cast to ``dtype`` once per call, the first layer as one batched ``baddbmm`` with the state half
-    as its addend, the torso as fused linear + ReLU and the head in fp32. In-place bf16 ReLU is avoided: on
-    CPU it is several times slower than the out-of-place one."""
+def _broadcast_scorer(critic, observation, backend, head_weight, head_bias):
+    """The weights cast to the backend's dtype once per call, the first layer as one batched ``baddbmm`` with the
+    state half as its addend, the torso as fused linear + ReLU and the head in fp32. In-place bf16 ReLU is avoided:
+    on CPU it is several times slower than the out-of-place one."""
+    dtype, onednn = backend.dtype or torch.float32, backend.onednn
     embedding, action_weight, layers = _cast_layers(critic, observation, dtype)
-    first, head = _stage("first"), _stage("head")
+    first, head = _stage("first", backend), _stage("head", backend)
 
     def score(actions):
         batch, samples = actions.shape[:2]
         x = first(actions.to(dtype), embedding, action_weight).reshape(batch * samples, -1)
         for weight, bias in layers:
-            x = _linear_relu(x, weight, bias)
+            x = _linear_relu(x, weight, bias, onednn)
         return head(x, head_weight, head_bias).view(batch, samples)
 
     return score
 
 
-def _per_fraction_scorer(critic, observation, dtype, phi):
+def _per_fraction_scorer(critic, observation, backend, phi):
     """The scorer of an IQN critic whose embedding ``phi [K, H]`` (of its scoring fractions) multiplies the first
     hidden layer: the rest of the torso runs once per scoring fraction and the score is the mean over them."""
-    dtype = dtype or torch.float32
+    dtype, onednn = backend.dtype or torch.float32, backend.onednn
     embedding, action_weight, layers = _cast_layers(critic, observation, dtype)
 
     def score(actions):
@@ -367,7 +333,7 @@ def _per_fraction_scorer(critic, observation, dtype, phi):
         shape = x.shape[:-1]
         x = x.reshape(-1, x.shape[-1])
         for weight, bias in layers:
-            x = _linear_relu(x, weight, bias)
+            x = _linear_relu(x, weight, bias, onednn)
         return _head_eager(x, critic.head.weight, critic.head.bias).view(shape).mean(-1)
 
     return score
@@ -377,15 +343,15 @@ _COMPILED_CEM: dict = {}  # "fn": the compiled CEM, built at its first use
 
 
 def compiled_target_cem(
-    network: nn.Module, observation: torch.Tensor, dtype: torch.dtype | None, low: torch.Tensor,
+    network: nn.Module, observation: torch.Tensor, backend, low: torch.Tensor,
     high: torch.Tensor, config, search,
 ) -> tuple[torch.Tensor, torch.Tensor] | None:
     """The CEM's best actions ``[B, A]`` for the Bellman targets and their fp32 values under ``network``
     ``[B]``, from one compiled graph of ``search`` (``modules.cem.cem_maximize``) with ``config``. ``None`` where it
-    does not apply: it needs ``precision.compile`` on and a critic the oneDNN bf16 scorer serves (a scalar ReLU
-    critic with a plain linear head, bf16 on an AMX / AVX512-BF16 CPU), and none where the fused kernel runs
-    the whole CEM: there it would only add the graph's overhead and eager draws (192.3 against 207.5
-    updates/s, ``bench_update.py``, session 6).
+    does not apply: it needs a backend that compiles (``Backend.compiling``: ``precision.compile``) and a critic the
+    oneDNN bf16 scorer serves (a scalar ReLU critic with a plain linear head, bf16 on an AMX / AVX512-BF16 CPU), and
+    none where the fused kernel runs the whole CEM: there it would only add the graph's overhead and eager draws
+    (192.3 against 207.5 updates/s, ``bench_update.py``, session 6).
 
     ``torch.compile`` fuses the CEM's sampling, elite refits and the scorer's input and head arithmetic
     between the three oneDNN calls of each round (opaque custom ops), and theta1's fp32 re-score. At
@@ -394,12 +360,12 @@ def compiled_target_cem(
     are those of the eager CEM.
     """
     if (
-        not compiling_enabled()
+        not backend.compiling
         or getattr(network, "distributional", True)
         or type(getattr(network, "head", None)) is not nn.Linear
         or not relu_mlp(network)
-        or not onednn_scores(network, observation, dtype)
-        or fused_critic(network)
+        or not onednn_scores(network, observation, backend)
+        or kernel_scores(network, observation, backend)
     ):
         return None
     if "fn" not in _COMPILED_CEM:
@@ -414,5 +380,5 @@ def compiled_target_cem(
     try:
         return _COMPILED_CEM["fn"](network, observation, low, high, config, noise)
     except Exception as err:  # no C++ compiler, an unsupported torch: stay correct, say it once
-        compile_failed("the target CEM", err)
+        backend.compile_failed("the target CEM", err)
         return None

@@ -17,7 +17,8 @@ gradient step, with the same arithmetic and the same random draws, without it:
 
 It applies (``PlainUpdate.applies``) to a scalar ReLU ``MLPCritic`` with a plain linear head (no noisy nets),
 ``QTOptLoss`` with or without target smoothing and the twin critic (one-step data: the n-step returns'
-per-transition discounts take the general path), the Huber or MSE loss, bf16 scoring on the fused kernel, online data in a uniform buffer over a
+per-transition discounts take the general path), the Huber or MSE loss, a loss backend that scores on the fused kernel (``Backend.plain_update``: bf16
+on an AMX CPU, ``precision.fused``), online data in a uniform buffer over a
 ``LazyTensorStorage`` (``UniformReplay``), the paper's one-batch training buffer, one gradient step per Bellman
 update and ``ClippedAdam``. Anything else takes the general path (``qtopt_torchrl.update.GeneralUpdate``; both
 are picked by ``make_update`` and called alike). ``tests/test_plain_update.py`` checks that both give the same
@@ -31,9 +32,9 @@ from torchrl.data import LazyTensorStorage, RandomSampler
 
 from qtopt_torchrl.bellman import BellmanUpdater
 from qtopt_torchrl.data.buffers import UniformReplay, is_prioritized
-from qtopt_torchrl.fast.plain import plain_forward, plain_layers
-from qtopt_torchrl.fast.scorers import fused_critic, fused_scorer, scoring_dtype
-from qtopt_torchrl.modules.critic import is_plain, network_of
+from qtopt_torchrl.fast.plain import plain_forward, plain_layers, relu_mlp
+from qtopt_torchrl.fast.scorers import fused_scorer, kernel_fits
+from qtopt_torchrl.modules.critic import network_of
 from qtopt_torchrl.objectives.functional import clipped_double_q_target
 from qtopt_torchrl.objectives.optim import ClippedAdam
 from qtopt_torchrl.objectives.qtopt import PolyakLagUpdate, QTOptLoss
@@ -80,7 +81,8 @@ class PlainUpdate:
         network = network_of(loss.value_network)
         buffer = bellman.data.online
         if not (
-            type(loss) is QTOptLoss and loss.n_step == 1 and loss.loss_function in ("huber", "mse") and is_plain(network)
+            type(loss) is QTOptLoss and loss.n_step == 1 and loss.loss_function in ("huber", "mse")
+            and relu_mlp(network, value=True)
             and loss.search is None and loss.cem.refit == "clipped" and loss.cem.output == "best"
             and isinstance(optimizer, ClippedAdam) and len(optimizer.param_groups) == 1
             and isinstance(target_updater, PolyakLagUpdate) and gpb == 1
@@ -88,13 +90,13 @@ class PlainUpdate:
             and bellman.data.offline is None and type(buffer) is UniformReplay
             and type(buffer.sampler) is RandomSampler and type(buffer.storage) is LazyTensorStorage
             and not len(buffer.transform) and loss.action_low.device.type == "cpu"
-            and scoring_dtype(loss.precision, loss.action_low.device) == torch.bfloat16 and fused_critic(network)
+            and loss.backend.plain_update and kernel_fits(network)
         ):
             return False
         theta = {id(t) for t in plain_layers(network, loss.value_network_params)}
         if loss.twin:
             twin = network_of(loss.twin_value_network)
-            if not (is_plain(twin) and fused_critic(twin)):
+            if not (relu_mlp(twin, value=True) and kernel_fits(twin)):
                 return False
             theta |= {id(t) for t in plain_layers(twin, loss.twin_value_network_params)}
         params = optimizer.param_groups[0]["params"]

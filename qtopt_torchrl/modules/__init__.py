@@ -7,8 +7,8 @@ from torch import nn
 from torchrl.modules import AdditiveGaussianModule, EGreedyModule
 
 from qtopt_torchrl.envs import action_bounds
-from qtopt_torchrl.fast import compile_scoring, fused_scoring  # (the switches of the fast scorers, re-exported)
-from qtopt_torchrl.modules.cem import CEMActor, CEMConfig, cem_maximize, critic_scorer, scoring_dtype
+from qtopt_torchrl.fast import Backend
+from qtopt_torchrl.modules.cem import CEMActor, CEMConfig, cem_maximize, critic_scorer
 from qtopt_torchrl.modules.critic import IQNCritic, MLPCritic, QRCritic, critic_module, network_of
 from qtopt_torchrl.modules.registry import CRITICS, build_critic, critic_class, register_critic
 
@@ -20,8 +20,6 @@ __all__ = [
     "MLPCritic",
     "QRCritic",
     "cem_maximize",
-    "compile_scoring",
-    "fused_scoring",
     "critic_scorer",
     "critic_module",
     "make_critic",
@@ -29,7 +27,6 @@ __all__ = [
     "make_actor",
     "make_exploration_policy",
     "register_critic",
-    "scoring_dtype",
 ]
 
 
@@ -53,11 +50,13 @@ def make_critic(agent_cfg, observation_dim: int, action_dim: int, exploration_cf
 
 
 def make_actor(critic: nn.Module, action_spec, cem: CEMConfig, precision: str,
-               proposal: nn.Module | None = None) -> CEMActor:
+               proposal: nn.Module | None = None, backend: Backend | None = None) -> CEMActor:
     """The greedy CEM actor over ``critic`` for an env's (bounded) ``action_spec``; ``proposal``: where
-    ``cem.start=proposal`` starts each state's CEM (the loss's ``proposal``; settable later as ``actor.proposal``)."""
+    ``cem.start=proposal`` starts each state's CEM (the loss's ``proposal``; settable later as ``actor.proposal``);
+    ``backend``: what scores its candidates (the run's, ``fast.Backend.from_config``; ``None``: the reference in
+    ``precision``'s dtype)."""
     low, high = action_bounds(action_spec)
-    return CEMActor(critic, low, high, cem, precision, proposal=proposal)
+    return CEMActor(critic, low, high, cem, precision, proposal=proposal, backend=backend)
 
 
 def make_exploration_policy(actor: CEMActor, action_spec, exploration_cfg) -> nn.Module:

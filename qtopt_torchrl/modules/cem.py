@@ -15,7 +15,7 @@ import torch
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
-from qtopt_torchrl.fast.scorers import Scorer, make_scorer, scoring_dtype
+from qtopt_torchrl.fast import REFERENCE, Backend, Scorer
 from qtopt_torchrl.modules.critic import network_of
 # (the cem block's dataclass and options live in the torch-free settings, which config.validate reads)
 from qtopt_torchrl.settings import CEM_STARTS as STARTS, OUTPUTS, REFITS, CEMConfig  # noqa: F401
@@ -50,7 +50,7 @@ def cem_maximize(
         batch_size: number of states B.
         config: CEM hyper-parameters.
         noise: the standard-normal draws of every round ``[num_iterations, B, S, A]``; drawn round by
-            round when ``None``. (``compiled_target_cem`` draws them eagerly: Inductor's own CPU random
+            round when ``None``. (``Backend.compiled_target_cem`` draws them eagerly: Inductor's own CPU random
             numbers take 9x as long.)
         init_mean: each state's initial mean ``[B, A]`` in box units (a proposal's action); the box centre
             when ``None``. The search is still the CEM over ``score``; the mean itself (clipped to the box) is the
@@ -108,10 +108,10 @@ def cem_maximize(
     return torch.addcmul(centre, half, best_u), best_score
 
 
-def critic_scorer(critic: nn.Module, observation: torch.Tensor, dtype: torch.dtype | None) -> Scorer:
+def critic_scorer(critic: nn.Module, observation: torch.Tensor, backend: Backend = REFERENCE) -> Scorer:
     """The CEM scorer of ``critic`` (a network or a TensorDict module) for states ``observation``: the one
-    ``fast.make_scorer`` picks for it."""
-    return make_scorer(network_of(critic), observation, dtype)
+    ``backend`` gives it (``fast.Backend.scorer``; the reference's, the critic's own, by default)."""
+    return backend.scorer(network_of(critic), observation)
 
 
 class CEMActor(TensorDictModuleBase):
@@ -121,10 +121,13 @@ class CEMActor(TensorDictModuleBase):
         critic: a critic (network or TensorDict module, see ``modules.critic``).
         low, high: action bounds.
         config: CEM hyper-parameters.
-        precision: ``auto|fp32|bf16``, the dtype the candidates are scored in.
+        precision: ``auto|fp32|bf16``, the dtype the candidates are scored in where no ``backend`` is given (the
+            reference backend's, chosen for the CPU).
         observation_key, action_key: tensordict keys read and written.
         proposal: ``cem.start=proposal``: the network ``observation -> u [A]`` (box units) each state's CEM starts
             at (the target search's, ``modules.search.Proposal``); the trainer sets it once the loss is built.
+        backend: what scores the candidates (``fast.Backend``: the run's, ``Backend.from_config``); ``None``: the
+            reference in ``precision``'s dtype (``Backend.reference``).
     """
 
     def __init__(
@@ -137,6 +140,7 @@ class CEMActor(TensorDictModuleBase):
         observation_key="observation",
         action_key="action",
         proposal: nn.Module | None = None,
+        backend: Backend | None = None,
     ):
         super().__init__()
         self.critic = critic
@@ -145,6 +149,7 @@ class CEMActor(TensorDictModuleBase):
         self.register_buffer("high", torch.as_tensor(high, dtype=torch.float32).flatten())
         self.config = config
         self.precision = precision
+        self.backend = backend if backend is not None else Backend.reference(precision)
         self.in_keys = [observation_key]
         self.out_keys = [action_key]
 
@@ -153,7 +158,6 @@ class CEMActor(TensorDictModuleBase):
         """Best action for each state of ``observation [*B, obs]``: ``[*B, A]``."""
         batch_shape = observation.shape[:-1]
         flat = observation.reshape(-1, observation.shape[-1])
-        dtype = scoring_dtype(self.precision, flat.device)
         init_mean = None
         if self.config.start == "proposal":
             if self.proposal is None:
@@ -161,7 +165,7 @@ class CEMActor(TensorDictModuleBase):
                                  "this actor has none: use search.kind=proposal (or cem.start=centre)")
             init_mean = self.proposal(flat).to(self.low.dtype)
         action, _ = cem_maximize(
-            critic_scorer(self.critic, flat, dtype), self.low, self.high, flat.shape[0], self.config,
+            critic_scorer(self.critic, flat, self.backend), self.low, self.high, flat.shape[0], self.config,
             init_mean=init_mean,
         )
         return action.reshape(*batch_shape, -1)

@@ -11,10 +11,11 @@ exact, and lets the state half be computed once per state and broadcast over the
 What the CEM scores is read off the same pass: ``score_head()`` says whether the score is one linear map
 ``w . h + b`` of the last hidden features ``h = features(embed_state(s), a)`` (a scalar critic's head, a QR
 critic's risk-weighted quantiles, an IQN critic's mean over its scoring fractions with the embedding at the
-last layer) and gives ``(w [1, H], b [1])``. That is all ``qtopt_torchrl.fast.make_scorer`` needs to score a
-critic with its fast paths (the fused kernel, oneDNN's calls); ``scorer(s, dtype)`` is the plain-PyTorch
-scorer it falls back to for a critic it cannot take (``LayerNormCritic``'s, any new torso). A new critic
-writes neither: it gets the fast paths where its head is linear over a ReLU torso, this one otherwise.
+last layer) and gives ``(w [1, H], b [1])``. That is all a fast backend (``qtopt_torchrl.fast.Backend.scorer``)
+needs to score a critic with its fast paths (the fused kernel, oneDNN's calls); ``scorer(s, dtype)`` is the
+plain-PyTorch scorer it falls back to for a critic it cannot take (``LayerNormCritic``'s, any new torso), and the
+reference backend's (``module_scorer``: a critic's own scorer, else its forward). A new critic writes neither: it
+gets the fast paths where its head is linear over a ReLU torso, this one otherwise.
 """
 from __future__ import annotations
 
@@ -97,7 +98,8 @@ class MLPCritic(nn.Module):
         """The plain-PyTorch CEM scorer for states ``observation [B, obs]``: ``actions [B, S, A] -> Q [B, S]`` (fp32),
         the state half computed once. With ``dtype`` bf16 on CPU the features run under autocast (oneDNN, AMX where
         present) and the score head in fp32, since a bf16 Q would keep 3 significant digits; otherwise all in fp32.
-        (The CEM takes ``fast.make_scorer``'s scorer, which is this one only where no fast path fits.)"""
+        (The CEM takes its backend's scorer, ``fast.Backend.scorer``: this one where it is the reference or no fast path
+        fits.)"""
         head = self.score_head()
         if head is None:  # (a score that is not linear in the features: the module's own value)
             return lambda actions: _value(self(observation, actions)).squeeze(-1)
@@ -112,16 +114,19 @@ class MLPCritic(nn.Module):
         return score
 
 
-def is_plain(critic) -> bool:
-    """Whether ``critic`` is a scalar ``MLPCritic`` with ReLUs and a plain linear head: its Q is then the addmm chain
-    of its layers (what ``fast.plain`` and ``fast.update.PlainUpdate`` compute on plain tensors)."""
-    return (type(critic) is MLPCritic and type(critic.head) is nn.Linear
-            and all(type(m) in (nn.Linear, nn.ReLU) for m in critic.torso))
-
-
 def _value(out) -> torch.Tensor:
     """The ``state_action_value`` of a critic's output (a distributional critic's comes first)."""
     return out[0] if isinstance(out, tuple) else out
+
+
+def module_scorer(critic: nn.Module, observation: torch.Tensor,
+                  dtype: torch.dtype | None = None) -> Callable[[torch.Tensor], torch.Tensor]:
+    """The plain-PyTorch CEM scorer of any critic network for states ``observation [B, obs]``: its own ``scorer``
+    (``MLPCritic.scorer``, in ``dtype``) where it has one, else its forward's ``state_action_value``, ``actions
+    [B, S, A] -> [B, S]``. The reference backend's scorer, and a fast backend's for a critic no fast path fits."""
+    if hasattr(critic, "scorer"):
+        return critic.scorer(observation, dtype)
+    return lambda actions: _value(critic(observation, actions)).squeeze(-1)
 
 
 def critic_module(
@@ -244,7 +249,7 @@ class IQNCritic(MLPCritic):
 
     def quantiles_at(self, hidden: torch.Tensor, taus: torch.Tensor) -> torch.Tensor:
         """Quantiles from ``hidden [*B, H]`` at ``taus`` (``[T]`` or ``[*B, T]``): ``[*B, T]``. (With the embedding at
-        the last layer ``fast.quantile.quantiles_at`` computes them in the fused kernel, where it runs.)"""
+        the last layer a fast backend computes them in the fused kernel, where it runs: ``fast.quantile.quantiles_at``.)"""
         x = hidden.unsqueeze(-2) * self.tau_embedding(taus)  # [*B, T, H]
         return self.head(self.torso[self.split:](x)).squeeze(-1)
 

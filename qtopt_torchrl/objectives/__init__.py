@@ -15,11 +15,13 @@ from qtopt_torchrl.objectives.stabilizers import Stabilizers
 __all__ = ["ClippedAdam", "PolyakLagUpdate", "QTOptLoss", "QuantileQTOptLoss", "Stabilizers", "make_loss", "make_optimizer", "make_search", "make_target_updater"]
 
 
-def make_loss(cfg, critic, action_spec, cem, precision: str) -> QTOptLoss:
-    """The critic loss for ``cfg.loss`` over ``critic`` (``QuantileQTOptLoss`` for distributional critics)."""
+def make_loss(cfg, critic, action_spec, cem, precision: str, backend=None) -> QTOptLoss:
+    """The critic loss for ``cfg.loss`` over ``critic`` (``QuantileQTOptLoss`` for distributional critics); ``backend``:
+    what computes its target CEM and critic passes (the run's ``fast.Backend``; ``None``: the reference in
+    ``precision``'s dtype)."""
     low, high = action_bounds(action_spec)
     common = dict(
-        cem=cem, gamma=cfg.gamma, loss_function=cfg.loss.name, precision=precision,
+        cem=cem, gamma=cfg.gamma, loss_function=cfg.loss.name, precision=precision, backend=backend,
         kappa=cfg.loss.get("kappa", 1.0), pal_alpha=cfg.loss.get("alpha", 0.4),
         search=make_search(search_config(cfg), low.numel(), critic),
     )

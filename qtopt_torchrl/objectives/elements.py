@@ -5,7 +5,8 @@ for a scalar critic's errors ``d [B]`` (``QTOptLoss``) and ``quantile`` for a di
 against target samples (``QuantileQTOptLoss``; ``None`` where it has no quantile form: refused with such a
 critic). A ``normaliser`` makes the loss ``mean / lambda`` (PAL), which corrects for prioritized sampling by
 itself: importance weights are refused, and so is ``replay=per``. Both forms take ``kappa`` and ``alpha``
-(``loss.kappa``, ``loss.alpha``). The maths lives in ``functional.py``.
+(``loss.kappa``, ``loss.alpha``); the quantile form also the loss's backend (``fast.Backend``: the quantile Huber
+loss is its ``quantile_huber``, on the fused kernel where that runs). The maths lives in ``functional.py``.
 
 A new element loss is a ``register_element_loss`` call here (its functions in ``functional.py``) and a
 ``conf/loss/<name>.yaml``.
@@ -17,13 +18,11 @@ from typing import Callable
 
 import torch
 
-from qtopt_torchrl.fast.quantile import fused_quantile_huber_loss
 from qtopt_torchrl.objectives.functional import (
     huber_element,
     mse_element,
     pal_element,
     pal_lambda,
-    quantile_huber_loss,
     quantile_pal_loss,
 )
 
@@ -37,8 +36,9 @@ class ElementLoss:
     Args:
         name: its ``loss.name``.
         element: ``(d [B], kappa, alpha) -> [B]``, the per-sample loss of a scalar critic's TD errors.
-        quantile: ``(pred [B, N], target [B, M], taus [B, N] or [N], kappa, alpha) -> ([B], lambda or None)``,
-            the per-sample loss of a distributional critic; ``None``: it has no quantile form.
+        quantile: ``(pred [B, N], target [B, M], taus [B, N] or [N], kappa, alpha, backend) -> ([B], lambda or
+            None)``, the per-sample loss of a distributional critic (``backend``: the loss's ``fast.Backend``, for
+            the computations it offers); ``None``: it has no quantile form.
         normaliser: ``(d [B], kappa, alpha) -> lambda``, detached: the loss is ``mean / lambda`` (PAL); ``None``:
             the importance-weighted mean.
     """
@@ -72,21 +72,15 @@ def element_loss(name: str) -> ElementLoss:
     return ELEMENT_LOSSES[name]
 
 
-def _quantile_huber(pred, target, taus, kappa):
-    """The quantile Huber loss ``[B]``: on the fused kernel where it runs (``fast.quantile``), else the formula."""
-    loss = fused_quantile_huber_loss(pred, target, taus, kappa)
-    return quantile_huber_loss(pred, target, taus, kappa) if loss is None else loss
-
-
-register_element_loss(  # QT-Opt's; the quantile Huber loss of QR-DQN and IQN
+register_element_loss(  # QT-Opt's; the quantile Huber loss of QR-DQN and IQN (functional.quantile_huber_loss)
     "huber",
     element=lambda d, kappa, alpha: huber_element(d, kappa),
-    quantile=lambda pred, target, taus, kappa, alpha: (_quantile_huber(pred, target, taus, kappa), None),
+    quantile=lambda pred, target, taus, kappa, alpha, backend: (backend.quantile_huber(pred, target, taus, kappa), None),
 )
 register_element_loss("mse", element=lambda d, kappa, alpha: mse_element(d))  # 0.5 d^2: no quantile form
 register_element_loss(  # Fujimoto et al. 2020; the quantile PAL of the paper's Eq. 3
     "pal",
     element=lambda d, kappa, alpha: pal_element(d, alpha, kappa),
-    quantile=lambda pred, target, taus, kappa, alpha: quantile_pal_loss(pred, target, taus, alpha, kappa),
+    quantile=lambda pred, target, taus, kappa, alpha, backend: quantile_pal_loss(pred, target, taus, alpha, kappa),
     normaliser=lambda d, kappa, alpha: pal_lambda(d, alpha, kappa),
 )

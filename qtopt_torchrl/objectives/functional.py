@@ -117,7 +117,7 @@ def quantile_huber_loss(pred: torch.Tensor, target: torch.Tensor, taus: torch.Te
         taus: fractions of ``pred``, ``[B, N]`` (sampled, IQN) or ``[N]`` (fixed, QR).
         kappa: Huber threshold (Q2-Opt: 0.002 on [0, 1] rewards).
 
-    (``fast.quantile.fused_quantile_huber_loss`` computes it on the fused kernel, where that runs.)
+    (A fast backend computes it on the fused kernel, where that runs: ``fast.Backend.quantile_huber``.)
     """
     u, weight = _pairwise(pred, target, taus)
     return (weight * huber_element(u, kappa) / kappa).mean(-1).sum(-1)

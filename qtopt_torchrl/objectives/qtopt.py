@@ -45,10 +45,9 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import NoisyLinear
 from torchrl.objectives import LossModule, SoftUpdate
 
-from qtopt_torchrl.fast.plain import q_value
-from qtopt_torchrl.fast.scorers import compiled_target_cem
-from qtopt_torchrl.modules.critic import is_plain, network_of
-from qtopt_torchrl.modules.cem import CEMConfig, cem_maximize, critic_scorer, scoring_dtype
+from qtopt_torchrl.fast import Backend
+from qtopt_torchrl.modules.critic import network_of
+from qtopt_torchrl.modules.cem import CEMConfig, cem_maximize, critic_scorer
 from qtopt_torchrl.modules.search import MemorySearch, Proposal
 from qtopt_torchrl.objectives.elements import element_loss
 from qtopt_torchrl.objectives.functional import clipped_double_q_target
@@ -67,8 +66,9 @@ class QTOptLoss(LossModule):
         loss_function: an element loss's name (``objectives.elements``: ``huber``, ``mse``, ``pal``).
         kappa: Huber / PAL threshold between the quadratic and the linear (power) branch.
         pal_alpha: PAL's exponent (Fujimoto et al.: 0.4; the paper: 0.5).
-        precision: ``auto|fp32|bf16``, dtype the target CEM scores candidates in; the chosen
-            action is always re-scored in fp32 by both target critics.
+        precision: ``auto|fp32|bf16``, dtype the target CEM scores candidates in where no ``backend`` is given (the
+            reference backend's, chosen for the CPU); the chosen action is always re-scored in fp32 by both target
+            critics.
         search: the target's maximiser where it is not a fresh CEM (``modules.search.MemorySearch``: around the
             best action remembered for each transition; ``ProposalSearch``: and a learned proposal's, trained by its
             own optimizer: its parameters are not among ``parameters()``); ``None``: the CEM of ``cem``.
@@ -77,6 +77,9 @@ class QTOptLoss(LossModule):
         twin: train an independent second critic; the target's minimum is over both critics' Polyak targets.
         n_step: the data's n-step horizon (``stabilizers.n_step``): above 1 the transitions carry their own
             ``discount``, which ``discount`` reads.
+        backend: what computes the target CEM's scores and the critic's passes (``fast.Backend``: the run's,
+            ``Backend.from_config``); ``None``: the reference, the modules' own passes, in ``precision``'s dtype
+            (``Backend.reference``).
     """
 
     @dataclass
@@ -123,6 +126,7 @@ class QTOptLoss(LossModule):
         target_noise_clip: float = 0.5,
         twin: bool = False,
         n_step: int = 1,
+        backend: Backend | None = None,
     ):
         super().__init__()
         element_loss(loss_function)  # (a ValueError naming the registered ones)
@@ -145,6 +149,7 @@ class QTOptLoss(LossModule):
         self.gamma = gamma
         self.loss_function = loss_function
         self.precision = precision
+        self.backend = backend if backend is not None else Backend.reference(precision)
         self.kappa = kappa
         self.pal_alpha = pal_alpha
         self.search = search
@@ -208,11 +213,10 @@ class QTOptLoss(LossModule):
                 for layer in noisy:
                     layer.reset_noise()
 
-    @staticmethod
-    def q(network: nn.Module, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """``Q [B]`` of ``network`` at its current parameters (``params_in``); a plain critic's on plain tensors
-        (``fast.plain.q_value``)."""
-        return q_value(network, observation, action, is_plain(network)).squeeze(-1)
+    def q(self, network: nn.Module, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """``Q [B]`` of ``network`` at its current parameters (``params_in``), as the backend computes it
+        (``fast.Backend.q``: a fast one's on plain tensors for a plain critic)."""
+        return self.backend.q(network, observation, action).squeeze(-1)
 
     def target_inputs(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """What a target reads of a batch: ``(next observation [B, obs], reward [B], terminated [B] as float)``."""
@@ -223,25 +227,24 @@ class QTOptLoss(LossModule):
     def target_action(self, next_obs: torch.Tensor, tensordict: TensorDictBase | None = None
                       ) -> tuple[torch.Tensor, torch.Tensor | None]:
         """``a* = CEM argmax_a score_theta1(s', a)`` ``[B, A]`` and, where the compiled target CEM ran
-        (``fast.scorers.compiled_target_cem``), theta1's fp32 ``Q(s', a*)`` ``[B]`` with it (else ``None``). Call
+        (``fast.Backend.compiled_target_cem``), theta1's fp32 ``Q(s', a*)`` ``[B]`` with it (else ``None``). Call
         it with theta1 in the network (``params_in``), under ``ExplorationType.RANDOM``. With a ``search``, its
         argmax instead, around what it remembers of the transitions of ``tensordict`` (by ``data_source`` and
         ``data_index``), and from its proposal's actions at ``next_obs`` (``search.kind=proposal``)."""
-        network = network_of(self.value_network)
-        dtype = scoring_dtype(self.precision, next_obs.device)
+        network, backend = network_of(self.value_network), self.backend
         low, high = self.action_low, self.action_high
         if self.search is not None:
             k = self.tensor_keys
             source = None if tensordict is None else tensordict.get(k.data_source, None)
             index = None if tensordict is None else tensordict.get(k.data_index, None)
             action = None if tensordict is None else tensordict.get(k.action, None)
-            scorer = critic_scorer(network, next_obs, dtype)
+            scorer = critic_scorer(network, next_obs, backend)
             a_star = self.search.maximize(scorer, low, high, next_obs.shape[0], source, index, action, next_obs)
             return a_star, None
-        compiled = compiled_target_cem(network, next_obs, dtype, low, high, self.cem, cem_maximize)
+        compiled = backend.compiled_target_cem(network, next_obs, low, high, self.cem, cem_maximize)
         if compiled is not None:
             return compiled
-        return cem_maximize(critic_scorer(network, next_obs, dtype), low, high, next_obs.shape[0], self.cem)[0], None
+        return cem_maximize(critic_scorer(network, next_obs, backend), low, high, next_obs.shape[0], self.cem)[0], None
 
     def smooth(self, action: torch.Tensor) -> torch.Tensor:
         """``action`` plus clipped Gaussian noise (half-widths of the box), clipped to the box (step 2)."""

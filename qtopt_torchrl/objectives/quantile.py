@@ -13,7 +13,6 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-from qtopt_torchrl.fast.quantile import lagged_quantiles, quantiles
 from qtopt_torchrl.modules.critic import network_of
 from qtopt_torchrl.objectives.elements import element_loss
 from qtopt_torchrl.objectives.functional import lower_mean_target
@@ -24,7 +23,7 @@ class QuantileQTOptLoss(QTOptLoss):
     """QT-Opt loss over return distributions (``QRCritic`` or ``IQNCritic``).
 
     Args:
-        critic, action_low, action_high, cem, gamma, precision: as ``QTOptLoss``.
+        critic, action_low, action_high, cem, gamma, precision, backend: as ``QTOptLoss``.
         loss_function: an element loss with a quantile form (``objectives.elements``: ``huber``, the quantile
             Huber loss, or ``pal``, the quantile PAL).
         kappa: threshold of the element loss (default 1; Q2-Opt used 0.002 on [0, 1] rewards).
@@ -43,15 +42,15 @@ class QuantileQTOptLoss(QTOptLoss):
     # compute_target is QTOptLoss's: a* of theta1 (the CEM or the search), then these two steps.
     def target_values(self, next_obs: torch.Tensor, action: torch.Tensor, q1=None) -> tuple[torch.Tensor, torch.Tensor]:
         """Step 3: theta1's and theta2's return distributions at ``(s', a*)``, ``[B, N']`` samples each at the
-        same fractions (IQN's kernel draws both in one pass where it runs)."""
-        both = lagged_quantiles(self, next_obs, action, self.num_target_taus)
+        same fractions (IQN's kernel draws both in one pass where the backend runs it)."""
+        network, backend = network_of(self.value_network), self.backend
+        both = backend.lagged_quantiles(self, network, next_obs, action, self.num_target_taus)
         if both is not None:
             return both
-        network = network_of(self.value_network)
         with self.params_in(self.target_value_network_params):
-            z1, taus = quantiles(network, next_obs, action, num_taus=self.num_target_taus)
+            z1, taus = backend.quantiles(network, next_obs, action, num_taus=self.num_target_taus)
         with self.params_in(self.lagged_value_network_params):
-            z2, _ = quantiles(network, next_obs, action, taus=taus)
+            z2, _ = backend.quantiles(network, next_obs, action, taus=taus)
         return z1, z2
 
     @staticmethod
@@ -65,9 +64,9 @@ class QuantileQTOptLoss(QTOptLoss):
         if target is None:
             target = self.compute_target(tensordict)
         with self.params_in(self.value_network_params):
-            z, taus = quantiles(network_of(self.value_network), tensordict.get(k.observation), tensordict.get(k.action),
-                                num_taus=self.num_taus)
-        element, lam = self.element_form.quantile(z, target, taus, self.kappa, self.pal_alpha)
+            z, taus = self.backend.quantiles(network_of(self.value_network), tensordict.get(k.observation),
+                                             tensordict.get(k.action), num_taus=self.num_taus)
+        element, lam = self.element_form.quantile(z, target, taus, self.kappa, self.pal_alpha, self.backend)
         loss = weighted_mean(element, tensordict.get(k.priority_weight, None), lam, self.loss_function)
         q = z.detach().mean(-1)
         tensordict.set(k.value, q.unsqueeze(-1))
