@@ -47,7 +47,7 @@ def sample_and_update(buffer, prioritized: bool):
 
 def update_step(per: PERConfig | None):
     critic = MLPCritic(9, 2, HIDDEN)
-    loss = QTOptLoss(critic, -torch.ones(2), torch.ones(2), cem=CEM, precision="auto", backend=Backend.choose("auto", "cpu"))
+    loss = QTOptLoss(critic, -torch.ones(2), torch.ones(2), cem=CEM, backend=Backend.choose("auto", "cpu"))
     updater = PolyakLagUpdate(loss, tau=0.005, lag=100)
     optimizer = torch.optim.Adam(loss.parameters(), lr=3e-4)
     data = filled_buffer(100_000, per)

@@ -82,7 +82,7 @@ def make_update(loss, optimizer, target_updater, bellman: BellmanUpdater, gpb: i
                 sample: Callable[[], TensorDictBase] | None = None,
                 route_priorities: Callable[[TensorDictBase], None] | None = None, fast: bool = True) -> Update:
     """The update the trainer calls: ``PlainUpdate`` where ``fast`` and it applies (``PlainUpdate.applies``, from the
-    components and the loss's backend: ``precision.*`` and the hardware), else ``GeneralUpdate`` (its ``bellman_update`` and ``sample``
+    components and the loss's backend, ``precision.*`` and the hardware), else ``GeneralUpdate`` (its ``bellman_update`` and ``sample``
     default to ``bellman_step`` and the Bellman updater's training buffer)."""
     if fast and PlainUpdate.applies(loss, optimizer, target_updater, bellman, gpb):
         return PlainUpdate(loss, optimizer, target_updater, bellman)

@@ -176,7 +176,7 @@ def test_it_applies_only_where_it_is_the_general_update():
     and oneDNN's scoring (``precision.fused=false``), or the reference backend, take the general path."""
     assert PlainUpdate.applies(*_parts(), gpb=1)
     torch.manual_seed(0)
-    bare = QTOptLoss(MLPCritic(OBS, ACT, [64]), -torch.ones(ACT), torch.ones(ACT), precision="auto", backend=FAST)  # (not wrapped)
+    bare = QTOptLoss(MLPCritic(OBS, ACT, [64]), -torch.ones(ACT), torch.ones(ACT), backend=FAST)  # (not wrapped)
     assert PlainUpdate.applies(bare, ClippedAdam(bare.parameters(), lr=1e-3, fused=True), PolyakLagUpdate(bare, tau=0.1, lag=2),
                                _parts()[3], gpb=1)
     assert not PlainUpdate.applies(*_parts(), gpb=2)

@@ -194,7 +194,8 @@ def test_the_mean_output_is_the_last_elites_mean_clipped_to_the_box():
     noise = torch.randn(1, 5, 16, 3)
     actor = CEMActor(FirstCoordinate(), low, high, config)
     from qtopt_torchrl.modules.cem import cem_maximize, critic_scorer
-    action, score = cem_maximize(critic_scorer(actor.critic, torch.zeros(5, 3), actor.backend), low, high, 5, config, noise)
+    scorer = critic_scorer(actor.critic, torch.zeros(5, 3), actor.backend)
+    action, score = cem_maximize(scorer, low, high, 5, config, noise)
     drawn = noise[0] * 0.5
     elites = drawn.gather(1, drawn.clamp(-1, 1)[..., 0].topk(4, dim=1).indices.unsqueeze(-1).expand(-1, -1, 3))
     centre, half = (high + low) / 2, (high - low) / 2

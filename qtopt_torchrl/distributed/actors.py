@@ -92,7 +92,8 @@ class CollectorWorker:
         self.env = make_env(self.cfg.env.id, seed=seed, max_episode_steps=self.episode_cap)
         critic = make_critic(self.cfg.agent, *_dims(self.env), self.cfg.exploration)
         backend = Backend.from_config(self.cfg.precision, torch.device("cpu"))  # (the fast code, chosen once)
-        actor = make_actor(critic, self.env.action_spec, CEMConfig(**self.cfg.cem), self.cfg.precision.cem, backend=backend)
+        actor = make_actor(critic, self.env.action_spec, CEMConfig(**self.cfg.cem), self.cfg.precision.cem,
+                           backend=backend)
         self.policy = make_exploration_policy(actor, self.env.action_spec, self.cfg.exploration)
         self.data_buffer, self.store = data_buffer, store
         self.version = -1

@@ -64,7 +64,8 @@ def relu_mlp(critic: nn.Module, value: bool = False) -> bool:
     ``MLPCritic`` itself (a subclass may compute another Q from the same layers) with an ``nn.Linear`` head (a noisy
     head samples its weights): what ``q_value`` and ``fast.update.PlainUpdate`` take."""
     torso = getattr(critic, "torso", None)
-    if not (type(getattr(critic, "state_layer", None)) is nn.Linear and type(getattr(critic, "action_layer", None)) is nn.Linear
+    layers = (getattr(critic, "state_layer", None), getattr(critic, "action_layer", None))
+    if not (all(type(m) is nn.Linear for m in layers)
             and isinstance(torso, nn.Sequential) and all(type(m) in (nn.Linear, nn.ReLU) for m in torso)):
         return False
     if not value:

@@ -17,8 +17,8 @@ gradient step, with the same arithmetic and the same random draws, without it:
 
 It applies (``PlainUpdate.applies``) to a scalar ReLU ``MLPCritic`` with a plain linear head (no noisy nets),
 ``QTOptLoss`` with or without target smoothing and the twin critic (one-step data: the n-step returns'
-per-transition discounts take the general path), the Huber or MSE loss, a loss backend that scores on the fused kernel (``Backend.plain_update``: bf16
-on an AMX CPU, ``precision.fused``), online data in a uniform buffer over a
+per-transition discounts take the general path), the Huber or MSE loss, a loss backend that scores on the fused kernel
+(``Backend.plain_update``: bf16 on an AMX CPU, ``precision.fused``), online data in a uniform buffer over a
 ``LazyTensorStorage`` (``UniformReplay``), the paper's one-batch training buffer, one gradient step per Bellman
 update and ``ClippedAdam``. Anything else takes the general path (``qtopt_torchrl.update.GeneralUpdate``; both
 are picked by ``make_update`` and called alike). ``tests/test_plain_update.py`` checks that both give the same

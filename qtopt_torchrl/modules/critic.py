@@ -249,7 +249,7 @@ class IQNCritic(MLPCritic):
 
     def quantiles_at(self, hidden: torch.Tensor, taus: torch.Tensor) -> torch.Tensor:
         """Quantiles from ``hidden [*B, H]`` at ``taus`` (``[T]`` or ``[*B, T]``): ``[*B, T]``. (With the embedding at
-        the last layer a fast backend computes them in the fused kernel, where it runs: ``fast.quantile.quantiles_at``.)"""
+        the last layer a fast backend computes them in the fused kernel, where it runs: ``fast.quantile``.)"""
         x = hidden.unsqueeze(-2) * self.tau_embedding(taus)  # [*B, T, H]
         return self.head(self.torso[self.split:](x)).squeeze(-1)
 

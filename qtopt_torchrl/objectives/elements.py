@@ -75,7 +75,8 @@ def element_loss(name: str) -> ElementLoss:
 register_element_loss(  # QT-Opt's; the quantile Huber loss of QR-DQN and IQN (functional.quantile_huber_loss)
     "huber",
     element=lambda d, kappa, alpha: huber_element(d, kappa),
-    quantile=lambda pred, target, taus, kappa, alpha, backend: (backend.quantile_huber(pred, target, taus, kappa), None),
+    quantile=lambda pred, target, taus, kappa, alpha, backend: (backend.quantile_huber(pred, target, taus, kappa),
+                                                                None),
 )
 register_element_loss("mse", element=lambda d, kappa, alpha: mse_element(d))  # 0.5 d^2: no quantile form
 register_element_loss(  # Fujimoto et al. 2020; the quantile PAL of the paper's Eq. 3
