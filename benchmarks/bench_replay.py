@@ -20,7 +20,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from bench_update import BATCH, CEM, HIDDEN, random_transitions, rate  # noqa: E402
+from bench_update import BATCH, CEM, HIDDEN, compare, random_transitions  # noqa: E402
 from qtopt_torchrl.bellman import BellmanUpdater  # noqa: E402
 from qtopt_torchrl.data import PERConfig, make_data_buffer, make_training_buffer, route_priorities  # noqa: E402
 from qtopt_torchrl.fast import Backend  # noqa: E402
@@ -70,7 +70,7 @@ def update_step(per: PERConfig | None):
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seconds", type=float, default=5.0, help="timed seconds per variant")
+    parser.add_argument("--seconds", type=float, default=5.0, help="timed seconds per variant (over 5 interleaved windows)")
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     parser.add_argument("--capacity", type=int, default=500_000, help="transitions in the data buffer")
     args = parser.parse_args()
@@ -81,11 +81,14 @@ def main() -> None:
         f"# {os.cpu_count()} cpus, torch {torch.__version__}, {torch.get_num_threads()} threads, "
         f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', 'unset')}; batch {BATCH}, capacity {args.capacity}"
     )
-    uniform = rate(sample_and_update(filled_buffer(args.capacity, None), False), args.seconds)
-    per = rate(sample_and_update(filled_buffer(args.capacity, PERConfig()), True), args.seconds)
+    # (each pair timed round-robin, so both sides see the same background load)
+    sampling = compare({"uniform": (sample_and_update(filled_buffer(args.capacity, None), False), False),
+                        "per": (sample_and_update(filled_buffer(args.capacity, PERConfig()), True), False)},
+                       args.seconds)
+    uniform, per = sampling["uniform"], sampling["per"]
     print(f"sample+update: uniform {uniform:.0f}/s, PER {per:.0f}/s")
-    step_uniform = rate(update_step(None), args.seconds)
-    step_per = rate(update_step(PERConfig()), args.seconds)
+    steps = compare({"uniform": (update_step(None), False), "per": (update_step(PERConfig()), False)}, args.seconds)
+    step_uniform, step_per = steps["uniform"], steps["per"]
     print(f"update step: uniform {step_uniform:.1f}/s, PER (data buffer) {step_per:.1f}/s")
     print(
         f"per_sample_update_per_s={per:.0f} ratio_vs_uniform={per / uniform:.2f} "

@@ -117,3 +117,19 @@ if __name__ == "__main__":
     print(f"{len(graph)} modules, {sum(map(len, graph.values()))} imports, {len(found)} cycles")
     for cycle in found:
         print(" -> ".join(cycle + cycle[:1]))
+
+
+def test_every_benchmark_script_imports():
+    """Each ``benchmarks/*.py`` imports (in a fresh interpreter, as ``python benchmarks/x.py`` would): a name a
+    benchmark takes from another one or from the package, renamed or removed there, fails here, not in a user's run."""
+    import subprocess
+    import sys
+
+    benchmarks = PACKAGE.parent / "benchmarks"
+    script = ("import importlib, sys; sys.path.insert(0, sys.argv[1]); "
+              "[importlib.import_module(name) for name in sys.argv[2:]]")
+    names = sorted(p.stem for p in benchmarks.glob("*.py"))
+    assert len(names) >= 10
+    proc = subprocess.run([sys.executable, "-c", script, str(benchmarks), *names], capture_output=True, text=True,
+                          cwd=PACKAGE.parent, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
