@@ -50,11 +50,13 @@ def run_summary(cfg, run_dir: Path, frames: int, updates: int, wall_time_s: floa
     """
     run_dir = Path(run_dir)
     shown, python = _shown(run_dir), python_command()
-    variant = cfg.get("variant_name") or "run"
+    variant, recipe = cfg.get("variant_name") or "run", recipe_choice()
+    trained = f"{variant} {cfg.agent.name}" + (  # (the default variant is trained by any recipe: say which)
+        f" (recipe={recipe})" if recipe is not None and recipe != variant else "")
     block = OmegaConf.select(cfg, "data.rollout_frames", default=None)  # (fixed rollouts: what the count counts)
     rollouts = "training episodes" if not block else f"training rollouts of {block} frames"
     lines = [
-        f"Done: {variant} {cfg.agent.name} on {cfg.env.id}, seed {cfg.seed}"
+        f"Done: {trained} on {cfg.env.id}, seed {cfg.seed}"
         + (f", {cfg.experiment_name}" if cfg.get("experiment_name") else ""),
         f"  {frames:,} frames, "
         + (f"{train_episodes:,} {rollouts}, " if train_episodes is not None else "")
@@ -93,6 +95,15 @@ def run_summary(cfg, run_dir: Path, frames: int, updates: int, wall_time_s: floa
     lines.append(f"  watch it:  {python} -m qtopt_torchrl.evaluate {shown} --video {shown}/agent.mp4")
     lines.append(f"  its curve: {python} -m qtopt_torchrl.analysis plot {shown}")
     return "\n".join(lines)
+
+
+def recipe_choice() -> str | None:
+    """The ``recipe`` group this Hydra run composed (``lean_proposal``, ``paper``, ...), or None outside one."""
+    from hydra.core.hydra_config import HydraConfig
+
+    if not HydraConfig.initialized():
+        return None
+    return HydraConfig.get().runtime.choices.get("recipe")
 
 
 def interrupted_message(cfg, run_dir: Path, frames: int) -> str:

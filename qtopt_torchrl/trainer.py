@@ -58,7 +58,7 @@ from qtopt_torchrl.objectives.stabilizers import Stabilizers
 from qtopt_torchrl.progress import Progress
 from qtopt_torchrl.records import EVAL_COLUMNS, CriticProbe, Evaluations  # noqa: F401
 from qtopt_torchrl.schedule import Schedule, rollouts_ended
-from qtopt_torchrl.summary import interrupted_message, run_summary
+from qtopt_torchrl.summary import interrupted_message, recipe_choice, run_summary
 from qtopt_torchrl.update import bellman_step, make_update
 
 # (EVAL_COLUMNS, Q_BOUND_FACTOR, TrainingDiverged, final_eval_seed and solved_threshold are imported from here too)
@@ -287,8 +287,8 @@ class Trainer:
         if cfg.logging.progress:  # what the numbers and the speed of this run depend on, once, before the bar
             print(numerics_line(machine, self.device), file=sys.stderr, flush=True)
         self.schedule.checkpointed(time.perf_counter())  # (time-based checkpoints count from the start)
-        log.info("%s %s on %s, seed %d: %d frames into %s", cfg.get("variant_name"), cfg.agent.name, cfg.env.id,
-                 cfg.seed, cfg.total_frames, self.run_dir)
+        log.info("%s %s (recipe=%s) on %s, seed %d: %d frames into %s", cfg.get("variant_name"), cfg.agent.name,
+                 recipe_choice(), cfg.env.id, cfg.seed, cfg.total_frames, self.run_dir)
         if self.data.offline is None and cfg.total_frames <= cfg.data.warmup_frames:
             log.warning(
                 "total_frames=%d ends inside the warm-up (data.warmup_frames=%d random frames): the run will make 0 "

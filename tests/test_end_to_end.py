@@ -94,7 +94,10 @@ def test_a_run_killed_at_any_moment_and_resumed_is_the_uninterrupted_run(tmp_pat
 
     common = [f"collector.num_envs={num_envs}", "total_frames=900", "eval.interval_frames=100",
               "checkpoint.interval_frames=230", "data.warmup_frames=100", "logging.tensorboard=false", *extra]
-    assert _run(tmp_path / "full", *common).returncode == 0
+    full = _run(tmp_path / "full", *common)
+    assert full.returncode == 0
+    if extra:  # the default variant trained by another recipe: its summary says which
+        assert f"Done: tuned qtopt ({extra[0]}) on ReacherBulletEnv-v0" in full.stdout
     cmd = [sys.executable, str(ROOT / "run.py"), f"hydra.run.dir={tmp_path / 'killed'}", *TINY, *common]
     env = {**os.environ, "OMP_NUM_THREADS": "1", "OMP_WAIT_POLICY": "PASSIVE"}
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd="/", env=env)
