@@ -176,16 +176,18 @@ class UniformReplay(TensorDictReplayBuffer):
 
     _columns = None  # (the storage's TensorDict, the keys, their columns)
 
-    def sample_columns(self, keys: tuple, batch_size: int | None = None) -> list[torch.Tensor]:
+    def sample_columns(self, keys: tuple, batch_size: int | None = None, with_index: bool = False) -> list[torch.Tensor]:
         """The columns ``keys`` of a batch of ``batch_size`` (default: the buffer's) its sampler draws, the draws
         ``sample`` makes, gathered from the storage's tensors by ``index_select``: what ``sample`` returns without
         its TensorDict of every key, its transforms and bookkeeping (0.02 against 0.14 ms for a Reacher batch).
-        Needs a ``LazyTensorStorage`` and no transforms."""
+        With ``with_index``, the sampled slots ``[B]`` (``sample``'s ``index``, the batch's ``data_index``) come
+        last. Needs a ``LazyTensorStorage`` and no transforms."""
         index, _ = self.sampler.sample(self.storage, batch_size or self.batch_size)
         storage = self.storage._storage  # (made at the first write; a checkpoint's load writes into it)
         if self._columns is None or self._columns[0] is not storage or self._columns[1] != keys:
             self._columns = (storage, keys, [storage.get(key) for key in keys])
-        return [column.index_select(0, index) for column in self._columns[2]]
+        columns = [column.index_select(0, index) for column in self._columns[2]]
+        return [*columns, torch.as_tensor(index)] if with_index else columns
 
 
 def _make_buffer(size: int, batch_size: int, device, per: PERConfig | None, sampler) -> TensorDictReplayBuffer:

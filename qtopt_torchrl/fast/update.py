@@ -34,7 +34,9 @@ from qtopt_torchrl.bellman import BellmanUpdater
 from qtopt_torchrl.data.buffers import UniformReplay, is_prioritized
 from qtopt_torchrl.fast.plain import plain_forward, plain_layers, relu_mlp
 from qtopt_torchrl.fast.scorers import fused_scorer, kernel_fits
+from qtopt_torchrl.modules.cem import critic_scorer
 from qtopt_torchrl.modules.critic import network_of
+from qtopt_torchrl.modules.search import MemorySearch, ProposalSearch
 from qtopt_torchrl.objectives.functional import clipped_double_q_target
 from qtopt_torchrl.objectives.optim import ClippedAdam
 from qtopt_torchrl.objectives.qtopt import PolyakLagUpdate, QTOptLoss
@@ -63,6 +65,8 @@ class PlainUpdate:
         self.theta1 = plain_layers(self.network, loss.target_value_network_params)
         self.theta2 = plain_layers(self.network, loss.lagged_value_network_params)
         self.smooth = loss.target_noise > 0
+        self.search = loss.search  # (a memory or proposal search: the target's argmax; None: the kernel's CEM)
+        self.source = torch.zeros(self.batch_size, dtype=torch.long)  # every row's data_source: online (0)
         self.twin = self.twin1 = None  # the twin critic's theta and Polyak target, where the loss has one
         if loss.twin:
             twin_network = network_of(loss.twin_value_network)
@@ -80,23 +84,26 @@ class PlainUpdate:
         """Whether ``PlainUpdate`` does what the general update would (see the module's docstring)."""
         network = network_of(loss.value_network)
         buffer = bellman.data.online
+        # the target's argmax: the kernel's CEM (bf16 on an AMX CPU), or a memory / proposal search over any fast
+        # backend's scorer of theta1 (what QTOptLoss.target_action calls)
+        searched = type(loss.search) in (MemorySearch, ProposalSearch) and loss.backend.fast
+        kernel = loss.search is None and loss.backend.plain_update and kernel_fits(network)
         if not (
             type(loss) is QTOptLoss and loss.n_step == 1 and loss.loss_function in ("huber", "mse")
             and relu_mlp(network, value=True)
-            and loss.search is None and loss.cem.refit == "clipped" and loss.cem.output == "best"
+            and (searched or (kernel and loss.cem.refit == "clipped" and loss.cem.output == "best"))
             and isinstance(optimizer, ClippedAdam) and len(optimizer.param_groups) == 1
             and isinstance(target_updater, PolyakLagUpdate) and gpb == 1
             and bellman.holds_one_batch and not is_prioritized(bellman.training_buffer)
             and bellman.data.offline is None and type(buffer) is UniformReplay
             and type(buffer.sampler) is RandomSampler and type(buffer.storage) is LazyTensorStorage
             and not len(buffer.transform) and loss.action_low.device.type == "cpu"
-            and loss.backend.plain_update and kernel_fits(network)
         ):
             return False
         theta = {id(t) for t in plain_layers(network, loss.value_network_params)}
         if loss.twin:
             twin = network_of(loss.twin_value_network)
-            if not (relu_mlp(twin, value=True) and kernel_fits(twin)):
+            if not (relu_mlp(twin, value=True) and (searched or kernel_fits(twin))):
                 return False
             theta |= {id(t) for t in plain_layers(twin, loss.twin_value_network_params)}
         params = optimizer.param_groups[0]["params"]
@@ -106,16 +113,26 @@ class PlainUpdate:
     def __call__(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """One update; ``(loss, mean Q, mean target)`` of its batch, as the loss module reports them."""
         loss, cem = self.loss, self.loss.cem
-        batch = self.buffer.sample_columns(self.keys, self.batch_size)
+        if self.search is None:
+            batch = self.buffer.sample_columns(self.keys, self.batch_size)
+        else:  # (the search remembers by slot)
+            *batch, index = self.buffer.sample_columns(self.keys, self.batch_size, with_index=True)
         observation, action, next_observation, reward, terminated = batch
         reward, terminated = reward.reshape(-1), terminated.reshape(-1).float()
 
         # The Bellman targets: QTOptLoss.compute_target's (a* smoothed where target_noise > 0, the twin's Polyak
         # target in place of theta2 with a twin), on theta1's and theta2's (or the twin's) tensors.
         theta1 = self.theta1
-        scorer = fused_scorer(theta1[:-2], next_observation, *theta1[-2:])
-        a_star, _ = scorer.maximize(loss.action_low, loss.action_high, cem.num_elites, cem.init_std, cem.std_floor,
-                                    None, cem.num_iterations, cem.num_samples)
+        if self.search is None:
+            scorer = fused_scorer(theta1[:-2], next_observation, *theta1[-2:])
+            a_star, _ = scorer.maximize(loss.action_low, loss.action_high, cem.num_elites, cem.init_std,
+                                        cem.std_floor, None, cem.num_iterations, cem.num_samples)
+        else:  # QTOptLoss.target_action's search, its scorer of theta1 the backend's
+            source = self.source if self.source.shape[0] == index.shape[0] else torch.zeros_like(index)
+            with loss.params_in(loss.target_value_network_params):
+                scorer = critic_scorer(self.network, next_observation, loss.backend)
+                a_star = self.search.maximize(scorer, loss.action_low, loss.action_high, next_observation.shape[0],
+                                              source, index, action, next_observation)
         if self.smooth:
             a_star = loss.smooth(a_star)
         q1 = plain_forward(theta1, next_observation, a_star)[0].squeeze(-1)
