@@ -84,18 +84,27 @@ class MemorySearch(nn.Module):
         return memory
 
     def _parts(self, source, index):
-        """``(data_source, rows of the batch, their slots)`` for each source present in the batch."""
+        """``(data_source, rows of the batch, their slots)`` for each source present in the batch; ``rows`` is
+        ``None`` where the whole batch is of one source (online data only: every batch of the lean recipes)."""
         source, index = source.reshape(-1).cpu(), index.reshape(-1).cpu()
+        if source.numel() and bool((source == source[0]).all()):
+            yield int(source[0]), None, index
+            return
         for s in source.unique().tolist():
             rows = (source == s).nonzero().squeeze(-1)
             yield s, rows, index[rows]
 
     def remembered(self, source: torch.Tensor | None, index: torch.Tensor | None, batch_size: int) -> torch.Tensor:
         """The remembered actions ``[B, A]`` of a batch's transitions (NaN rows: none)."""
+        if source is not None and index is not None:
+            parts = list(self._parts(source, index))
+            if len(parts) == 1 and parts[0][1] is None and parts[0][2].numel() == batch_size:  # (one source)
+                s, _, slots = parts[0]
+                return self._rows(s, int(slots.max()) + 1).index_select(0, slots)
         out = torch.full((batch_size, self.action_dim), float("nan"))
         if source is not None and index is not None:
-            for s, rows, slots in self._parts(source, index):
-                out[rows] = self._rows(s, int(slots.max()) + 1)[slots]
+            for s, rows, slots in parts:
+                out[slice(None) if rows is None else rows] = self._rows(s, int(slots.max()) + 1)[slots]
         return out
 
     def remember(self, source: torch.Tensor | None, index: torch.Tensor | None, u: torch.Tensor) -> None:
@@ -104,7 +113,7 @@ class MemorySearch(nn.Module):
             return
         u = u.detach().float().cpu()
         for s, rows, slots in self._parts(source, index):
-            self._rows(s, int(slots.max()) + 1)[slots] = u[rows]
+            self._rows(s, int(slots.max()) + 1)[slots] = u if rows is None else u[rows]
 
     def _uniform_and_memory(self, low, high, batch_size, source, index, action):
         """``(uniform draws [B, U, A], the remembered action or, where none, the start [B, A])``, box units."""
@@ -177,6 +186,32 @@ class Proposal(nn.Module):
     def forward(self, observation: torch.Tensor) -> torch.Tensor:
         return self.net(observation)
 
+    def plain_forward(self, observation: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
+        """``mu_phi(observation)`` ``[B, A]`` without autograd, with each layer's input (the observation, then each
+        hidden output) for ``plain_gradients``: the module's ops, one ``addmm`` a layer, so the same values."""
+        layers = [m for m in self.net if type(m) is nn.Linear]
+        x, inputs = observation, []
+        for i, layer in enumerate(layers):
+            inputs.append(x)
+            x = torch.addmm(layer.bias, x, layer.weight.t())
+            x = x.relu_() if i < len(layers) - 1 else x.tanh_()
+        return x, inputs
+
+    def plain_gradients(self, proposed: torch.Tensor, inputs: list[torch.Tensor], grad: torch.Tensor
+                        ) -> list[torch.Tensor]:
+        """The gradients of a loss with respect to the parameters (``parameters()``' order), from its gradient
+        ``grad [B, A]`` with respect to the output ``proposed`` of ``plain_forward`` (and its ``inputs``):
+        backpropagation written out with autograd's own ops (``tanh_backward``, ``threshold_backward``, and its
+        matmuls for a linear layer's weight, bias and input), so the gradients are autograd's."""
+        layers = [m for m in self.net if type(m) is nn.Linear]
+        grads: list[torch.Tensor] = [None] * (2 * len(layers))  # type: ignore[list-item]
+        pre = torch.ops.aten.tanh_backward(grad, proposed)
+        for i in range(len(layers) - 1, -1, -1):
+            grads[2 * i], grads[2 * i + 1] = pre.t() @ inputs[i], pre.sum(0)
+            if i:
+                pre = torch.ops.aten.threshold_backward(pre @ layers[i].weight, inputs[i], 0)
+        return grads
+
 
 class ProposalSearch(MemorySearch):
     """``MemorySearch`` plus a learned proposal (``search.kind=proposal``; the module docstring).
@@ -214,15 +249,65 @@ class ProposalSearch(MemorySearch):
             raise ValueError("search.kind=proposal searches from the proposal's action at each next state: pass "
                              "the next observations (observation=...)")
         observation = observation.reshape(batch_size, -1)
-        with torch.enable_grad():
-            proposed = self.proposal(observation)  # [B, A], its graph kept for the step
+        plain = self._plain()
+        if plain:  # (its pass and step on plain tensors: fit's arithmetic without autograd's graph)
+            proposed, inputs = self.proposal.plain_forward(observation)
+        else:
+            with torch.enable_grad():
+                proposed = self.proposal(observation)  # [B, A], its graph kept for the step
         uniform, remembered = self._uniform_and_memory(low, high, batch_size, source, index, action)
         mu = proposed.detach().to(low.dtype)
         local = self._local(mu)
         u = torch.cat([remembered.unsqueeze(1), mu.unsqueeze(1), local, uniform], dim=1)  # [B, S, A]
         best_u = self._best(score, low, high, u, source, index)
-        self.fit(observation, best_u, proposed)
+        if plain:
+            self.plain_fit(proposed, inputs, best_u)
+        else:
+            self.fit(observation, best_u, proposed)
         return torch.addcmul((high + low) / 2, (high - low) / 2, best_u)
+
+    def _plain(self) -> bool:
+        """Whether the step may run on plain tensors (``plain_fit``): the proposal is ``Proposal``'s fp32 MLP of
+        linear layers, ReLUs and the tanh, and its optimizer the plain ``torch.optim.Adam`` of its parameters, with
+        no hooks on them (what ``fit``'s ``backward`` would run) nor on its modules, whose ``forward`` is their
+        class's (what the module's pass would call). (Its structure is read once; the hooks at every call.)"""
+        proposal, optimizer = self.proposal, self.optimizer
+        cached = self.__dict__.get("_plain_structure")
+        if cached is None or cached[0] is not proposal or cached[1] is not optimizer:
+            net, params = proposal.net, list(proposal.parameters())
+            fits = (
+                type(proposal) is Proposal and type(optimizer) is torch.optim.Adam
+                and len(optimizer.param_groups) == 1
+                and all(type(m) in (nn.Linear, nn.ReLU) for m in net[:-1]) and type(net[-1]) is nn.Tanh
+                and all(p.dtype == torch.float32 for p in params)
+            )
+            cached = self._plain_structure = (proposal, optimizer, fits, list(proposal.modules()), params)
+        _, _, fits, modules, params = cached
+        return (
+            fits and len(optimizer.param_groups[0]["params"]) == len(params)
+            and all(a is b for a, b in zip(optimizer.param_groups[0]["params"], params))
+            and not any(m._forward_hooks or m._forward_pre_hooks or "forward" in m.__dict__ for m in modules)
+            and all(p.requires_grad and not p._backward_hooks and not getattr(p, "_post_accumulate_grad_hooks", None)
+                    for p in params)
+        )
+
+    @torch.no_grad()
+    def plain_fit(self, proposed: torch.Tensor, inputs: list[torch.Tensor], target: torch.Tensor) -> torch.Tensor:
+        """``fit``'s step from ``Proposal.plain_forward``'s output and inputs: the loss's gradient ``2 (mu - u*) /
+        (B A)`` (autograd's: ``mean``'s and ``square``'s scalings are powers of two for the recipes' sizes, and exact
+        either way as autograd orders them), backpropagated by ``Proposal.plain_gradients``, then the optimizer's
+        step with those gradients. Returns the loss before the step."""
+        diff = proposed - target.to(proposed.dtype)
+        loss = diff.square().mean()
+        grad = diff * 2 * (1 / diff.numel())  # (PowBackward's grad * (2 * diff), MeanBackward's grad / numel)
+        grads = self.proposal.plain_gradients(proposed, inputs, grad)
+        params = self.optimizer.param_groups[0]["params"]
+        for p, g in zip(params, grads):
+            p.grad = g
+        self.optimizer.step()
+        for p in params:
+            p.grad = None
+        return loss
 
     # the proposal's Adam state goes with the memory (its parameters are in the state_dict already)
     def get_extra_state(self):
