@@ -9,7 +9,7 @@ call:
   (the norm clip first) and the target networks, resamples a noisy critic's noise and routes the priorities;
 - ``fast.update.PlainUpdate``, the same update on plain tensors where every setting allows it
   (``PlainUpdate.applies``: the default configuration with a loss whose backend scores on the fused kernel,
-  ``fast.Backend.plain_update``: on an AMX CPU).
+  ``fast.Backend.plain_update``: on an AMX CPU; the lean recipes' memory or proposal search on any fast backend).
 
 Every setting the general path reads either works on the fast one or keeps it from being picked
 (``tests/test_update.py``).

@@ -13,6 +13,7 @@ from qtopt_torchrl.modules import CEMConfig, MLPCritic, QRCritic
 from qtopt_torchrl.fast import Backend
 from qtopt_torchrl.fast import kernel as fused
 from qtopt_torchrl.modules.critic import critic_module
+from qtopt_torchrl.modules.search import MemorySearch, ProposalSearch, SearchConfig
 from qtopt_torchrl.objectives import ClippedAdam, PolyakLagUpdate, QTOptLoss, QuantileQTOptLoss
 from qtopt_torchrl.fast.update import PlainUpdate
 
@@ -188,3 +189,58 @@ def test_it_applies_only_where_it_is_the_general_update():
     assert not PlainUpdate.applies(*_parts(critic=QRCritic(OBS, ACT, [64]), loss_cls=QuantileQTOptLoss), gpb=1)
     assert not PlainUpdate.applies(*_parts(backend=Backend.choose("auto", "cpu", fused=False)), gpb=1)
     assert not PlainUpdate.applies(*_parts(backend=None), gpb=1)  # (the reference: precision="auto", no backend)
+
+
+def _searched_parts(kind, backend=FAST, **loss_kwargs):
+    """``_parts`` with the target's search of ``kind`` (``memory`` or ``proposal``: the lean recipes'), built from
+    seed 1."""
+    torch.manual_seed(1)
+    if kind == "memory":
+        search = MemorySearch(SearchConfig(kind="memory"), ACT)
+    else:
+        search = ProposalSearch(SearchConfig(kind="proposal", proposal_hidden=[32, 16]), ACT, OBS)
+    return _parts(search=search, backend=backend, **loss_kwargs)
+
+
+@pytest.mark.parametrize("kind", ["memory", "proposal"])
+@pytest.mark.parametrize("stabilizers", [None, "smoothing", "twin"])
+def test_the_plain_update_with_a_search_is_the_general_update(kind, stabilizers):
+    """With a memory or proposal search as the target's argmax (``search.kind=memory`` / ``proposal``) the plain
+    update runs on any fast backend, the fused kernel or not: the search over the backend's scorer of theta1, as
+    ``QTOptLoss.target_action`` runs it. From the same state and seed it leaves theta, theta1, theta2 (the twin's),
+    the search's memory and its proposal where the general update does, to fp32 rounding (the backward written
+    out; on the AVX2 path bit for bit), and the generator where the general update leaves it."""
+    kwargs = {} if stabilizers is None else dict(**STABILIZED[stabilizers])
+    general, plain = _searched_parts(kind, **kwargs), _searched_parts(kind, **kwargs)
+    assert PlainUpdate.applies(*plain, gpb=1)
+    step = PlainUpdate(plain[0], plain[1], plain[2], plain[3])
+    for update in range(3):
+        torch.manual_seed(100 + update)
+        want = _general_update(*general)
+        after_general = torch.get_rng_state()
+        torch.manual_seed(100 + update)
+        got = step()
+        assert torch.equal(torch.get_rng_state(), after_general)
+        for g, w in zip(got, want):
+            torch.testing.assert_close(g, w, rtol=1e-5, atol=1e-5)
+        for g, w in zip(_state(plain[0]), _state(general[0])):
+            torch.testing.assert_close(g, w, rtol=1e-5, atol=1e-5 * w.abs().max().item())
+    searched, reference = plain[0].search, general[0].search
+    for g, w in zip(searched.memory, reference.memory):
+        torch.testing.assert_close(g, w, rtol=1e-5, atol=1e-5, equal_nan=True)
+    assert searched.memory[0].isfinite().any(-1).sum() > 0  # (it remembered the batches' slots)
+    if kind == "proposal":
+        for g, w in zip(searched.proposal.parameters(), reference.proposal.parameters()):
+            torch.testing.assert_close(g, w, rtol=1e-5, atol=1e-6)
+
+
+def test_a_searched_target_takes_the_plain_update_only_on_a_fast_backend():
+    """A search's update on plain tensors needs a fast backend (its scorer); the reference's, prioritized replay or
+    several gradient steps per Bellman update take the general path."""
+    for kind in ("memory", "proposal"):
+        assert PlainUpdate.applies(*_searched_parts(kind), gpb=1)
+        assert PlainUpdate.applies(*_searched_parts(kind, backend=Backend.choose("fp32", "cpu")), gpb=1)
+        assert not PlainUpdate.applies(*_searched_parts(kind, backend=None), gpb=1)
+        assert not PlainUpdate.applies(*_searched_parts(kind, per=PERConfig()), gpb=1)
+        assert not PlainUpdate.applies(*_searched_parts(kind), gpb=2)
+        assert not PlainUpdate.applies(*_searched_parts(kind, loss_function="pal"), gpb=1)

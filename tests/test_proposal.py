@@ -85,6 +85,46 @@ def test_the_proposal_step_is_adams_first_step_down_the_mse():
         torch.testing.assert_close(p.detach() - p0, -lr * g / (g.abs() + 1e-8), rtol=1e-4, atol=1e-9)
 
 
+def test_the_targets_step_on_plain_tensors_is_fits_step_through_autograd():
+    """``maximize`` steps the proposal on plain tensors (``Proposal.plain_forward`` / ``plain_gradients``,
+    ``plain_fit``) where nothing hooks it: autograd's ops, so the gradients, the parameters and Adam's moments
+    are ``fit``'s, bit for bit, over three targets; a hook on the proposal (or a patched ``forward``) takes
+    ``fit``'s path."""
+    import copy
+
+    torch.manual_seed(0)
+    low, high = _box(3)
+    plain = ProposalSearch(SearchConfig(kind="proposal", proposal_hidden=[16, 8]), 3, 5)
+    through_autograd = copy.deepcopy(plain)
+    through_autograd._plain = lambda: False
+    assert plain._plain()
+    x, target = torch.randn(32, 5), torch.rand(32, 3) * 2 - 1
+    proposed, inputs = plain.proposal.plain_forward(x)
+    assert torch.equal(proposed, plain.proposal(x))
+    grads = plain.proposal.plain_gradients(proposed, inputs, 2 * (proposed - target) / proposed.numel())
+    for g, w in zip(grads, _hand_gradients(plain.proposal, x, target), strict=True):
+        torch.testing.assert_close(g, w, rtol=1e-5, atol=1e-7)
+    source, index = torch.zeros(32, dtype=torch.long), torch.arange(32)
+
+    def score(a):
+        return -(a - 0.25).square().sum(-1)
+
+    for seed in range(3):
+        torch.manual_seed(seed)
+        got = plain.maximize(score, low, high, 32, source, index, observation=x)
+        torch.manual_seed(seed)
+        want = through_autograd.maximize(score, low, high, 32, source, index, observation=x)
+        assert torch.equal(got, want)
+    for p, q in zip(plain.proposal.parameters(), through_autograd.proposal.parameters(), strict=True):
+        assert torch.equal(p, q) and p.grad is None
+    for s, t in zip(plain.optimizer.state.values(), through_autograd.optimizer.state.values(), strict=True):
+        assert torch.equal(s["exp_avg"], t["exp_avg"]) and torch.equal(s["exp_avg_sq"], t["exp_avg_sq"])
+    handle = plain.proposal.net[0].register_forward_hook(lambda *args: None)
+    assert not plain._plain()
+    handle.remove()
+    assert plain._plain()
+
+
 def test_the_targets_candidates_hold_the_proposal_its_neighbours_and_the_uniform_draws():
     torch.manual_seed(0)
     low, high = _box(3)

@@ -68,8 +68,15 @@ def fast_scorer(critic: nn.Module, observation: torch.Tensor, backend) -> Scorer
 
 
 def _first_layer_eager(actions, embedding, action_weight):
-    """``relu(W_a a + e(s))``: ``[B, S, A], [B, 1, H], [H, A] -> [B, S, H]`` (the add fused in the bmm)."""
-    return torch.relu(torch.baddbmm(embedding, actions, action_weight.t().expand(actions.shape[0], -1, -1)))
+    """``relu(W_a a + e(s))``: ``[B, S, A], [B, 1, H], [H, A] -> [B, S, H]`` (the add fused in the bmm; the fp32
+    ReLU in place, the same values without a second ``[B, S, H]`` block)."""
+    x = torch.baddbmm(embedding, actions, action_weight.t().expand(actions.shape[0], -1, -1))
+    return _relu(x)
+
+
+def _relu(x):
+    """ReLU, in place in fp32 (in bf16 on CPU the in-place one is several times slower than the out-of-place)."""
+    return x.relu_() if x.dtype == torch.float32 else torch.relu(x)
 
 
 def _head_eager(x, weight, bias):
@@ -164,7 +171,7 @@ def _linear_relu(x, weight, bias, onednn: bool):
     run here), a plain pair otherwise."""
     if onednn and x.dtype == torch.bfloat16 and x.device.type == "cpu":
         return torch.ops.mkldnn._linear_pointwise(x, weight, bias, "relu", [], "")
-    return torch.relu(F.linear(x, weight, bias))
+    return _relu(F.linear(x, weight, bias))
 
 
 def _torso_layers(critic, dtype):
@@ -305,8 +312,8 @@ def _linear_head_scorer(critic, observation, backend, head_weight, head_bias):
 
 def _broadcast_scorer(critic, observation, backend, head_weight, head_bias):
     """The weights cast to the backend's dtype once per call, the first layer as one batched ``baddbmm`` with the
-    state half as its addend, the torso as fused linear + ReLU and the head in fp32. In-place bf16 ReLU is avoided:
-    on CPU it is several times slower than the out-of-place one."""
+    state half as its addend, the torso as fused linear + ReLU and the head in fp32. The fp32 ReLUs run in place
+    (``_relu``); in-place bf16 ReLU is avoided: on CPU it is several times slower than the out-of-place one."""
     dtype, onednn = backend.dtype or torch.float32, backend.onednn
     embedding, action_weight, layers = _cast_layers(critic, observation, dtype)
     first, head = _stage("first", backend), _stage("head", backend)

@@ -8,7 +8,9 @@ gradient step, with the same arithmetic and the same random draws, without it:
 
 - the batch: the data buffer's own sampler draws the indices (so the generator advances as it would), and
   the storage's tensors are gathered with ``index_select`` (``data.buffers.UniformReplay.sample_columns``);
-- the targets: the fused kernel's CEM over theta1's tensors (``fused_scorer``, its own draws), the fp32
+- the targets: the fused kernel's CEM over theta1's tensors (``fused_scorer``, its own draws), or, with a
+  memory or proposal search (``search.kind=memory`` / ``proposal``: the lean recipes), the search over the
+  backend's scorer of theta1 with the batch's slots (``QTOptLoss.target_action``'s call); the fp32
   re-score of a* by theta1 and theta2 (``plain_forward``), clipped double Q (``functional.clipped_double_q_target``,
   as ``QTOptLoss.compute_target``);
 - the gradient step: ``plain_forward`` over theta, the Huber (or MSE) loss's gradient and backward written
@@ -18,7 +20,8 @@ gradient step, with the same arithmetic and the same random draws, without it:
 It applies (``PlainUpdate.applies``) to a scalar ReLU ``MLPCritic`` with a plain linear head (no noisy nets),
 ``QTOptLoss`` with or without target smoothing and the twin critic (one-step data: the n-step returns'
 per-transition discounts take the general path), the Huber or MSE loss, a loss backend that scores on the fused kernel
-(``Backend.plain_update``: bf16 on an AMX CPU, ``precision.fused``), online data in a uniform buffer over a
+(``Backend.plain_update``: bf16 on an AMX CPU, ``precision.fused``) or a memory / proposal search on any fast backend
+(there the general update's machinery was 0.6 of a 7.5 ms lean_proposal update on the AVX2 path), online data in a uniform buffer over a
 ``LazyTensorStorage`` (``UniformReplay``), the paper's one-batch training buffer, one gradient step per Bellman
 update and ``ClippedAdam``. Anything else takes the general path (``qtopt_torchrl.update.GeneralUpdate``; both
 are picked by ``make_update`` and called alike). ``tests/test_plain_update.py`` checks that both give the same
