@@ -38,6 +38,7 @@ from torch.utils.flop_counter import flop_registry  # noqa: E402
 
 import qtopt_torchrl.config  # noqa: E402,F401  (the config resolvers)
 from qtopt_torchrl.fast import Backend  # noqa: E402
+from qtopt_torchrl.fast import update as plain_update_module  # noqa: E402
 from qtopt_torchrl.machine import describe  # noqa: E402
 from qtopt_torchrl.modules import cem as cem_module  # noqa: E402
 from qtopt_torchrl.objectives import qtopt as qtopt_module  # noqa: E402
@@ -70,13 +71,15 @@ class FlopCount(TorchDispatchMode):
 
 class ScoredPairs:
     """Counts the (state, action) pairs the critic scores: every search's candidates (``critic_scorer``) and every
-    ``QTOptLoss.q`` row (the targets' re-scores, the gradient step's forward)."""
+    ``QTOptLoss.q`` row (the targets' re-scores, the gradient step's forward), or on the update on plain tensors
+    (``fast.update.PlainUpdate``, which the searched targets take in fp32) every ``plain_forward`` row there."""
 
     def __init__(self):
         self.count = 0
 
     def __enter__(self):
         self._scorer, self._q = cem_module.critic_scorer, qtopt_module.QTOptLoss.q
+        self._plain_forward = plain_update_module.plain_forward
         counter = self
 
         def scorer(*args, **kwargs):
@@ -91,13 +94,19 @@ class ScoredPairs:
             counter.count += action.shape[:-1].numel()
             return counter._q(loss, network, observation, action)
 
-        cem_module.critic_scorer = qtopt_module.critic_scorer = scorer
+        def plain_forward(layers, observation, action):
+            counter.count += action.shape[:-1].numel()
+            return counter._plain_forward(layers, observation, action)
+
+        cem_module.critic_scorer = qtopt_module.critic_scorer = plain_update_module.critic_scorer = scorer
         qtopt_module.QTOptLoss.q = q
+        plain_update_module.plain_forward = plain_forward
         return self
 
     def __exit__(self, *exc):
-        cem_module.critic_scorer = qtopt_module.critic_scorer = self._scorer
+        cem_module.critic_scorer = qtopt_module.critic_scorer = plain_update_module.critic_scorer = self._scorer
         qtopt_module.QTOptLoss.q = self._q
+        plain_update_module.plain_forward = self._plain_forward
 
 
 def counted(recipe: str, env: str, common: list[str]) -> dict:
