@@ -37,6 +37,7 @@ from torch.utils._python_dispatch import TorchDispatchMode  # noqa: E402
 from torch.utils.flop_counter import flop_registry  # noqa: E402
 
 import qtopt_torchrl.config  # noqa: E402,F401  (the config resolvers)
+from qtopt_torchrl.data.collection import collector_state  # noqa: E402
 from qtopt_torchrl.fast import Backend  # noqa: E402
 from qtopt_torchrl.fast import update as plain_update_module  # noqa: E402
 from qtopt_torchrl.machine import describe  # noqa: E402
@@ -117,7 +118,7 @@ def counted(recipe: str, env: str, common: list[str]) -> dict:
         rollouts = trainer._rollouts()
         while len(trainer.data) < max(cfg.batch_size, 2048):  # random frames into the buffer (the warm-up's)
             trainer._ingest(next(rollouts), 0)
-        td = trainer._carry
+        td = collector_state(trainer.collector)["carrier"]  # (the next step's observations)
         with FlopCount() as acting_flops, ScoredPairs() as acting_pairs, torch.no_grad():
             trainer.actor(td.clone())
         for _ in range(3):  # (past any first-call setup)

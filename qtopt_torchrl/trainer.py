@@ -13,8 +13,9 @@ stepped one batched step at a time, so evaluations and the end of the budget fal
 ``num_envs`` frames of where they are due. Everything is built from small ``make_*`` builders so
 that a variant is a config, never a copied loop.
 
-``Trainer.train`` is the loop; what it calls between the steps is a part of its own module: the replay
-(``data.replay.make_replay``, the distributed trainer's too), the counters and the checkpoints
+``Trainer.train`` is the loop; what it calls between the steps is a part of its own module: the collector
+(``data.collection.make_collector``, the Ray collectors' too), the replay (``data.replay.make_replay``, the
+distributed trainer's too), the counters and the checkpoints
 (``checkpoint.RunState``, ``checkpoint.Checkpointer``), the divergence guard (``guard.DivergenceGuard``), the
 evaluations and the critic probe with their CSV files (``records``), the bar (``progress``) and the scalars
 (``loggers``). The hooks the distributed trainer overrides (``_rollouts``, ``_ingest``, ``_bellman_update``,
@@ -32,7 +33,6 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
-from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from qtopt_torchrl.allocator import keep_freed_memory
 from qtopt_torchrl.bellman import BellmanUpdater
@@ -41,6 +41,7 @@ from qtopt_torchrl.config import (
     check_memory, check_run, finished_message, saved_dataset_is_own, validate, write_atomically,
 )
 from qtopt_torchrl.data import is_prioritized, route_priorities, set_beta
+from qtopt_torchrl.data.collection import collected_steps, collector_state, make_collector, resume_collector
 from qtopt_torchrl.data.datasets import save_dataset
 from qtopt_torchrl.data.mixing import ONLINE
 from qtopt_torchrl.data.nstep import NStepWindows
@@ -101,6 +102,7 @@ class Trainer:
     """
 
     plain_updates = True  # the fast update where it applies (the distributed trainer's data buffers are actors)
+    collects_here = True  # a collector over self.env (the distributed trainer's collectors are actors)
     frames, updates, train_episodes = _counter("frames"), _counter("updates"), _counter("train_episodes")
     wall_time, reward_max, train_returns = _counter("wall_time"), _counter("reward_max"), _counter("train_returns")
 
@@ -134,6 +136,9 @@ class Trainer:
         self.backend = Backend.from_config(cfg.precision, self.device)  # (the fast code, chosen once: fast/backend.py)
         self.actor = make_actor(critic, self.env.action_spec, cem, cfg.precision.cem, backend=self.backend).to(self.device)
         self.policy = make_exploration_policy(self.actor, self.env.action_spec, cfg.exploration).to(self.device)
+        # TorchRL's collector, one batched env step a batch (data.collection; none in offline mode)
+        self.collector = make_collector(self.env, self.policy, self.device, cfg.data.warmup_frames) if (
+            self.collects_here and cfg.data.mode != "offline") else None
 
         # Loss, targets, optimizer.
         self.loss = make_loss(cfg, critic, self.env.action_spec, cem, cfg.precision.cem, backend=self.backend).to(self.device)
@@ -161,7 +166,6 @@ class Trainer:
         )
 
         self.eval_env = make_eval_env(cfg.env.id, cfg.eval.episodes, cfg.seed + 10_000, self.episode_cap)
-        self._carry = None  # the training envs' next-step tensordict (observations, step counts, returns)
         self.windows = NStepWindows(self.stabilizers.n_step, cfg.gamma)  # n-step returns' pending steps
         self.last_eval: EvalResult | None = None
         self.logger = None
@@ -183,27 +187,12 @@ class Trainer:
         return self.data.online
 
     def _rollouts(self):
-        """Batched env steps (``[num_envs]`` transitions) from the exploring CEM policy, random actions
-        while the warm-up frames last; in offline mode, ``None`` forever (nothing is collected).
-
-        TorchRL's ``Collector`` steps the same way, but keeps the carried tensordict (the next step's
-        observations, step counts, returns) to itself: a checkpoint needs it to continue mid-episode.
-        """
-        if self.cfg.data.mode == "offline":
+        """Batched env steps (``[num_envs]`` transitions) from the collector: random actions while the warm-up
+        frames last, then the exploring CEM policy; in offline mode, ``None`` forever (nothing is collected)."""
+        if self.collector is None:
             while True:
                 yield None
-        env, on_cpu = self.env, self.device.type == "cpu"
-        if self._carry is None:
-            self._carry = env.reset()
-        while True:
-            td = self._carry
-            with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
-                if self.frames < self.cfg.data.warmup_frames:
-                    td = env.rand_action(td)
-                else:
-                    td = self.policy(td) if on_cpu else self.policy(td.to(self.device)).to("cpu")
-            step, self._carry = env.step_and_maybe_reset(td)
-            yield step
+        yield from collected_steps(self.collector)
 
     # ----------------------------------------------------------------------------- the loop
     def train(self) -> EvalResult | None:
@@ -402,27 +391,6 @@ class Trainer:
         set_beta([*self.data.buffers, self.training_buffer], beta)
 
     # ----------------------------------------------------------------------------- pieces
-    def _make_collector(self):
-        """TorchRL's collector over ``self.env`` yielding one rollout per batch: a Ray collector worker's
-        task (an episode, or ``data.rollout_frames``); the single-process loop steps envs itself."""
-        from torchrl.collectors import Collector
-
-        cfg = self.cfg
-        warmup_left = max(0, cfg.data.warmup_frames - self.frames)
-        rollout_frames = cfg.data.rollout_frames
-        common = dict(
-            total_frames=-1, init_random_frames=warmup_left or None, device=self.device,
-            storing_device="cpu", env_device="cpu", auto_register_policy_transforms=False,
-        )
-        if rollout_frames:  # fixed-size rollouts
-            return Collector(self.env, self.policy, frames_per_batch=rollout_frames, **common)
-        # One complete episode per rollout; the env is polled in small steps so short episodes
-        # (early InvertedPendulum, Hopper) are yielded as soon as they end.
-        return Collector(
-            self.env, self.policy, frames_per_batch=min(self.episode_cap, 50),
-            trajs_per_batch=1, traj_format="cat", **common,
-        )
-
     def _record_training_episodes(self, rollout) -> None:
         done = rollout["next", "done"].reshape(-1)
         returns = rollout["next", "episode_reward"].reshape(-1)[done]
@@ -471,12 +439,13 @@ class Trainer:
         log.info("resumed from %s at frame %d", path, self.frames)
 
     def _env_states(self) -> dict:
-        """What continues the envs exactly: each training copy's episode so far and the carried
-        tensordict, each evaluation copy's RNG (evaluations start by resetting every copy)."""
+        """What continues the envs exactly: each training copy's episode so far and the collector's state with its
+        carried tensordict (``data.collection``), each evaluation copy's RNG (evaluations start by resetting every
+        copy)."""
         train, evaluation = episode_recorders(self.env), episode_recorders(self.eval_env)
         return {
             "train": [r.episode_state() for r in train] if train is not None else None,
-            "carry": self._carry,
+            "collector": collector_state(self.collector) if self.collector is not None else None,
             "pending": self.windows.pending,
             "eval_rng": [r.rng_state() for r in evaluation] if evaluation is not None else None,
         }
@@ -485,10 +454,13 @@ class Trainer:
         train, evaluation = episode_recorders(self.env), episode_recorders(self.eval_env)
         if states is None or states["train"] is None or train is None or len(train) != len(states["train"]):
             log.warning("the checkpoint holds no episode states for these envs: the training envs start new episodes")
+            if self.collector is not None:  # (its warm-up counts the run's frames all the same)
+                resume_collector(self.collector, None, self.frames)
             return
         for recorder, episode in zip(train, states["train"]):
             recorder.restore(episode)
-        self._carry = states["carry"]
+        if self.collector is not None:  # (a checkpoint of the trainer that stepped its envs itself: its "carry")
+            resume_collector(self.collector, states.get("collector") or {"carrier": states.get("carry")}, self.frames)
         self.windows.pending = list(states.get("pending", []))
         if evaluation is not None and states["eval_rng"] is not None and len(evaluation) == len(states["eval_rng"]):
             for recorder, rng in zip(evaluation, states["eval_rng"]):

@@ -7,9 +7,9 @@ trainer, so one can also be unit-tested in-process.
 - ``WeightStore`` holds the latest published weights under a name (``policy``, ``loss``) with a
   version. Workers *pull*: each task starts by asking for anything newer than what they hold. A
   worker that Ray restarted holds version -1 and so gets the latest weights on its first task.
-- ``CollectorWorker`` runs one env with TorchRL's ``Collector`` (built by the trainer's own
-  ``_make_collector``) and writes each rollout's transitions into the data buffer actor itself; the
-  driver receives only the frame count and the finished episodes' returns.
+- ``CollectorWorker`` runs one env with TorchRL's ``Collector`` (``data.collection.make_collector``, the
+  single-process trainer's, one rollout a batch) and writes each rollout's transitions into the data buffer
+  actor itself; the driver receives only the frame count and the finished episodes' returns.
 - ``BellmanWorker`` runs the single-process ``BellmanUpdater`` over buffer-actor clients: sample the
   data buffer(s), CEM targets over the lagged critics, extend the training buffer.
 
@@ -19,7 +19,6 @@ Ray restarted the actor, and the driver counts a restart.
 from __future__ import annotations
 
 import uuid
-from types import SimpleNamespace
 
 import torch
 from omegaconf import OmegaConf
@@ -27,6 +26,7 @@ from tensordict import TensorDictBase
 
 from qtopt_torchrl.bellman import BellmanUpdater, keep_data_weights
 from qtopt_torchrl.data import select_transitions
+from qtopt_torchrl.data.collection import make_collector
 from qtopt_torchrl.data.mixing import MixedReplay
 from qtopt_torchrl.envs import check_env_id, make_env
 from qtopt_torchrl.fast import Backend
@@ -100,15 +100,9 @@ class CollectorWorker:
         self.rollouts = None
 
     def _iterator(self, warmup_left: int):
-        from qtopt_torchrl.trainer import Trainer
-
-        # The single-process trainer's own collector builder, so both modes collect alike; it reads
-        # these attributes only. Random frames left = data.warmup_frames - frames.
-        view = SimpleNamespace(
-            cfg=self.cfg, frames=max(0, int(self.cfg.data.warmup_frames) - warmup_left), device=torch.device("cpu"),
-            env=self.env, policy=self.policy, episode_cap=self.episode_cap,
-        )
-        self.collector = Trainer._make_collector(view)  # one rollout per task
+        """The collector's rollouts: an episode each, or ``data.rollout_frames`` steps."""
+        self.collector = make_collector(self.env, self.policy, torch.device("cpu"), warmup_left,
+                                        steps=self.cfg.data.rollout_frames or None, episode_cap=self.episode_cap)
         return iter(self.collector)
 
     def collect(self, warmup_left: int) -> dict:

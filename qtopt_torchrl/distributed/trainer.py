@@ -106,6 +106,7 @@ class DistributedTrainer(Trainer):
     """
 
     plain_updates = False  # (its data buffers live in Ray actors)
+    collects_here = False  # (its collectors are Ray actors, with the same collector: CollectorWorker)
 
     def __init__(self, cfg: DictConfig, run_dir):
         validate(cfg)
