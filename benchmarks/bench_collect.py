@@ -9,15 +9,24 @@ Each variant is timed in interleaved windows (the machine is shared) and its bes
 ``--steps-per-batch 1,150`` times each batched variant yielding one batched step per batch (the trainer's:
 it counts ended episodes after every step) beside yielding 150 steps per batch (one Reacher episode).
 
+``--against CHECKOUT`` times the trainer's own collection instead (``Trainer._rollouts``, no updates, no warm-up:
+the default recipe's CEM policy over ``collector.num_envs`` envs) of this checkout and of ``CHECKOUT`` (another
+worktree of the repository), each in a process of its own, in alternating windows: the machine's load falls on
+both alike. It prints every window, the medians and their ratio.
+
 Usage: python benchmarks/bench_collect.py [--env ReacherBulletEnv-v0] [--num-envs 1,4,8,16]
        [--kinds vector,serial,parallel] [--steps-per-batch 1,50] [--seconds S] [--threads T]
-The last line is ``frames_per_s=<x> ratio_vs_single_env=<y>`` for the fastest variant.
+       python benchmarks/bench_collect.py --against ../base [--env reacher] [--repeats 6] [--seconds S] [--threads T]
+The last line is ``frames_per_s=<x> ratio_vs_single_env=<y>`` for the fastest variant (with ``--against``:
+``frames_per_s=<this> base_frames_per_s=<CHECKOUT's> ratio=<this / CHECKOUT's>``).
 """
 from __future__ import annotations
 
 import argparse
 import os
 import platform
+import statistics
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -49,6 +58,65 @@ def collector_for(env_id: str, num_envs: int, kind: str, steps_per_batch: int = 
     return collector, iter(collector)
 
 
+# A worker of --against, run by the checkout's own interpreter path (PYTHONPATH=the checkout): it builds the trainer,
+# says "ready", then times a window of its collection for each number of seconds it reads, printing frames/s.
+TRAINER_WORKER = r"""
+import sys, tempfile, time
+sys.path.insert(0, "benchmarks")
+from bench_frame import compose_run
+from qtopt_torchrl.trainer import Trainer
+cfg = compose_run(None, sys.argv[1], [f"threads={sys.argv[2]}", "data.warmup_frames=0", "total_frames=10000000",
+                                      "logging.progress=false", "logging.tensorboard=false"])
+with tempfile.TemporaryDirectory() as run_dir:
+    trainer = Trainer(cfg, run_dir)
+    rollouts = trainer._rollouts()
+    for _ in range(10):  # (resets, first CEM calls)
+        next(rollouts)
+    print("ready", flush=True)
+    for line in sys.stdin:
+        frames, start = 0, time.perf_counter()
+        while time.perf_counter() - start < float(line):
+            frames += next(rollouts).numel()
+        print(frames / (time.perf_counter() - start), flush=True)
+"""
+
+
+def against(base: Path, env: str, repeats: int, seconds: float, threads: int) -> None:
+    """The trainer's collection frames/s of this checkout beside ``base``'s, in alternating windows."""
+    here = Path(__file__).resolve().parents[1]
+    checkouts = {"this": here, "base": base.resolve()}
+    workers = {}
+    for name, root in checkouts.items():
+        env_vars = {**os.environ, "PYTHONPATH": str(root), "OMP_NUM_THREADS": str(threads)}
+        workers[name] = subprocess.Popen([sys.executable, "-c", TRAINER_WORKER, env, str(threads)], cwd=root,
+                                         env=env_vars, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        for name, worker in workers.items():
+            line = worker.stdout.readline()
+            while line and line.strip() != "ready":  # (anything the build prints first)
+                line = worker.stdout.readline()
+            if not line:
+                raise SystemExit(f"the {name} worker ({checkouts[name]}) died before it was ready")
+        print(f"# trainer collection, env {env}, default recipe, {threads} thread(s); this={here} base={base}")
+        fps = {name: [] for name in workers}
+        for r in range(repeats):
+            order = list(workers) if r % 2 == 0 else list(workers)[::-1]  # (neither always goes first)
+            for name in order:
+                workers[name].stdin.write(f"{seconds}\n")
+                workers[name].stdin.flush()
+                fps[name].append(float(workers[name].stdout.readline()))
+            print(f"window {r}: this {fps['this'][-1]:.1f} frames/s, base {fps['base'][-1]:.1f} frames/s, "
+                  f"ratio {fps['this'][-1] / fps['base'][-1]:.3f}", flush=True)
+    finally:
+        for worker in workers.values():
+            worker.stdin.close()
+            worker.wait(timeout=60)
+    this, that = statistics.median(fps["this"]), statistics.median(fps["base"])
+    ratios = [a / b for a, b in zip(fps["this"], fps["base"])]
+    print(f"# medians over {repeats} windows; the windows' ratios range {min(ratios):.3f}-{max(ratios):.3f}")
+    print(f"frames_per_s={this:.1f} base_frames_per_s={that:.1f} ratio={this / that:.3f}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--env", default="ReacherBulletEnv-v0")
@@ -57,7 +125,13 @@ def main() -> None:
     parser.add_argument("--steps-per-batch", default="1", help="comma-separated steps per collector batch (1: the trainer's)")
     parser.add_argument("--seconds", type=float, default=12.0, help="timed seconds per variant (4 windows)")
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+    parser.add_argument("--against", type=Path, default=None,
+                        help="another checkout: time the trainer's collection of both, side by side")
+    parser.add_argument("--repeats", type=int, default=6, help="--against: alternating windows per checkout")
     args = parser.parse_args()
+    if args.against is not None:  # (--env is then a conf/env name: reacher, pendulum, ...)
+        env = "reacher" if args.env == "ReacherBulletEnv-v0" else args.env
+        return against(args.against, env, args.repeats, args.seconds, args.threads or 1)
     if args.threads:
         torch.set_num_threads(args.threads)
     keep_freed_memory()  # as the trainer does

@@ -380,3 +380,28 @@ def test_eval_csv_is_rewritten_atomically_without_a_torn_row(tmp_path, monkeypat
     trainer.evaluations.table.truncate(300)
     with path.open() as f:
         assert [r["frames"] for r in csv.DictReader(f)] == ["0", "300"]
+
+
+def test_a_checkpoint_of_the_trainer_that_stepped_its_envs_itself_resumes_exactly(tmp_path):
+    """Checkpoints written before ``data.collection`` hold the carried tensordict alone (``envs["carry"]``, without
+    the collector's counters and trajectory ids): resumed mid-episode, such a run goes on as from its own state."""
+    from qtopt_torchrl.manifest import MANIFEST, list_files
+
+    run, old = tmp_path / "run", tmp_path / "old"
+    assert _run(run, "total_frames=500").returncode == 0  # (it ends 50 steps into its fourth 150-step episode)
+    shutil.copytree(run, old)
+    state = torch.load(old / "checkpoint" / "state.pt", weights_only=False)
+    carrier = state["envs"].pop("collector")["carrier"]
+    state["envs"]["carry"] = carrier.exclude("collector")
+    assert int(carrier["step_count"].max()) == 50
+    torch.save(state, old / "checkpoint" / "state.pt")
+    manifest = json.loads((old / "checkpoint" / MANIFEST).read_text())
+    manifest["files"] = {name: meta for name, meta in list_files(old / "checkpoint").items() if name != MANIFEST}
+    (old / "checkpoint" / MANIFEST).write_text(json.dumps(manifest))
+    for run_dir in (run, old):
+        proc = _run(run_dir, "total_frames=800", "resume=true")
+        assert proc.returncode == 0, proc.stderr[-2000:]
+    strip = lambda rows: [{k: v for k, v in r.items() if k != "wall_time_s"} for r in rows]
+    assert [int(r["frames"]) for r in _rows(old)] == [0, 300, 500, 600, 800]
+    assert strip(_rows(old)) == strip(_rows(run))
+    assert (old / "final_eval.json").read_text() == (run / "final_eval.json").read_text()
