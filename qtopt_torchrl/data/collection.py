@@ -45,9 +45,11 @@ def make_collector(env: EnvBase, policy: torch.nn.Module, device: torch.device, 
         collector = Collector(
             env, policy, total_frames=-1, init_random_frames=warmup_frames or None,
             exploration_type=ExplorationType.RANDOM, device=device, storing_device="cpu", env_device="cpu",
-            # (no preallocated batch: the collector would call the policy once to learn its outputs, drawing
-            # random numbers before the run's first step)
-            use_buffers=False, auto_register_policy_transforms=False, **per_batch,
+            # No preallocated batch (the collector would call the policy once to learn its outputs, drawing random
+            # numbers before the run's first step): each batch is stacked anew, and so yielded without a copy.
+            use_buffers=False, return_same_td=True,
+            track_traj_ids=steps is None,  # (only assembling whole episodes reads the trajectory ids)
+            auto_register_policy_transforms=False, **per_batch,
         )
     if collector.policy is not policy:  # (a copy would keep acting with the first weights)
         raise RuntimeError(f"the collector copied the policy to {device}: move all of it there first")
