@@ -58,32 +58,22 @@ def make_collector(env: EnvBase, policy: torch.nn.Module, device: torch.device, 
 
 def collector_state(collector: Collector) -> dict:
     """What continues ``collector`` exactly: its ``state_dict``'s counters (frames, the warm-up's measure;
-    trajectory ids) and the carried tensordict that ``state_dict`` leaves out (``carrier``)."""
+    trajectory ids where it keeps them) and the carried tensordict that ``state_dict`` leaves out (``carrier``)."""
     state = collector.state_dict()
     return {**{key: state[key] for key in COUNTERS if key in state}, "carrier": collector._carrier}
 
 
 def resume_collector(collector: Collector, state: dict | None, frames: int) -> None:
     """Continue ``collector`` from ``collector_state``'s ``state``, its envs already restored to where it was
-    taken; ``None``: the collector's new episodes go on, its warm-up counted from the run's ``frames``.
-
-    A ``state`` without counters (a checkpoint of the trainer that stepped its envs itself: its ``carry``) counts
-    ``frames`` too; a carrier without the collector's trajectory ids is given the collector's current ones.
+    taken; ``None``: its new episodes go on. Without the collector's counters (``None``, or a checkpoint of the
+    trainer that stepped its envs itself, whose ``carry`` is this carrier) its warm-up counts the run's ``frames``.
     """
     counters = {"frames": frames, "iter": -1, **{key: state[key] for key in COUNTERS if state and key in state}}
-    # (not the env's or the policy's state: the run's own; numbering the carrier replaced below leaves its
-    # trajectory counter n_env ahead of the uninterrupted run's, whose ids nothing here reads)
-    collector.load_state_dict(counters, strict=False)
+    collector.load_state_dict(counters, strict=False)  # (not the env's or the policy's state: the run's own)
     carrier = None if state is None else state["carrier"]
-    if carrier is None:
-        return
-    if collector.track_traj_ids and ("collector", "traj_ids") not in carrier.keys(True):
-        carrier.set(("collector", "traj_ids"), collector._carrier.get(("collector", "traj_ids")))
-    if collector._carrier_has_no_device:  # (as the collector keeps it: policy and envs on different devices)
-        carrier.clear_device_()
-    else:
-        carrier = carrier.to(collector.env_device)
-    collector._carrier = carrier
+    if carrier is not None:  # (kept as the collector keeps it: without a device where policy and envs differ)
+        collector._carrier = carrier.clear_device_() if collector._carrier_has_no_device else carrier.to(
+            collector.env_device)
 
 
 def collected_steps(collector: Collector) -> Iterator[TensorDictBase]:
