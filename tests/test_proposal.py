@@ -171,7 +171,7 @@ def test_the_targets_candidates_hold_the_proposal_its_neighbours_and_the_uniform
 @pytest.mark.parametrize("where", ["corner", "inside"])
 def test_the_proposal_and_the_cem_started_from_it_reach_the_best_action(dim, where):
     # 50 target searches of the same 128 transitions (one Bellman update each); the proposal is regressed onto
-    # their best candidates, and the lean_proposal recipe's acting CEM (64 / 8 / 4 from std 0.2 around it) refines.
+    # their best candidates, and the lean_proposal recipe's acting CEM (64 / 8 / 4 from std 0.05 around it) refines.
     torch.manual_seed(0)
     low, high = _box(dim)
     mid, half = (high + low) / 2, (high - low) / 2
