@@ -205,7 +205,8 @@ def test_ctrl_c_stops_with_one_line_that_resumes(tmp_path):
     import time
 
     run_dir = tmp_path / "run"
-    common = ["collector.num_envs=2", "total_frames=1500", "checkpoint.interval_frames=300", "logging.tensorboard=false"]
+    # (2,700 frames after the first checkpoint: a loaded machine's scheduler must not let the run end before the signal)
+    common = ["collector.num_envs=2", "total_frames=3000", "checkpoint.interval_frames=300", "logging.tensorboard=false"]
     cmd = [sys.executable, str(ROOT / "run.py"), f"hydra.run.dir={run_dir}", *TINY, *common]
     env = {**os.environ, "OMP_NUM_THREADS": "1", "OMP_WAIT_POLICY": "PASSIVE"}
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd="/", env=env)
@@ -213,6 +214,7 @@ def test_ctrl_c_stops_with_one_line_that_resumes(tmp_path):
     while not (run_dir / "checkpoint" / "state.pt").exists() and proc.poll() is None:
         assert time.monotonic() < deadline
         time.sleep(0.05)
+    assert proc.poll() is None, "the run ended before its first checkpoint was seen: nothing to interrupt"
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, err[-2000:]
@@ -221,10 +223,10 @@ def test_ctrl_c_stops_with_one_line_that_resumes(tmp_path):
     assert last.startswith("stopped (Ctrl-C) at frame ") and "is intact: resume with " in last, last
     assert "stopped (Ctrl-C) at frame" in (run_dir / "run.log").read_text()
     resume = shlex.split(last.split("resume with ", 1)[1])
-    assert "resume=true" in resume and f"hydra.run.dir={run_dir}" in resume and "total_frames=1500" in resume
+    assert "resume=true" in resume and f"hydra.run.dir={run_dir}" in resume and "total_frames=3000" in resume
     done = subprocess.run(resume, capture_output=True, text=True, cwd="/", env=env, timeout=600)
     assert done.returncode == 0, done.stderr[-2000:]
-    assert json.loads((run_dir / "final_eval.json").read_text())["frames"] == 1500
+    assert json.loads((run_dir / "final_eval.json").read_text())["frames"] == 3000
 
 
 def test_a_budget_inside_the_warm_up_warns_that_nothing_will_be_trained(tmp_path):
