@@ -1,6 +1,7 @@
 """Command line: ``python run.py [overrides]`` trains one agent; ``python run.py -m ...`` sweeps."""
 from __future__ import annotations
 
+import signal
 import sys
 from pathlib import Path
 
@@ -49,6 +50,9 @@ def _cfg_without_multirun(argv: list[str]) -> list[str]:
 
 
 if __name__ == "__main__":
+    # Ctrl-C (SIGINT) stops a run with one line even where the parent started it with SIGINT ignored (a test
+    # runner's worker, a job runner), which Python would otherwise inherit
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     sys.argv = _cfg_without_multirun(sys.argv)
     with main_guard():  # a typo in a key or a group option: one line, before Hydra composes anything
         check_override_keys(sys.argv, Path(__file__).resolve().parent / "conf")

@@ -209,7 +209,9 @@ def test_ctrl_c_stops_with_one_line_that_resumes(tmp_path):
     common = ["collector.num_envs=2", "total_frames=3000", "checkpoint.interval_frames=300", "logging.tensorboard=false"]
     cmd = [sys.executable, str(ROOT / "run.py"), f"hydra.run.dir={run_dir}", *TINY, *common]
     env = {**os.environ, "OMP_NUM_THREADS": "1", "OMP_WAIT_POLICY": "PASSIVE"}
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd="/", env=env)
+    # started with SIGINT ignored, as a test runner's worker or a job runner may start it: the run still stops
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd="/", env=env,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
     deadline = time.monotonic() + 300
     while not (run_dir / "checkpoint" / "state.pt").exists() and proc.poll() is None:
         assert time.monotonic() < deadline
