@@ -17,6 +17,7 @@ from qtopt_torchrl.analysis.statistics import (
     holm,
     iqm_interval,
     mann_whitney_p,
+    mann_whitney_p_rows,
     probability_of_improvement,
     scores_table,
 )
@@ -151,3 +152,75 @@ def test_scores_table_on_more_seeds_trims(tmp_path):
         _fake_run(tmp_path / f"a{seed}", "a", seed, np.linspace(-20, final, len(FRAMES)))
     md = scores_table(group_runs(scan(tmp_path).runs)["figX"])
     assert "| a | 5 | 2.00 [" in md and "three seeds or fewer" not in md
+
+
+def _finals_with_noise(root, curve_finals: dict, stderr: float):
+    """Runs whose ``final_eval.json`` holds the given finals with the given standard error (100 episodes)."""
+    for name, finals in curve_finals.items():
+        for seed, final in enumerate(finals):
+            path = root / f"{name}{seed}"
+            _fake_run(path, name, seed, np.linspace(-20, final, len(FRAMES)))
+            (path / "final_eval.json").write_text(json.dumps(
+                {"episodes": 100, "mean": final, "std": stderr * 10, "stderr": stderr, "mean_episode_length": 150.0}))
+    return group_runs(scan(root).runs)["figX"]
+
+
+def test_a_separation_inside_the_runs_evaluation_noise_decides_nothing(tmp_path):
+    """Three seeds a side that separate completely (p = 1/20) by 0.1, where each final carries a standard error of 1:
+    evaluated again, the same agents would part the other way about as often, so no decision; the same seeds with a
+    standard error of 0.01 are confirmed, and the family counts the first as inside the noise."""
+    finals = {"a": [5.1, 5.2, 5.3], "b": [4.8, 4.9, 5.0]}
+    noisy = judge(parse_claim("a > b final"), _finals_with_noise(tmp_path / "noisy", finals, 1.0))
+    assert noisy.p_ahead == pytest.approx(1 / 20)
+    assert noisy.verdict == "not distinguishable" and noisy.inside_noise and noisy.stands < 0.95
+    assert "inside the runs' evaluation noise" in str(noisy)
+    confirmed, refuted = noisy.tests("figX")
+    assert confirmed.inside_noise and not confirmed.decided and not refuted.inside_noise
+    quiet = judge(parse_claim("a > b final"), _finals_with_noise(tmp_path / "quiet", finals, 0.01))
+    assert quiet.verdict == "confirmed" and quiet.stands > 0.99 and not quiet.inside_noise
+    # a refutation is held to the same rule
+    assert judge(parse_claim("b ~ a final"), _finals_with_noise(tmp_path / "noisy2", finals, 1.0)).verdict == "not refuted"
+    path = tmp_path / "family.jsonl"
+    Family.append(path, noisy.tests("figX"))
+    assert "inside the runs' evaluation noise, so undecided: 1\n  figX: a > b (final) confirmed" in Family.read(path, 0.05).summary()
+
+
+def test_a_decision_at_five_seeds_a_side_is_the_mann_whitney_tests(tmp_path):
+    """Five against five decide at p <= 0.05 without a complete separation: one seed of b above one of a gives
+    U = 24 of 25 and p = 2/252; three such crossings (p = 7/252 = 0.028) still decide, five (p = 19/252) do not."""
+    curves = _claim_sweep(tmp_path / "one", [3, 5, 6, 7, 8], [0, 1, 2, 2.5, 4])
+    one = judge(parse_claim("a > b final"), curves)
+    assert one.p_ahead == pytest.approx(2 / 252) and one.verdict == "confirmed"
+    three = judge(parse_claim("a > b final"), _claim_sweep(tmp_path / "three", [3, 5, 6, 7, 8], [0, 1, 2, 4, 5.5]))
+    assert three.p_ahead == pytest.approx(7 / 252) and three.verdict == "confirmed"
+    five = judge(parse_claim("a > b final"), _claim_sweep(tmp_path / "five", [3, 5, 6, 7, 8], [0, 1, 2, 5.5, 6.5]))
+    assert five.p_ahead == pytest.approx(19 / 252) and five.verdict == "not distinguishable"
+
+
+def test_mann_whitney_p_rows_is_mann_whitney_p_of_each_row():
+    rng = np.random.default_rng(3)
+    a, b = rng.integers(0, 4, (50, 3)).astype(float), rng.integers(0, 4, (50, 4)).astype(float)
+    a[::7, 0], b[::5, 1] = np.inf, np.inf  # ties, and "never" on both sides
+    assert np.allclose(mann_whitney_p_rows(a, b), [mann_whitney_p(x, y) for x, y in zip(a, b)])
+
+
+def test_the_redrawn_auc_carries_its_evaluations_standard_error(tmp_path):
+    """An AUC is the trapezoid mean of K evaluations, each with standard error s / sqrt(episodes): redrawn, its spread
+    is sqrt(sum_i w_i^2) s / sqrt(episodes), with w_i = 1 / (K - 1) inside and half that at the two ends."""
+    from qtopt_torchrl.analysis.noise import point_noise
+    from qtopt_torchrl.analysis.verdicts import Measure
+
+    path = tmp_path / "r"
+    _fake_run(path, "a", 0, np.linspace(-20, 5, len(FRAMES)), eval={"episodes": 10})
+    text = (path / "eval.csv").read_text().splitlines()
+    rows = [text[0]] + [",".join(line.split(",")[:4] + ["6.0"] + line.split(",")[5:]) for line in text[1:]]
+    (path / "eval.csv").write_text("\n".join(rows) + "\n")  # each evaluation's episodes: std 6
+    runs = group_runs(scan(tmp_path).runs)["figX"]["a"]
+    assert np.allclose(point_noise(runs[0]), 6 / np.sqrt(10))
+    k = len(FRAMES)
+    weights = np.full(k, 1 / (k - 1))
+    weights[[0, -1]] /= 2
+    expected = np.sqrt((weights ** 2).sum()) * 6 / np.sqrt(10)
+    redrawn = Measure.parse("auc").redrawn(runs, "return", np.random.default_rng(0), draws=20000)
+    assert redrawn.mean() == pytest.approx(Measure.parse("auc").values(runs)[0], abs=0.02)
+    assert redrawn.std() == pytest.approx(expected, rel=0.03)

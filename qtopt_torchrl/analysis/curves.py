@@ -58,6 +58,8 @@ class RunCurve:
     final: dict | None = None
     reward_per_step: np.ndarray = field(default_factory=lambda: np.zeros(0))
     updates: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    return_std: np.ndarray = field(default_factory=lambda: np.zeros(0))  # each evaluation's std over its episodes
+    episode_length: np.ndarray = field(default_factory=lambda: np.zeros(0))  # each evaluation's mean episode length
     cut: bool = False  # cut short of its budget (``cut_at``): finished there
     numerics: str | None = None  # the CEM's scoring precision it ran with (``machine.json``; None: not recorded)
     commits: tuple[str, ...] = ()  # the code's git commit(s) it ran (``machine.json``; (): not recorded)
@@ -137,6 +139,8 @@ def load_run(path: Path) -> RunCurve:
         final=json.loads(final_path.read_text()) if final_path.is_file() else None,
         reward_per_step=np.array([float(r.get("reward_per_step") or "nan") for r in rows]),
         updates=np.array([int(r.get("updates") or 0) for r in rows]),
+        return_std=np.array([float(r.get("return_std") or "nan") for r in rows]),
+        episode_length=np.array([float(r.get("episode_length") or "nan") for r in rows]),
         numerics=run_numerics(path),
         **dict(zip(("commits", "tree_clean"), run_code(path))),
     )
@@ -156,7 +160,8 @@ def cut_at(run: RunCurve, frames: int) -> RunCurve:
     reached = run.finished or run.frames[-1] >= frames  # (an unfinished run that stopped short of it stays unfinished)
     return replace(
         run, config={**run.config, "total_frames": int(frames)}, final=None, cut=reached,
-        **{name: getattr(run, name)[keep] for name in ("frames", "returns", "wall_time_s", "reward_per_step", "updates")
+        **{name: getattr(run, name)[keep] for name in ("frames", "returns", "wall_time_s", "reward_per_step", "updates",
+                                                  "return_std", "episode_length")
            if len(getattr(run, name)) == len(keep)},
     )
 
@@ -301,12 +306,13 @@ def _label(flat: dict, keys: list[str]) -> str:
 
 
 def smooth(values: np.ndarray, window: int = SMOOTHING[0], order: int = SMOOTHING[1]) -> np.ndarray:
-    """Savitzky-Golay smoothing (the paper: window 15, order 4); shorter series are shrunk to fit."""
-    n = len(values)
+    """Savitzky-Golay smoothing (the paper: window 15, order 4) along the last axis (one curve, or one a row);
+    shorter series are shrunk to fit."""
+    n = np.shape(values)[-1]
     window = min(window, n if n % 2 else n - 1)
     if window <= order:
         return np.asarray(values, dtype=float)
-    return savgol_filter(values, window, order)
+    return savgol_filter(values, window, order, axis=-1)
 
 
 def aggregate(runs: list[RunCurve], metric: str = "return") -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

@@ -119,22 +119,34 @@ def mann_whitney_p(ahead_a, ahead_b) -> float:
     into groups of A's and B's sizes whose U is at least the observed one (ties conditioned on, as they fell).
     Complete separation of 3 against 3 gives 1/20, of 5 against 5 1/252."""
     a, b = np.asarray(ahead_a, dtype=float), np.asarray(ahead_b, dtype=float)
-    n, m = len(a), len(b)
+    if a.ndim != 1 or b.ndim != 1:
+        raise ValueError("mann_whitney_p takes one value a seed a side (mann_whitney_p_rows: many sets at once)")
+    return float(mann_whitney_p_rows(a[None], b[None])[0])
+
+
+def mann_whitney_p_rows(ahead_a, ahead_b) -> np.ndarray:
+    """``mann_whitney_p`` of each row: ``[D, n]`` and ``[D, m]`` values -> ``[D]`` p-values (the verdicts' redraws of
+    the runs' evaluation noise, ``analysis.noise``). Every split of the pooled n + m positions is counted at once:
+    ``U`` of a split is ``sum_ij in(i) out(j) C_ij`` over the pairwise comparisons ``C_ij = [x_i > x_j] + [x_i = x_j] / 2``
+    of the row's pooled values."""
+    a, b = np.atleast_2d(np.asarray(ahead_a, dtype=float)), np.atleast_2d(np.asarray(ahead_b, dtype=float))
+    n, m = a.shape[1], b.shape[1]
     if n == 0 or m == 0:
         raise ConfigError("a p-value needs at least one seed a side")
-    pooled = np.concatenate([a, b])
-    observed = _u(a, b) - 1e-9  # (U takes values in halves: a tolerance below the observed one counts it in)
     if math.comb(n + m, n) > _EXACT_SPLITS:
         from scipy.stats import mannwhitneyu
 
-        return float(mannwhitneyu(a, b, alternative="greater", method="asymptotic").pvalue)
-    hits = total = 0
-    for chosen in itertools.combinations(range(n + m), n):
-        mask = np.zeros(n + m, dtype=bool)
-        mask[list(chosen)] = True
-        hits += _u(pooled[mask], pooled[~mask]) >= observed
-        total += 1
-    return hits / total
+        return np.asarray(mannwhitneyu(a, b, alternative="greater", method="asymptotic", axis=1).pvalue, dtype=float)
+    pooled = np.concatenate([a, b], axis=1)  # [D, N]
+    with np.errstate(invalid="ignore"):  # (inf - inf: "never" against "never", a tie)
+        comparisons = (pooled[:, :, None] > pooled[:, None, :]) + 0.5 * (pooled[:, :, None] == pooled[:, None, :])
+    inside = np.zeros((math.comb(n + m, n), n + m))
+    for row, chosen in enumerate(itertools.combinations(range(n + m), n)):
+        inside[row, list(chosen)] = 1.0
+    splits = np.einsum("si,dij,sj->ds", inside, comparisons, 1.0 - inside)  # U of every split, every row
+    observed = comparisons[:, :n, n:].sum(axis=(1, 2))  # A's own split: the first n positions
+    # (U takes values in halves: a tolerance below the observed one counts it in)
+    return (splits >= observed[:, None] - 1e-9).mean(axis=1)
 
 
 def holm(pvalues, alpha: float) -> list[bool]:
@@ -167,7 +179,8 @@ def benjamini_hochberg(pvalues, q: float) -> list[bool]:
 class OneSidedTest:
     """One one-sided test a claim makes: ``A > B`` makes two (a confirmation: A ahead; a refutation: A behind),
     ``A ~ B`` one (its refutation). ``chance``: the probability that equal curves decide it (a complete separation
-    in its direction); ``decided``: whether the verdict is this test's."""
+    in its direction); ``decided``: whether the verdict is this test's; ``inside_noise``: its p-value is at the level
+    but the separation does not stand the runs' own evaluation noise (``analysis.noise``), so it decides nothing."""
 
     figure: str
     claim: str
@@ -175,6 +188,7 @@ class OneSidedTest:
     p: float
     chance: float
     decided: bool
+    inside_noise: bool = False
 
 
 @dataclass
@@ -219,6 +233,9 @@ class Family:
                  f"decisions: {len(decided)} ({sum(t.direction == 'confirmed' for t in decided)} confirmed, "
                  f"{sum(t.direction == 'refuted' for t in decided)} refuted)",
                  f"expected by chance alone, were no curve different from another: {chance:.2f}",
+                 f"at the level but inside the runs' evaluation noise, so undecided: "
+                 f"{sum(t.inside_noise for t in tests)}" + "".join(f"\n  {t.figure}: {t.claim} {t.direction} (p = {t.p:.4g})"
+                                                              for t in tests if t.inside_noise),
                  f"smallest p-value: {min(ps):.4g}; Holm's threshold for it: {self.alpha / len(tests):.4g}"]
         for name, kept in survivors.items():
             listed = "; ".join(f"{t.figure}: {t.claim} {t.direction} (p = {t.p:.4g})" for t in kept)

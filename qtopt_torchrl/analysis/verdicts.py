@@ -1,13 +1,13 @@
-"""A paper's finding, decided by the seed ranges: "confirmed", "refuted", "not distinguishable", or for a claim of
+"""A paper's finding, decided by the seeds: "confirmed", "refuted", "not distinguishable", or for a claim of
 equality "not refuted" or "equivalent within m".
 
 A claim compares two curves of a figure on one measure, each seed counted once:
 
 - ``A > B final``: A's final evaluation is higher. ``auc`` instead of ``final``: the area under the
   evaluation curve (its mean over training, the table's "AUC"), the paper's "learning efficiency".
-  Confirmed when every seed of A is ahead of every seed of B, refuted when every seed of A is behind every
-  seed of B, not distinguishable when the ranges overlap.
-- ``A ~ B final``: A is about as good as B (or better). Refuted when every seed of A is behind every seed of B;
+  Confirmed when A's seeds are ahead of B's at the level (below), refuted when they are behind, not
+  distinguishable otherwise.
+- ``A ~ B final``: A is about as good as B (or better). Refuted when A's seeds are behind B's at the level;
   otherwise "not refuted", which is the absence of a refutation, not evidence of equality. Evidence of
   equality needs a margin, stated in the claim: ``A ~ B final within 1.0`` is "equivalent within 1" when the
   interval of the difference (``statistics.difference_interval``: IQM(A) - IQM(B), 95% bootstrap) lies inside
@@ -22,15 +22,21 @@ A claim compares two curves of a figure on one measure, each seed counted once:
   positive) against each seed's gain of C over D ("PER helps Q2R-Opt more than QT-Opt"). Pairing by seed
   takes out what a seed does to both runs, which the four curves' own ranges carry.
 
-With three seeds a side, complete separation is what a one-sided Mann-Whitney test at p = 1/20 = 0.05
-asks (one of the 20 ways to split six values into two threes), so "confirmed" and "refuted" are
-decisions at that level and "not distinguishable" is no decision, not evidence of equality. With fewer seeds
-complete separation is likelier by chance (1 / C(n + m, n): 0.1 for 2 against 3, 0.5 for one seed a side, as in
-the paper's Fig. 2), so a separation above ``ALPHA`` decides nothing: the verdict stays "not distinguishable" and
-says that the seeds are too few. That holds for ``~`` too: where no refutation is possible, no equivalence is.
-Each verdict also prints the interval of the difference, the probability of improvement and the exact one-sided
-Mann-Whitney p-values (``statistics``), and ``Judgement.tests`` gives its one-sided tests to a ``Family``, which
-says what a set of claims decides beyond chance (Holm, Benjamini-Hochberg).
+The level: the exact one-sided Mann-Whitney p-value of A's seeds against B's (``statistics.mann_whitney_p``) is at
+most ``ALPHA`` = 0.05 in the verdict's direction. With three seeds a side only a complete separation gets there (one
+of the 20 ways to split six values into two threes: p = 1/20); with five a side a complete separation has p = 1/252,
+and up to four crossings of a seed of B above a seed of A still decide (12/252 = 0.048). "Not distinguishable" is no
+decision, not evidence of equality. With fewer seeds even a complete separation is likelier by chance
+(1 / C(n + m, n): 0.1 for 2 against 3, 0.5 for one seed a side, as in the paper's Fig. 2), so it decides nothing: the
+verdict stays "not distinguishable" and says that the seeds are too few. That holds for ``~`` too: where no
+refutation is possible, no equivalence is.
+
+Above the noise: a separation at the level decides only where it also stands the runs' own evaluation noise, in at
+least 95% of redraws of every run's evaluations from their standard errors (``analysis.noise``: the final's 100
+episodes, each curve point's 10); otherwise the verdict is "not distinguishable" (or "not refuted") and says the
+separation lies inside the noise. Each verdict also prints the interval of the difference, the probability of
+improvement and the exact one-sided Mann-Whitney p-values (``statistics``), and ``Judgement.tests`` gives its
+one-sided tests to a ``Family``, which says what a set of claims decides beyond chance (Holm, Benjamini-Hochberg).
 """
 from __future__ import annotations
 
@@ -40,18 +46,20 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from qtopt_torchrl.analysis.curves import RunCurve, frames_text, frames_to_threshold, seed_aucs
+from qtopt_torchrl.analysis import noise
+from qtopt_torchrl.analysis.curves import RunCurve, aggregate, frames_text, frames_to_threshold, seed_aucs
 from qtopt_torchrl.analysis.statistics import (
     CONFIDENCE,
     Interval,
     OneSidedTest,
     difference_interval,
     mann_whitney_p,
+    mann_whitney_p_rows,
     probability_of_improvement,
 )
 from qtopt_torchrl.errors import ConfigError
 
-ALPHA = 0.05  # the largest chance of a complete separation between equal curves that counts as a decision
+ALPHA = 0.05  # the level of a decision: the largest one-sided Mann-Whitney p-value (a chance separation) that decides
 _MEASURE = r"final|auc|(?:reach|rise)=\S*|steady@\S*"
 _CLAIM = re.compile(rf"^\s*(?P<a>.+?)\s+(?P<op>[>~])\s+(?P<b>.+?)(?:\s+(?P<measure>{_MEASURE}))?"
                     r"(?:\s+within\s+(?P<margin>\S+))?\s*$")
@@ -100,6 +108,29 @@ class Measure:
             starts, ends = ([_first_reach(r, v, metric) for r in runs] for v in self.args)
             return [end - start if np.isfinite(start) else math.inf for start, end in zip(starts, ends)]
         return [_mean_change(r, int(self.args[0]), metric) for r in runs]
+
+    def redrawn(self, runs: list[RunCurve], metric: str, rng: np.random.Generator,
+                draws: int = noise.NOISE_DRAWS) -> np.ndarray:
+        """Each seed's value, as ``values`` computes it, on ``draws`` redraws of its evaluations from their own noise
+        (``analysis.noise``): ``[draws, len(runs)]``."""
+        curves, finals = zip(*(noise.redraw(r, metric, rng, draws) for r in runs))
+        if self.name == "final":
+            return np.stack(finals, axis=1)
+        if self.name == "auc":  # (seed_aucs on every row: the common frames, the trapezoid per frame)
+            frames = aggregate(runs, metric)[0]
+            span = frames[-1] - frames[0]
+            common = [noise.interp_rows(frames, r.frames, c) for r, c in zip(runs, curves)]
+            return np.stack([np.trapezoid(c, frames, axis=1) / span if span > 0 else c[:, -1] for c in common], axis=1)
+        if self.name in ("reach", "rise"):
+            reach = [np.stack([noise.first_reach_rows(r.frames, c, v) for r, c in zip(runs, curves)], axis=1)
+                     for v in self.args]
+            if self.name == "reach":
+                return reach[0]
+            with np.errstate(invalid="ignore"):
+                return np.where(np.isfinite(reach[0]), reach[1] - reach[0], np.inf)
+        start = int(self.args[0])
+        return np.stack([np.abs(np.diff(c[:, r.frames >= start], axis=1)).mean(axis=1) for r, c in zip(runs, curves)],
+                        axis=1)
 
     def show(self, value: float) -> str:
         if not np.isfinite(value):
@@ -172,6 +203,12 @@ class Judgement:
     improvement: float = math.nan  # P(a seed of A is ahead of a seed of B)
     p_ahead: float = math.nan  # exact one-sided Mann-Whitney p-values: A ahead of B, A behind B
     p_behind: float = math.nan
+    stands: float = math.nan  # the share of redraws of the runs' evaluation noise the decision holds in (nan: none to test)
+
+    @property
+    def inside_noise(self) -> bool:
+        """A separation at the level that does not stand the runs' own evaluation noise (``analysis.noise``)."""
+        return self.stands < noise.STANDS
 
     @property
     def separation_p(self) -> float:
@@ -183,10 +220,12 @@ class Judgement:
         if self.separation_p > ALPHA:
             return []
         name = str(self.claim)
-        tests = [OneSidedTest(figure, name, "refuted", self.p_behind, self.separation_p, self.verdict == "refuted")]
+        behind = self.p_behind <= self.p_ahead  # (the direction the noise test was run in, where one was)
+        tests = [OneSidedTest(figure, name, "refuted", self.p_behind, self.separation_p, self.verdict == "refuted",
+                              self.inside_noise and behind)]
         if self.claim.op == ">":
             tests.insert(0, OneSidedTest(figure, name, "confirmed", self.p_ahead, self.separation_p,
-                                 self.verdict == "confirmed"))
+                                         self.verdict == "confirmed", self.inside_noise and not behind))
         return tests
 
     def __str__(self) -> str:
@@ -199,6 +238,11 @@ class Judgement:
 
         few = (f"; too few seeds to decide: a complete separation has p = {self.separation_p:.2f} > {ALPHA}"
                if self.separation_p > ALPHA else "")
+        if self.inside_noise:
+            few += (f"; inside the runs' evaluation noise: the separation holds in {self.stands:.0%} of "
+                    f"{noise.NOISE_DRAWS} redraws of their evaluations, under {noise.STANDS:.0%}, so no decision")
+        elif math.isfinite(self.stands):
+            few += f"; it holds in {self.stands:.0%} of {noise.NOISE_DRAWS} redraws of the runs' evaluation noise"
         difference = ("no interval: a seed never got there" if self.difference is None else
                       f"{self.difference.show(fmt=measure.show_signed)} ({CONFIDENCE:.0%} bootstrap)")
         return (f"{self.claim}: {self.verdict} ({self.claim.a} {span(self.values_a)} against "
@@ -231,22 +275,45 @@ def parse_claim(text: str) -> Claim:
     return claim
 
 
-def _gains(side: str, curves: dict[str, list[RunCurve]], measure: Measure, metric: str) -> list[float]:
-    """One side of a claim: a curve's seed values, or each seed's gain of X over Y (ahead: positive)."""
+def _gains(side: str, curves: dict[str, list[RunCurve]], measure: Measure, metric: str,
+           values=None) -> np.ndarray:
+    """One side of a claim: a curve's seed values, or each seed's gain of X over Y (ahead: positive). ``values(runs)``
+    gives a curve's seed values along the last axis (default ``measure.values``; ``Measure.redrawn``'s rows)."""
+    values = values or (lambda runs: np.asarray(measure.values(runs, metric), dtype=float))
     labels = _side(side)
     if len(labels) == 1:
-        return measure.values(curves[labels[0]], metric)
-    x, y = ({r.config.get("seed"): v for r, v in zip(curves[label], measure.values(curves[label], metric))}
+        return values(curves[labels[0]])
+    x, y = ({r.config.get("seed"): column for r, column in zip(curves[label], np.moveaxis(values(curves[label]), -1, 0))}
             for label in labels)
     common = sorted(set(x) & set(y), key=str)
     if not common:
         raise ConfigError(f"'{side}': the curves {labels[0]!r} and {labels[1]!r} share no seed to pair")
     sign = 1.0 if measure.higher_is_ahead else -1.0
-    gains = [sign * (x[seed] - y[seed]) for seed in common]
-    if not all(np.isfinite(gains)):
+    with np.errstate(invalid="ignore"):
+        gains = np.stack([sign * (x[seed] - y[seed]) for seed in common], axis=-1)
+    if not np.isfinite(gains).all():
         raise ConfigError(f"'{side}' on {measure}: a seed of one curve never reached the value, so its gain is "
                           f"undefined; pick a value every seed reaches")
     return gains
+
+
+def _stands(claim: Claim, curves: dict[str, list[RunCurve]], measure: Measure, metric: str, ahead: bool) -> float:
+    """The share of redraws of every run's evaluations (``analysis.noise``) in which the decision still holds: A's
+    seeds ahead of B's (``ahead``; behind otherwise) at a one-sided Mann-Whitney p of at most ``ALPHA``."""
+    rng = np.random.default_rng(noise.NOISE_SEED)
+    redrawn = {}  # (a curve read by both sides, as in 'A - B > A - C', is redrawn once)
+
+    def values(runs):
+        key = id(runs)
+        if key not in redrawn:
+            redrawn[key] = measure.redrawn(runs, metric, rng)
+        return redrawn[key]
+
+    a, b = (_gains(side, curves, measure, metric, values) for side in (claim.a, claim.b))
+    if not claim.higher_is_ahead:
+        a, b = -a, -b
+    p = mann_whitney_p_rows(a, b) if ahead else mann_whitney_p_rows(b, a)
+    return float((p <= ALPHA + 1e-12).mean())
 
 
 def judge(claim: Claim, curves: dict[str, list[RunCurve]], metric: str = "return") -> Judgement:
@@ -260,10 +327,14 @@ def judge(claim: Claim, curves: dict[str, list[RunCurve]], metric: str = "return
                 hint = f" ({last!r} is no measure: {MEASURES})" if head in curves else ""
             raise ConfigError(f"no curve {label!r} in this figure{hint}; its curves: {', '.join(sorted(curves))}")
     measure = Measure.parse(claim.measure)
-    a, b = (_gains(side, curves, measure, metric) for side in (claim.a, claim.b))
+    a, b = ([float(v) for v in _gains(side, curves, measure, metric)] for side in (claim.a, claim.b))
     ahead_a, ahead_b = ([v if claim.higher_is_ahead else -v for v in values] for values in (a, b))
     decidable = separation_p(len(a), len(b)) <= ALPHA
-    above, below = decidable and min(ahead_a) > max(ahead_b), decidable and max(ahead_a) < min(ahead_b)
+    p_ahead, p_behind = mann_whitney_p(ahead_a, ahead_b), mann_whitney_p(ahead_b, ahead_a)
+    above, below = decidable and p_ahead <= ALPHA + 1e-12, decidable and p_behind <= ALPHA + 1e-12
+    stands = _stands(claim, curves, measure, metric, above) if (above or below) else math.nan
+    if stands < noise.STANDS:  # (inside the runs' own evaluation noise: no decision)
+        above = below = False
     difference = difference_interval(a, b) if np.isfinite(a + b).all() else None
     if claim.op == ">":
         verdict = "confirmed" if above else "refuted" if below else "not distinguishable"
@@ -276,5 +347,5 @@ def judge(claim: Claim, curves: dict[str, list[RunCurve]], metric: str = "return
         verdict = f"equivalent within {claim.margin:g}"
     else:
         verdict = "not refuted"  # (no refutation is no evidence of equality: that needs a margin the interval is in)
-    return Judgement(claim, verdict, a, b, difference, probability_of_improvement(ahead_a, ahead_b),
-                     mann_whitney_p(ahead_a, ahead_b), mann_whitney_p(ahead_b, ahead_a))
+    return Judgement(claim, verdict, a, b, difference, probability_of_improvement(ahead_a, ahead_b), p_ahead, p_behind,
+                     stands)
