@@ -6,7 +6,8 @@
         the sweep's jobs done / partial / missing, then a markdown table per figure and env, and its rliable
         aggregates (IQM over seeds with bootstrap intervals, ``analysis.statistics``)
     python -m qtopt_torchrl.analysis compare DIR "A > B [MEASURE]" ["A ~ B auc [within M]" ...] ["A - B > C - D auc" ...]
-        each claim about two curves (or two gains) of a figure decided by their seed ranges (``analysis.verdicts``),
+        each claim about two curves (or two gains) of a figure decided by their seeds, at a one-sided Mann-Whitney
+        p <= 0.05 that also stands the runs' own evaluation noise (``analysis.verdicts``, ``analysis.noise``),
         with the interval of the difference; MEASURE: final (default), auc, reach=V, rise=V0:V1, steady@FRAMES;
         --family FILE appends the claims' one-sided tests to FILE
     python -m qtopt_torchrl.analysis family FILE
