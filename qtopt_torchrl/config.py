@@ -140,6 +140,7 @@ SCHEMA = {
     "agent.critic": Choice(critic_names),
     "agent.hidden_sizes": Sizes(),
     "agent.embedding_layer": Choice("first", "last"),
+    "agent.action_layer": Int(1),
     "agent.num_quantiles": Int(1),
     "agent.num_cosines": Int(1),
     "agent.num_taus": Int(1),

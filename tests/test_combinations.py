@@ -144,3 +144,14 @@ def test_a_gaussian_exploring_run_trains(tmp_path):
     with open(tmp_path / "eval.csv") as f:
         rows = list(csv.DictReader(f))
     assert int(rows[-1]["updates"]) == 2 * 8 and all(math.isfinite(float(r["return_mean"])) for r in rows)
+
+
+def test_qtopt_with_the_late_action_critic_trains_with_the_extensions(tmp_path):
+    """``agent=qtopt_late_action`` (DDPG's critic: the action enters the second layer) through the whole loop, with
+    PER and noisy nets: its scorer, its losses and its noisy head are the general code's."""
+    overrides = [*TINY, "total_frames=450", "logging.tensorboard=false", "agent=qtopt_late_action",
+                 "agent.hidden_sizes=[32,32]", "replay=per", "exploration=noisy"]
+    Trainer(_compose(*overrides), tmp_path).train()
+    with open(tmp_path / "eval.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert int(rows[-1]["updates"]) == 16 and all(math.isfinite(float(r["return_mean"])) for r in rows)

@@ -39,7 +39,7 @@ def l1_loss():
 
 
 def test_the_registries_hold_this_projects_parts():
-    assert list(CRITICS) == ["mlp", "qr", "iqn"] and list(ELEMENT_LOSSES) == ["huber", "mse", "pal"]
+    assert list(CRITICS) == ["mlp", "qr", "iqn", "late_action"] and list(ELEMENT_LOSSES) == ["huber", "mse", "pal"]
     assert [name for name, form in ELEMENT_LOSSES.items() if form.quantile is None] == ["mse"]
     assert [name for name, form in ELEMENT_LOSSES.items() if form.corrects_sampling] == ["pal"]
 

@@ -59,6 +59,9 @@ def fast_scorer(critic: nn.Module, observation: torch.Tensor, backend) -> Scorer
     """The fast CEM scorer of ``critic`` (a critic network) for states ``observation [B, obs]`` under ``backend`` (a
     fast ``fast.backend.Backend``): the fastest path the critic's score head and layers allow there (see the module's
     docstring), or ``None`` where none does (the critic's own scorer then scores it)."""
+    trunk = getattr(critic, "state_trunk", None)
+    if trunk is not None:  # (LateActionCritic: its action head's fast path over the trunk's features)
+        return fast_scorer(critic.action_head, trunk(observation), backend)
     head = critic.score_head() if hasattr(critic, "score_head") else None
     if head is not None and relu_mlp(critic):
         return _linear_head_scorer(critic, observation, backend, *head)

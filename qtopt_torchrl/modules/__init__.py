@@ -9,7 +9,7 @@ from torchrl.modules import AdditiveGaussianModule, EGreedyModule
 from qtopt_torchrl.envs import action_bounds
 from qtopt_torchrl.fast import Backend
 from qtopt_torchrl.modules.cem import CEMActor, CEMConfig, cem_maximize, critic_scorer
-from qtopt_torchrl.modules.critic import IQNCritic, MLPCritic, QRCritic, critic_module, network_of
+from qtopt_torchrl.modules.critic import IQNCritic, LateActionCritic, MLPCritic, QRCritic, critic_module, network_of
 from qtopt_torchrl.modules.registry import CRITICS, build_critic, critic_class, register_critic
 
 __all__ = [
@@ -17,6 +17,7 @@ __all__ = [
     "CEMActor",
     "CEMConfig",
     "IQNCritic",
+    "LateActionCritic",
     "MLPCritic",
     "QRCritic",
     "cem_maximize",

@@ -271,3 +271,66 @@ class IQNCritic(MLPCritic):
         if self.embedding_layer != "last":
             return None
         return self.head.weight * self.tau_embedding(self.scoring_taus).mean(0), self.head.bias
+
+
+class LateActionCritic(nn.Module):
+    """Scalar critic ``Q(s, a)`` whose action enters at a later hidden layer: a ReLU trunk over the state alone, then
+    an ``MLPCritic`` over (the trunk's features, the action). DDPG's critic (Lillicrap et al. 2016: the actions "were
+    not included until the 2nd hidden layer of Q").
+
+    What it buys is the max over actions: the trunk runs once per state, so a candidate action costs only the
+    head's layers from the action's entry on. At ``hidden_sizes=(256, 256)`` and ``action_layer=1`` (the action
+    enters the second layer) a candidate costs ``A * 256 + 256`` multiply-adds against the first-layer critic's
+    ``A * 256 + 256 * 256 + 256``: about 60x fewer for Reacher's A = 2, with the same layers, parameters and update
+    cost. The price is how the critic may depend on the action: one ReLU layer of it, given the state's features.
+
+    Its scorer is its head's over the trunk's features, so a fast backend scores it on the head's fast paths
+    (``fast.scorers.fast_scorer``).
+
+    Args:
+        observation_dim, action_dim, noisy_sigma: as ``MLPCritic`` (the noisy layer is the head's last).
+        hidden_sizes: the widths of every hidden layer, the trunk's first.
+        action_layer: the hidden layer the action enters, counted from 0 (0 is ``MLPCritic``'s first layer; it must
+            leave the head at least one hidden layer).
+    """
+
+    distributional = False
+
+    def __init__(self, observation_dim: int, action_dim: int, hidden_sizes: Sequence[int] = (256, 256),
+                 noisy_sigma: float | None = None, action_layer: int = 1):
+        super().__init__()
+        hidden_sizes = list(hidden_sizes)
+        if not hidden_sizes or min(hidden_sizes) <= 0:
+            raise ValueError(f"critic hidden sizes must be positive, got {hidden_sizes}")
+        if not 1 <= action_layer < len(hidden_sizes):
+            raise ValueError(f"agent.action_layer={action_layer} must be between 1 and {len(hidden_sizes) - 1} for "
+                             f"hidden_sizes={hidden_sizes} (0 is agent.critic=mlp; the head needs a hidden layer)")
+        self.observation_dim = observation_dim
+        self.action_dim = action_dim
+        self.action_layer_index = action_layer
+        layers: list[nn.Module] = []
+        for n_in, n_out in zip([observation_dim, *hidden_sizes[: action_layer - 1]], hidden_sizes[:action_layer]):
+            layers += [nn.Linear(n_in, n_out), nn.ReLU()]
+        self.state_trunk = nn.Sequential(*layers)
+        self.action_head = MLPCritic(hidden_sizes[action_layer - 1], action_dim, hidden_sizes[action_layer:],
+                                     noisy_sigma=noisy_sigma)
+
+    def embed_state(self, observation: torch.Tensor) -> torch.Tensor:
+        """The trunk, then the state half of the action head's first layer: ``[*B, obs] -> [*B, H]``."""
+        return self.action_head.embed_state(self.state_trunk(observation))
+
+    def features(self, state_embedding: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        return self.action_head.features(state_embedding, action)
+
+    def value_from_embedding(self, state_embedding: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        return self.action_head.value_from_embedding(state_embedding, action)
+
+    def forward(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        return self.action_head(self.state_trunk(observation), action)
+
+    def score_head(self) -> tuple[torch.Tensor, torch.Tensor] | None:
+        return self.action_head.score_head()
+
+    def scorer(self, observation: torch.Tensor, dtype: torch.dtype | None = None):
+        """The action head's plain-PyTorch scorer over the trunk's features (computed once per state)."""
+        return self.action_head.scorer(self.state_trunk(observation), dtype)

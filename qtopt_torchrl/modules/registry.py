@@ -14,7 +14,7 @@ import inspect
 
 from torch import nn
 
-from qtopt_torchrl.modules.critic import IQNCritic, MLPCritic, QRCritic
+from qtopt_torchrl.modules.critic import IQNCritic, LateActionCritic, MLPCritic, QRCritic
 
 CRITICS: dict[str, type[nn.Module]] = {}
 _COMMON = ("self", "observation_dim", "action_dim", "hidden_sizes", "noisy_sigma")  # what make_critic passes itself
@@ -34,6 +34,7 @@ def register_critic(name: str):
 register_critic("mlp")(MLPCritic)  # QT-Opt's scalar Q(s, a)
 register_critic("qr")(QRCritic)  # Q2R-Opt: QR-DQN's fixed quantiles
 register_critic("iqn")(IQNCritic)  # Q2F-Opt: IQN's sampled fractions
+register_critic("late_action")(LateActionCritic)  # DDPG's: the action enters a later layer, so candidates are cheap
 
 
 def critic_class(name: str) -> type[nn.Module]:
