@@ -21,7 +21,7 @@ from qtopt_torchrl.analysis.statistics import (
     probability_of_improvement,
     scores_table,
 )
-from qtopt_torchrl.analysis.verdicts import judge, parse_claim
+from qtopt_torchrl.analysis.verdicts import decision_chance, judge, parse_claim
 from qtopt_torchrl.errors import ConfigError
 
 from test_analysis import FRAMES, _claim_sweep, _fake_run
@@ -195,6 +195,10 @@ def test_a_decision_at_five_seeds_a_side_is_the_mann_whitney_tests(tmp_path):
     assert three.p_ahead == pytest.approx(7 / 252) and three.verdict == "confirmed"
     five = judge(parse_claim("a > b final"), _claim_sweep(tmp_path / "five", [3, 5, 6, 7, 8], [0, 1, 2, 5.5, 6.5]))
     assert five.p_ahead == pytest.approx(19 / 252) and five.verdict == "not distinguishable"
+    # what equal curves would decide by chance, for the family: P(p <= 0.05) = 12/252 here, not a separation's 1/252
+    assert all(t.chance == pytest.approx(12 / 252) for t in one.tests("figX"))
+    assert decision_chance(3, 3) == pytest.approx(1 / 20) and decision_chance(5, 3) == pytest.approx(2 / 56)
+    assert decision_chance(2, 3) == 0.0  # (a complete separation is p = 1/10: nothing decides)
 
 
 def test_mann_whitney_p_rows_is_mann_whitney_p_of_each_row():

@@ -178,8 +178,8 @@ def benjamini_hochberg(pvalues, q: float) -> list[bool]:
 @dataclass(frozen=True)
 class OneSidedTest:
     """One one-sided test a claim makes: ``A > B`` makes two (a confirmation: A ahead; a refutation: A behind),
-    ``A ~ B`` one (its refutation). ``chance``: the probability that equal curves decide it (a complete separation
-    in its direction); ``decided``: whether the verdict is this test's; ``inside_noise``: its p-value is at the level
+    ``A ~ B`` one (its refutation). ``chance``: the probability that equal curves decide it (a p-value at the level in
+    its direction: ``verdicts.decision_chance``); ``decided``: whether the verdict is this test's; ``inside_noise``: its p-value is at the level
     but the separation does not stand the runs' own evaluation noise (``analysis.noise``), so it decides nothing."""
 
     figure: str

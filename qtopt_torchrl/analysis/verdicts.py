@@ -40,6 +40,8 @@ one-sided tests to a ``Family``, which says what a set of claims decides beyond 
 """
 from __future__ import annotations
 
+import functools
+import itertools
 import math
 import re
 from dataclasses import dataclass
@@ -193,6 +195,25 @@ def separation_p(n: int, m: int) -> float:
     return 1.0 / math.comb(n + m, n)
 
 
+@functools.lru_cache(maxsize=None)
+def decision_chance(n: int, m: int) -> float:
+    """The chance that n and m seeds of two equal curves are decided in a given direction: that their one-sided
+    Mann-Whitney p-value is at most ``ALPHA`` (the rule's level; the noise rule can only lower it). The p-value of U = u
+    is P(U >= u), so that chance is the largest p-value at most ``ALPHA``: 1/20 for 3 against 3, 2/56 for 5 against
+    3, 12/252 for 5 against 5 (0 where even a complete separation is above it)."""
+    counts: dict[int, int] = {}
+    for chosen in itertools.combinations(range(n + m), n):  # (the ranks of A's seeds; U = their sum - n(n-1)/2)
+        u = sum(chosen) - n * (n - 1) // 2
+        counts[u] = counts.get(u, 0) + 1
+    total, tail, chance = math.comb(n + m, n), 0, 0.0
+    for u in sorted(counts, reverse=True):
+        tail += counts[u]
+        if tail / total > ALPHA + 1e-12:
+            break
+        chance = tail / total
+    return chance
+
+
 @dataclass(frozen=True)
 class Judgement:
     claim: Claim
@@ -221,10 +242,11 @@ class Judgement:
             return []
         name = str(self.claim)
         behind = self.p_behind <= self.p_ahead  # (the direction the noise test was run in, where one was)
-        tests = [OneSidedTest(figure, name, "refuted", self.p_behind, self.separation_p, self.verdict == "refuted",
+        chance = decision_chance(len(self.values_a), len(self.values_b))
+        tests = [OneSidedTest(figure, name, "refuted", self.p_behind, chance, self.verdict == "refuted",
                               self.inside_noise and behind)]
         if self.claim.op == ">":
-            tests.insert(0, OneSidedTest(figure, name, "confirmed", self.p_ahead, self.separation_p,
+            tests.insert(0, OneSidedTest(figure, name, "confirmed", self.p_ahead, chance,
                                          self.verdict == "confirmed", self.inside_noise and not behind))
         return tests
 
