@@ -67,6 +67,7 @@ def test_the_late_action_critic_is_ddpgs_the_action_entering_the_second_layer():
 @pytest.mark.parametrize("precision", ["fp32", "bf16"])
 def test_the_late_action_critic_is_scored_on_its_heads_fast_path(precision):
     from qtopt_torchrl.fast import Backend
+    from qtopt_torchrl.fast.scorers import fast_scorer
     from qtopt_torchrl.modules import LateActionCritic
 
     torch.manual_seed(0)
@@ -74,6 +75,8 @@ def test_the_late_action_critic_is_scored_on_its_heads_fast_path(precision):
     backend = Backend.choose(precision, "cpu")
     obs, actions = torch.randn(16, 8), torch.rand(16, 32, 2) * 2 - 1
     with torch.no_grad():
+        # a fast path takes it (without one, the backend would fall back to the critic's own plain scorer)
+        assert fast_scorer(critic, obs, backend) is not None
         expected = critic(obs, actions).squeeze(-1)
         scores = backend.scorer(critic, obs)(actions)
     spread = (expected.amax(-1) - expected.amin(-1)).mean()

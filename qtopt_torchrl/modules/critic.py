@@ -307,7 +307,6 @@ class LateActionCritic(nn.Module):
                              f"hidden_sizes={hidden_sizes} (0 is agent.critic=mlp; the head needs a hidden layer)")
         self.observation_dim = observation_dim
         self.action_dim = action_dim
-        self.action_layer_index = action_layer
         layers: list[nn.Module] = []
         for n_in, n_out in zip([observation_dim, *hidden_sizes[: action_layer - 1]], hidden_sizes[:action_layer]):
             layers += [nn.Linear(n_in, n_out), nn.ReLU()]
