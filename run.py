@@ -6,6 +6,7 @@ import sys
 from pathlib import Path
 
 import hydra
+from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # runnable from any directory
@@ -19,14 +20,15 @@ from qtopt_torchrl.cli import check_override_keys, main_guard, remove_unstarted_
 def main(cfg: DictConfig) -> float | None:
     from qtopt_torchrl import train
     from qtopt_torchrl.errors import RunInterrupted
-    from qtopt_torchrl.sweeps import in_multirun, prepare_job, record_failure
+    from qtopt_torchrl.sweeps import in_multirun, job_score, prepare_job, record_failure
 
     if in_multirun():  # one failed job must not stop the sweep: record it and go on
         try:
             plan = prepare_job(cfg)  # a rerun of the sweep: skip a finished job, resume a stopped one
             if plan.cfg is None:
-                return plan.final_return
+                return plan.score
             result = train(plan.cfg)
+            return job_score(cfg, Path(HydraConfig.get().runtime.output_dir), getattr(result, "return_mean", None))
         except (RunInterrupted, KeyboardInterrupt) as err:  # Ctrl-C stops the sweep, not just this job
             print(f"{err or 'stopped (Ctrl-C)'}; the same command run again resumes the sweep", file=sys.stderr)
             sys.exit(130)

@@ -75,6 +75,8 @@ eval:                       # the paper's protocol: every 2048 frames, 10 determ
   interval_frames: 2048     # frames between evaluations
   episodes: 10              # episodes per evaluation (stepped together, one CEM call per step)
   final_episodes: 100       # deterministic episodes of the final evaluation -> final_eval.json (0: none)
+  objective: final          # what a sweep job returns to its sweeper (Optuna's): final (the final evaluation's mean, or
+                            # the last curve evaluation's) or auc (the mean of the whole evaluation curve: less noisy)
 
 checkpoint:
   interval_frames: 50000    # frames between checkpoints (one is also written at the end)

@@ -121,6 +121,7 @@ SCHEMA = {
     "eval.interval_frames": Int(1),
     "eval.episodes": Int(1),
     "eval.final_episodes": Int(0),
+    "eval.objective": Choice("final", "auc"),
     "checkpoint.interval_frames": Int(1),
     "checkpoint.interval_minutes": Float(0.0, lo_open=True, null=True),
     "diagnose.interval_frames": Int(1, null=True),

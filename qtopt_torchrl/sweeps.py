@@ -145,11 +145,11 @@ def job_status(run_dir: Path) -> str:
 @dataclass
 class JobPlan:
     """What a sweep job does: ``status`` as found (``job_status``), the config to train with (``resume=true``
-    for a partial one) or ``None`` when it is done, and then its final return."""
+    for a partial one) or ``None`` when it is done, and then its score (``job_score``)."""
 
     status: str
     cfg: DictConfig | None
-    final_return: float | None = None
+    score: float | None = None
 
 
 def prepare_job(cfg: DictConfig, run_dir: Path | None = None) -> JobPlan:
@@ -181,7 +181,7 @@ def prepare_job(cfg: DictConfig, run_dir: Path | None = None) -> JobPlan:
     if status == "done":
         final = json.loads((run_dir / "final_eval.json").read_text())
         print(f"job {run_dir.name}: done (final_eval.json), skipped", file=sys.stderr)
-        return JobPlan("done", None, final.get("mean"))
+        return JobPlan("done", None, job_score(cfg, run_dir, final.get("mean")))
     if checkpoint is not None:
         if (run_dir / FAILED).exists():  # (an earlier attempt's error, kept beside the run)
             (run_dir / FAILED).replace(run_dir / "FAILED.previous.txt")
@@ -199,6 +199,18 @@ def prepare_job(cfg: DictConfig, run_dir: Path | None = None) -> JobPlan:
             path.replace(aside / path.name)
         print(f"job {run_dir.name}: stopped before its first checkpoint, restarting (its files: {aside})", file=sys.stderr)
     return JobPlan(status, cfg)
+
+
+def job_score(cfg: DictConfig, run_dir: Path, final_return: float | None) -> float | None:
+    """What a sweep job returns to its sweeper (Optuna's maximises it), by ``eval.objective``: ``final``, the final
+    evaluation's mean (the last curve evaluation's where ``eval.final_episodes=0``); ``auc``, the area under the
+    run's evaluation curve per frame (its mean over training, ``analysis``'s AUC), which averages the noise of
+    all its 10-episode evaluations where the last one carries only its own (a standard error of about 3 on Reacher)."""
+    if final_return is None or OmegaConf.select(cfg, "eval.objective", default="final") == "final":
+        return final_return
+    from qtopt_torchrl.analysis.curves import load_run, seed_aucs
+
+    return seed_aucs([load_run(run_dir)])[0]
 
 
 if not OmegaConf.has_resolver("job_dir"):  # (conf/config.yaml: hydra.sweep, the stable job directories)

@@ -13,7 +13,8 @@ import yaml
 from omegaconf import OmegaConf
 
 from qtopt_torchrl.errors import ConfigError
-from qtopt_torchrl.sweeps import job_dirname, job_status, prepare_job
+from qtopt_torchrl.records import EVAL_COLUMNS
+from qtopt_torchrl.sweeps import job_dirname, job_score, job_status, prepare_job
 
 from test_end_to_end import ROOT
 
@@ -48,7 +49,7 @@ def test_a_job_is_skipped_resumed_or_restarted_by_what_its_directory_holds(tmp_p
     done = _job(tmp_path / "done", done=True, checkpoint=True, evals=True)
     assert job_status(done) == "done"
     plan = prepare_job(OmegaConf.create({**CONFIG, "threads": 2, "resume": False}), done)  # (threads: same job)
-    assert plan.cfg is None and plan.final_return == -4.5 and "done (final_eval.json), skipped" in capsys.readouterr().err
+    assert plan.cfg is None and plan.score == -4.5 and "done (final_eval.json), skipped" in capsys.readouterr().err
 
     partial = _job(tmp_path / "partial", checkpoint=True, evals=True)
     (partial / "FAILED.txt").write_text("RuntimeError: killed\n")
@@ -67,6 +68,24 @@ def test_a_job_is_skipped_resumed_or_restarted_by_what_its_directory_holds(tmp_p
     for path in (done, partial):
         with pytest.raises(ConfigError, match=r"another config \(differs in agent.hidden_sizes\)"):
             prepare_job(OmegaConf.create(changed), path)
+
+
+def test_a_job_scores_its_final_or_its_whole_curve_as_eval_objective_says(tmp_path):
+    # what the sweeper (Optuna's TPE) maximises: the final evaluation, or the curve's area per frame
+    done = _job(tmp_path / "done", done=True)  # final -4.5
+
+    def curve(*points):  # eval.csv with the trainer's columns
+        rows = [",".join(map(str, (f, 0, 0.0, r, 1.0, 0.0, 150, 0.0, 0))) for f, r in points]
+        (done / "eval.csv").write_text(",".join(EVAL_COLUMNS) + "\n" + "\n".join(rows) + "\n")
+
+    curve((0, -10), (300, -5))
+    final = OmegaConf.create({**CONFIG, "eval": {"objective": "final"}})
+    auc = OmegaConf.create({**CONFIG, "eval": {"objective": "auc"}})
+    assert prepare_job(final, done).score == -4.5 and job_score(final, done, -4.5) == -4.5
+    assert prepare_job(auc, done).score == pytest.approx(-7.5) and job_score(auc, done, -4.5) == pytest.approx(-7.5)
+    curve((0, -10), (100, 2), (300, -5))  # trapezoids: (-4 * 100 - 1.5 * 200) / 300
+    assert job_score(auc, done, -4.5) == pytest.approx(-700 / 300)
+    assert job_score(auc, done, None) is None  # (a job that returned nothing: a failure, recorded as such)
 
 
 TINY = [
@@ -168,3 +187,26 @@ def test_a_sweep_whose_datasets_are_missing_stops_before_its_first_job(tmp_path)
     assert (f"{tmp_path / 'no-dataset'} (3 jobs): make it with python run.py env=reacher variant=vanilla "
             f"total_frames=300000 data.save_dataset=true data.dataset_path={tmp_path / 'no-dataset'}") in done.stderr
     assert not any(p.name == "eval.csv" for p in sweep_dir.rglob("*")) if sweep_dir.exists() else True
+
+
+def test_the_tuning_recipe_runs_optunas_trials_and_keeps_the_best_score(tmp_path):
+    """``run.py -m tune=lean``: Optuna's TPE proposes the searched keys within their ranges, each trial trains and
+    returns its curve's area (``eval.objective=auc``), and the study's best value is the best trial's score."""
+    sweep_dir = tmp_path / "study"
+    cmd = [sys.executable, str(ROOT / "run.py"), "-m", "tune=lean", "env=pendulum", "hydra.sweeper.n_trials=2",
+           "hydra.sweeper.n_jobs=1", "total_frames=800", "data.warmup_frames=200", "collector.num_envs=1",
+           "batch_size=32", "agent.hidden_sizes=[32,32]", "eval.interval_frames=400", "eval.episodes=1",
+           "logging.progress=false", "logging.tensorboard=false", "threads=1", f"hydra.sweep.dir={sweep_dir}"]
+    done = subprocess.run(cmd, cwd="/", capture_output=True, text=True, timeout=400)
+    assert done.returncode == 0, done.stderr[-3000:]
+    jobs = sorted(p.parent for p in sweep_dir.glob("*/eval.csv"))
+    assert len(jobs) == 2, jobs
+    scores = []
+    for job in jobs:
+        config = yaml.safe_load((job / "config.yaml").read_text())
+        assert config["eval"]["objective"] == "auc" and 2 <= config["search"]["local_samples"] <= 15
+        assert 1e-4 <= config["optim"]["lr"] <= 3e-3 and 0.02 <= config["search"]["local_std"] <= 0.5
+        scores.append(job_score(OmegaConf.create(config), job, 0.0))
+    assert len({(yaml.safe_load((j / "config.yaml").read_text())["optim"]["lr"]) for j in jobs}) == 2  # two trials
+    best = yaml.safe_load((sweep_dir / "optimization_results.yaml").read_text())
+    assert best["best_value"] == pytest.approx(max(scores))
