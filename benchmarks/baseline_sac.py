@@ -30,7 +30,10 @@ eval.csv rows written after the checkpoint are dropped and written again, and th
 uninterrupted run's, wall time apart (``tests/test_baseline_sac.py`` kills one mid-episode).
 
 Usage: .venv/bin/python benchmarks/baseline_sac.py [--seed 133156] [--frames 300000] [--out runs/sac-reacher]
-       [--threads 1] [--env ReacherBulletEnv-v0] [--resume] [--checkpoint-minutes 5]
+       [--threads 1] [--env ReacherBulletEnv-v0] [--resume] [--checkpoint-minutes 5] [--episode-cap N]
+       [--eval-interval 2048]
+The episode cap is the env id's own unless ``--episode-cap`` says otherwise (150 on Reacher, 1000 on the locomotion
+envs, as the trainer's ``conf/env`` files keep them); rl-zoo gives these PyBullet envs the same SAC settings.
 """
 from __future__ import annotations
 
@@ -279,6 +282,13 @@ def run(seed: int, frames: int, out: Path, threads: int | None, env_id: str = "R
         eval_env.close()
 
 
+def default_episode_cap(env_id: str) -> int:
+    """The env id's registered episode cap (``TimeLimit``), which the trainer's env configs keep; 1000 where it has none."""
+    from qtopt_torchrl.env_ids import check_env_id
+
+    return check_env_id(env_id).max_episode_steps or 1000
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seed", type=int, default=133156, help="seeds torch, NumPy and the env (the paper's seeds: "
@@ -290,9 +300,15 @@ def main(argv=None) -> None:
     parser.add_argument("--env", default="ReacherBulletEnv-v0", help="a Gymnasium id with Box actions")
     parser.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
     parser.add_argument("--checkpoint-minutes", type=float, default=5.0, help="wall minutes between checkpoints")
+    parser.add_argument("--episode-cap", type=int, default=None,
+                        help="episode cap for training and evaluation (default: the env id's own, as the trainer's "
+                             "conf/env files keep it: 150 on Reacher, 1000 on the locomotion envs)")
+    parser.add_argument("--eval-interval", type=int, default=2048,
+                        help="frames between evaluations (the trainer's eval.interval_frames; 2048 is the paper's)")
     args = parser.parse_args(argv)
-    result = run(args.seed, args.frames, args.out, args.threads, env_id=args.env, resume=args.resume,
-                 checkpoint_minutes=args.checkpoint_minutes)
+    cap = args.episode_cap or default_episode_cap(args.env)
+    result = run(args.seed, args.frames, args.out, args.threads, env_id=args.env, episode_cap=cap,
+                 eval_interval=args.eval_interval, resume=args.resume, checkpoint_minutes=args.checkpoint_minutes)
     if result:
         print(f"final_eval mean={result['mean']:.2f} stderr={result['stderr']:.2f} episodes={result['episodes']}")
 

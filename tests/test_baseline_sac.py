@@ -91,3 +91,15 @@ def test_sac_baseline_resume_refuses_other_settings_and_restarts_without_a_check
     assert [int(r["frames"]) for r in _rows(tmp_path / "a")] == [0, 64]  # started again from frame 0
     with pytest.raises(SystemExit, match="other settings.*batch_size"):
         sac.run(5, 128, tmp_path / "a", threads=1, resume=True, **{**TINY, "final_episodes": 0, "batch_size": 8})
+
+
+def test_sac_baseline_command_line_keeps_the_envs_own_episode_cap(monkeypatch, tmp_path):
+    # it capped every env's episodes at Reacher's 150 steps: a HalfCheetah run would have been another task
+    sac = _baseline()
+    calls = []
+    monkeypatch.setattr(sac, "run", lambda *args, **kwargs: calls.append(kwargs) or {})
+    sac.main(["--env", "HalfCheetahBulletEnv-v0", "--out", str(tmp_path / "c"), "--eval-interval", "10240"])
+    sac.main(["--out", str(tmp_path / "r")])  # Reacher: its own 150
+    sac.main(["--env", "HopperBulletEnv-v0", "--episode-cap", "500", "--out", str(tmp_path / "h")])
+    assert [(c["env_id"], c["episode_cap"], c["eval_interval"]) for c in calls] == [
+        ("HalfCheetahBulletEnv-v0", 1000, 10240), ("ReacherBulletEnv-v0", 150, 2048), ("HopperBulletEnv-v0", 500, 2048)]
