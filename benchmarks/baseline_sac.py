@@ -63,7 +63,7 @@ from qtopt_torchrl.allocator import keep_freed_memory  # noqa: E402
 from qtopt_torchrl.checkpoint import find_checkpoint, load_checkpoint, rng_state, save_checkpoint, set_rng_state  # noqa: E402
 from qtopt_torchrl.config import write_atomically  # noqa: E402
 from qtopt_torchrl.envs import env_dims, episode_recorders, make_env  # noqa: E402
-from qtopt_torchrl.evaluation import evaluate, evaluate_episodes, make_eval_env, summarize  # noqa: E402
+from qtopt_torchrl.evaluation import dumps_statistics, evaluate, evaluate_episodes, make_eval_env, summarize  # noqa: E402
 from qtopt_torchrl.trainer import EVAL_COLUMNS, final_eval_seed, seed_everything, solved_threshold  # noqa: E402
 
 RL_ZOO_REACHER = dict(
@@ -274,7 +274,7 @@ def run(seed: int, frames: int, out: Path, threads: int | None, env_id: str = "R
         returns, lengths = evaluate_episodes(eval_env, actor, episode_cap, final_episodes, fseed)
         result = summarize(returns, lengths, solved_threshold(env_id), frames=done_frames, updates=updates,
                            seed=fseed).to_dict()
-        (out / "final_eval.json").write_text(json.dumps(result, indent=2) + "\n")
+        (out / "final_eval.json").write_text(dumps_statistics(result))
         return result
     finally:
         bar.close()

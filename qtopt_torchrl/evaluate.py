@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import copy
-import json
 import sys
 from pathlib import Path
 
@@ -134,7 +133,9 @@ def main(argv=None) -> None:
             raise ConfigError(f"--episodes={args.episodes} must be >= 1")
         if args.threads is not None and args.threads < 1:
             raise ConfigError(f"--threads={args.threads} must be >= 1")
-        from qtopt_torchrl.evaluation import evaluate_episodes, final_eval_seed, solved_threshold, summarize
+        from qtopt_torchrl.evaluation import (
+            dumps_statistics, evaluate_episodes, final_eval_seed, solved_threshold, summarize,
+        )
 
         cem = (parse_cem(args.cem) if args.cem else {}) | ({"output": args.cem_output} if args.cem_output else {})
         cem = cem or None
@@ -150,10 +151,10 @@ def main(argv=None) -> None:
             seed=seed, exploration=args.exploration,
         )
         stats = result.to_dict() | ({"cem": cem} if cem else {})
-        text = json.dumps(stats, indent=2)
-        print(text)
+        text = dumps_statistics(stats)
+        print(text, end="")
         if args.json:
-            args.json.write_text(text + "\n")
+            args.json.write_text(text)
         if args.video:
             try:
                 size = tuple(int(v) for v in args.video_size.lower().split("x"))

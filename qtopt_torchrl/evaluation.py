@@ -9,8 +9,9 @@ not step a finished copy before its reset.)
 """
 from __future__ import annotations
 
+import json
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 import torch
@@ -90,7 +91,10 @@ def solved_threshold(env_id: str) -> float | None:
 
 @dataclass
 class FinalEval:
-    """Statistics of a many-episode evaluation (``final_eval.json``)."""
+    """Statistics of a many-episode evaluation (``final_eval.json``), and its per-episode ``returns`` and
+    ``lengths`` in the order played. With those, two runs of one seed are compared episode by episode: on a
+    fixed-length env (Reacher) the same seed plays the same starts whatever the policy, so their differences
+    are paired, without the starts' own spread (docs/learning.md, "The evaluation's episodes")."""
 
     episodes: int
     mean: float
@@ -106,9 +110,17 @@ class FinalEval:
     updates: int | None = None
     seed: int | None = None
     exploration: bool = False
+    returns: list[float] = field(default_factory=list)
+    lengths: list[int] = field(default_factory=list)
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+def dumps_statistics(stats: dict) -> str:
+    """``final_eval.json``'s text: one key a line, a list (the per-episode values) on its own one line."""
+    lines = [f"  {json.dumps(key)}: {json.dumps(value)}" for key, value in stats.items()]
+    return "{\n" + ",\n".join(lines) + "\n}\n"
 
 
 def summarize(returns, lengths, threshold: float | None, **extra) -> FinalEval:
@@ -128,6 +140,8 @@ def summarize(returns, lengths, threshold: float | None, **extra) -> FinalEval:
         solved_share=None if threshold is None else float((r >= threshold).mean()),
         mean_episode_length=float(np.mean(lengths)),
         **extra,
+        returns=[float(x) for x in r],
+        lengths=[int(n) for n in lengths],
     )
 
 

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import csv
 import io
-import json
 import logging
 import math
 from pathlib import Path
@@ -17,7 +16,7 @@ import numpy as np
 from qtopt_torchrl.checkpoint import RunState
 from qtopt_torchrl.config import write_atomically
 from qtopt_torchrl.evaluation import (
-    EvalResult, evaluate, evaluate_episodes, final_eval_seed, solved_threshold, summarize,
+    EvalResult, dumps_statistics, evaluate, evaluate_episodes, final_eval_seed, solved_threshold, summarize,
 )
 
 log = logging.getLogger(__name__)
@@ -112,7 +111,7 @@ class Evaluations:
             returns, lengths, solved_threshold(self.cfg.env.id),
             frames=state.frames, updates=state.updates, seed=seed,
         )
-        (self.run_dir / "final_eval.json").write_text(json.dumps(result.to_dict(), indent=2) + "\n")
+        (self.run_dir / "final_eval.json").write_text(dumps_statistics(result.to_dict()))
         self.scalars({"eval/final_return_mean": result.mean})
         return result
 

@@ -13,7 +13,7 @@ import torch
 from tensordict.nn import TensorDictModule
 
 from qtopt_torchrl.envs import make_env
-from qtopt_torchrl.evaluation import SerialEnv, evaluate_episodes, summarize
+from qtopt_torchrl.evaluation import SerialEnv, dumps_statistics, evaluate_episodes, summarize
 
 from test_end_to_end import ROOT, _run
 
@@ -46,6 +46,8 @@ def test_summary_statistics():
     std = np.std([1, 2, 3, 10], ddof=1)
     assert result.std == pytest.approx(std) and result.stderr == pytest.approx(std / 2)
     assert result.solved_share == 0.5 and result.frames == 7 and result.updates == 3
+    assert result.returns == [1.0, 2.0, 3.0, 10.0] and result.lengths == [5, 5, 5, 5]  # in the order played
+    assert json.loads(dumps_statistics(result.to_dict())) == result.to_dict()
     assert summarize([1.0], [1], None).solved_share is None
 
 
@@ -121,8 +123,9 @@ def test_checkpoint_reproduces_the_runs_final_evaluation(trained_run):
     proc = _evaluate(trained_run, "--episodes", 4)
     assert proc.returncode == 0, proc.stderr[-2000:]
     again = json.loads(proc.stdout)
-    for key in ("mean", "std", "median", "min", "max", "episodes", "frames", "updates", "seed"):
+    for key in ("mean", "std", "median", "min", "max", "episodes", "frames", "updates", "seed", "returns", "lengths"):
         assert again[key] == pytest.approx(final[key]), key
+    assert len(final["returns"]) == 4 and np.mean(final["returns"]) == pytest.approx(final["mean"])
     explored = json.loads(_evaluate(trained_run / "checkpoint", "--episodes", 4, "--exploration").stdout)
     assert explored["exploration"] is True
 
