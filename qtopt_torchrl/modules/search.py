@@ -225,7 +225,11 @@ class ProposalSearch(MemorySearch):
     def __init__(self, config: SearchConfig, action_dim: int, observation_dim: int):
         super().__init__(config, action_dim)
         self.proposal = Proposal(observation_dim, action_dim, config.proposal_hidden)
-        self.optimizer = torch.optim.Adam(self.proposal.parameters(), lr=config.proposal_lr)
+        # (torch's fused Adam kernel, called directly: the proposal's step cost 1.2 ms of the lean_late update's 7.7 ms
+        # through Adam's generic step, on one thread of a 2-core AVX2 EPYC)
+        from qtopt_torchrl.objectives.optim import ClippedAdam  # (here: the objectives package imports this module)
+
+        self.optimizer = ClippedAdam(self.proposal.parameters(), lr=config.proposal_lr, fused=True)
 
     def fit(self, observation: torch.Tensor, target: torch.Tensor, proposed: torch.Tensor | None = None) -> torch.Tensor:
         """One Adam step on ``mean ||mu_phi(observation) - target||^2`` (``target [B, A]`` in box units, detached);
@@ -268,15 +272,17 @@ class ProposalSearch(MemorySearch):
 
     def _plain(self) -> bool:
         """Whether the step may run on plain tensors (``plain_fit``): the proposal is ``Proposal``'s fp32 MLP of
-        linear layers, ReLUs and the tanh, and its optimizer the plain ``torch.optim.Adam`` of its parameters, with
+        linear layers, ReLUs and the tanh, and its optimizer ``ClippedAdam`` or the plain ``torch.optim.Adam`` of its parameters, with
         no hooks on them (what ``fit``'s ``backward`` would run) nor on its modules, whose ``forward`` is their
         class's (what the module's pass would call). (Its structure is read once; the hooks at every call.)"""
         proposal, optimizer = self.proposal, self.optimizer
         cached = self.__dict__.get("_plain_structure")
         if cached is None or cached[0] is not proposal or cached[1] is not optimizer:
+            from qtopt_torchrl.objectives.optim import ClippedAdam
+
             net, params = proposal.net, list(proposal.parameters())
             fits = (
-                type(proposal) is Proposal and type(optimizer) is torch.optim.Adam
+                type(proposal) is Proposal and type(optimizer) in (torch.optim.Adam, ClippedAdam)
                 and len(optimizer.param_groups) == 1
                 and all(type(m) in (nn.Linear, nn.ReLU) for m in net[:-1]) and type(net[-1]) is nn.Tanh
                 and all(p.dtype == torch.float32 for p in params)
@@ -301,6 +307,9 @@ class ProposalSearch(MemorySearch):
         loss = diff.square().mean()
         grad = diff * 2 * (1 / diff.numel())  # (PowBackward's grad * (2 * diff), MeanBackward's grad / numel)
         grads = self.proposal.plain_gradients(proposed, inputs, grad)
+        if hasattr(self.optimizer, "step_with"):  # (ClippedAdam: torch's fused kernel, called directly)
+            self.optimizer.step_with(grads)
+            return loss
         params = self.optimizer.param_groups[0]["params"]
         for p, g in zip(params, grads):
             p.grad = g

@@ -46,6 +46,9 @@ class ClippedAdam(torch.optim.Adam):
             raise ValueError(f"optim.max_grad_norm must be > 0 or null, got {max_grad_norm}")
         self.max_grad_norm = max_grad_norm
 
+    def __getstate__(self) -> dict:  # (Optimizer's keeps only its own three keys: a deepcopy would lose the clip)
+        return {**super().__getstate__(), "max_grad_norm": self.max_grad_norm}
+
     def _direct(self, grads_given: bool = False) -> bool:
         """Whether the step may call the fused kernel itself (see the module's docstring); ``grads_given``:
         for gradients passed in (``step_with``) rather than in ``.grad``."""
