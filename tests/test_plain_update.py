@@ -9,7 +9,7 @@ from tensordict import TensorDict
 from qtopt_torchrl.bellman import BellmanUpdater
 from qtopt_torchrl.data import make_data_buffer, make_training_buffer
 from qtopt_torchrl.data.buffers import PERConfig
-from qtopt_torchrl.modules import CEMConfig, MLPCritic, QRCritic
+from qtopt_torchrl.modules import CEMConfig, LateActionCritic, MLPCritic, QRCritic
 from qtopt_torchrl.fast import Backend
 from qtopt_torchrl.fast import kernel as fused
 from qtopt_torchrl.modules.critic import critic_module
@@ -191,10 +191,18 @@ def test_it_applies_only_where_it_is_the_general_update():
     assert not PlainUpdate.applies(*_parts(backend=None), gpb=1)  # (the reference: precision="auto", no backend)
 
 
-def _searched_parts(kind, backend=FAST, **loss_kwargs):
+CRITICS = {  # the critics the plain update takes: the first-layer MLP and DDPG's (the action at a later layer)
+    "mlp": lambda: MLPCritic(OBS, ACT, [64, 48]),
+    "late": lambda: LateActionCritic(OBS, ACT, [64, 48], action_layer=1),
+    "late, two trunk layers": lambda: LateActionCritic(OBS, ACT, [64, 56, 48], action_layer=2),
+}
+
+
+def _searched_parts(kind, backend=FAST, critic="mlp", **loss_kwargs):
     """``_parts`` with the target's search of ``kind`` (``memory`` or ``proposal``: the lean recipes'), built from
-    seed 1."""
+    seed 1, over the critic ``CRITICS[critic]``."""
     torch.manual_seed(1)
+    loss_kwargs["critic"] = CRITICS[critic]()
     if kind == "memory":
         search = MemorySearch(SearchConfig(kind="memory"), ACT)
     else:
@@ -202,16 +210,18 @@ def _searched_parts(kind, backend=FAST, **loss_kwargs):
     return _parts(search=search, backend=backend, **loss_kwargs)
 
 
+@pytest.mark.parametrize("critic", sorted(CRITICS))
 @pytest.mark.parametrize("kind", ["memory", "proposal"])
 @pytest.mark.parametrize("stabilizers", [None, "smoothing", "twin"])
-def test_the_plain_update_with_a_search_is_the_general_update(kind, stabilizers):
+def test_the_plain_update_with_a_search_is_the_general_update(kind, stabilizers, critic):
     """With a memory or proposal search as the target's argmax (``search.kind=memory`` / ``proposal``) the plain
     update runs on any fast backend, the fused kernel or not: the search over the backend's scorer of theta1, as
     ``QTOptLoss.target_action`` runs it. From the same state and seed it leaves theta, theta1, theta2 (the twin's),
     the search's memory and its proposal where the general update does, to fp32 rounding (the backward written
-    out; on the AVX2 path bit for bit), and the generator where the general update leaves it."""
+    out; on the AVX2 path bit for bit), and the generator where the general update leaves it; over the first-layer
+    MLP critic and DDPG's, whose trunk over the state it backpropagates into as well."""
     kwargs = {} if stabilizers is None else dict(**STABILIZED[stabilizers])
-    general, plain = _searched_parts(kind, **kwargs), _searched_parts(kind, **kwargs)
+    general, plain = _searched_parts(kind, critic=critic, **kwargs), _searched_parts(kind, critic=critic, **kwargs)
     assert PlainUpdate.applies(*plain, gpb=1)
     step = PlainUpdate(plain[0], plain[1], plain[2], plain[3])
     for update in range(3):

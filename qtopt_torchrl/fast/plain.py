@@ -5,7 +5,10 @@ plain critic's Q in the losses (``Backend.q``); and ``relu_mlp``, the one test o
 What the fast scorers (``fast.scorers``), the fused kernel's scorer (``fast.scorers.fused_scorer``), IQN's torso
 (``fast.quantile``) and ``fast.update.PlainUpdate`` run on: it reads a critic's ``state_layer``, ``action_layer``,
 ``torso`` and ``head`` (``modules.critic.MLPCritic``'s layout) and nothing else, so it serves any critic with that
-layout, a ReLU torso and a linear head.
+layout, a ReLU torso and a linear head. ``fast.update.PlainUpdate`` also takes DDPG's critic
+(``modules.critic.LateActionCritic``): a ReLU trunk over the state, then such an MLP over the trunk's features and
+the action; its tensors are the trunk's weights and biases, then the MLP's (``plain_layers``), and ``plain_trunk``
+says how many are the trunk's.
 """
 from __future__ import annotations
 
@@ -20,6 +23,15 @@ def plain_layers(critic: nn.Module, params=None, head: bool = True) -> list[torc
     the action layer's weight, each torso layer's weight and bias, the head's weight and bias (not with
     ``head=False``: ``plain_features``'s); from ``params`` (a TensorDict of the critic's parameters, or of its
     ``critic_module``'s: theta, theta1, theta2 of a loss) where given, else the module's own."""
+    if hasattr(critic, "state_trunk"):  # (LateActionCritic: the trunk's tensors, then its action head's)
+        trunk = [(str(i), m) for i, m in enumerate(critic.state_trunk) if type(m) is nn.Linear]
+        if params is not None and "module" in params.keys() and "state_trunk" not in params.keys():
+            params = params.get("module")
+        if params is None:
+            tensors = [t for _, m in trunk for t in (m.weight, m.bias)]
+        else:
+            tensors = [params["state_trunk", i, w] for i, _ in trunk for w in ("weight", "bias")]
+        return [*tensors, *plain_layers(critic.action_head, None if params is None else params["action_head"], head)]
     if params is None:
         layers = [m for m in critic.torso if type(m) is nn.Linear]
         body = [critic.state_layer.weight, critic.state_layer.bias, critic.action_layer.weight,
@@ -33,14 +45,19 @@ def plain_layers(critic: nn.Module, params=None, head: bool = True) -> list[torc
     return [params[key] for key in (keys if head else keys[:-2])]
 
 
-def plain_forward(layers: Sequence[torch.Tensor], observation: torch.Tensor, action: torch.Tensor):
+def plain_forward(layers: Sequence[torch.Tensor], observation: torch.Tensor, action: torch.Tensor, trunk: int = 0):
     """Q ``[B, 1]`` of a plain ReLU critic (``plain_layers``) over ``[B, obs]``, ``[B, A]``, with each hidden
     layer's output ``[B, H]`` (what a backward needs): one ``addmm`` per layer, the action half and the
     ReLUs in place. The module chain's dozen calls and separate adds cost as much as its matmuls at the 256
     states a target re-scores (0.208 against 0.188 ms); the arithmetic is the same but for the order of
-    one add."""
+    one add. ``trunk``: how many of ``layers`` are a state trunk's (``plain_trunk``), run over the observation
+    first; their outputs lead the hidden list."""
     *body, head_weight, head_bias = layers
-    hidden = plain_features(body, observation, action)
+    features = []
+    for weight, bias in zip(body[:trunk:2], body[1:trunk:2]):
+        observation = torch.addmm(bias, observation, weight.t()).relu_()
+        features.append(observation)
+    hidden = features + plain_features(body[trunk:], observation, action)
     return torch.addmm(head_bias, hidden[-1], head_weight.t()), hidden
 
 
@@ -73,6 +90,23 @@ def relu_mlp(critic: nn.Module, value: bool = False) -> bool:
     from qtopt_torchrl.modules.critic import MLPCritic  # (deferred: modules imports this package's backend)
 
     return type(critic) is MLPCritic and type(critic.head) is nn.Linear
+
+
+def plain_trunk(critic: nn.Module) -> int | None:
+    """How many of ``plain_layers(critic)`` are a state trunk's: 0 for a plain ReLU MLP (``relu_mlp(critic,
+    value=True)``), twice the trunk's linear layers for a ``LateActionCritic`` of a ReLU trunk and such an MLP head;
+    ``None`` for any other critic (``fast.update.PlainUpdate`` takes these two)."""
+    if relu_mlp(critic, value=True):
+        return 0
+    from qtopt_torchrl.modules.critic import LateActionCritic  # (deferred, as relu_mlp's)
+
+    if type(critic) is not LateActionCritic or not relu_mlp(critic.action_head, value=True):
+        return None
+    trunk = critic.state_trunk
+    if not (isinstance(trunk, nn.Sequential) and all(type(m) in (nn.Linear, nn.ReLU) for m in trunk)
+            and [type(m) for m in trunk] == [nn.Linear, nn.ReLU] * (len(trunk) // 2)):
+        return None
+    return len(trunk)  # (a weight and a bias per Linear-ReLU pair)
 
 
 def q_value(network: nn.Module, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:

@@ -17,7 +17,8 @@ gradient step, with the same arithmetic and the same random draws, without it:
   out, and ``ClippedAdam.step_with`` (the norm clip and Adam in torch's fused kernel); then the Polyak / lag
   step.
 
-It applies (``PlainUpdate.applies``) to a scalar ReLU ``MLPCritic`` with a plain linear head (no noisy nets),
+It applies (``PlainUpdate.applies``) to a scalar ReLU ``MLPCritic`` with a plain linear head (no noisy nets), or DDPG's
+critic over such a head (``LateActionCritic``, ``recipe=lean_late``: its state trunk's backward written out too),
 ``QTOptLoss`` with or without target smoothing and the twin critic (one-step data: the n-step returns'
 per-transition discounts take the general path), the Huber or MSE loss, a loss backend that scores on the fused kernel
 (``Backend.plain_update``: bf16 on an AMX CPU, ``precision.fused``) or a memory / proposal search on any fast backend
@@ -35,7 +36,7 @@ from torchrl.data import LazyTensorStorage, RandomSampler
 
 from qtopt_torchrl.bellman import BellmanUpdater
 from qtopt_torchrl.data.buffers import UniformReplay, is_prioritized
-from qtopt_torchrl.fast.plain import plain_forward, plain_layers, relu_mlp
+from qtopt_torchrl.fast.plain import plain_forward, plain_layers, plain_trunk
 from qtopt_torchrl.fast.scorers import fused_scorer, kernel_fits
 from qtopt_torchrl.modules.cem import critic_scorer
 from qtopt_torchrl.modules.critic import network_of
@@ -59,6 +60,7 @@ class PlainUpdate:
     def __init__(self, loss: QTOptLoss, optimizer: ClippedAdam, target_updater: PolyakLagUpdate, bellman: BellmanUpdater):
         self.loss, self.optimizer, self.target_updater = loss, optimizer, target_updater
         self.network = network_of(loss.value_network)
+        self.trunk = plain_trunk(self.network)  # how many of the critic's tensors are a state trunk's (DDPG's critic)
         self.buffer = bellman.data.online
         self.batch_size = bellman.batch_size
         # theta's, theta1's and theta2's tensors (plain_layers), looked up once: the optimizer, the target
@@ -90,10 +92,11 @@ class PlainUpdate:
         # the target's argmax: the kernel's CEM (bf16 on an AMX CPU), or a memory / proposal search over any fast
         # backend's scorer of theta1 (what QTOptLoss.target_action calls)
         searched = type(loss.search) in (MemorySearch, ProposalSearch) and loss.backend.fast
-        kernel = loss.search is None and loss.backend.plain_update and kernel_fits(network)
+        trunk = plain_trunk(network)  # (0: the MLP critic; > 0: DDPG's, searched only: the kernel takes the MLP)
+        kernel = loss.search is None and loss.backend.plain_update and trunk == 0 and kernel_fits(network)
         if not (
             type(loss) is QTOptLoss and loss.n_step == 1 and loss.loss_function in ("huber", "mse")
-            and relu_mlp(network, value=True)
+            and trunk is not None
             and (searched or (kernel and loss.cem.refit == "clipped" and loss.cem.output == "best"))
             and isinstance(optimizer, ClippedAdam) and len(optimizer.param_groups) == 1
             and isinstance(target_updater, PolyakLagUpdate) and gpb == 1
@@ -106,7 +109,7 @@ class PlainUpdate:
         theta = {id(t) for t in plain_layers(network, loss.value_network_params)}
         if loss.twin:
             twin = network_of(loss.twin_value_network)
-            if not (relu_mlp(twin, value=True) and (searched or kernel_fits(twin))):
+            if not (plain_trunk(twin) == trunk and (searched or kernel_fits(twin))):
                 return False
             theta |= {id(t) for t in plain_layers(twin, loss.twin_value_network_params)}
         params = optimizer.param_groups[0]["params"]
@@ -138,8 +141,8 @@ class PlainUpdate:
                                               source, index, action, next_observation)
         if self.smooth:
             a_star = loss.smooth(a_star)
-        q1 = plain_forward(theta1, next_observation, a_star)[0].squeeze(-1)
-        q2 = plain_forward(self.theta2 if self.twin is None else self.twin1, next_observation, a_star)[0]
+        q1 = plain_forward(theta1, next_observation, a_star, self.trunk)[0].squeeze(-1)
+        q2 = plain_forward(self.theta2 if self.twin is None else self.twin1, next_observation, a_star, self.trunk)[0]
         target = clipped_double_q_target(reward, terminated, loss.gamma, q1, q2.squeeze(-1))
 
         # The gradient step: the loss's mean element loss (plus the twin's), its gradient written out.
@@ -156,21 +159,30 @@ class PlainUpdate:
         """The loss's value (the mean element loss), Q ``[B]`` and the gradient of the value with respect to
         ``theta``'s tensors (a critic's, in ``plain_layers``' order), for the batch ``observation``, ``action`` and
         its targets ``[B]``: backpropagation through the ReLU layers, written out."""
-        loss = self.loss
-        q, hidden = plain_forward(theta, observation, action)
+        loss, trunk = self.loss, self.trunk
+        q, hidden = plain_forward(theta, observation, action, trunk)
         q = q.squeeze(-1)
         delta = q - target
         value = loss.element_loss(delta).mean()
         grad = (delta.clamp(-loss.kappa, loss.kappa) if loss.loss_function == "huber" else delta.clone())
         grad = grad.div_(delta.shape[0]).unsqueeze_(-1)  # d value / d q, [B, 1]
-        weights = theta[3:-2:2]  # the torso's weights, first to last
-        grads = [None] * len(theta)
+        features, hidden = hidden[: trunk // 2], hidden[trunk // 2:]  # the state trunk's outputs, the MLP's
+        head = theta[trunk:]  # the MLP's tensors (the whole critic's but for DDPG's)
+        inputs = features[-1] if trunk else observation  # what the MLP's state layer reads
+        weights = head[3:-2:2]  # the torso's weights, first to last
+        grads = [None] * len(head)
         grads[-2], grads[-1] = grad.t() @ hidden[-1], grad.sum(0)
-        upstream = grad @ theta[-2]  # d value / d (last hidden output)
+        upstream = grad @ head[-2]  # d value / d (last hidden output)
         for layer in range(len(weights), 0, -1):  # torso layer l maps hidden[l - 1] to hidden[l]
             pre = torch.ops.aten.threshold_backward(upstream, hidden[layer], 0)
             grads[1 + 2 * layer], grads[2 + 2 * layer] = pre.t() @ hidden[layer - 1], pre.sum(0)
             upstream = pre @ weights[layer - 1]
         pre = torch.ops.aten.threshold_backward(upstream, hidden[0], 0)
-        grads[0], grads[1], grads[2] = pre.t() @ observation, pre.sum(0), pre.t() @ action
+        grads[0], grads[1], grads[2] = pre.t() @ inputs, pre.sum(0), pre.t() @ action
+        trunk_grads = []
+        for layer in range(trunk // 2 - 1, -1, -1):  # DDPG's trunk, last layer first: layer l maps features[l - 1]
+            upstream = pre @ (head[0] if layer == trunk // 2 - 1 else theta[2 * layer + 2])
+            pre = torch.ops.aten.threshold_backward(upstream, features[layer], 0)
+            trunk_grads[:0] = [pre.t() @ (features[layer - 1] if layer else observation), pre.sum(0)]
+        grads = trunk_grads + grads
         return value, q, grads
