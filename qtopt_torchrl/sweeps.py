@@ -208,9 +208,23 @@ def job_score(cfg: DictConfig, run_dir: Path, final_return: float | None) -> flo
     all its 10-episode evaluations where the last one carries only its own (a standard error of about 3 on Reacher)."""
     if final_return is None or OmegaConf.select(cfg, "eval.objective", default="final") == "final":
         return final_return
-    from qtopt_torchrl.analysis.curves import load_run, seed_aucs
+    return curve_mean(run_dir)
 
-    return seed_aucs([load_run(run_dir)])[0]
+
+def curve_mean(run_dir: Path) -> float:
+    """The area per frame under a run's evaluation curve (``eval.csv``'s ``return_mean`` over ``frames``, trapezoids):
+    ``analysis``'s AUC of one run (``analysis.curves.seed_aucs``), read here without the analysis package, which sits
+    above this module (it lists a sweep's jobs)."""
+    import csv
+
+    import numpy as np
+
+    with (Path(run_dir) / "eval.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    frames = np.array([float(r["frames"]) for r in rows])
+    values = np.array([float(r["return_mean"]) for r in rows])
+    span = frames[-1] - frames[0]
+    return float(np.trapezoid(values, frames) / span) if span > 0 else float(values[-1])
 
 
 if not OmegaConf.has_resolver("job_dir"):  # (conf/config.yaml: hydra.sweep, the stable job directories)

@@ -27,7 +27,7 @@ ADDED = {
     "cem.refit": "clipped", "cem.output": "best", "search.kind": "cem", "search.local_samples": 8, "search.local_std": 0.1,
     "search.uniform_samples": 4, "search.start": "uniform",
     "cem.start": "centre", "search.proposal_hidden": [256, 256], "search.proposal_lr": 0.001,
-    "logging.backend": "tensorboard", "logging.project": "qtopt-torchrl",
+    "logging.backend": "tensorboard", "logging.project": "qtopt-torchrl", "eval.objective": "final",
 }
 
 

@@ -14,6 +14,7 @@ from omegaconf import OmegaConf
 
 from qtopt_torchrl.errors import ConfigError
 from qtopt_torchrl.records import EVAL_COLUMNS
+from qtopt_torchrl.analysis.curves import load_run, seed_aucs
 from qtopt_torchrl.sweeps import job_dirname, job_score, job_status, prepare_job
 
 from test_end_to_end import ROOT
@@ -85,6 +86,7 @@ def test_a_job_scores_its_final_or_its_whole_curve_as_eval_objective_says(tmp_pa
     assert prepare_job(auc, done).score == pytest.approx(-7.5) and job_score(auc, done, -4.5) == pytest.approx(-7.5)
     curve((0, -10), (100, 2), (300, -5))  # trapezoids: (-4 * 100 - 1.5 * 200) / 300
     assert job_score(auc, done, -4.5) == pytest.approx(-700 / 300)
+    assert job_score(auc, done, -4.5) == pytest.approx(seed_aucs([load_run(done)])[0])  # the analysis's AUC
     assert job_score(auc, done, None) is None  # (a job that returned nothing: a failure, recorded as such)
 
 
