@@ -95,9 +95,9 @@ class ScoredPairs:
             counter.count += action.shape[:-1].numel()
             return counter._q(loss, network, observation, action)
 
-        def plain_forward(layers, observation, action):
+        def plain_forward(layers, observation, action, *trunk):
             counter.count += action.shape[:-1].numel()
-            return counter._plain_forward(layers, observation, action)
+            return counter._plain_forward(layers, observation, action, *trunk)
 
         cem_module.critic_scorer = qtopt_module.critic_scorer = plain_update_module.critic_scorer = scorer
         qtopt_module.QTOptLoss.q = q
