@@ -103,8 +103,7 @@ def plain_trunk(critic: nn.Module) -> int | None:
     if type(critic) is not LateActionCritic or not relu_mlp(critic.action_head, value=True):
         return None
     trunk = critic.state_trunk
-    if not (isinstance(trunk, nn.Sequential) and all(type(m) in (nn.Linear, nn.ReLU) for m in trunk)
-            and [type(m) for m in trunk] == [nn.Linear, nn.ReLU] * (len(trunk) // 2)):
+    if not (isinstance(trunk, nn.Sequential) and [type(m) for m in trunk] == [nn.Linear, nn.ReLU] * (len(trunk) // 2)):
         return None
     return len(trunk)  # (a weight and a bias per Linear-ReLU pair)
 
