@@ -212,17 +212,22 @@ def job_score(cfg: DictConfig, run_dir: Path, final_return: float | None) -> flo
 
 
 def curve_mean(run_dir: Path) -> float:
-    """The area per frame under a run's evaluation curve (``eval.csv``'s ``return_mean`` over ``frames``, trapezoids):
-    ``analysis``'s AUC of one run (``analysis.curves.seed_aucs``), read here without the analysis package, which sits
-    above this module (it lists a sweep's jobs)."""
+    """The area per frame under a run's evaluation curve (``eval.csv``'s ``return_mean`` over ``frames``): one run's
+    AUC, as ``analysis.curves.seed_aucs`` computes it (both call ``area_per_frame``), read here without the analysis
+    package, which sits above this module (it lists a sweep's jobs)."""
     import csv
-
-    import numpy as np
 
     with (Path(run_dir) / "eval.csv").open() as f:
         rows = list(csv.DictReader(f))
-    frames = np.array([float(r["frames"]) for r in rows])
-    values = np.array([float(r["return_mean"]) for r in rows])
+    return area_per_frame([float(r["frames"]) for r in rows], [float(r["return_mean"]) for r in rows])
+
+
+def area_per_frame(frames, values) -> float:
+    """The trapezoid area under ``values`` over ``frames``, per frame of their span (the last value where the span
+    is a single point): the project's AUC of one curve."""
+    import numpy as np
+
+    frames, values = np.asarray(frames, dtype=float), np.asarray(values, dtype=float)
     span = frames[-1] - frames[0]
     return float(np.trapezoid(values, frames) / span) if span > 0 else float(values[-1])
 

@@ -334,13 +334,10 @@ def aggregate(runs: list[RunCurve], metric: str = "return") -> tuple[np.ndarray,
 def seed_aucs(runs: list[RunCurve], metric: str = "return") -> list[float]:
     """Each seed's area under its curve of ``metric`` per frame (the mean over training: the paper's "learning
     efficiency"), over the frames every seed of the curve covers (``aggregate``'s)."""
+    from qtopt_torchrl.sweeps import area_per_frame  # (as curves' other use of sweeps: deferred, Hydra's import)
+
     frames = aggregate(runs, metric)[0]
-    span = frames[-1] - frames[0]
-    values = []
-    for run in runs:
-        curve = np.interp(frames, run.frames, run.metric(metric))
-        values.append(float(np.trapezoid(curve, frames) / span) if span > 0 else float(curve[-1]))
-    return values
+    return [area_per_frame(frames, np.interp(frames, run.frames, run.metric(metric))) for run in runs]
 
 
 def frames_text(frames: int) -> str:
